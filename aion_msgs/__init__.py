@@ -1,0 +1,35 @@
+"""Typed AION wire messages (msgpack), validated on decode."""
+
+from .codec import SCHEMA_VERSION, Message, MessageError
+from .messages import (
+    ACTION_NAMES,
+    ALL_MESSAGES,
+    Action,
+    CameraIntrinsics,
+    EpisodeCommand,
+    EpisodeResult,
+    Features,
+    Header,
+    Pose,
+    RgbdFrame,
+    Telemetry,
+    VelocitySetpoint,
+)
+
+__all__ = [
+    "ACTION_NAMES",
+    "ALL_MESSAGES",
+    "SCHEMA_VERSION",
+    "Action",
+    "CameraIntrinsics",
+    "EpisodeCommand",
+    "EpisodeResult",
+    "Features",
+    "Header",
+    "Message",
+    "MessageError",
+    "Pose",
+    "RgbdFrame",
+    "Telemetry",
+    "VelocitySetpoint",
+]

@@ -1,0 +1,57 @@
+"""Zenoh key expressions: the one place that names them.
+
+``ns`` is a namespace so several stacks can share a Zenoh network; it
+defaults to ``aion``. Payloads are msgpack messages of :mod:`aion_msgs.messages`.
+"""
+
+from __future__ import annotations
+
+DEFAULT_NS = "aion"
+
+
+def frames(ns: str = DEFAULT_NS) -> str:
+    """RgbdFrame, published by the simulator (large: BLOCK congestion control)."""
+    return f"{ns}/sim/frame"
+
+
+def features(ns: str = DEFAULT_NS) -> str:
+    """Features, published by perception."""
+    return f"{ns}/perception/features"
+
+
+def actions(ns: str = DEFAULT_NS) -> str:
+    """Action, published by the policy."""
+    return f"{ns}/policy/action"
+
+
+def setpoints(ns: str = DEFAULT_NS) -> str:
+    """VelocitySetpoint, published by flight control for monitoring (the vehicle gets MAVLink)."""
+    return f"{ns}/flight/setpoint"
+
+
+def telemetry(ns: str = DEFAULT_NS) -> str:
+    """Telemetry, published by the simulator's vehicle."""
+    return f"{ns}/sim/telemetry"
+
+
+def episode_control(ns: str = DEFAULT_NS) -> str:
+    """Queryable: EpisodeCommand in, EpisodeResult or ack out."""
+    return f"{ns}/sim/episode"
+
+
+def episode_results(ns: str = DEFAULT_NS) -> str:
+    """EpisodeResult, published by the simulator's judge."""
+    return f"{ns}/sim/result"
+
+
+def health(role: str, instance: str, ns: str = DEFAULT_NS) -> str:
+    """1 Hz health of one service instance."""
+    return f"{ns}/health/{role}/{instance}"
+
+
+def liveliness(role: str, instance: str, ns: str = DEFAULT_NS) -> str:
+    """Liveliness token of one service instance."""
+    return f"{ns}/alive/{role}/{instance}"
+
+
+ALL_TOPICS = (frames, features, actions, setpoints, telemetry, episode_results)

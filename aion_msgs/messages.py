@@ -1,0 +1,239 @@
+"""Typed wire messages.
+
+Frames and sign conventions:
+
+* **World frame** (simulator, ground truth): right-handed, z up (ENU-like);
+  ``yaw_rad`` is measured counter-clockwise about +z from +x.
+* **Body frame** (setpoints): FLU, x forward, y left, z up; a positive
+  ``yaw_rate_rad_s`` turns left (counter-clockwise seen from above).
+* **Camera frame**: OpenCV, x right, y down, z along the optical axis;
+  ``camera_pitch_rad`` > 0 tilts the optical axis down from the horizon.
+* **Telemetry** follows MAVLink's LOCAL_NED: north, east, down; its yaw is
+  clockwise from north.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .codec import (
+    SCHEMA_VERSION,
+    Message,
+    MessageError,
+    array_spec,
+    bool_spec,
+    dict_spec,
+    field,
+    float_spec,
+    int_spec,
+    nested,
+    optional,
+    str_spec,
+)
+
+ACTION_NAMES: tuple[str, ...] = ("Ascend", "Descend", "Forward", "TurnLeft", "TurnRight", "Done")
+"""Reference action order (index 0..5); the exploration policy uses the first five."""
+
+MAX_IMAGE_SIDE = 1024
+_U64 = (1 << 64) - 1
+
+
+def _schema_version(path: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise MessageError(path, f"expected int, got {type(v).__name__}")
+    if v != SCHEMA_VERSION:
+        raise MessageError(path, f"schema version {v} unsupported (this build speaks {SCHEMA_VERSION})")
+    return v
+
+
+@dataclass(frozen=True)
+class Header(Message):
+    """Carried by every message: who sent it, when, and its place in the stream."""
+
+    TYPE = "Header"
+    seq: int = field(int_spec(0, _U64), doc="per-source sequence number, starts at 0")
+    stamp_ns: int = field(int_spec(0, _U64), doc="send time, nanoseconds on the stack clock")
+    source: str = field(str_spec(128), doc="sending service instance name")
+    schema_version: int = field(_schema_version, default=SCHEMA_VERSION, doc="wire schema version")
+
+
+def header_spec() -> Any:
+    return nested(Header)
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics(Message):
+    """Pinhole intrinsics in pixels for an image of ``width_px`` x ``height_px``."""
+
+    TYPE = "CameraIntrinsics"
+    fx_px: float = field(float_spec(1e-6, 1e6))
+    fy_px: float = field(float_spec(1e-6, 1e6))
+    cx_px: float = field(float_spec(-1e6, 1e6))
+    cy_px: float = field(float_spec(-1e6, 1e6))
+    width_px: int = field(int_spec(1, MAX_IMAGE_SIDE))
+    height_px: int = field(int_spec(1, MAX_IMAGE_SIDE))
+
+
+@dataclass(frozen=True)
+class Pose(Message):
+    """Ground-truth pose in the world frame (z up, yaw CCW from +x)."""
+
+    TYPE = "Pose"
+    x_m: float = field(float_spec())
+    y_m: float = field(float_spec())
+    z_m: float = field(float_spec())
+    yaw_rad: float = field(float_spec())
+
+
+@dataclass(frozen=True)
+class RgbdFrame(Message):
+    """One camera capture. ``gt_pose`` is for the simulator's judge and metrics only:
+    policies and perception must not read it."""
+
+    TYPE = "RgbdFrame"
+    header: Header = field(header_spec())
+    episode_id: int = field(int_spec(0, _U64))
+    rgb: np.ndarray = field(array_spec("uint8", (None, None, 3)), doc="HxWx3 RGB")
+    depth_m: np.ndarray = field(array_spec("float32", (None, None)), doc="HxW metric depth along the optical axis; NaN/inf = invalid")
+    instance_seg: np.ndarray = field(array_spec("int32", (None, None)), doc="HxW instance ids, -1 = background")
+    instance_classes: dict[int, str] = field(dict_spec(int_spec(0, 1 << 31), str_spec(64)), doc="instance id -> class name")
+    intrinsics: CameraIntrinsics = field(nested(CameraIntrinsics))
+    camera_pitch_rad: float = field(float_spec(-1.6, 1.6), doc="> 0 looks down")
+    altitude_m: float = field(float_spec(-100.0, 1000.0), doc="height of the camera above the floor")
+    target_class: str = field(str_spec(64), doc="class the drone is looking for")
+    gt_pose: Pose | None = field(optional(nested(Pose)), default=None)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        h, w = self.rgb.shape[:2]
+        if self.depth_m.shape != (h, w):
+            raise MessageError("RgbdFrame.depth_m", f"shape {self.depth_m.shape} differs from rgb {(h, w)}")
+        if self.instance_seg.shape != (h, w):
+            raise MessageError("RgbdFrame.instance_seg", f"shape {self.instance_seg.shape} differs from rgb {(h, w)}")
+        if (self.intrinsics.width_px, self.intrinsics.height_px) != (w, h):
+            raise MessageError("RgbdFrame.intrinsics", f"size {(self.intrinsics.width_px, self.intrinsics.height_px)} differs from image {(w, h)}")
+
+
+@dataclass(frozen=True)
+class Features(Message):
+    """AION features computed from one frame (paper Sec. III-B/C)."""
+
+    TYPE = "Features"
+    header: Header = field(header_spec())
+    episode_id: int = field(int_spec(0, _U64))
+    frame_seq: int = field(int_spec(0, _U64), doc="seq of the RgbdFrame these answer")
+    frame_stamp_ns: int = field(int_spec(0, _U64), doc="capture stamp of that frame")
+    target_class: str = field(str_spec(64))
+    f_dist: np.ndarray = field(array_spec("float32", (None,), finite=True), doc="N sector ranges / 3 m, in [0, 1]")
+    f_roi: np.ndarray = field(array_spec("float32", (4,), finite=True), doc="[dx, dy, depth/10, H]")
+    f_bbox: np.ndarray = field(array_spec("float32", (6,), finite=True), doc="[cx, cy, w, h, area, H]")
+    f_semantic: np.ndarray = field(array_spec("float32", (9,), finite=True), doc="3x3 patch-target similarity")
+    target_detected: bool = field(bool_spec(), doc="target detected in this frame")
+    detection_count: int = field(int_spec(0, _U64), doc="frames with the target detected so far this episode")
+    altitude_m: float = field(float_spec())
+    rgb: np.ndarray | None = field(optional(array_spec("uint8", (None, None, 3))), default=None, doc="optional downsampled RGB for an f_rgb encoder in the policy")
+
+
+@dataclass(frozen=True)
+class Action(Message):
+    """A discrete policy decision, tied to the frame it answers."""
+
+    TYPE = "Action"
+    header: Header = field(header_spec())
+    episode_id: int = field(int_spec(0, _U64))
+    action: int = field(int_spec(0, len(ACTION_NAMES) - 1), doc="index into ACTION_NAMES")
+    policy: str = field(str_spec(64), doc="e.g. aion-e, aion-g, scripted")
+    frame_seq: int = field(int_spec(0, _U64))
+    frame_stamp_ns: int = field(int_spec(0, _U64))
+
+    @property
+    def action_name(self) -> str:
+        return ACTION_NAMES[self.action]
+
+
+@dataclass(frozen=True)
+class VelocitySetpoint(Message):
+    """Body-frame (FLU) velocity reference; positive yaw rate turns left."""
+
+    TYPE = "VelocitySetpoint"
+    header: Header = field(header_spec())
+    forward_m_s: float = field(float_spec(-20.0, 20.0))
+    left_m_s: float = field(float_spec(-20.0, 20.0))
+    up_m_s: float = field(float_spec(-10.0, 10.0))
+    yaw_rate_rad_s: float = field(float_spec(-10.0, 10.0))
+    frame_seq: int = field(int_spec(0, _U64), doc="frame behind the action behind this setpoint")
+    frame_stamp_ns: int = field(int_spec(0, _U64))
+
+
+@dataclass(frozen=True)
+class Telemetry(Message):
+    """Vehicle state as an autopilot reports it (LOCAL_NED, yaw clockwise from north)."""
+
+    TYPE = "Telemetry"
+    header: Header = field(header_spec())
+    north_m: float = field(float_spec())
+    east_m: float = field(float_spec())
+    down_m: float = field(float_spec())
+    north_m_s: float = field(float_spec())
+    east_m_s: float = field(float_spec())
+    down_m_s: float = field(float_spec())
+    yaw_rad: float = field(float_spec())
+    altitude_m: float = field(float_spec())
+    armed: bool = field(bool_spec())
+    mode: str = field(str_spec(32), doc="PX4 flight mode name, e.g. OFFBOARD, HOLD")
+    collisions: int = field(int_spec(0, _U64), doc="contacts counted since the episode began")
+
+
+EPISODE_COMMANDS = ("reset", "stop")
+MOTION_MODES = ("discrete", "dynamic")
+
+
+@dataclass(frozen=True)
+class EpisodeCommand(Message):
+    """Asks the simulator to start or stop an episode."""
+
+    TYPE = "EpisodeCommand"
+    header: Header = field(header_spec())
+    command: str = field(str_spec(16, EPISODE_COMMANDS))
+    scene_id: str = field(str_spec(64), default="")
+    target_class: str = field(str_spec(64), default="")
+    seed: int = field(int_spec(0, _U64), default=0)
+    max_steps: int = field(int_spec(1, 100_000), default=100)
+    motion_mode: str = field(str_spec(16, MOTION_MODES), default="dynamic")
+
+
+@dataclass(frozen=True)
+class EpisodeResult(Message):
+    """What the judge decided, with the inputs of SR/SPL/CR/FCR."""
+
+    TYPE = "EpisodeResult"
+    header: Header = field(header_spec())
+    episode_id: int = field(int_spec(0, _U64))
+    scene_id: str = field(str_spec(64))
+    target_class: str = field(str_spec(64))
+    seed: int = field(int_spec(0, _U64))
+    success: bool = field(bool_spec())
+    steps: int = field(int_spec(0, 1_000_000))
+    move_steps: int = field(int_spec(0, 1_000_000), doc="steps that tried to translate the drone")
+    collisions: int = field(int_spec(0, 1_000_000))
+    path_length_m: float = field(float_spec(0.0))
+    shortest_path_m: float = field(float_spec(0.0), doc="geodesic start-to-success-region length")
+    fcr: float | None = field(optional(float_spec(0.0, 1.0)), default=None)
+    reason: str = field(str_spec(64), default="", doc="done, timeout, stopped")
+
+
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    Header,
+    CameraIntrinsics,
+    Pose,
+    RgbdFrame,
+    Features,
+    Action,
+    VelocitySetpoint,
+    Telemetry,
+    EpisodeCommand,
+    EpisodeResult,
+)

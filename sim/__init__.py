@@ -1,0 +1,1 @@
+"""Simulator: scenes, PyBullet world, drone motion, Gymnasium envs and metrics."""

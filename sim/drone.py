@@ -1,0 +1,179 @@
+"""Drone motion behind one interface, in two modes.
+
+* :class:`DiscreteMotion` (AI2-THOR-like): 0.15 m moves, fixed-angle turns;
+  a move whose destination touches a solid, or leaves the altitude band, is
+  not made and counts as a collision.
+* :class:`DynamicMotion` (IsaacSim/PX4-like): velocity setpoints in the body
+  frame tracked through first-order lags (0.67 s horizontal, 0.25 s vertical,
+  FACTS.md section 6) with a 3 m/s^2 horizontal acceleration limit, physics at
+  a fixed rate in PyBullet, contacts counted. It is stepped by sim time
+  (:meth:`DynamicMotion.advance`), which is what the MAVLink vehicle drives.
+
+Both keep the camera level in roll and pitch (a gimbal-stabilised camera);
+yaw is counter-clockwise about +z.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+from .navgrid import CEILING_MARGIN_M, MIN_ALT_M, STEP_M
+from .world import DRONE_RADIUS_M, World, yaw_quat
+
+ASCEND, DESCEND, FORWARD, TURN_LEFT, TURN_RIGHT, DONE = range(6)
+MOVE_ACTIONS = (ASCEND, DESCEND, FORWARD)
+
+# Paper Sec. V: the velocity references of each discrete action.
+FORWARD_M_S = 0.8
+VERTICAL_M_S = 0.15
+YAW_RATE_RAD_S = math.radians(25.0)
+ACTION_HOLD_S = 0.5
+
+TAU_XY_S = 0.67
+TAU_Z_S = 0.25
+TAU_YAW_S = 0.15
+MAX_ACCEL_XY_M_S2 = 3.0
+
+
+@dataclass(frozen=True)
+class MoveResult:
+    moved_m: float
+    collided: bool
+    tried_to_move: bool
+
+
+class DiscreteMotion:
+    def __init__(self, world: World, turn_deg: float = 30.0, step_m: float = STEP_M) -> None:
+        self.world = world
+        self.turn_rad = math.radians(turn_deg)
+        self.step_m = step_m
+        self.position_m = np.zeros(3)
+        self.yaw_rad = 0.0
+        self.z_min = MIN_ALT_M - 1e-6
+        self.z_max = world.spec.ceiling_m - CEILING_MARGIN_M + 1e-6
+
+    def reset(self, position_m: np.ndarray, yaw_rad: float) -> None:
+        self.position_m = np.array(position_m, dtype=float)
+        self.yaw_rad = float(yaw_rad)
+
+    def act(self, action: int) -> MoveResult:
+        if action in (TURN_LEFT, TURN_RIGHT):
+            self.yaw_rad = _wrap(self.yaw_rad + (self.turn_rad if action == TURN_LEFT else -self.turn_rad))
+            return MoveResult(0.0, False, False)
+        if action not in MOVE_ACTIONS:
+            return MoveResult(0.0, False, False)
+        delta = {
+            FORWARD: np.array([math.cos(self.yaw_rad), math.sin(self.yaw_rad), 0.0]) * self.step_m,
+            ASCEND: np.array([0.0, 0.0, self.step_m]),
+            DESCEND: np.array([0.0, 0.0, -self.step_m]),
+        }[action]
+        new = self.position_m + delta
+        if not (self.z_min <= new[2] <= self.z_max) or self.world.sphere_collides(new):
+            return MoveResult(0.0, True, True)
+        self.position_m = new
+        return MoveResult(self.step_m, False, True)
+
+
+def action_velocity(action: int) -> tuple[float, float, float]:
+    """(forward_m_s, up_m_s, yaw_rate_rad_s) reference of a discrete action (paper Sec. V)."""
+    return {
+        FORWARD: (FORWARD_M_S, 0.0, 0.0),
+        ASCEND: (0.0, VERTICAL_M_S, 0.0),
+        DESCEND: (0.0, -VERTICAL_M_S, 0.0),
+        TURN_LEFT: (0.0, 0.0, YAW_RATE_RAD_S),
+        TURN_RIGHT: (0.0, 0.0, -YAW_RATE_RAD_S),
+    }.get(action, (0.0, 0.0, 0.0))
+
+
+class DynamicMotion:
+    """Velocity-tracking drone in PyBullet physics, advanced by sim time."""
+
+    def __init__(self, world: World, physics_hz: float = 240.0, hold_s: float = ACTION_HOLD_S) -> None:
+        if physics_hz < 50:
+            raise ValueError(f"physics_hz={physics_hz} too low; use >= 50 so contacts do not tunnel")
+        self.world = world
+        self.bc = world.bc
+        self.dt_s = 1.0 / physics_hz
+        self.hold_s = hold_s
+        self.bc.setTimeStep(self.dt_s)
+        col = self.bc.createCollisionShape(p.GEOM_SPHERE, radius=DRONE_RADIUS_M)
+        self.body = self.bc.createMultiBody(1.0, col, -1, [0, 0, -5])
+        self.bc.changeDynamics(self.body, -1, linearDamping=0.0, angularDamping=0.0, restitution=0.0, lateralFriction=0.0)
+        self.time_s = 0.0
+        self.velocity_m_s = np.zeros(3)  # world frame
+        self.yaw_rate_rad_s = 0.0
+        self.setpoint = (0.0, 0.0, 0.0, 0.0)  # forward, left, up, yaw rate (body FLU)
+        self.collisions = 0
+        self._in_contact = False
+        self.z_max = world.spec.ceiling_m - CEILING_MARGIN_M
+
+    @property
+    def position_m(self) -> np.ndarray:
+        return np.array(self.bc.getBasePositionAndOrientation(self.body)[0])
+
+    @property
+    def yaw_rad(self) -> float:
+        q = self.bc.getBasePositionAndOrientation(self.body)[1]
+        return float(p.getEulerFromQuaternion(q)[2])
+
+    def reset(self, position_m: np.ndarray, yaw_rad: float) -> None:
+        self.bc.resetBasePositionAndOrientation(self.body, list(map(float, position_m)), yaw_quat(yaw_rad))
+        self.bc.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0])
+        self.velocity_m_s = np.zeros(3)
+        self.yaw_rate_rad_s = 0.0
+        self.setpoint = (0.0, 0.0, 0.0, 0.0)
+        self.collisions = 0
+        self._in_contact = False
+
+    def set_velocity_body(self, forward_m_s: float, left_m_s: float, up_m_s: float, yaw_rate_rad_s: float) -> None:
+        self.setpoint = (float(forward_m_s), float(left_m_s), float(up_m_s), float(yaw_rate_rad_s))
+
+    def advance(self, duration_s: float) -> int:
+        """Run physics for ``duration_s`` of sim time; returns contacts begun meanwhile."""
+        before = self.collisions
+        for _ in range(max(1, round(duration_s / self.dt_s))):
+            self._substep()
+        return self.collisions - before
+
+    def _substep(self) -> None:
+        fwd, left, up, yaw_rate = self.setpoint
+        yaw = self.yaw_rad
+        c, s = math.cos(yaw), math.sin(yaw)
+        target = np.array([c * fwd - s * left, s * fwd + c * left, up])
+        v = self.velocity_m_s
+        dv_xy = (target[:2] - v[:2]) * (self.dt_s / TAU_XY_S)
+        limit = MAX_ACCEL_XY_M_S2 * self.dt_s
+        n = float(np.linalg.norm(dv_xy))
+        if n > limit:
+            dv_xy *= limit / n
+        v = np.array([v[0] + dv_xy[0], v[1] + dv_xy[1], v[2] + (target[2] - v[2]) * (self.dt_s / TAU_Z_S)])
+        pos = self.position_m
+        if pos[2] >= self.z_max and v[2] > 0:  # the autopilot's altitude ceiling
+            v[2] = 0.0
+        self.yaw_rate_rad_s += (yaw_rate - self.yaw_rate_rad_s) * (self.dt_s / TAU_YAW_S)
+        self.bc.resetBasePositionAndOrientation(self.body, pos.tolist(), yaw_quat(yaw))
+        self.bc.resetBaseVelocity(self.body, v.tolist(), [0.0, 0.0, self.yaw_rate_rad_s])
+        self.bc.stepSimulation()
+        self.time_s += self.dt_s
+        lin, _ = self.bc.getBaseVelocity(self.body)
+        self.velocity_m_s = np.array(lin)  # contacts have already stopped it where it hit
+        contact = any(cp[2] != self.world.probe for cp in self.bc.getContactPoints(bodyA=self.body))
+        if contact and not self._in_contact:
+            self.collisions += 1
+        self._in_contact = contact
+
+    def act(self, action: int) -> MoveResult:
+        """Hold the action's velocity reference for ``hold_s`` (paper Sec. V), then report."""
+        fwd, up, yaw_rate = action_velocity(action)
+        start = self.position_m
+        self.set_velocity_body(fwd, 0.0, up, yaw_rate)
+        hits = self.advance(self.hold_s)
+        return MoveResult(float(np.linalg.norm(self.position_m - start)), hits > 0, action in MOVE_ACTIONS)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi

@@ -1,0 +1,331 @@
+"""Gymnasium environments: goal-reaching ObjectNav in iTHOR-style rooms and
+exploration in ProcTHOR-style houses.
+
+Observations are what the drone senses: RGB, depth, a per-pixel class map
+(standing in for the detector's view of the instance masks), the altitude
+and the target's name. Ground truth for rewards and metrics goes in
+``info``. All randomness comes from ``self.np_random``; ``reset`` takes
+``options={"scene_id": ..., "target_class": ...}`` to pin an episode.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from . import catalog, houses, rooms
+from .drone import ACTION_HOLD_S, DONE, MOVE_ACTIONS, DiscreteMotion, DynamicMotion, MoveResult
+from .metrics import CoverageMap
+from .navgrid import CENTRAL_FRACTION, SUCCESS_DIST_M, NavGrid
+from .scene import SceneSpec
+from .world import CameraConfig, World
+
+TARGET_CHARSET = "".join(sorted(set("".join(catalog.CLASS_NAMES)) | set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 _-")))
+
+
+def _check_scene_id(scene_id: str) -> None:
+    if houses.is_house_id(scene_id):
+        return
+    try:
+        rooms.parse_room_id(scene_id)
+    except ValueError:
+        raise ValueError(
+            f"scene id {scene_id!r} unknown; valid: <room_type>_<1..30> (types {list(catalog.ROOM_TYPES)}), "
+            f"house_<n>, or an evaluation house {list(houses.EVAL_HOUSES)}"
+        ) from None
+
+
+def load_scene(scene_id: str) -> SceneSpec:
+    """A room (``kitchen_7``) or a house (``house_12``, ``Beechwood``) from its id."""
+    _check_scene_id(scene_id)
+    return houses.make_house(scene_id) if houses.is_house_id(scene_id) else rooms.make_room(scene_id)
+
+
+@dataclass
+class EnvConfig:
+    """Settings shared by both envs."""
+
+    scene_ids: tuple[str, ...] = ()
+    """Scenes drawn from at reset when options give none."""
+    target_classes: tuple[str, ...] = ()
+    """Targets drawn from (among those present in the scene) when options give none."""
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    max_steps: int = 100
+    turn_deg: float = 30.0
+    motion: str = "discrete"
+    """``discrete`` (0.15 m / turn_deg steps) or ``dynamic`` (velocity references held 0.5 s)."""
+    renderer: str = "tiny"
+    start_alt_m: tuple[float, float] = (0.6, 1.8)
+
+
+class _DroneEnv(gym.Env[dict[str, Any], int]):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+    n_actions = 6
+
+    def __init__(self, config: EnvConfig, render_mode: str | None = None) -> None:
+        if config.motion not in ("discrete", "dynamic"):
+            raise ValueError(f"motion {config.motion!r} unknown; valid: ['discrete', 'dynamic']")
+        if not config.scene_ids:
+            raise ValueError("scene_ids is empty; give at least one scene id")
+        for sid in config.scene_ids:
+            _check_scene_id(sid)  # fail early, naming what is valid
+        for t in config.target_classes:
+            catalog.check_target(t)
+        if config.max_steps < 1:
+            raise ValueError(f"max_steps={config.max_steps} must be >= 1")
+        self.config = config
+        self.render_mode = render_mode
+        cam = config.camera
+        h, w = cam.height_px, cam.width_px
+        self.observation_space = spaces.Dict(
+            {
+                "rgb": spaces.Box(0, 255, (h, w, 3), np.uint8),
+                "depth": spaces.Box(0.0, cam.far_m, (h, w), np.float32),
+                "semantic": spaces.Box(-1, len(catalog.CLASS_NAMES) - 1, (h, w), np.int32),
+                "altitude": spaces.Box(0.0, 10.0, (1,), np.float32),
+                "target": spaces.Text(max_length=32, min_length=1, charset=TARGET_CHARSET),
+            }
+        )
+        self.action_space = spaces.Discrete(self.n_actions)
+        self.world: World | None = None
+        self.grid: NavGrid | None = None
+        self._grids: dict[str, NavGrid] = {}
+        self._dist_fields: dict[tuple[str, str], np.ndarray] = {}
+        self._last: dict[str, Any] = {}
+
+    # -- scene handling ---------------------------------------------------------
+    def _load(self, scene_id: str) -> None:
+        if self.world is not None and self.world.spec.scene_id == scene_id:
+            return
+        if self.world is not None:
+            self.world.close()
+        spec = load_scene(scene_id)
+        self.world = World(spec, self.config.camera, self.config.renderer)
+        if scene_id not in self._grids:
+            if len(self._grids) > 32:
+                self._grids.clear()
+                self._dist_fields.clear()
+            self._grids[scene_id] = NavGrid.build(spec)
+        self.grid = self._grids[scene_id]
+        if self.config.motion == "dynamic":
+            self.motion: DiscreteMotion | DynamicMotion = DynamicMotion(self.world, hold_s=ACTION_HOLD_S)
+        else:
+            self.motion = DiscreteMotion(self.world, self.config.turn_deg)
+
+    def geodesic_field(self, scene_id: str, target: str) -> np.ndarray:
+        key = (scene_id, target)
+        if key not in self._dist_fields:
+            cam = self.config.camera
+            vfov = math.radians(cam.fov_deg)
+            nodes = self._grids[scene_id].success_nodes(target, cam.pitch_rad, vfov)
+            self._dist_fields[key] = self._grids[scene_id].distances_from(nodes)
+        return self._dist_fields[key]
+
+    def _choose(self, options: dict[str, Any] | None) -> tuple[str, str]:
+        options = options or {}
+        unknown = set(options) - {"scene_id", "target_class", "start_pose"}
+        if unknown:
+            raise ValueError(f"reset options {sorted(unknown)} unknown; valid: ['scene_id', 'start_pose', 'target_class']")
+        scene_id = options.get("scene_id") or self.config.scene_ids[int(self.np_random.integers(len(self.config.scene_ids)))]
+        target = options.get("target_class")
+        if target is None:
+            present = load_scene(scene_id).target_classes()
+            pool = [t for t in self.config.target_classes if t in present] or present
+            if not pool:
+                raise ValueError(f"scene {scene_id!r} holds none of the targets {list(self.config.target_classes)}")
+            target = str(self.np_random.choice(pool))
+        catalog.check_target(target)
+        return scene_id, target
+
+    def _draw_start(self) -> tuple[np.ndarray, float]:
+        assert self.grid is not None
+        nodes = self.grid.start_nodes(*self.config.start_alt_m)
+        node = int(nodes[self.np_random.integers(len(nodes))])
+        step = math.radians(self.config.turn_deg)
+        yaw = float(self.np_random.integers(round(2 * math.pi / step))) * step
+        return self.grid.node_xyz(np.array([node]))[0], yaw
+
+    # -- gym API ------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+        super().reset(seed=seed)
+        scene_id, target = self._choose(options)
+        self._load(scene_id)
+        if options and options.get("start_pose") is not None:
+            x, y, z, yaw = options["start_pose"]
+            pos, yaw = np.array([x, y, z], dtype=float), float(yaw)
+        else:
+            pos, yaw = self._draw_start()
+        self.motion.reset(pos, yaw)
+        self.target = target
+        self.steps = 0
+        self.path_length_m = 0.0
+        self.collisions = 0
+        self.move_steps = 0
+        self.target_detections = 0
+        self.shortest_path_m = self._geodesic(pos)
+        self._on_reset()
+        obs = self._observe()
+        return obs, self._info(MoveResult(0.0, False, False), success=False)
+
+    def step(self, action: int) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
+        if not self.action_space.contains(action):
+            raise ValueError(f"action {action!r} invalid; valid: integers 0..{self.n_actions - 1}")
+        action = int(action)
+        self.steps += 1
+        if action == DONE:
+            success = self._judge()
+            obs = self._last_obs
+            info = self._info(MoveResult(0.0, False, False), success=success)
+            return obs, 0.0, True, False, info
+        res = self.motion.act(action)
+        self.path_length_m += res.moved_m
+        self.collisions += int(res.collided)
+        self.move_steps += int(res.tried_to_move or action in MOVE_ACTIONS)
+        obs = self._observe()
+        info = self._info(res, success=False)
+        truncated = self.steps >= self.config.max_steps
+        return obs, 0.0, False, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        return self._last_obs["rgb"] if self.render_mode == "rgb_array" else None
+
+    def close(self) -> None:
+        if self.world is not None:
+            self.world.close()
+            self.world = None
+
+    # -- hooks ----------------------------------------------------------------
+    def _on_reset(self) -> None:
+        pass
+
+    def _observe(self) -> dict[str, Any]:
+        assert self.world is not None
+        pos, yaw = self.motion.position_m, self.motion.yaw_rad
+        rgb, depth, inst = self.world.render(pos, yaw)
+        sem = self.world.class_seg(inst)
+        self._last_inst = inst
+        self._last_obs = {
+            "rgb": rgb,
+            "depth": depth,
+            "semantic": sem,
+            "altitude": np.array([pos[2]], dtype=np.float32),
+            "target": self.target,
+        }
+        self._target_mask = sem == catalog.CLASS_INDEX[self.target]
+        if self._target_mask.any():
+            self.target_detections += 1
+        self._after_observe(pos, yaw, depth)
+        return self._last_obs
+
+    def _after_observe(self, pos: np.ndarray, yaw: float, depth: np.ndarray) -> None:
+        pass
+
+    def _geodesic(self, pos: np.ndarray) -> float:
+        assert self.grid is not None and self.world is not None
+        d = self.geodesic_field(self.world.spec.scene_id, self.target)
+        return float(d[self.grid.nearest_node(pos)])
+
+    def _target_distance(self, visible_only: bool = False) -> float:
+        assert self.world is not None
+        pos = self.motion.position_m
+        ids = set(np.unique(self._last_inst[self._target_mask]).tolist()) if visible_only else None
+        dists = [
+            float(np.linalg.norm(np.array(o.center_m) - pos))
+            for o in self.world.spec.instances_of(self.target)
+            if ids is None or o.instance_id in ids
+        ]
+        return min(dists) if dists else math.inf
+
+    def _judge(self) -> bool:
+        """FACTS.md section 1: target visible, within 1.5 m, box centre in the central 80 %."""
+        if not self._target_mask.any():
+            return False
+        if self._target_distance(visible_only=True) > SUCCESS_DIST_M:
+            return False
+        ys, xs = np.nonzero(self._target_mask)
+        h, w = self._target_mask.shape
+        cx = (xs.min() + xs.max() + 1) / 2 / w
+        cy = (ys.min() + ys.max() + 1) / 2 / h
+        lo, hi = (1 - CENTRAL_FRACTION) / 2, (1 + CENTRAL_FRACTION) / 2
+        return bool(lo <= cx <= hi and lo <= cy <= hi)
+
+    def _info(self, res: MoveResult, success: bool) -> dict[str, Any]:
+        assert self.world is not None
+        visible = np.unique(self._last_inst)
+        visible = visible[visible >= 0]
+        pos = self.motion.position_m
+        return {
+            "scene_id": self.world.spec.scene_id,
+            "target_class": self.target,
+            "distance_to_target_m": self._target_distance(),
+            "visible_instances": visible,
+            "visible_classes": sorted({self.world.instance_class[int(i)] for i in visible}),
+            "collided": res.collided,
+            "moved_m": res.moved_m,
+            "success": success,
+            "steps": self.steps,
+            "path_length_m": self.path_length_m,
+            "shortest_path_m": self.shortest_path_m,
+            "collisions": self.collisions,
+            "move_steps": self.move_steps,
+            "target_detections": self.target_detections,
+            "pose": (float(pos[0]), float(pos[1]), float(pos[2]), float(self.motion.yaw_rad)),
+        }
+
+
+class ObjectNavEnv(_DroneEnv):
+    """Goal-reaching in single rooms: 6 actions, Done ends the episode (FACTS.md section 1)."""
+
+    n_actions = 6
+
+    def __init__(self, config: EnvConfig | None = None, render_mode: str | None = None, **kw: Any) -> None:
+        if config is None:
+            config = EnvConfig(**kw)
+        if not config.scene_ids:
+            config.scene_ids = tuple(rooms.room_ids("train"))
+        super().__init__(config, render_mode)
+
+
+class ExplorationEnv(_DroneEnv):
+    """Exploration in multi-room houses: 5 actions (no Done), 150 steps, never ends early.
+
+    Defaults follow the reference code's 15 deg turns for exploration
+    (the paper's text says 30; set ``turn_deg`` to change it)."""
+
+    n_actions = 5
+
+    def __init__(self, config: EnvConfig | None = None, render_mode: str | None = None, **kw: Any) -> None:
+        if config is None:
+            kw.setdefault("max_steps", 150)
+            kw.setdefault("turn_deg", 15.0)
+            config = EnvConfig(**kw)
+        if not config.scene_ids:
+            config.scene_ids = tuple(houses.house_ids(houses.N_TRAIN_HOUSES))
+        self._coverage: CoverageMap | None = None
+        super().__init__(config, render_mode)
+
+    def _on_reset(self) -> None:
+        assert self.grid is not None
+        if self._coverage is None or self._coverage.grid is not self.grid:
+            self._coverage = CoverageMap(self.grid, self.config.camera)
+        self._coverage.reset()
+
+    def _after_observe(self, pos: np.ndarray, yaw: float, depth: np.ndarray) -> None:
+        assert self._coverage is not None
+        self._coverage.update(pos, yaw, depth)
+
+    def _info(self, res: MoveResult, success: bool) -> dict[str, Any]:
+        info = super()._info(res, success)
+        assert self._coverage is not None
+        info["fcr"] = self._coverage.fcr()
+        return info
+
+    @property
+    def coverage(self) -> CoverageMap:
+        assert self._coverage is not None
+        return self._coverage
