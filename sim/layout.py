@@ -289,8 +289,11 @@ class Furnisher:
             self.place_target(catalog.TARGETS[t])
         area = sum((r[2] - r[0]) * (r[3] - r[1]) for r in self.rects)
         n_props = int(self.rng.integers(6, 10) + 0.35 * area)
-        for _ in range(n_props):
-            self.place_prop(catalog.PROPS[str(self.rng.choice(catalog.ROOM_PROPS[room_type]))])
+        placed = 0
+        for _ in range(2 * n_props):
+            if placed >= n_props:
+                break
+            placed += self.place_prop(catalog.PROPS[str(self.rng.choice(catalog.ROOM_PROPS[room_type]))]) is not None
 
     def _present(self, name: str) -> list[SceneObject]:
         return [o for o in self.objects if o.class_name == name]
@@ -333,11 +336,13 @@ class Furnisher:
         return None
 
     def place_prop(self, cls: ObjectClass) -> SceneObject | None:
+        """On a surface, else (or for bigger props, sometimes first) on the floor."""
+        floor_cls = catalog.ObjectClass(cls.name, cls.size_m, cls.color, cls.look, "floor", texture=cls.texture, against_wall=False)
         if cls.size_m[1] >= 0.2 and self.rng.random() < 0.4:
-            obj = self.place_floor(catalog.ObjectClass(cls.name, cls.size_m, cls.color, cls.look, "floor", texture=cls.texture, against_wall=False), tries=20)
+            obj = self.place_floor(floor_cls, tries=20)
             if obj is not None:
                 return obj
-        return self._on_any_surface(cls)
+        return self._on_any_surface(cls) or self.place_floor(floor_cls, tries=10)
 
 
 def _jitter_color(rng: np.random.Generator, color: tuple[float, float, float]) -> tuple[float, float, float]:

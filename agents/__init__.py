@@ -1,0 +1,1 @@
+"""AION agents: perception features, policies, rewards, training and evaluation."""

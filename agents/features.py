@@ -1,0 +1,132 @@
+"""Depth and box features of AION (paper Sec. III-C, FACTS.md section 2).
+
+Camera frame is OpenCV's (x right, y down, z forward); the body frame is
+FLU. ``pitch_rad`` > 0 tilts the camera down. Sector 0 of ``f_dist`` is the
+left edge of the field of view, sector N-1 the right edge.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import cv2
+import numpy as np
+
+N_SECTORS = 30
+DIST_MAX_M = 3.0
+SLICE_HALF_M = 0.25
+GROUND_EPS_M = 0.05
+ROI_MIN_M, ROI_MAX_M = 2.0, 10.0
+ROI_QUANTILE = 0.65
+ROI_MIN_AREA = 0.01
+ROI_DEPTH_SCALE_M = 10.0
+FAR_M = 20.0
+"""Invalid depth (NaN, inf, <= 0) is replaced by this far value, as the reference does."""
+
+NO_ROI = (-1.0, -1.0, -1.0)
+
+
+@dataclass(frozen=True)
+class DepthGeometry:
+    """Per-camera constants for back-projection, computed once."""
+
+    width_px: int
+    height_px: int
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    pitch_rad: float
+    n_sectors: int = N_SECTORS
+
+    @cached_property
+    def rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x/z, y/z) of every pixel in the camera frame."""
+        u = (np.arange(self.width_px, dtype=np.float32) - self.cx_px) / self.fx_px
+        v = (np.arange(self.height_px, dtype=np.float32) - self.cy_px) / self.fy_px
+        return np.broadcast_to(u[None, :], (self.height_px, self.width_px)), np.broadcast_to(v[:, None], (self.height_px, self.width_px))
+
+    @cached_property
+    def hfov_rad(self) -> float:
+        return 2.0 * math.atan((self.width_px / 2.0) / self.fx_px)
+
+    @cached_property
+    def horizon_v_px(self) -> float:
+        """Image row where points at the flight altitude far ahead project."""
+        return self.cy_px - self.fy_px * math.tan(self.pitch_rad)
+
+    def body_points(self, depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(forward, left, up) in metres of every pixel, body frame, invalid depth -> FAR_M."""
+        z = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, FAR_M).astype(np.float32)
+        ru, rv = self.rays
+        xc, yc = ru * z, rv * z
+        cp, sp = math.cos(self.pitch_rad), math.sin(self.pitch_rad)
+        forward = z * cp - yc * sp
+        up = -z * sp - yc * cp
+        return forward, -xc, up
+
+
+def f_dist(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float) -> np.ndarray:
+    """Laser-scan-like minimum horizontal range per sector, clipped at 3 m, divided by 3."""
+    forward, left, up = geo.body_points(depth_m)
+    keep = (np.abs(up) <= SLICE_HALF_M) & (altitude_m + up > GROUND_EPS_M) & (forward > 0)
+    fw, lf = forward[keep], left[keep]
+    rho = np.hypot(fw, lf)
+    phi_right = np.arctan2(-lf, fw)
+    half = geo.hfov_rad / 2
+    k = np.floor((phi_right + half) / (2 * half) * geo.n_sectors).astype(np.int64)
+    ok = (k >= 0) & (k < geo.n_sectors)
+    out = np.full(geo.n_sectors, DIST_MAX_M, dtype=np.float32)
+    np.minimum.at(out, k[ok], rho[ok].astype(np.float32))
+    return (np.clip(out, 0.0, DIST_MAX_M) / DIST_MAX_M).astype(np.float32)
+
+
+def f_roi(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float) -> np.ndarray:
+    """Farthest open region: [dx, dy, mean depth / 10, H], or [-1, -1, -1, H] when none.
+
+    dx, dy are the signed offsets of the ROI box centre from the image point
+    of the flight-altitude horizon straight ahead, as fractions of the image
+    width/height (clipped to [-1, 1]); 0 means dead ahead at this altitude.
+    """
+    forward, _, up = geo.body_points(depth_m)
+    ground = altitude_m + up <= GROUND_EPS_M
+    dimg = np.where(ground, 0.0, forward).astype(np.float32)
+    blurred = cv2.medianBlur(dimg, 5)
+    valid = (blurred >= ROI_MIN_M) & (blurred <= ROI_MAX_M)
+    if not valid.any():
+        return np.array([*NO_ROI, altitude_m], dtype=np.float32)
+    thr = np.quantile(blurred[valid], ROI_QUANTILE)
+    mask = (valid & (blurred > thr)).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n <= 1:
+        return np.array([*NO_ROI, altitude_m], dtype=np.float32)
+    best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    area = stats[best, cv2.CC_STAT_AREA]
+    if area < ROI_MIN_AREA * geo.width_px * geo.height_px:
+        return np.array([*NO_ROI, altitude_m], dtype=np.float32)
+    x, y, w, h = (stats[best, i] for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+    u_c, v_c = x + (w - 1) / 2.0, y + (h - 1) / 2.0
+    dx = float(np.clip((u_c - geo.cx_px) / geo.width_px, -1, 1))
+    dy = float(np.clip((v_c - geo.horizon_v_px) / geo.height_px, -1, 1))
+    mean_depth = float(blurred[labels == best].mean())
+    return np.array([dx, dy, min(mean_depth / ROI_DEPTH_SCALE_M, 1.0), altitude_m], dtype=np.float32)
+
+
+def bbox_from_mask(mask: np.ndarray, altitude_m: float) -> np.ndarray:
+    """[cx, cy, w, h, area ratio, H] of the box around ``mask`` (all normalised), zeros when empty."""
+    if not mask.any():
+        return np.array([0, 0, 0, 0, 0, altitude_m], dtype=np.float32)
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    return bbox_feature(cols[0], rows[0], cols[-1] + 1, rows[-1] + 1, mask.shape[1], mask.shape[0], altitude_m)
+
+
+def bbox_feature(x0: float, y0: float, x1: float, y1: float, width: int, height: int, altitude_m: float) -> np.ndarray:
+    """f_bbox from pixel box corners (x1, y1 exclusive)."""
+    w = (x1 - x0) / width
+    h = (y1 - y0) / height
+    cx = (x0 + x1) / 2 / width
+    cy = (y0 + y1) / 2 / height
+    return np.array([cx, cy, w, h, w * h, altitude_m], dtype=np.float32)

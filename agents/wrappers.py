@@ -1,0 +1,71 @@
+"""Gymnasium wrapper: raw sim observations -> AION feature vectors."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from sim.world import CameraConfig
+
+from .features import N_SECTORS, DepthGeometry
+from .perception import DetectorNoise, FeatureExtractor, SimPerception
+from .text import EMBED_DIM, TextEncoder
+
+
+def geometry_of(camera: CameraConfig) -> DepthGeometry:
+    return DepthGeometry(camera.width_px, camera.height_px, camera.fx_px, camera.fy_px, camera.cx_px, camera.cy_px, camera.pitch_rad)
+
+
+class AionFeatures(gym.Wrapper):
+    """Adds nothing the drone could not sense: features from RGB-D, the class map and altitude.
+
+    The detector's noise is seeded from the episode seed (``noise_seed`` in
+    reset options overrides it), so episodes stay reproducible.
+    """
+
+    def __init__(self, env: gym.Env, noise: DetectorNoise | None = None, rgb_size: int = 64) -> None:
+        super().__init__(env)
+        camera: CameraConfig = env.unwrapped.config.camera  # type: ignore[attr-defined]
+        encoder = TextEncoder()
+        self.extractor = FeatureExtractor(geometry_of(camera), SimPerception(noise, encoder), encoder, rgb_size)
+        f = np.float32
+        obs = {
+            "f_dist": spaces.Box(0.0, 1.0, (N_SECTORS,), f),
+            "f_roi": spaces.Box(-1.0, 10.0, (4,), f),
+            "f_bbox": spaces.Box(0.0, 10.0, (6,), f),
+            "f_semantic": spaces.Box(-1.0, 1.0, (9,), f),
+            "detected": spaces.Box(0.0, 1.0, (1,), f),
+            "target_embedding": spaces.Box(-1.0, 1.0, (EMBED_DIM,), f),
+            "altitude": spaces.Box(0.0, 10.0, (1,), f),
+        }
+        if rgb_size:
+            obs["rgb"] = spaces.Box(0, 255, (rgb_size, rgb_size, 3), np.uint8)
+        self.observation_space = spaces.Dict(obs)
+        self._seed_counter = 0
+
+    def _features(self, raw: dict[str, Any]) -> dict[str, np.ndarray]:
+        alt = float(raw["altitude"][0])
+        out = self.extractor(raw["rgb"], raw["depth"], raw["semantic"], alt)
+        out["target_embedding"] = self.extractor.target_embedding
+        out["altitude"] = raw["altitude"]
+        return out
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+        options = dict(options or {})
+        noise_seed = options.pop("noise_seed", None)
+        raw, info = self.env.reset(seed=seed, options=options or None)
+        if noise_seed is None:
+            noise_seed = int(self.env.unwrapped.np_random.integers(2**31))  # type: ignore[attr-defined]
+        self.extractor.reset(raw["target"], noise_seed)
+        obs = self._features(raw)
+        info["detection_count"] = self.extractor.detection_count
+        return obs, info
+
+    def step(self, action: int) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
+        raw, reward, terminated, truncated, info = self.env.step(action)
+        obs = self._features(raw)
+        info["detection_count"] = self.extractor.detection_count
+        return obs, reward, terminated, truncated, info

@@ -1,0 +1,24 @@
+"""Hand-made scenes with known answers."""
+
+from __future__ import annotations
+
+from sim.layout import make_parts
+from sim.rooms import room_structure
+from sim.scene import Lighting, RoomInfo, SceneObject, SceneSpec
+
+
+def empty_room(w: float = 10.0, d: float = 4.0, ceiling: float = 3.0, objects: tuple[SceneObject, ...] = ()) -> SceneSpec:
+    rect = (0.0, 0.0, w, d)
+    return SceneSpec(
+        scene_id="test_room",
+        kind="room",
+        rooms=(RoomInfo(0, "kitchen", (rect,)),),
+        ceiling_m=ceiling,
+        objects=objects,
+        structure=tuple(room_structure(rect, ceiling, (0.8, 0.8, 0.8), (0.5, 0.4, 0.3))),
+        lighting=Lighting((0.3, 0.2, 1.0), (1.0, 1.0, 1.0), 0.6, 0.4),
+    )
+
+
+def box_object(iid: int, cls: str, pos: tuple[float, float, float], size: tuple[float, float, float]) -> SceneObject:
+    return SceneObject(iid, cls, pos, 0.0, size, (0.9, 0.1, 0.1), "", make_parts("box", size))

@@ -1,0 +1,140 @@
+import math
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from agents.wrappers import AionFeatures
+from sim.drone import ASCEND, DONE, FORWARD, TURN_LEFT, DynamicMotion
+from sim.envs import EnvConfig, ExplorationEnv, ObjectNavEnv
+from sim.world import World
+from tests.helpers import box_object, empty_room
+
+
+def test_check_env_passes():
+    check_env(ObjectNavEnv(EnvConfig(scene_ids=("kitchen_2",))), skip_render_check=True)
+    check_env(ExplorationEnv(EnvConfig(scene_ids=("house_5",), max_steps=150, turn_deg=15)), skip_render_check=True)
+
+
+def _rollout(env, seed, n):
+    obs, info = env.reset(seed=seed)
+    out = [(obs, info)]
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        obs, r, term, trunc, info = env.step(int(rng.integers(env.action_space.n - 1)))
+        out.append((obs, info))
+        if term or trunc:
+            break
+    return out
+
+
+def _same(a, b):
+    for (oa, ia), (ob, ib) in zip(a, b, strict=True):
+        for k in oa:
+            np.testing.assert_array_equal(oa[k], ob[k])
+        assert ia["pose"] == ib["pose"] and ia["collisions"] == ib["collisions"]
+
+
+@pytest.mark.parametrize("make", [
+    lambda: ObjectNavEnv(EnvConfig(scene_ids=("kitchen_1", "bedroom_22"))),
+    lambda: ExplorationEnv(EnvConfig(scene_ids=("house_2", "Ihlen"), max_steps=150, turn_deg=15)),
+    lambda: AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=("living_room_5",)))),
+])
+def test_same_seed_same_episode(make):
+    a, b = make(), make()
+    _same(_rollout(a, 11, 25), _rollout(b, 11, 25))
+    c = _rollout(a, 12, 3)
+    assert c[0][1]["pose"] != _rollout(b, 11, 0)[0][1]["pose"]
+
+
+def test_done_near_visible_target_succeeds_and_far_fails():
+    spec_objs = (box_object(1, "Toaster", (3.0, 2.0, 0.8), (0.3, 0.3, 0.3)),)
+    env = ObjectNavEnv(EnvConfig(scene_ids=("kitchen_1",)))
+    env._load("kitchen_1")
+    # swap in a hand-made scene with one toaster 1.2 m ahead
+    from sim.navgrid import NavGrid
+
+    spec = empty_room(8.0, 4.0, objects=spec_objs)
+    env.world.close()
+    env.world = World(spec, env.config.camera)
+    env.grid = env._grids[spec.scene_id] = NavGrid.build(spec)
+    from sim.drone import DiscreteMotion
+
+    env.motion = DiscreteMotion(env.world, 30.0)
+    env.config.scene_ids = (spec.scene_id,)
+    import sim.envs as envs_mod
+
+    orig = envs_mod.load_scene
+    envs_mod.load_scene = lambda sid: spec if sid == spec.scene_id else orig(sid)
+    try:
+        obs, info = env.reset(seed=0, options={"scene_id": spec.scene_id, "target_class": "Toaster", "start_pose": (1.95, 2.0, 1.4, 0.0)})
+        assert info["distance_to_target_m"] < 1.5
+        _, _, term, trunc, info = env.step(DONE)
+        assert term and not trunc and info["success"]
+        obs, info = env.reset(seed=0, options={"scene_id": spec.scene_id, "target_class": "Toaster", "start_pose": (0.5, 2.0, 1.4, 0.0)})
+        _, _, term, _, info = env.step(DONE)
+        assert term and not info["success"]  # visible but 2.5 m away
+        obs, info = env.reset(seed=0, options={"scene_id": spec.scene_id, "target_class": "Toaster", "start_pose": (1.95, 2.0, 1.4, math.pi)})
+        _, _, term, _, info = env.step(DONE)
+        assert term and not info["success"]  # close but behind the drone
+        # flying into the wall is a collision and leaves the drone in place
+        obs, info = env.reset(seed=0, options={"scene_id": spec.scene_id, "target_class": "Toaster", "start_pose": (7.75, 3.0, 1.4, 0.0)})
+        before = info["pose"]
+        _, _, _, _, info = env.step(FORWARD)
+        _, _, _, _, info = env.step(FORWARD)
+        assert info["collisions"] >= 1 and info["move_steps"] == 2 and info["pose"][0] < 7.84
+        assert info["pose"][0] >= before[0]
+    finally:
+        envs_mod.load_scene = orig
+
+
+def test_exploration_never_ends_early_and_coverage_grows():
+    env = ExplorationEnv(EnvConfig(scene_ids=("Chemistry",), max_steps=150, turn_deg=15))
+    obs, info = env.reset(seed=3)
+    fcr0 = info["fcr"]
+    for i in range(150):
+        obs, r, term, trunc, info = env.step(TURN_LEFT if i < 24 else FORWARD)
+        assert not term
+        assert trunc == (i == 149)
+    assert info["fcr"] > fcr0 > 0
+
+
+def test_invalid_options_and_actions_raise():
+    env = ObjectNavEnv(EnvConfig(scene_ids=("kitchen_1",)))
+    with pytest.raises(ValueError, match="valid"):
+        env.reset(options={"scene": "kitchen_1"})
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="valid"):
+        env.step(7)
+    with pytest.raises(ValueError, match="valid"):
+        ObjectNavEnv(EnvConfig(scene_ids=("kitchen_99",)))
+
+
+def test_dynamic_mode_tracks_velocity_and_stops_at_walls():
+    spec = empty_room(6.0, 4.0)
+    world = World(spec)
+    m = DynamicMotion(world, physics_hz=240.0)
+    m.reset(np.array([1.0, 2.0, 1.2]), 0.0)
+    m.set_velocity_body(0.8, 0.0, 0.0, 0.0)
+    m.advance(0.67)  # one time constant: ~63 % of the reference
+    assert 0.45 < m.velocity_m_s[0] < 0.62
+    m.advance(3.0)
+    assert m.velocity_m_s[0] == pytest.approx(0.8, abs=0.03)
+    m.advance(6.0)  # the wall at x = 5.95 stops it: no tunnelling
+    x = m.position_m[0]
+    assert x < 5.95 - 0.1 and m.collisions >= 1
+    m.set_velocity_body(0.0, 0.0, 0.0, math.radians(25))
+    yaw0 = m.yaw_rad
+    m.advance(2.0)
+    assert m.yaw_rad - yaw0 == pytest.approx(math.radians(25) * 2.0, abs=math.radians(8))
+    res = m.act(ASCEND)
+    assert not res.collided and res.moved_m > 0
+    world.close()
+
+
+def test_dynamic_env_runs_same_interface():
+    env = ObjectNavEnv(EnvConfig(scene_ids=("living_room_4",), motion="dynamic"))
+    obs, info = env.reset(seed=0)
+    for a in (FORWARD, TURN_LEFT, FORWARD):
+        obs, _, _, _, info = env.step(a)
+    assert info["path_length_m"] > 0.2

@@ -1,0 +1,178 @@
+import dataclasses
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from aion_msgs import (
+    ALL_MESSAGES,
+    Action,
+    CameraIntrinsics,
+    EpisodeCommand,
+    EpisodeResult,
+    Features,
+    Header,
+    MessageError,
+    Pose,
+    RgbdFrame,
+    Telemetry,
+    VelocitySetpoint,
+)
+from aion_msgs import keys
+
+
+def hdr(seq: int = 3) -> Header:
+    return Header(seq=seq, stamp_ns=123456789, source="test")
+
+
+def samples():
+    rng = np.random.default_rng(0)
+    h, w = 8, 10
+    frame = RgbdFrame(
+        header=hdr(),
+        episode_id=1,
+        rgb=rng.integers(0, 255, (h, w, 3), dtype=np.uint8),
+        depth_m=rng.uniform(0, 5, (h, w)).astype(np.float32),
+        instance_seg=rng.integers(-1, 5, (h, w)).astype(np.int32),
+        instance_classes={1: "Mug", 2: "Toaster"},
+        intrinsics=CameraIntrinsics(5.0, 5.0, 4.5, 3.5, w, h),
+        camera_pitch_rad=0.52,
+        altitude_m=1.2,
+        target_class="Mug",
+        gt_pose=Pose(1.0, 2.0, 1.2, 0.3),
+    )
+    feats = Features(
+        header=hdr(),
+        episode_id=1,
+        frame_seq=3,
+        frame_stamp_ns=5,
+        target_class="Mug",
+        f_dist=np.linspace(0, 1, 30, dtype=np.float32),
+        f_roi=np.array([0.1, -0.2, 0.5, 1.2], np.float32),
+        f_bbox=np.array([0.5, 0.5, 0.1, 0.1, 0.01, 1.2], np.float32),
+        f_semantic=np.zeros(9, np.float32),
+        target_detected=True,
+        detection_count=2,
+        altitude_m=1.2,
+    )
+    return [
+        hdr(),
+        CameraIntrinsics(5.0, 5.0, 4.5, 3.5, 10, 8),
+        Pose(1.0, 2.0, 3.0, -1.0),
+        frame,
+        feats,
+        Action(header=hdr(), episode_id=1, action=2, policy="scripted", frame_seq=3, frame_stamp_ns=5),
+        VelocitySetpoint(header=hdr(), forward_m_s=0.8, left_m_s=0.0, up_m_s=0.0, yaw_rate_rad_s=0.1, frame_seq=3, frame_stamp_ns=5),
+        Telemetry(hdr(), 1.0, 2.0, -1.2, 0.1, 0.0, 0.0, 0.3, 1.2, True, "OFFBOARD", 0),
+        EpisodeCommand(header=hdr(), command="reset", scene_id="Beechwood", target_class="Laptop", seed=4),
+        EpisodeResult(hdr(), 1, "Beechwood", "Laptop", 4, True, 10, 8, 1, 3.2, 2.9, 0.5, "done"),
+    ]
+
+
+def _eq(a, b):
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
+        elif dataclasses.is_dataclass(x):
+            _eq(x, y)
+        else:
+            assert x == y, f.name
+
+
+def test_every_message_has_a_sample():
+    assert {type(m) for m in samples()} == set(ALL_MESSAGES)
+
+
+@pytest.mark.parametrize("msg", samples(), ids=lambda m: type(m).__name__)
+def test_round_trip(msg):
+    back = type(msg).from_bytes(msg.to_bytes())
+    _eq(msg, back)
+
+
+def test_wrong_type_is_rejected_with_field():
+    data = samples()[5].to_bytes()  # an Action
+    with pytest.raises(MessageError) as e:
+        VelocitySetpoint.from_bytes(data)
+    assert "_type" in e.value.field
+
+
+def test_bad_values_name_the_field():
+    with pytest.raises(MessageError, match="Action.action"):
+        Action(header=hdr(), episode_id=1, action=9, policy="x", frame_seq=0, frame_stamp_ns=0)
+    with pytest.raises(MessageError, match="forward_m_s.*not finite"):
+        VelocitySetpoint(header=hdr(), forward_m_s=float("nan"), left_m_s=0, up_m_s=0, yaw_rate_rad_s=0, frame_seq=0, frame_stamp_ns=0)
+    frame = samples()[3]
+    wire = msgpack.unpackb(frame.to_bytes(), raw=False, strict_map_key=False)
+    wire["depth_m"]["dtype"] = "float64"
+    with pytest.raises(MessageError, match="depth_m"):
+        RgbdFrame.from_bytes(msgpack.packb(wire, use_bin_type=True))
+    wire = msgpack.unpackb(frame.to_bytes(), raw=False, strict_map_key=False)
+    wire["header"]["schema_version"] = 99
+    with pytest.raises(MessageError, match="schema version 99"):
+        RgbdFrame.from_bytes(msgpack.packb(wire, use_bin_type=True))
+    wire = msgpack.unpackb(frame.to_bytes(), raw=False, strict_map_key=False)
+    wire["rgb"]["data"] = wire["rgb"]["data"][:-1]
+    with pytest.raises(MessageError, match="rgb.*bytes do not fit"):
+        RgbdFrame.from_bytes(msgpack.packb(wire, use_bin_type=True))
+
+
+def test_features_reject_nan():
+    f = samples()[4]
+    wire = msgpack.unpackb(f.to_bytes(), raw=False, strict_map_key=False)
+    arr = np.frombuffer(wire["f_dist"]["data"], np.float32).copy()
+    arr[0] = np.nan
+    wire["f_dist"]["data"] = arr.tobytes()
+    with pytest.raises(MessageError, match="f_dist.*NaN"):
+        Features.from_bytes(msgpack.packb(wire, use_bin_type=True))
+
+
+def test_no_pickle_on_the_wire():
+    data = samples()[3].to_bytes()
+    assert b"numpy" not in data and b"\x80\x04" not in data[:2]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=512), st.sampled_from(ALL_MESSAGES))
+def test_random_bytes_only_raise_message_error(data, cls):
+    try:
+        cls.from_bytes(data)
+    except MessageError:
+        pass
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.data())
+def test_truncated_and_mutated_messages_only_raise_message_error(data):
+    msg = data.draw(st.sampled_from(samples()))
+    raw = msg.to_bytes()
+    cut = data.draw(st.integers(0, len(raw) - 1))
+    flips = data.draw(st.lists(st.tuples(st.integers(0, len(raw) - 1), st.integers(0, 255)), max_size=4))
+    mutated = bytearray(raw)
+    for i, b in flips:
+        mutated[i] = b
+    for blob in (raw[:cut], bytes(mutated)):
+        try:
+            type(msg).from_bytes(blob)
+        except MessageError:
+            pass
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.recursive(st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=8) | st.binary(max_size=8),
+                    lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=8), c, max_size=4), max_leaves=12),
+       st.sampled_from(ALL_MESSAGES))
+def test_foreign_msgpack_only_raises_message_error(obj, cls):
+    try:
+        cls.from_bytes(msgpack.packb(obj, use_bin_type=True))
+    except MessageError:
+        pass
+
+
+def test_keys_are_distinct():
+    topics = [f() for f in keys.ALL_TOPICS] + [keys.episode_control()]
+    assert len(set(topics)) == len(topics)
+    assert all(t.startswith("aion/") for t in topics)
+    assert keys.frames("lab2") == "lab2/sim/frame"
