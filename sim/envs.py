@@ -61,6 +61,8 @@ class EnvConfig:
     """``discrete`` (0.15 m / turn_deg steps) or ``dynamic`` (velocity references held 0.5 s)."""
     renderer: str = "tiny"
     start_alt_m: tuple[float, float] = (0.6, 1.8)
+    geodesics: bool = True
+    """Compute the start-to-success geodesic (for SPL) at each reset; off by default for exploration."""
 
 
 class _DroneEnv(gym.Env[dict[str, Any], int]):
@@ -167,7 +169,7 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
         self.collisions = 0
         self.move_steps = 0
         self.target_detections = 0
-        self.shortest_path_m = self._geodesic(pos)
+        self.shortest_path_m = self._geodesic(pos) if self.config.geodesics else math.nan
         self._on_reset()
         obs = self._observe()
         return obs, self._info(MoveResult(0.0, False, False), success=False)
@@ -303,6 +305,7 @@ class ExplorationEnv(_DroneEnv):
         if config is None:
             kw.setdefault("max_steps", 150)
             kw.setdefault("turn_deg", 15.0)
+            kw.setdefault("geodesics", False)
             config = EnvConfig(**kw)
         if not config.scene_ids:
             config.scene_ids = tuple(houses.house_ids(houses.N_TRAIN_HOUSES))

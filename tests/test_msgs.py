@@ -19,8 +19,8 @@ from aion_msgs import (
     RgbdFrame,
     Telemetry,
     VelocitySetpoint,
+    keys,
 )
-from aion_msgs import keys
 
 
 def hdr(seq: int = 3) -> Header:

@@ -1,0 +1,53 @@
+# AION stack. `make test` creates .venv, installs everything and runs the fast tests.
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export HF_HUB_OFFLINE := 1
+export TRANSFORMERS_OFFLINE := 1
+export PYTHONUNBUFFERED := 1
+
+.PHONY: help venv test test-all lint demo bench stats embeddings clean run-stack
+
+help:  ## list the targets
+	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/' | expand -t 14
+
+$(PY):
+	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (Python 3.11) on PATH; set PYTHON=..." >&2; exit 1; }
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+
+$(STAMP): pyproject.toml | $(PY)
+	$(PY) -m pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+venv: $(STAMP)  ## create .venv and install the project with its dev tools
+
+test: $(STAMP)  ## fast test tier (what CI runs)
+	$(PY) -m pytest -m "not slow"
+
+test-all: $(STAMP)  ## every test, slow ones included
+	$(PY) -m pytest
+
+lint: $(STAMP)  ## ruff and mypy
+	$(PY) -m ruff check aion_msgs sim agents services tests bench scripts
+	$(PY) -m mypy
+
+demo: $(STAMP)  ## a few ObjectNav episodes with the scripted policy in test rooms, unseen targets (stands in for run-stack until the services land)
+	$(PY) -m agents.demo
+
+run-stack:  ## the four-service Zenoh stack (not built yet: see the services issue); runs the in-process demo meanwhile
+	@echo "run-stack: the Zenoh services are not built yet; running the in-process demo instead (make demo)."
+	@$(MAKE) --no-print-directory demo
+
+bench: $(STAMP)  ## simulator throughput against the raw render rate
+	$(PY) bench/sim_throughput.py
+
+stats: $(STAMP)  ## difficulty statistics of the generated rooms and houses
+	$(PY) -m sim.stats
+
+embeddings: $(STAMP)  ## regenerate agents/data/class_embeddings.npz from the offline MiniLM model
+	$(PY) scripts/make_embeddings.py
+
+clean:  ## remove the venv and caches
+	rm -rf $(VENV) .cache .pytest_cache .mypy_cache .ruff_cache .hypothesis
