@@ -47,7 +47,7 @@ def run(episodes: int, seed: int, out: Path) -> dict[str, float]:
             done = term or trunc
         rec = EpisodeRecord(info["success"], info["shortest_path_m"], info["path_length_m"], info["collisions"], info["move_steps"])
         records.append(rec)
-        tracks.append((scene, target, np.array(track), env.unwrapped.world.spec, rec))
+        tracks.append((scene, target, np.array(track), env.unwrapped.world.spec, rec))  # type: ignore[attr-defined]
         tqdm.write(f"  {scene:16s} {target:12s} success={rec.success!s:5s} steps={info['steps']:3d} "
                    f"path={rec.path_length_m:5.2f} m shortest={rec.shortest_path_m:5.2f} m collisions={rec.collisions}")
     env.close()

@@ -160,7 +160,10 @@ class FeatureExtractor:
         box = self.backend.detect_target(rgb, semantic, self._target)
         detected = box is not None
         self.detection_count += int(detected)
-        fb = bbox_feature(*box, w, h, altitude_m) if box is not None else bbox_from_mask(np.zeros((1, 1), bool), altitude_m)
+        if box is None:
+            fb = bbox_from_mask(np.zeros((1, 1), bool), altitude_m)
+        else:
+            fb = bbox_feature(float(box[0]), float(box[1]), float(box[2]), float(box[3]), w, h, altitude_m)
         out = {
             "f_dist": f_dist(self.geo, depth_m, altitude_m),
             "f_roi": f_roi(self.geo, depth_m, altitude_m),

@@ -32,7 +32,7 @@ class AionFeatures(gym.Wrapper):
         encoder = TextEncoder()
         self.extractor = FeatureExtractor(geometry_of(camera), SimPerception(noise, encoder), encoder, rgb_size)
         f = np.float32
-        obs = {
+        obs: dict[str, spaces.Space] = {
             "f_dist": spaces.Box(0.0, 1.0, (N_SECTORS,), f),
             "f_roi": spaces.Box(-1.0, 10.0, (4,), f),
             "f_bbox": spaces.Box(0.0, 10.0, (6,), f),
@@ -58,7 +58,7 @@ class AionFeatures(gym.Wrapper):
         noise_seed = options.pop("noise_seed", None)
         raw, info = self.env.reset(seed=seed, options=options or None)
         if noise_seed is None:
-            noise_seed = int(self.env.unwrapped.np_random.integers(2**31))  # type: ignore[attr-defined]
+            noise_seed = int(self.env.unwrapped.np_random.integers(2**31))
         self.extractor.reset(raw["target"], noise_seed)
         obs = self._features(raw)
         info["detection_count"] = self.extractor.detection_count
@@ -68,4 +68,4 @@ class AionFeatures(gym.Wrapper):
         raw, reward, terminated, truncated, info = self.env.step(action)
         obs = self._features(raw)
         info["detection_count"] = self.extractor.detection_count
-        return obs, reward, terminated, truncated, info
+        return obs, float(reward), terminated, truncated, info

@@ -93,7 +93,7 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
                 "target": spaces.Text(max_length=32, min_length=1, charset=TARGET_CHARSET),
             }
         )
-        self.action_space = spaces.Discrete(self.n_actions)
+        self.action_space: spaces.Discrete = spaces.Discrete(self.n_actions)  # type: ignore[assignment]
         self.world: World | None = None
         self.grid: NavGrid | None = None
         self._grids: dict[str, NavGrid] = {}
@@ -194,7 +194,9 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
         return obs, 0.0, False, truncated, info
 
     def render(self) -> np.ndarray | None:
-        return self._last_obs["rgb"] if self.render_mode == "rgb_array" else None
+        if self.render_mode != "rgb_array":
+            return None
+        return np.asarray(self._last_obs["rgb"])
 
     def close(self) -> None:
         if self.world is not None:

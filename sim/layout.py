@@ -289,11 +289,11 @@ class Furnisher:
             self.place_target(catalog.TARGETS[t])
         area = sum((r[2] - r[0]) * (r[3] - r[1]) for r in self.rects)
         n_props = int(self.rng.integers(6, 10) + 0.35 * area)
-        placed = 0
+        n_placed = 0
         for _ in range(2 * n_props):
-            if placed >= n_props:
+            if n_placed >= n_props:
                 break
-            placed += self.place_prop(catalog.PROPS[str(self.rng.choice(catalog.ROOM_PROPS[room_type]))]) is not None
+            n_placed += self.place_prop(catalog.PROPS[str(self.rng.choice(catalog.ROOM_PROPS[room_type]))]) is not None
 
     def _present(self, name: str) -> list[SceneObject]:
         return [o for o in self.objects if o.class_name == name]
@@ -328,7 +328,7 @@ class Furnisher:
 
     def _on_any_surface(self, cls: ObjectClass) -> SceneObject | None:
         surfaces = [o for o in self.objects if catalog.ALL_CLASSES[o.class_name].surface_m is not None and o.parent_id < 0]
-        self.rng.shuffle(surfaces)  # type: ignore[arg-type]
+        surfaces = [surfaces[i] for i in self.rng.permutation(len(surfaces))]
         for parent in surfaces:
             obj = self.place_on(cls, parent)
             if obj is not None:

@@ -91,23 +91,24 @@ class NavGrid:
         free = np.broadcast_to(inside, (len(z_levels), ny, nx)).copy()
         for center, half, yaw, _ in all_boxes(spec):
             ext = np.abs(np.array([[math.cos(yaw), math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])) @ half[:2]
-            r = DRONE_RADIUS_M
-            ix = slice(max(0, int((center[0] - ext[0] - r - origin[0]) / STEP_M)), min(nx, int((center[0] + ext[0] + r - origin[0]) / STEP_M) + 2))
-            iy = slice(max(0, int((center[1] - ext[1] - r - origin[1]) / STEP_M)), min(ny, int((center[1] + ext[1] + r - origin[1]) / STEP_M) + 2))
-            iz = np.nonzero((z_levels > center[2] - half[2] - r) & (z_levels < center[2] + half[2] + r))[0]
+            rad = DRONE_RADIUS_M
+            ix = slice(max(0, int((center[0] - ext[0] - rad - origin[0]) / STEP_M)), min(nx, int((center[0] + ext[0] + rad - origin[0]) / STEP_M) + 2))
+            iy = slice(max(0, int((center[1] - ext[1] - rad - origin[1]) / STEP_M)), min(ny, int((center[1] + ext[1] + rad - origin[1]) / STEP_M) + 2))
+            iz = np.nonzero((z_levels > center[2] - half[2] - rad) & (z_levels < center[2] + half[2] + rad))[0]
             if ix.start >= ix.stop or iy.start >= iy.stop or len(iz) == 0:
                 continue
             sub = free[iz[0] : iz[-1] + 1, iy, ix]
             zz, yy, xx = np.meshgrid(z_levels[iz], ys[iy], xs[ix], indexing="ij")
             pts = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1)
-            blocked = (box_distance(pts, center, half, yaw) <= r).reshape(sub.shape)
+            blocked = (box_distance(pts, center, half, yaw) <= rad).reshape(sub.shape)
             sub &= ~blocked
         return cls(spec, origin, nx, ny, z_levels, free, inside)
 
     # -- indexing ---------------------------------------------------------------
     @property
     def shape(self) -> tuple[int, int, int]:
-        return self.free.shape  # type: ignore[return-value]
+        nz, ny, nx = self.free.shape
+        return (nz, ny, nx)
 
     def node_xyz(self, flat: np.ndarray) -> np.ndarray:
         iz, iy, ix = np.unravel_index(flat, self.shape)
@@ -207,7 +208,7 @@ class NavGrid:
 
     def horizontal_free(self) -> np.ndarray:
         """Top-down free-space map (ny, nx): a column where the drone can be at some height."""
-        return self.reachable.any(axis=0)
+        return np.asarray(self.reachable.any(axis=0))
 
     def start_nodes(self, min_alt_m: float = 0.6, max_alt_m: float = 1.8) -> np.ndarray:
         """Free nodes at plausible start heights (episode starts are uniform over these)."""

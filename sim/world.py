@@ -189,7 +189,7 @@ class World:
     def close(self) -> None:
         if self.bc is not None:
             self.bc.disconnect()
-            self.bc = None  # type: ignore[assignment]
+            self.bc = None
 
     def __del__(self) -> None:
         try:
