@@ -18,40 +18,45 @@ import time
 import numpy as np
 
 from agents.wrappers import AionFeatures
-from sim.envs import EnvConfig, ExplorationEnv, ObjectNavEnv
-from sim.world import CameraConfig
+from sim.envs import EnvConfig, ExplorationEnv, ObjectNavEnv, load_scene
+from sim.world import CameraConfig, World
 
 TARGET_RATIO = 0.8
 
 
-def run_env(env, steps: int, seed: int) -> tuple[float, list[tuple[np.ndarray, float]], object]:
+def run_env(env, steps: int, seed: int) -> tuple[float, list[tuple[str, np.ndarray, float]]]:
     obs, info = env.reset(seed=seed)
     rng = np.random.default_rng(seed)
     poses = []
     t0 = time.perf_counter()
     for _ in range(steps):
         obs, _, term, trunc, info = env.step(int(rng.integers(5)))
-        poses.append((np.array(info["pose"][:3]), info["pose"][3]))
+        poses.append((info["scene_id"], np.array(info["pose"][:3]), info["pose"][3]))
         if term or trunc:
             env.reset()
     dt = time.perf_counter() - t0
-    return steps / dt, poses, env.unwrapped.world
+    return steps / dt, poses
 
 
-def raw_render(world, poses) -> float:
+def raw_render(poses, camera: CameraConfig) -> float:
+    """Render every visited pose in its own scene; worlds are built outside the timing."""
+    worlds = {sid: World(load_scene(sid), camera) for sid in {p[0] for p in poses}}
     t0 = time.perf_counter()
-    for pos, yaw in poses:
-        world.render(pos, yaw)
-    return len(poses) / (time.perf_counter() - t0)
+    for sid, pos, yaw in poses:
+        worlds[sid].render(pos, yaw)
+    rate = len(poses) / (time.perf_counter() - t0)
+    for w in worlds.values():
+        w.close()
+    return rate
 
 
-def measure(make, steps: int, repeats: int) -> tuple[float, float]:
+def measure(make, steps: int, repeats: int, camera: CameraConfig) -> tuple[float, float]:
     env_rates, render_rates = [], []
     env = make()
     for r in range(repeats):
-        rate, poses, world = run_env(env, steps, seed=r)
+        rate, poses = run_env(env, steps, seed=r)
         env_rates.append(rate)
-        render_rates.append(raw_render(world, poses))
+        render_rates.append(raw_render(poses, camera))
     env.close()
     return statistics.median(env_rates), statistics.median(render_rates)
 
@@ -70,8 +75,8 @@ def main() -> None:
         e = make()
         e.reset(seed=0)
         e.close()
-    o_env, o_render = measure(objnav, args.steps, args.repeats)
-    x_env, x_render = measure(explore, args.steps, args.repeats)
+    o_env, o_render = measure(objnav, args.steps, args.repeats, cam)
+    x_env, x_render = measure(explore, args.steps, args.repeats, cam)
     render_fps = statistics.median([o_render, x_render])
     o_ratio, x_ratio = o_env / o_render, x_env / x_render
     print(f"{'':24s}{'env steps/s':>14s}{'raw render fps':>16s}{'ratio':>8s}{'target':>8s}")

@@ -11,6 +11,7 @@ and the target's name. Ground truth for rewards and metrics goes in
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,6 +26,7 @@ from .navgrid import CENTRAL_FRACTION, SUCCESS_DIST_M, NavGrid
 from .scene import SceneSpec
 from .world import CameraConfig, World
 
+WORLD_CACHE = 8
 TARGET_CHARSET = "".join(sorted(set("".join(catalog.CLASS_NAMES)) | set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 _-")))
 
 
@@ -95,6 +97,8 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
         )
         self.action_space: spaces.Discrete = spaces.Discrete(self.n_actions)  # type: ignore[assignment]
         self.world: World | None = None
+        self.motion: DiscreteMotion | DynamicMotion
+        self._worlds: OrderedDict[str, tuple[World, DiscreteMotion | DynamicMotion, NavGrid]] = OrderedDict()
         self.grid: NavGrid | None = None
         self._grids: dict[str, NavGrid] = {}
         self._dist_fields: dict[tuple[str, str], np.ndarray] = {}
@@ -104,8 +108,13 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
     def _load(self, scene_id: str) -> None:
         if self.world is not None and self.world.spec.scene_id == scene_id:
             return
-        if self.world is not None:
-            self.world.close()
+        if scene_id in self._worlds:  # a few built worlds are kept: rebuilding costs more than many steps
+            self._worlds.move_to_end(scene_id)
+            self.world, self.motion, self.grid = self._worlds[scene_id]
+            return
+        while len(self._worlds) >= WORLD_CACHE:
+            _, (old, _, _) = self._worlds.popitem(last=False)
+            old.close()
         spec = load_scene(scene_id)
         self.world = World(spec, self.config.camera, self.config.renderer)
         if scene_id not in self._grids:
@@ -115,17 +124,19 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
             self._grids[scene_id] = NavGrid.build(spec)
         self.grid = self._grids[scene_id]
         if self.config.motion == "dynamic":
-            self.motion: DiscreteMotion | DynamicMotion = DynamicMotion(self.world, hold_s=ACTION_HOLD_S)
+            self.motion = DynamicMotion(self.world, hold_s=ACTION_HOLD_S)
         else:
             self.motion = DiscreteMotion(self.world, self.config.turn_deg)
+        self._worlds[scene_id] = (self.world, self.motion, self.grid)
 
     def geodesic_field(self, scene_id: str, target: str) -> np.ndarray:
         key = (scene_id, target)
         if key not in self._dist_fields:
             cam = self.config.camera
             vfov = math.radians(cam.fov_deg)
-            nodes = self._grids[scene_id].success_nodes(target, cam.pitch_rad, vfov)
-            self._dist_fields[key] = self._grids[scene_id].distances_from(nodes)
+            assert self.grid is not None and self.world is not None and self.world.spec.scene_id == scene_id
+            nodes = self.grid.success_nodes(target, cam.pitch_rad, vfov)
+            self._dist_fields[key] = self.grid.distances_from(nodes)
         return self._dist_fields[key]
 
     def _choose(self, options: dict[str, Any] | None) -> tuple[str, str]:
@@ -199,9 +210,10 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
         return np.asarray(self._last_obs["rgb"])
 
     def close(self) -> None:
-        if self.world is not None:
-            self.world.close()
-            self.world = None
+        for w, _, _ in self._worlds.values():
+            w.close()
+        self._worlds.clear()
+        self.world = None
 
     # -- hooks ----------------------------------------------------------------
     def _on_reset(self) -> None:
