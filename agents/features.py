@@ -68,9 +68,13 @@ class DepthGeometry:
         return forward, -xc, up
 
 
-def f_dist(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float) -> np.ndarray:
-    """Laser-scan-like minimum horizontal range per sector, clipped at 3 m, divided by 3."""
-    forward, left, up = geo.body_points(depth_m)
+Points = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def f_dist(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, points: Points | None = None) -> np.ndarray:
+    """Laser-scan-like minimum horizontal range per sector, clipped at 3 m, divided by 3.
+    ``points``: ``geo.body_points(depth_m)`` when the caller already has them."""
+    forward, left, up = points or geo.body_points(depth_m)
     keep = (np.abs(up) <= SLICE_HALF_M) & (altitude_m + up > GROUND_EPS_M) & (forward > 0)
     fw, lf = forward[keep], left[keep]
     rho = np.hypot(fw, lf)
@@ -83,14 +87,14 @@ def f_dist(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float) -> np.nda
     return (np.clip(out, 0.0, DIST_MAX_M) / DIST_MAX_M).astype(np.float32)
 
 
-def f_roi(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float) -> np.ndarray:
+def f_roi(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, points: Points | None = None) -> np.ndarray:
     """Farthest open region: [dx, dy, mean depth / 10, H], or [-1, -1, -1, H] when none.
 
     dx, dy are the signed offsets of the ROI box centre from the image point
     of the flight-altitude horizon straight ahead, as fractions of the image
     width/height (clipped to [-1, 1]); 0 means dead ahead at this altitude.
     """
-    forward, _, up = geo.body_points(depth_m)
+    forward, _, up = points or geo.body_points(depth_m)
     ground = altitude_m + up <= GROUND_EPS_M
     dimg = np.where(ground, 0.0, forward).astype(np.float32)
     blurred = cv2.medianBlur(dimg, 5)

@@ -164,9 +164,10 @@ class FeatureExtractor:
             fb = bbox_from_mask(np.zeros((1, 1), bool), altitude_m)
         else:
             fb = bbox_feature(float(box[0]), float(box[1]), float(box[2]), float(box[3]), w, h, altitude_m)
+        points = self.geo.body_points(depth_m)
         out = {
-            "f_dist": f_dist(self.geo, depth_m, altitude_m),
-            "f_roi": f_roi(self.geo, depth_m, altitude_m),
+            "f_dist": f_dist(self.geo, depth_m, altitude_m, points),
+            "f_roi": f_roi(self.geo, depth_m, altitude_m, points),
             "f_bbox": fb,
             "f_semantic": self.backend.patch_similarity(rgb, semantic, self._target_emb),
             "detected": np.array([float(detected)], dtype=np.float32),
