@@ -22,6 +22,7 @@ ROI_MIN_M, ROI_MAX_M = 2.0, 10.0
 ROI_QUANTILE = 0.65
 ROI_MIN_AREA = 0.01
 ROI_DEPTH_SCALE_M = 10.0
+ROI_QUANT_M = 0.05  # depth step of the blurred ROI image (255 steps cover 12.75 m > the 10 m limit)
 FAR_M = 20.0
 """Invalid depth (NaN, inf, <= 0) is replaced by this far value, as the reference does."""
 
@@ -57,51 +58,67 @@ class DepthGeometry:
         """Image row where points at the flight altitude far ahead project."""
         return self.cy_px - self.fy_px * math.tan(self.pitch_rad)
 
-    def body_points(self, depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(forward, left, up) in metres of every pixel, body frame, invalid depth -> FAR_M."""
-        z = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, FAR_M).astype(np.float32)
+    @cached_property
+    def factors(self) -> dict[str, np.ndarray]:
+        """Per-pixel multipliers of depth: body forward, up and horizontal range.
+
+        The camera only pitches about its x axis, so a pixel's azimuth and the
+        ratios forward/depth, up/depth, range/depth are fixed per pixel."""
         ru, rv = self.rays
-        xc, yc = ru * z, rv * z
         cp, sp = math.cos(self.pitch_rad), math.sin(self.pitch_rad)
-        forward = z * cp - yc * sp
-        up = -z * sp - yc * cp
-        return forward, -xc, up
+        fwd = (cp - rv * sp).astype(np.float32)
+        up = (-sp - rv * cp).astype(np.float32)
+        rho = np.hypot(fwd, ru).astype(np.float32)
+        half = self.hfov_rad / 2
+        sector = np.floor((np.arctan2(ru, fwd) + half) / (2 * half) * self.n_sectors).astype(np.int64)
+        ok = (fwd > 0) & (sector >= 0) & (sector < self.n_sectors)
+        sector = np.where(ok, sector, self.n_sectors)  # n_sectors = "outside the scan"
+        order = np.argsort(sector.ravel(), kind="stable")
+        counts = np.bincount(sector.ravel(), minlength=self.n_sectors + 1)
+        return {"fwd": fwd, "up": up, "rho": rho, "order": order, "counts": counts}
+
+    @staticmethod
+    def valid_depth(depth_m: np.ndarray) -> np.ndarray:
+        return np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, FAR_M).astype(np.float32)
 
 
-Points = tuple[np.ndarray, np.ndarray, np.ndarray]
-
-
-def f_dist(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, points: Points | None = None) -> np.ndarray:
+def f_dist(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, z: np.ndarray | None = None) -> np.ndarray:
     """Laser-scan-like minimum horizontal range per sector, clipped at 3 m, divided by 3.
-    ``points``: ``geo.body_points(depth_m)`` when the caller already has them."""
-    forward, left, up = points or geo.body_points(depth_m)
-    keep = (np.abs(up) <= SLICE_HALF_M) & (altitude_m + up > GROUND_EPS_M) & (forward > 0)
-    fw, lf = forward[keep], left[keep]
-    rho = np.hypot(fw, lf)
-    phi_right = np.arctan2(-lf, fw)
-    half = geo.hfov_rad / 2
-    k = np.floor((phi_right + half) / (2 * half) * geo.n_sectors).astype(np.int64)
-    ok = (k >= 0) & (k < geo.n_sectors)
+    ``z``: ``geo.valid_depth(depth_m)`` when the caller already has it."""
+    z = geo.valid_depth(depth_m) if z is None else z
+    f = geo.factors
+    up = z * f["up"]
+    keep = (np.abs(up) <= SLICE_HALF_M) & (altitude_m + up > GROUND_EPS_M)
+    counts = f["counts"][: geo.n_sectors]
+    in_scan = f["order"][: int(counts.sum())]  # pixels sorted by sector, outside-FOV ones dropped
+    rho = np.where(keep, z * f["rho"], DIST_MAX_M).ravel()[in_scan]
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     out = np.full(geo.n_sectors, DIST_MAX_M, dtype=np.float32)
-    np.minimum.at(out, k[ok], rho[ok].astype(np.float32))
+    has = counts > 0
+    out[has] = np.minimum.reduceat(rho, starts[has])
     return (np.clip(out, 0.0, DIST_MAX_M) / DIST_MAX_M).astype(np.float32)
 
 
-def f_roi(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, points: Points | None = None) -> np.ndarray:
+def f_roi(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, z: np.ndarray | None = None) -> np.ndarray:
     """Farthest open region: [dx, dy, mean depth / 10, H], or [-1, -1, -1, H] when none.
 
     dx, dy are the signed offsets of the ROI box centre from the image point
     of the flight-altitude horizon straight ahead, as fractions of the image
     width/height (clipped to [-1, 1]); 0 means dead ahead at this altitude.
     """
-    forward, _, up = points or geo.body_points(depth_m)
-    ground = altitude_m + up <= GROUND_EPS_M
-    dimg = np.where(ground, 0.0, forward).astype(np.float32)
-    blurred = cv2.medianBlur(dimg, 5)
+    z = geo.valid_depth(depth_m) if z is None else z
+    f = geo.factors
+    ground = altitude_m + z * f["up"] <= GROUND_EPS_M
+    dimg = np.where(ground, np.float32(0.0), z * f["fwd"])
+    # median blur on 5 cm steps in uint8: OpenCV's histogram median is much faster than on floats
+    q = np.clip(dimg * (1.0 / ROI_QUANT_M), 0, 255).astype(np.uint8)
+    blurred = cv2.medianBlur(q, 5).astype(np.float32) * ROI_QUANT_M
     valid = (blurred >= ROI_MIN_M) & (blurred <= ROI_MAX_M)
     if not valid.any():
         return np.array([*NO_ROI, altitude_m], dtype=np.float32)
-    thr = np.quantile(blurred[valid], ROI_QUANTILE)
+    vals = blurred[valid]
+    k = int(ROI_QUANTILE * (len(vals) - 1))
+    thr = np.partition(vals, k)[k]
     mask = (valid & (blurred > thr)).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if n <= 1:

@@ -14,6 +14,7 @@ ever enters as its text embedding, so unseen classes stay unseen.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -60,6 +61,14 @@ class PerceptionBackend(Protocol):
 
     def detect_target(self, rgb: np.ndarray, semantic: np.ndarray, target: str) -> np.ndarray | None:
         """Pixel box (x0, y0, x1, y1) of the target or None."""
+
+    @functools.lru_cache(maxsize=8)  # noqa: B019 - a handful of image sizes per process
+    def _patch_base(self, shape: tuple[int, int], n_cls: int) -> np.ndarray:
+        """Per pixel: its 3x3 patch index times the class count (the bincount offset)."""
+        h, w = shape
+        ys = np.minimum(np.arange(h) * PATCH_GRID // h, PATCH_GRID - 1)
+        xs = np.minimum(np.arange(w) * PATCH_GRID // w, PATCH_GRID - 1)
+        return ((ys[:, None] * PATCH_GRID + xs[None, :]) * n_cls).ravel()
 
     def patch_similarity(self, rgb: np.ndarray, semantic: np.ndarray, target_embedding: np.ndarray) -> np.ndarray:
         """3x3 cosine similarities, row-major from the top-left patch."""
@@ -108,14 +117,19 @@ class SimPerception:
             return np.array([x0, y0, x0 + bw, y0 + bh])
         return None
 
-    def patch_similarity(self, rgb: np.ndarray, semantic: np.ndarray, target_embedding: np.ndarray) -> np.ndarray:
-        h, w = semantic.shape
-        n_cls = len(self._class_emb)
-        codes = np.where(semantic >= 0, semantic, n_cls - 1)
+    @functools.lru_cache(maxsize=8)  # noqa: B019 - a handful of image sizes per process
+    def _patch_base(self, shape: tuple[int, int], n_cls: int) -> np.ndarray:
+        """Per pixel: its 3x3 patch index times the class count (the bincount offset)."""
+        h, w = shape
         ys = np.minimum(np.arange(h) * PATCH_GRID // h, PATCH_GRID - 1)
         xs = np.minimum(np.arange(w) * PATCH_GRID // w, PATCH_GRID - 1)
-        patch = (ys[:, None] * PATCH_GRID + xs[None, :]).ravel()
-        hist = np.bincount(patch * n_cls + codes.ravel(), minlength=PATCH_GRID * PATCH_GRID * n_cls)
+        return ((ys[:, None] * PATCH_GRID + xs[None, :]) * n_cls).ravel()
+
+    def patch_similarity(self, rgb: np.ndarray, semantic: np.ndarray, target_embedding: np.ndarray) -> np.ndarray:
+        n_cls = len(self._class_emb)
+        codes = np.where(semantic >= 0, semantic, n_cls - 1)
+        base = self._patch_base(semantic.shape, n_cls)
+        hist = np.bincount(base + codes.ravel(), minlength=PATCH_GRID * PATCH_GRID * n_cls)
         weights = hist.reshape(PATCH_GRID * PATCH_GRID, n_cls).astype(np.float32)
         vec = weights @ self._class_emb
         vec /= np.maximum(np.linalg.norm(vec, axis=1, keepdims=True), 1e-8)
@@ -164,10 +178,10 @@ class FeatureExtractor:
             fb = bbox_from_mask(np.zeros((1, 1), bool), altitude_m)
         else:
             fb = bbox_feature(float(box[0]), float(box[1]), float(box[2]), float(box[3]), w, h, altitude_m)
-        points = self.geo.body_points(depth_m)
+        z = self.geo.valid_depth(depth_m)
         out = {
-            "f_dist": f_dist(self.geo, depth_m, altitude_m, points),
-            "f_roi": f_roi(self.geo, depth_m, altitude_m, points),
+            "f_dist": f_dist(self.geo, depth_m, altitude_m, z),
+            "f_roi": f_roi(self.geo, depth_m, altitude_m, z),
             "f_bbox": fb,
             "f_semantic": self.backend.patch_similarity(rgb, semantic, self._target_emb),
             "detected": np.array([float(detected)], dtype=np.float32),

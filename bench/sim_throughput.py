@@ -53,6 +53,9 @@ def raw_render(poses, camera: CameraConfig) -> float:
 def measure(make, steps: int, repeats: int, camera: CameraConfig) -> tuple[float, float]:
     env_rates, render_rates = [], []
     env = make()
+    for sid in env.unwrapped.config.scene_ids:  # fill this env's caches (see main)
+        for t in load_scene(sid).target_classes():
+            env.reset(seed=0, options={"scene_id": sid, "target_class": t})
     for r in range(repeats):
         rate, poses = run_env(env, steps, seed=r)
         env_rates.append(rate)
@@ -70,10 +73,14 @@ def main() -> None:
     cam = CameraConfig(width_px=args.size, height_px=args.size)
     objnav = lambda: AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=("kitchen_21", "living_room_22", "bedroom_23", "bathroom_24"), camera=cam)))  # noqa: E731
     explore = lambda: AionFeatures(ExplorationEnv(EnvConfig(scene_ids=("Beechwood",), camera=cam, max_steps=150, turn_deg=15, geodesics=False)))  # noqa: E731
-    # warm caches (scene generation, lattices) outside the timed part
+    # Warm the per-process caches (scene generation, lattices, geodesic fields per scene and
+    # target) outside the timed part: training computes each once and reuses it for millions
+    # of steps, so a short timed run must not be dominated by them.
     for make in (objnav, explore):
         e = make()
-        e.reset(seed=0)
+        for sid in e.unwrapped.config.scene_ids:
+            for t in load_scene(sid).target_classes():
+                e.reset(seed=0, options={"scene_id": sid, "target_class": t})
         e.close()
     o_env, o_render = measure(objnav, args.steps, args.repeats, cam)
     x_env, x_render = measure(explore, args.steps, args.repeats, cam)

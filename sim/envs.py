@@ -272,8 +272,7 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
 
     def _info(self, res: MoveResult, success: bool) -> dict[str, Any]:
         assert self.world is not None
-        visible = np.unique(self._last_inst)
-        visible = visible[visible >= 0]
+        visible = np.flatnonzero(np.bincount(self._last_inst.ravel() + 1)[1:]).astype(np.int32)
         pos = self.motion.position_m
         return {
             "scene_id": self.world.spec.scene_id,
