@@ -22,7 +22,6 @@ ROI_MIN_M, ROI_MAX_M = 2.0, 10.0
 ROI_QUANTILE = 0.65
 ROI_MIN_AREA = 0.01
 ROI_DEPTH_SCALE_M = 10.0
-ROI_QUANT_M = 0.05  # depth step of the blurred ROI image (255 steps cover 12.75 m > the 10 m limit)
 FAR_M = 20.0
 """Invalid depth (NaN, inf, <= 0) is replaced by this far value, as the reference does."""
 
@@ -96,7 +95,7 @@ def f_dist(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, z: np.nda
     out = np.full(geo.n_sectors, DIST_MAX_M, dtype=np.float32)
     has = counts > 0
     out[has] = np.minimum.reduceat(rho, starts[has])
-    return (np.clip(out, 0.0, DIST_MAX_M) / DIST_MAX_M).astype(np.float32)
+    return np.minimum(out, DIST_MAX_M) / np.float32(DIST_MAX_M)  # ranges are >= 0 already
 
 
 def f_roi(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, z: np.ndarray | None = None) -> np.ndarray:
@@ -110,9 +109,7 @@ def f_roi(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, z: np.ndar
     f = geo.factors
     ground = altitude_m + z * f["up"] <= GROUND_EPS_M
     dimg = np.where(ground, np.float32(0.0), z * f["fwd"])
-    # median blur on 5 cm steps in uint8: OpenCV's histogram median is much faster than on floats
-    q = np.clip(dimg * (1.0 / ROI_QUANT_M), 0, 255).astype(np.uint8)
-    blurred = cv2.medianBlur(q, 5).astype(np.float32) * ROI_QUANT_M
+    blurred = cv2.medianBlur(dimg, 5)
     valid = (blurred >= ROI_MIN_M) & (blurred <= ROI_MAX_M)
     if not valid.any():
         return np.array([*NO_ROI, altitude_m], dtype=np.float32)
@@ -129,8 +126,8 @@ def f_roi(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, z: np.ndar
         return np.array([*NO_ROI, altitude_m], dtype=np.float32)
     x, y, w, h = (stats[best, i] for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
     u_c, v_c = x + (w - 1) / 2.0, y + (h - 1) / 2.0
-    dx = float(np.clip((u_c - geo.cx_px) / geo.width_px, -1, 1))
-    dy = float(np.clip((v_c - geo.horizon_v_px) / geo.height_px, -1, 1))
+    dx = min(max((u_c - geo.cx_px) / geo.width_px, -1.0), 1.0)
+    dy = min(max((v_c - geo.horizon_v_px) / geo.height_px, -1.0), 1.0)
     mean_depth = float(blurred[labels == best].mean())
     return np.array([dx, dy, min(mean_depth / ROI_DEPTH_SCALE_M, 1.0), altitude_m], dtype=np.float32)
 

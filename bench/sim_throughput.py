@@ -19,7 +19,7 @@ import numpy as np
 
 from agents.wrappers import AionFeatures
 from sim.envs import EnvConfig, ExplorationEnv, ObjectNavEnv, load_scene
-from sim.world import CameraConfig, World
+from sim.world import CameraConfig
 
 TARGET_RATIO = 0.8
 
@@ -38,19 +38,16 @@ def run_env(env, steps: int, seed: int) -> tuple[float, list[tuple[str, np.ndarr
     return steps / dt, poses
 
 
-def raw_render(poses, camera: CameraConfig) -> float:
-    """Render every visited pose in its own scene; worlds are built outside the timing."""
-    worlds = {sid: World(load_scene(sid), camera) for sid in {p[0] for p in poses}}
+def raw_render(env, poses) -> float:
+    """Render every visited pose again in the env's own PyBullet world of that scene, nothing else."""
+    worlds = {sid: w for sid, (w, _, _) in env.unwrapped._worlds.items()}
     t0 = time.perf_counter()
     for sid, pos, yaw in poses:
         worlds[sid].render(pos, yaw)
-    rate = len(poses) / (time.perf_counter() - t0)
-    for w in worlds.values():
-        w.close()
-    return rate
+    return len(poses) / (time.perf_counter() - t0)
 
 
-def measure(make, steps: int, repeats: int, camera: CameraConfig) -> tuple[float, float]:
+def measure(make, steps: int, repeats: int) -> tuple[float, float]:
     env_rates, render_rates = [], []
     env = make()
     for sid in env.unwrapped.config.scene_ids:  # fill this env's caches (see main)
@@ -59,7 +56,7 @@ def measure(make, steps: int, repeats: int, camera: CameraConfig) -> tuple[float
     for r in range(repeats):
         rate, poses = run_env(env, steps, seed=r)
         env_rates.append(rate)
-        render_rates.append(raw_render(poses, camera))
+        render_rates.append(raw_render(env, poses))
     env.close()
     return statistics.median(env_rates), statistics.median(render_rates)
 
@@ -82,8 +79,8 @@ def main() -> None:
             for t in load_scene(sid).target_classes():
                 e.reset(seed=0, options={"scene_id": sid, "target_class": t})
         e.close()
-    o_env, o_render = measure(objnav, args.steps, args.repeats, cam)
-    x_env, x_render = measure(explore, args.steps, args.repeats, cam)
+    o_env, o_render = measure(objnav, args.steps, args.repeats)
+    x_env, x_render = measure(explore, args.steps, args.repeats)
     render_fps = statistics.median([o_render, x_render])
     o_ratio, x_ratio = o_env / o_render, x_env / x_render
     print(f"{'':24s}{'env steps/s':>14s}{'raw render fps':>16s}{'ratio':>8s}{'target':>8s}")

@@ -251,7 +251,7 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
         pos = self.motion.position_m
         ids = set(np.unique(self._last_inst[self._target_mask]).tolist()) if visible_only else None
         dists = [
-            float(np.linalg.norm(np.array(o.center_m) - pos))
+            math.dist(o.center_m, pos)
             for o in self.world.spec.instances_of(self.target)
             if ids is None or o.instance_id in ids
         ]

@@ -117,6 +117,51 @@ def _quiet_stdout() -> Iterator[None]:
         os.close(devnull)
 
 
+_CUBE_OBJ = """# unit cube, one UV square per face (primitive boxes carry no UVs in TinyRenderer)
+v -0.5 -0.5 -0.5
+v 0.5 -0.5 -0.5
+v 0.5 0.5 -0.5
+v -0.5 0.5 -0.5
+v -0.5 -0.5 0.5
+v 0.5 -0.5 0.5
+v 0.5 0.5 0.5
+v -0.5 0.5 0.5
+vt 0 0
+vt 1 0
+vt 1 1
+vt 0 1
+vn 0 0 -1
+vn 0 0 1
+vn 0 -1 0
+vn 0 1 0
+vn -1 0 0
+vn 1 0 0
+f 1/1/1 4/4/1 3/3/1
+f 1/1/1 3/3/1 2/2/1
+f 5/1/2 6/2/2 7/3/2
+f 5/1/2 7/3/2 8/4/2
+f 1/1/3 2/2/3 6/3/3
+f 1/1/3 6/3/3 5/4/3
+f 4/1/4 8/4/4 7/3/4
+f 4/1/4 7/3/4 3/2/4
+f 1/1/5 5/2/5 8/3/5
+f 1/1/5 8/3/5 4/4/5
+f 2/1/6 3/2/6 7/3/6
+f 2/1/6 7/3/6 6/4/6
+"""
+
+
+def cube_mesh_file() -> str:
+    """A textured unit-cube OBJ in the cache (written atomically once)."""
+    path = _texture_dir() / "unit_cube.obj"
+    if not path.exists():
+        fd, tmp = tempfile.mkstemp(suffix=".obj", dir=path.parent)
+        with os.fdopen(fd, "w") as f:
+            f.write(_CUBE_OBJ)
+        os.replace(tmp, path)
+    return str(path)
+
+
 def yaw_quat(yaw: float) -> tuple[float, float, float, float]:
     return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
 
@@ -149,7 +194,7 @@ class World:
             uid = self._body(parts, o.position_m, o.yaw_rad, o.texture)
             body_instance[uid] = o.instance_id
             self.instance_class[o.instance_id] = o.class_name
-        n = max(body_instance) + 2
+        n = max(body_instance) + 16  # headroom: probe and drone bodies come later (no visuals)
         self.body_to_instance = np.full(n + 1, -1, dtype=np.int32)  # index uid+1 so seg -1 maps to -1
         for uid, iid in body_instance.items():
             self.body_to_instance[uid + 1] = iid
@@ -165,20 +210,26 @@ class World:
     def _body(self, parts: list, pos: tuple[float, float, float], yaw: float, texture: str) -> int:
         bc = self.bc
         ctype, chalf, cpos = [], [], []
-        vtype, vhalf, vrad, vlen, vcol, vpos = [], [], [], [], [], []
+        vtype, vhalf, vrad, vlen, vcol, vpos, vfile, vscale = [], [], [], [], [], [], [], []
         for shape, center, half, color in parts:
             ctype.append(p.GEOM_BOX)
             chalf.append(list(half))
             cpos.append(list(center))
             g = {"box": p.GEOM_BOX, "cylinder": p.GEOM_CYLINDER, "sphere": p.GEOM_SPHERE}[shape]
-            vtype.append(g)
+            textured_box = bool(texture) and shape == "box"
+            vtype.append(p.GEOM_MESH if textured_box else g)
+            vfile.append(cube_mesh_file() if textured_box else "")
+            vscale.append([2 * h for h in half] if textured_box else [1.0, 1.0, 1.0])
             vhalf.append(list(half))
             vrad.append(float(min(half[0], half[1])) if shape == "cylinder" else float(min(half)))
             vlen.append(float(2 * half[2]))
             vcol.append([*color, 1.0])
             vpos.append(list(center))
         col = bc.createCollisionShapeArray(ctype, halfExtents=chalf, collisionFramePositions=cpos)
-        vis = bc.createVisualShapeArray(vtype, halfExtents=vhalf, radii=vrad, lengths=vlen, rgbaColors=vcol, visualFramePositions=vpos)
+        vis = bc.createVisualShapeArray(
+            vtype, halfExtents=vhalf, radii=vrad, lengths=vlen, rgbaColors=vcol, visualFramePositions=vpos,
+            fileNames=vfile, meshScales=vscale,
+        )
         uid = bc.createMultiBody(0, col, vis, list(pos), yaw_quat(yaw))
         if texture:
             if texture not in self._textures:
@@ -226,12 +277,12 @@ class World:
         n, f = cam.near_m, cam.far_m
         depth = (f * n / (f - (f - n) * zbuf)).astype(np.float32)
         seg = np.where(seg >= 0, seg & ((1 << 24) - 1), -1)
-        instances = self.body_to_instance[np.clip(seg + 1, 0, len(self.body_to_instance) - 1)]
+        instances = self.body_to_instance[seg + 1]  # seg is -1 (nothing) or a body id of this world
         return np.ascontiguousarray(rgba[..., :3]), depth, instances
 
     def class_seg(self, instances: np.ndarray) -> np.ndarray:
         """Class index per pixel (sim.catalog.CLASS_INDEX), -1 for structure/background."""
-        return self.instance_to_class[np.clip(instances + 1, 0, len(self.instance_to_class) - 1)]
+        return self.instance_to_class[instances + 1]
 
     # -- collision ----------------------------------------------------------------
     def sphere_collides(self, position_m: np.ndarray, radius_m: float = DRONE_RADIUS_M) -> bool:
