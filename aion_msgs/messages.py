@@ -187,7 +187,8 @@ class Telemetry(Message):
     collisions: int = field(int_spec(0, _U64), doc="contacts counted since the episode began")
 
 
-EPISODE_COMMANDS = ("reset", "stop")
+EPISODE_COMMANDS = ("reset", "stop", "done")
+"""reset: start an episode; stop: end it now; done: flight control reports the policy's Done (the judge decides)."""
 MOTION_MODES = ("discrete", "dynamic")
 
 
@@ -203,6 +204,7 @@ class EpisodeCommand(Message):
     seed: int = field(int_spec(0, _U64), default=0)
     max_steps: int = field(int_spec(1, 100_000), default=100)
     motion_mode: str = field(str_spec(16, MOTION_MODES), default="dynamic")
+    episode_id: int = field(int_spec(0, _U64), default=0, doc="set by the simulator in its reply; names the episode a done/stop is for")
 
 
 @dataclass(frozen=True)
@@ -225,6 +227,18 @@ class EpisodeResult(Message):
     reason: str = field(str_spec(64), default="", doc="done, timeout, stopped")
 
 
+@dataclass(frozen=True)
+class Health(Message):
+    """1 Hz status of one service instance: rates in Hz, counters since start."""
+
+    TYPE = "Health"
+    header: Header = field(header_spec())
+    role: str = field(str_spec(32))
+    instance: str = field(str_spec(128))
+    rates_hz: dict[str, float] = field(dict_spec(str_spec(64), float_spec(0.0)), doc="e.g. frames_in, actions_out")
+    counters: dict[str, int] = field(dict_spec(str_spec(64), int_spec(0, _U64)), doc="drops, decode errors per key, ...")
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     Header,
     CameraIntrinsics,
@@ -236,4 +250,5 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     Telemetry,
     EpisodeCommand,
     EpisodeResult,
+    Health,
 )

@@ -48,6 +48,25 @@ def load_scene(scene_id: str) -> SceneSpec:
     return houses.make_house(scene_id) if houses.is_house_id(scene_id) else rooms.make_room(scene_id)
 
 
+def judge_done(spec: SceneSpec, target: str, instances: np.ndarray, target_mask: np.ndarray, position_m: np.ndarray) -> bool:
+    """FACTS.md section 1: on Done, a target instance is visible, the nearest visible one is
+    within 1.5 m (3D, to its centre), and the box around the visible target pixels has its
+    centre in the central 80 % of the image."""
+    if not target_mask.any():
+        return False
+    ids = set(np.unique(instances[target_mask]).tolist())
+    dists = [math.dist(o.center_m, position_m) for o in spec.instances_of(target) if o.instance_id in ids]
+    if not dists or min(dists) > SUCCESS_DIST_M:
+        return False
+    rows = np.flatnonzero(target_mask.any(axis=1))
+    cols = np.flatnonzero(target_mask.any(axis=0))
+    h, w = target_mask.shape
+    cx = (cols[0] + cols[-1] + 1) / 2 / w
+    cy = (rows[0] + rows[-1] + 1) / 2 / h
+    lo, hi = (1 - CENTRAL_FRACTION) / 2, (1 + CENTRAL_FRACTION) / 2
+    return bool(lo <= cx <= hi and lo <= cy <= hi)
+
+
 @dataclass
 class EnvConfig:
     """Settings shared by both envs."""
@@ -246,29 +265,15 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
         d = self.geodesic_field(self.world.spec.scene_id, self.target)
         return float(d[self.grid.nearest_node(pos)])
 
-    def _target_distance(self, visible_only: bool = False) -> float:
+    def _target_distance(self) -> float:
         assert self.world is not None
         pos = self.motion.position_m
-        ids = set(np.unique(self._last_inst[self._target_mask]).tolist()) if visible_only else None
-        dists = [
-            math.dist(o.center_m, pos)
-            for o in self.world.spec.instances_of(self.target)
-            if ids is None or o.instance_id in ids
-        ]
+        dists = [math.dist(o.center_m, pos) for o in self.world.spec.instances_of(self.target)]
         return min(dists) if dists else math.inf
 
     def _judge(self) -> bool:
-        """FACTS.md section 1: target visible, within 1.5 m, box centre in the central 80 %."""
-        if not self._target_mask.any():
-            return False
-        if self._target_distance(visible_only=True) > SUCCESS_DIST_M:
-            return False
-        ys, xs = np.nonzero(self._target_mask)
-        h, w = self._target_mask.shape
-        cx = (xs.min() + xs.max() + 1) / 2 / w
-        cy = (ys.min() + ys.max() + 1) / 2 / h
-        lo, hi = (1 - CENTRAL_FRACTION) / 2, (1 + CENTRAL_FRACTION) / 2
-        return bool(lo <= cx <= hi and lo <= cy <= hi)
+        assert self.world is not None
+        return judge_done(self.world.spec, self.target, self._last_inst, self._target_mask, self.motion.position_m)
 
     def _info(self, res: MoveResult, success: bool) -> dict[str, Any]:
         assert self.world is not None

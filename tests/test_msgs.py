@@ -14,6 +14,7 @@ from aion_msgs import (
     EpisodeResult,
     Features,
     Header,
+    Health,
     MessageError,
     Pose,
     RgbdFrame,
@@ -68,6 +69,7 @@ def samples():
         Telemetry(hdr(), 1.0, 2.0, -1.2, 0.1, 0.0, 0.0, 0.3, 1.2, True, "OFFBOARD", 0),
         EpisodeCommand(header=hdr(), command="reset", scene_id="Beechwood", target_class="Laptop", seed=4),
         EpisodeResult(hdr(), 1, "Beechwood", "Laptop", 4, True, 10, 8, 1, 3.2, 2.9, 0.5, "done"),
+        Health(hdr(), "policy", "policy-1", {"actions_out": 2.7}, {"decode_errors/aion/perception/features": 3}),
     ]
 
 

@@ -1,0 +1,44 @@
+"""The dual policy (paper Sec. III): explore until the target has been detected
+in two frames, then goal-reach. Works with any pair of policies that take a
+feature dict and return an action index."""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+SWITCH_AFTER_DETECTIONS = 2
+
+
+class Policy(Protocol):
+    name: str
+
+    def reset(self) -> None: ...
+
+    def act(self, obs: dict[str, np.ndarray]) -> int: ...
+
+
+class DualPolicy:
+    def __init__(self, explore: Policy, goal: Policy, switch_after: int = SWITCH_AFTER_DETECTIONS) -> None:
+        self.explore = explore
+        self.goal = goal
+        self.switch_after = switch_after
+        self.name = f"dual({explore.name},{goal.name})"
+        self.reset()
+
+    def reset(self) -> None:
+        self.mode = "explore"
+        self.explore.reset()
+        self.goal.reset()
+
+    def act(self, obs: dict[str, np.ndarray], detection_count: int) -> int:
+        if self.mode == "explore" and detection_count >= self.switch_after:
+            self.mode = "goal"
+        if self.mode == "explore":
+            return min(self.explore.act(obs), 4)  # exploration has no Done
+        return self.goal.act(obs)
+
+    @property
+    def active_name(self) -> str:
+        return self.explore.name if self.mode == "explore" else self.goal.name

@@ -1,0 +1,357 @@
+"""What every service shares: config -> CLI, the Zenoh session, liveliness,
+health, decoding that never kills a service, and injected delay/jitter/drop.
+
+Zenoh rules (FACTS.md section 7): subscribers hand samples to Rust-side
+channels (a RingChannel(1) for latest-value topics, a FIFO otherwise), so no
+Python runs in Zenoh callbacks; large frames are published with BLOCK
+congestion control; the session is closed on SIGINT/SIGTERM; services are
+started as subprocesses, never forked after a session exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import heapq
+import json
+import logging
+import os
+import signal
+import socket
+import time
+import typing
+from collections import Counter, deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
+
+import numpy as np
+import zenoh
+
+from aion_msgs import Header, Health, Message, MessageError
+from aion_msgs import keys as K
+
+log = logging.getLogger("aion")
+
+M = TypeVar("M", bound=Message)
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""The sim service listens here by default and the other services connect to it; peers then
+find each other through it (gossip) with multicast scouting off. Loopback only."""
+
+
+def now_ns() -> int:
+    """The stack clock: wall time in ns, comparable across processes on one host."""
+    return time.time_ns()
+
+
+@dataclass
+class ServiceConfig:
+    """Options every service has."""
+
+    instance: str = ""
+    """Instance name (default: <role>-<pid>)."""
+    ns: str = K.DEFAULT_NS
+    """Key namespace, so several stacks can share a Zenoh network."""
+    connect: str = DEFAULT_ENDPOINT
+    """Comma-separated Zenoh endpoints to connect to (default: the sim service's loopback port)."""
+    listen: str = ""
+    """Comma-separated Zenoh endpoints to listen on (default: an ephemeral loopback port)."""
+    zenoh_config: str = ""
+    """A Zenoh JSON5 config file; --connect/--listen are applied on top."""
+    inject_delay_ms: float = 0.0
+    """Delay added to every message this service receives."""
+    inject_jitter_ms: float = 0.0
+    """Std of Gaussian jitter added to that delay (clipped at 0)."""
+    inject_drop: float = 0.0
+    """Probability of dropping each received message."""
+    inject_seed: int = 0
+    """Seed of the injection noise."""
+    log_level: str = "INFO"
+
+
+def build_parser(cls: type[ServiceConfig], prog: str, description: str) -> argparse.ArgumentParser:
+    """A CLI generated from the config dataclass: one --flag per field, help from its docstring."""
+    ap = argparse.ArgumentParser(prog=prog, description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    docs = _field_docs(cls)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        t = hints[f.name]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        if t is bool:
+            ap.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=docs.get(f.name, ""))
+        else:
+            ap.add_argument(flag, type=t if t in (int, float, str) else str, default=default, help=docs.get(f.name, ""))
+    return ap
+
+
+def parse_config(cls: type[ServiceConfig], prog: str, description: str, argv: list[str] | None = None) -> Any:
+    ap = build_parser(cls, prog, description)
+    args = ap.parse_args(argv)
+    try:
+        return cls(**vars(args))
+    except ValueError as e:
+        ap.error(str(e))
+
+
+def _field_docs(cls: type) -> dict[str, str]:
+    """Docstrings written under dataclass fields (the CleanRL habit)."""
+    import ast
+    import inspect
+
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        try:
+            tree = ast.parse(inspect.getsource(klass))
+        except (OSError, TypeError):
+            continue
+        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+        for a, b in zip(body, body[1:], strict=False):
+            if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr) and isinstance(getattr(b, "value", None), ast.Constant):
+                docs[a.target.id] = str(b.value.value).strip()
+    return docs
+
+
+def zenoh_config(cfg: ServiceConfig) -> zenoh.Config:
+    """Peer mode on loopback, multicast scouting off, unless told otherwise."""
+    conf = zenoh.Config.from_file(cfg.zenoh_config) if cfg.zenoh_config else zenoh.Config()
+    if not cfg.zenoh_config:
+        conf.insert_json5("mode", json.dumps("peer"))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    connect = [e for e in cfg.connect.split(",") if e]
+    listen = [e for e in cfg.listen.split(",") if e]
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    elif not cfg.zenoh_config:
+        conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+    return conf
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Injector:
+    """Seeded delay, jitter and drop for received messages."""
+
+    def __init__(self, delay_ms: float, jitter_ms: float, drop: float, seed: int) -> None:
+        if delay_ms < 0 or jitter_ms < 0 or not 0.0 <= drop <= 1.0:
+            raise ValueError(f"inject: delay_ms={delay_ms} and jitter_ms={jitter_ms} must be >= 0, drop={drop} in [0, 1]")
+        self.delay_ns = int(delay_ms * 1e6)
+        self.jitter_ns = jitter_ms * 1e6
+        self.drop = drop
+        self.rng = np.random.default_rng(seed)
+        self.active = delay_ms > 0 or jitter_ms > 0 or drop > 0
+
+    def release_at(self, t_ns: int) -> int | None:
+        """When a message received at ``t_ns`` becomes visible, or None when dropped."""
+        if self.drop and self.rng.random() < self.drop:
+            return None
+        extra = self.rng.normal(0.0, self.jitter_ns) if self.jitter_ns else 0.0
+        return t_ns + self.delay_ns + max(0, int(extra))
+
+
+class Inbox(Generic[M]):
+    """Decoded messages of one key, through injection; malformed ones are logged once, counted, dropped."""
+
+    def __init__(self, node: Node, key: str, cls: type[M], latest: bool) -> None:
+        self.node = node
+        self.key = key
+        self.cls = cls
+        self.latest = latest
+        handler = zenoh.handlers.RingChannel(1) if latest and not node.injector.active else zenoh.handlers.FifoChannel(256)
+        self.sub = node.session.declare_subscriber(key, handler)
+        self._pending: list[tuple[int, int, M]] = []
+        self._n = 0
+        self.received = 0
+
+    def _pull(self) -> None:
+        while True:
+            sample = self.sub.try_recv()
+            if sample is None:
+                return
+            msg = self.node.decode(self.key, self.cls, sample.payload.to_bytes())
+            if msg is None:
+                continue
+            self.received += 1
+            t = now_ns()
+            rel = self.node.injector.release_at(t) if self.node.injector.active else t
+            if rel is None:
+                self.node.counters[f"injected_drops/{self.key}"] += 1
+                continue
+            self._n += 1
+            heapq.heappush(self._pending, (rel, self._n, msg))
+
+    def poll(self) -> list[M]:
+        """Messages released by now, oldest first (only the newest one for latest-value inboxes)."""
+        self._pull()
+        t = now_ns()
+        out = []
+        while self._pending and self._pending[0][0] <= t:
+            out.append(heapq.heappop(self._pending)[2])
+        if self.latest and len(out) > 1:
+            self.node.counters[f"superseded/{self.key}"] += len(out) - 1
+            out = out[-1:]
+        return out
+
+    def latest_msg(self) -> M | None:
+        msgs = self.poll()
+        return msgs[-1] if msgs else None
+
+
+class RateMeter:
+    def __init__(self, window_s: float = 5.0) -> None:
+        self.window_ns = int(window_s * 1e9)
+        self.t: deque[int] = deque()
+
+    def tick(self) -> None:
+        self.t.append(now_ns())
+
+    def rate(self) -> float:
+        t = now_ns()
+        while self.t and t - self.t[0] > self.window_ns:
+            self.t.popleft()
+        return len(self.t) / (self.window_ns / 1e9) if self.t else 0.0
+
+
+class LivelinessWatch:
+    """Live instances of one role, in the order they appeared (non-blocking)."""
+
+    def __init__(self, node: Node, role: str) -> None:
+        self.sub = node.session.liveliness().declare_subscriber(
+            K.liveliness(role, "*", node.cfg.ns), zenoh.handlers.FifoChannel(64), history=True
+        )
+        self.since: dict[str, int] = {}
+
+    def poll(self) -> dict[str, int]:
+        while (s := self.sub.try_recv()) is not None:
+            name = str(s.key_expr).rsplit("/", 1)[-1]
+            log.debug("liveliness %s %s", s.kind, s.key_expr)
+            if s.kind == zenoh.SampleKind.PUT:
+                self.since.setdefault(name, now_ns())
+            else:
+                self.since.pop(name, None)
+        return self.since
+
+    def newest(self) -> str | None:
+        live = self.poll()
+        return max(live, key=lambda k: live[k]) if live else None
+
+
+class Node:
+    """One service instance's Zenoh presence. Use as a context manager."""
+
+    def __init__(self, role: str, cfg: ServiceConfig) -> None:
+        logging.basicConfig(level=getattr(logging, cfg.log_level.upper(), logging.INFO), format=f"%(asctime)s {role} %(levelname)s %(message)s")
+        self.role = role
+        self.cfg = cfg
+        self.instance = cfg.instance or f"{role}-{os.getpid()}"
+        self.injector = Injector(cfg.inject_delay_ms, cfg.inject_jitter_ms, cfg.inject_drop, cfg.inject_seed)
+        self.counters: Counter[str] = Counter()
+        self.rates: dict[str, RateMeter] = {}
+        self._seq: Counter[str] = Counter()
+        self._errors_logged: set[tuple[str, str]] = set()
+        self.stop = False
+        self._publishers: dict[str, Any] = {}
+        self.session = zenoh.open(zenoh_config(cfg))
+        self.token: Any = None
+        self._last_health = 0
+
+    def ready(self) -> None:
+        """Declare the liveliness token: others may now rely on this instance."""
+        if self.token is None:
+            self.token = self.session.liveliness().declare_token(K.liveliness(self.role, self.instance, self.cfg.ns))
+
+    def __enter__(self) -> Node:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._on_signal)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        self.stop = True
+
+    def close(self) -> None:
+        if not self.session.is_closed():
+            if self.token is not None:
+                try:
+                    self.token.undeclare()
+                except Exception:  # the session may already be shutting down
+                    pass
+            self.session.close()
+
+    # -- messages -----------------------------------------------------------------
+    def header(self, stream: str) -> Header:
+        seq = self._seq[stream]
+        self._seq[stream] += 1
+        return Header(seq=seq, stamp_ns=now_ns(), source=self.instance)
+
+    def decode(self, key: str, cls: type[M], data: bytes) -> M | None:
+        try:
+            return cls.from_bytes(data)
+        except MessageError as e:
+            self.counters[f"decode_errors/{key}"] += 1
+            kind = (key, e.field)
+            if kind not in self._errors_logged:
+                self._errors_logged.add(kind)
+                log.warning("dropping malformed message on %s: %s (further ones of this kind are only counted)", key, e)
+            return None
+
+    def subscribe(self, key: str, cls: type[M], latest: bool = True) -> Inbox[M]:
+        return Inbox(self, key, cls, latest)
+
+    def publish(self, key: str, msg: Message, large: bool = False) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            cc = zenoh.CongestionControl.BLOCK if large else zenoh.CongestionControl.DROP
+            pub = self._publishers[key] = self.session.declare_publisher(key, congestion_control=cc)
+        pub.put(msg.to_bytes())
+        self.tick(f"{key}_out")
+
+    def tick(self, name: str) -> None:
+        self.rates.setdefault(name, RateMeter()).tick()
+
+    def health(self) -> None:
+        """Publish health at 1 Hz (call often; it rate-limits itself)."""
+        t = now_ns()
+        if t - self._last_health < 1_000_000_000:
+            return
+        self._last_health = t
+        msg = Health(
+            header=self.header("health"),
+            role=self.role,
+            instance=self.instance,
+            rates_hz={k: m.rate() for k, m in self.rates.items()},
+            counters=dict(self.counters),
+        )
+        self.session.put(K.health(self.role, self.instance, self.cfg.ns), msg.to_bytes())
+
+    def watch(self, role: str) -> LivelinessWatch:
+        return LivelinessWatch(self, role)
+
+    def loop(self, period_s: float) -> Iterator[int]:
+        """Yields at a fixed rate until a signal arrives; publishes health on the way.
+        Declares the liveliness token first (the service is set up by now)."""
+        self.ready()
+        period_ns = int(period_s * 1e9)
+        next_t = now_ns()
+        while not self.stop:
+            yield next_t
+            self.health()
+            next_t += period_ns
+            delay = next_t - now_ns()
+            if delay > 0:
+                time.sleep(delay / 1e9)
+            else:
+                next_t = now_ns()
+
+
+def run_main(main: Callable[[Any], None], cls: type[ServiceConfig], prog: str, doc: str) -> None:
+    cfg = parse_config(cls, prog, doc)
+    main(cfg)

@@ -1,0 +1,201 @@
+"""Flight control: discrete actions -> held velocity references -> MAVLink offboard setpoints.
+
+    python -m services.flight_control --mavlink-url udpin://127.0.0.1:14540
+
+Forward is 0.8 m/s, Ascend/Descend +-0.15 m/s, turns +-25 deg/s (paper Sec. V);
+each action is held for ``--action-hold-s`` and setpoints stream at 20 Hz.
+It arms and switches to OFFBOARD itself once the stream has run; it hovers
+when the action is stale or missing, and on Done it hovers and reports to the
+simulator's judge. Only actions of the newest live policy instance are
+followed; while a new one takes over the drone hovers.
+
+The same command flies a real PX4 SITL (which sends to udp 14540):
+``python -m services.flight_control --mavlink-url udpin://0.0.0.0:14540``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+
+import zenoh
+
+from aion_msgs import Action, EpisodeCommand, VelocitySetpoint
+from aion_msgs import keys as K
+from sim.drone import DONE, action_velocity
+
+from .common import Node, ServiceConfig, now_ns, run_main
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+mavlink = mavutil.mavlink
+log = logging.getLogger("aion.flight")
+PX4_OFFBOARD = 6
+
+
+@dataclass
+class FlightConfig(ServiceConfig):
+    mavlink_url: str = "udpin://127.0.0.1:14540"
+    """Where to listen for the vehicle: udpin://host:port (PX4 SITL and our sim send to 14540)."""
+    backend: str = "pymavlink"
+    """MAVLink library: pymavlink or mavsdk."""
+    action_hold_s: float = 0.5
+    """How long each action's velocity reference is held."""
+    setpoint_hz: float = 20.0
+    """Setpoint stream rate (PX4 needs > 2 Hz)."""
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("pymavlink", "mavsdk"):
+            raise ValueError(f"backend {self.backend!r} unknown; valid: ['mavsdk', 'pymavlink']")
+        if not self.mavlink_url.startswith("udpin://"):
+            raise ValueError(f"mavlink_url {self.mavlink_url!r} must look like udpin://127.0.0.1:14540")
+        if self.setpoint_hz <= 2.0:
+            raise ValueError(f"setpoint_hz={self.setpoint_hz} must exceed 2 (PX4 leaves OFFBOARD below that)")
+
+
+class PymavlinkLink:
+    """Offboard control over pymavlink, as an onboard computer would do it."""
+
+    def __init__(self, url: str) -> None:
+        hostport = url.removeprefix("udpin://")
+        self.conn = mavutil.mavlink_connection(f"udpin:{hostport}", source_system=255, source_component=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER, dialect="common")
+        self.target = (1, 1)
+        self.heartbeat_ns = 0
+        self.armed = False
+        self.offboard = False
+        self.t0_ns = now_ns()
+
+    def poll(self) -> None:
+        while True:
+            try:
+                msg = self.conn.recv_match(blocking=False)
+            except (OSError, ValueError, mavlink.MAVError):
+                msg = None
+            if msg is None:
+                return
+            if msg.get_type() == "HEARTBEAT" and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+                self.target = (msg.get_srcSystem(), msg.get_srcComponent())
+                self.heartbeat_ns = now_ns()
+                self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                self.offboard = (msg.custom_mode >> 16) & 0xFF == PX4_OFFBOARD
+
+    @property
+    def connected(self) -> bool:
+        return self.heartbeat_ns > 0 and now_ns() - self.heartbeat_ns < 3_000_000_000
+
+    def send_velocity_body(self, forward_m_s: float, left_m_s: float, up_m_s: float, yaw_rate_rad_s: float) -> None:
+        """BODY_NED: x forward, y right, z down; yaw rate clockwise positive."""
+        ms = (now_ns() - self.t0_ns) // 1_000_000 & 0xFFFFFFFF
+        self.conn.mav.set_position_target_local_ned_send(
+            ms, *self.target, mavlink.MAV_FRAME_BODY_NED, 1479, 0, 0, 0, forward_m_s, -left_m_s, -up_m_s, 0, 0, 0, 0, -yaw_rate_rad_s
+        )
+
+    def arm(self) -> None:
+        self.conn.mav.command_long_send(*self.target, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+
+    def start_offboard(self) -> None:
+        self.conn.mav.command_long_send(*self.target, mavlink.MAV_CMD_DO_SET_MODE, 0, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_OFFBOARD, 0, 0, 0, 0, 0)
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+class FlightControl:
+    def __init__(self, cfg: FlightConfig, node: Node, link: PymavlinkLink) -> None:
+        self.cfg = cfg
+        self.node = node
+        self.link = link
+        self.actions = node.subscribe(K.actions(cfg.ns), Action, latest=False)
+        self.current: Action | None = None
+        self.current_start_ns = 0
+        self.leader: str | None = None
+        self.policies = node.watch("policy")
+        self.done_episodes: set[int] = set()
+        self.stream_start_ns = now_ns()
+        self._last_mode_req = 0
+        self.episode_control = K.episode_control(cfg.ns)
+
+    def _refresh_leader(self) -> None:
+        """Follow the newest live policy instance; hover until its first action arrives."""
+        newest = self.policies.newest()
+        if newest != self.leader:
+            log.info("policy leader: %s -> %s", self.leader, newest)
+            self.node.counters["handovers"] += int(self.leader is not None)
+            self.leader = newest
+            self.current = None
+
+    def _accept(self, a: Action) -> bool:
+        if a.header.source == self.leader:
+            return True
+        self.node.counters["ignored_actions"] += 1
+        return False
+
+    def reference(self, t_ns: int) -> tuple[tuple[float, float, float, float], Action | None]:
+        """Velocity reference (forward, left, up, yaw rate) now, and the action behind it."""
+        a = self.current
+        if a is None or a.action == DONE or t_ns - self.current_start_ns > self.cfg.action_hold_s * 1e9:
+            return (0.0, 0.0, 0.0, 0.0), a  # hover: stale, missing, or Done
+        fwd, up, yaw_rate = action_velocity(a.action)
+        return (fwd, 0.0, up, yaw_rate), a
+
+    def step(self, t_ns: int) -> None:
+        self.link.poll()
+        self._refresh_leader()
+        for a in self.actions.poll():
+            if not self._accept(a):
+                continue
+            self.current = a
+            self.current_start_ns = t_ns
+            if a.action == DONE and a.episode_id not in self.done_episodes:
+                self.done_episodes.add(a.episode_id)
+                self._report_done(a)
+        ref, a = self.reference(t_ns)
+        self.link.send_velocity_body(*ref)
+        self.node.tick("setpoints_out")
+        if a is not None:
+            self.node.publish(K.setpoints(self.cfg.ns), VelocitySetpoint(
+                header=self.node.header("setpoint"), forward_m_s=ref[0], left_m_s=ref[1], up_m_s=ref[2], yaw_rate_rad_s=ref[3],
+                frame_seq=a.frame_seq, frame_stamp_ns=a.frame_stamp_ns,
+            ))
+        self._manage_mode(t_ns)
+
+    def _manage_mode(self, t_ns: int) -> None:
+        """Arm, then ask for OFFBOARD once the stream has run 1.2 s; again after any failsafe."""
+        if not self.link.connected or t_ns - self.stream_start_ns < 1.2e9 or t_ns - self._last_mode_req < 1e9:
+            return
+        if not self.link.armed:
+            self._last_mode_req = t_ns
+            self.link.arm()
+        elif not self.link.offboard:
+            self._last_mode_req = t_ns
+            self.link.start_offboard()
+
+    def _report_done(self, a: Action) -> None:
+        cmd = EpisodeCommand(header=self.node.header("done"), command="done", episode_id=a.episode_id)
+        self.node.session.get(self.episode_control, payload=cmd.to_bytes(), timeout=5.0, handler=zenoh.handlers.FifoChannel(4))
+        log.info("Done for episode %d (frame %d): hovering, reported to the judge", a.episode_id, a.frame_seq)
+
+
+def main(cfg: FlightConfig) -> None:
+    if cfg.backend == "mavsdk":
+        from .mavsdk_link import MavsdkLink
+
+        link = MavsdkLink(cfg.mavlink_url)
+    else:
+        link = PymavlinkLink(cfg.mavlink_url)
+    with Node("flight_control", cfg) as node:
+        fc = FlightControl(cfg, node, link)  # type: ignore[arg-type]
+        log.info("flight control up: %s on %s, hold %.2f s, %g Hz", cfg.backend, cfg.mavlink_url, cfg.action_hold_s, cfg.setpoint_hz)
+        try:
+            for t in node.loop(1.0 / cfg.setpoint_hz):
+                fc.step(t)
+                node.counters["armed"] = int(link.armed)
+                node.counters["offboard"] = int(link.offboard)
+        finally:
+            link.close()
+
+
+if __name__ == "__main__":
+    run_main(main, FlightConfig, "python -m services.flight_control", __doc__ or "")

@@ -1,0 +1,113 @@
+"""Latency monitor: per-hop and end-to-end latency from the stamps the messages carry.
+
+    python -m services.monitor --duration-s 30 --out runs/monitor
+
+Hops, joined by the frame's sequence number: capture -> features published,
+capture -> action published, capture -> first setpoint of that action on the
+MAVLink wire (end to end). Writes JSON (percentiles) and CSV (samples).
+"""
+
+from __future__ import annotations
+
+
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from aion_msgs import Action, Features, VelocitySetpoint
+from aion_msgs import keys as K
+
+from .common import Node, ServiceConfig, run_main
+
+HOPS = ("frame_to_features", "frame_to_action", "frame_to_setpoint")
+
+
+def percentiles(xs: list[float]) -> dict[str, float]:
+    if not xs:
+        return {"n": 0, "p50": float("nan"), "p90": float("nan"), "p99": float("nan"), "max": float("nan")}
+    a = np.asarray(xs)
+    return {"n": len(xs), "p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+@dataclass
+class LatencyMonitor:
+    """Subscribes to features, actions and setpoints; call :meth:`poll` often."""
+
+    node: Node
+    samples: dict[str, list[tuple[int, float]]] = field(default_factory=lambda: {h: [] for h in HOPS})
+    _seen_setpoint: set[tuple[str, int]] = field(default_factory=set)
+    actions: int = 0
+
+    def __post_init__(self) -> None:
+        ns = self.node.cfg.ns
+        self.features = self.node.subscribe(K.features(ns), Features, latest=False)
+        self.action_in = self.node.subscribe(K.actions(ns), Action, latest=False)
+        self.setpoints = self.node.subscribe(K.setpoints(ns), VelocitySetpoint, latest=False)
+
+    def poll(self) -> None:
+        for f in self.features.poll():
+            self.samples["frame_to_features"].append((f.frame_seq, (f.header.stamp_ns - f.frame_stamp_ns) / 1e6))
+        for a in self.action_in.poll():
+            self.actions += 1
+            self.samples["frame_to_action"].append((a.frame_seq, (a.header.stamp_ns - a.frame_stamp_ns) / 1e6))
+        for s in self.setpoints.poll():
+            key = (s.header.source, s.frame_seq)
+            if key not in self._seen_setpoint:  # the first setpoint that carries this frame's action
+                self._seen_setpoint.add(key)
+                self.samples["frame_to_setpoint"].append((s.frame_seq, (s.header.stamp_ns - s.frame_stamp_ns) / 1e6))
+
+    def reset(self) -> None:
+        self.samples = {h: [] for h in HOPS}
+        self._seen_setpoint.clear()
+        self.actions = 0
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        out = {h: percentiles([v for _, v in self.samples[h]]) for h in HOPS}
+        out["drops"] = {k: float(v) for k, v in self.node.counters.items() if "drop" in k or "superseded" in k}
+        return out
+
+    def write(self, out_dir: Path, stem: str = "latency") -> tuple[Path, Path]:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        js, cs = out_dir / f"{stem}.json", out_dir / f"{stem}.csv"
+        _atomic_write(js, json.dumps(self.summary(), indent=2))
+        rows = ["hop,frame_seq,latency_ms"] + [f"{h},{seq},{v:.3f}" for h in HOPS for seq, v in self.samples[h]]
+        _atomic_write(cs, "\n".join(rows) + "\n")
+        return js, cs
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+@dataclass
+class MonitorConfig(ServiceConfig):
+    duration_s: float = 30.0
+    """How long to listen."""
+    out: str = "runs/monitor"
+    """Output folder for latency.json and latency.csv."""
+
+
+def main(cfg: MonitorConfig) -> None:
+    with Node("monitor", cfg) as node:
+        mon = LatencyMonitor(node)
+        t_end = time.monotonic() + cfg.duration_s
+        for _ in node.loop(0.01):
+            mon.poll()
+            if time.monotonic() > t_end:
+                break
+        js, cs = mon.write(Path(cfg.out))
+        print(json.dumps(mon.summary(), indent=2))
+        print(f"wrote {js} and {cs}")
+
+
+if __name__ == "__main__":
+    run_main(main, MonitorConfig, "python -m services.monitor", __doc__ or "")
+

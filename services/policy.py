@@ -1,0 +1,92 @@
+"""Policy service: features in, discrete actions out, at a capped inference rate.
+
+    python -m services.policy --impl scripted --inference-hz 2.7
+
+The dual policy explores until the target has been detected in two frames,
+then goal-reaches. ``--impl scripted`` is the hand-written pilot of
+agents.scripted (no learning); trained checkpoints plug in with the policies
+issue. Each action carries the sequence number and capture stamp of the
+frame it answers.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.dual import DualPolicy
+from agents.scripted import ScriptedPolicy
+from aion_msgs import Action, Features
+from aion_msgs import keys as K
+
+from .common import Node, ServiceConfig, now_ns, run_main
+
+log = logging.getLogger("aion.policy")
+IMPLS = ("scripted",)
+
+
+@dataclass
+class PolicyConfig(ServiceConfig):
+    impl: str = "scripted"
+    """Which policies fly: scripted (hand-written, for now the only one)."""
+    inference_hz: float = 2.7
+    """Upper bound on decisions per second (the paper's rate); 0 = unthrottled."""
+
+    def __post_init__(self) -> None:
+        if self.impl not in IMPLS:
+            raise ValueError(f"impl {self.impl!r} unknown; valid: {list(IMPLS)}")
+        if self.inference_hz < 0:
+            raise ValueError(f"inference_hz={self.inference_hz} must be >= 0")
+
+
+def make_policy(impl: str) -> DualPolicy:
+    return DualPolicy(ScriptedPolicy(allow_done=False), ScriptedPolicy(allow_done=True))
+
+
+def obs_of(f: Features) -> dict[str, np.ndarray]:
+    return {"f_dist": f.f_dist, "f_roi": f.f_roi, "f_bbox": f.f_bbox, "f_semantic": f.f_semantic,
+            "detected": np.array([float(f.target_detected)], np.float32), "altitude": np.array([f.altitude_m], np.float32)}
+
+
+class PolicyService:
+    def __init__(self, cfg: PolicyConfig, node: Node) -> None:
+        self.cfg = cfg
+        self.node = node
+        self.policy = make_policy(cfg.impl)
+        self.features = node.subscribe(K.features(cfg.ns), Features, latest=True)
+        self.episode_id = -1
+        self.last_seq = -1
+        self.next_ok_ns = 0
+
+    def step(self) -> Action | None:
+        f = self.features.latest_msg()
+        if f is not None:
+            self._pending = f
+        f = getattr(self, "_pending", None)
+        if f is None or now_ns() < self.next_ok_ns:
+            return None
+        self._pending = None
+        if f.episode_id != self.episode_id:
+            self.policy.reset()
+            self.episode_id = f.episode_id
+        a = self.policy.act(obs_of(f), f.detection_count)
+        if self.cfg.inference_hz > 0:
+            self.next_ok_ns = now_ns() + int(1e9 / self.cfg.inference_hz)
+        return Action(header=self.node.header("action"), episode_id=f.episode_id, action=int(a), policy=self.policy.active_name,
+                      frame_seq=f.frame_seq, frame_stamp_ns=f.frame_stamp_ns)
+
+
+def main(cfg: PolicyConfig) -> None:
+    with Node("policy", cfg) as node:
+        svc = PolicyService(cfg, node)
+        log.info("policy up: %s at <= %.1f Hz", svc.policy.name, cfg.inference_hz)
+        for _ in node.loop(0.002):
+            act = svc.step()
+            if act is not None:
+                node.publish(K.actions(cfg.ns), act)
+
+
+if __name__ == "__main__":
+    run_main(main, PolicyConfig, "python -m services.policy", __doc__ or "")

@@ -1,0 +1,249 @@
+"""Simulator service: the PyBullet world in dynamic mode behind a PX4-compatible
+MAVLink vehicle, camera frames on Zenoh, episode control and the judge.
+
+    python -m services.sim --mavlink-target 127.0.0.1:14540
+
+Episodes are started by an EpisodeCommand(reset) query on ``<ns>/sim/episode``;
+flight control reports the policy's Done with EpisodeCommand(done); the
+result (SR/SPL/CR/FCR inputs) is published on ``<ns>/sim/result``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from aion_msgs import CameraIntrinsics, EpisodeCommand, EpisodeResult, MessageError, Pose, RgbdFrame, Telemetry, VelocitySetpoint
+from aion_msgs import keys as K
+from sim import catalog
+from sim.drone import ACTION_HOLD_S, DynamicMotion
+from sim.envs import judge_done, load_scene
+from sim.metrics import CoverageMap
+from sim.navgrid import NavGrid
+from sim.world import CameraConfig, World
+
+from .common import DEFAULT_ENDPOINT, Node, ServiceConfig, run_main
+from .vehicle import Px4Vehicle
+
+log = logging.getLogger("aion.sim")
+
+
+@dataclass
+class SimConfig(ServiceConfig):
+    listen: str = DEFAULT_ENDPOINT
+    """Zenoh endpoints to listen on; the other services connect here."""
+    connect: str = ""
+    """Zenoh endpoints to connect to (none by default: the sim is the rendezvous)."""
+    mavlink_target: str = "127.0.0.1:14540"
+    """host:port the vehicle sends MAVLink to (where flight control or MAVSDK listens), as PX4 SITL does."""
+    frame_hz: float = 10.0
+    """Camera frames published per second (sim time)."""
+    physics_hz: float = 240.0
+    """Physics rate."""
+    image_size: int = 128
+    """Camera image side in pixels (16..300)."""
+    pitch_deg: float = 30.0
+    """Camera pitch, down positive."""
+    action_hold_s: float = ACTION_HOLD_S
+    """Seconds one action lasts: an episode of max_steps lasts max_steps * action_hold_s of sim time."""
+    idle_scene: str = "Beechwood"
+    """Scene loaded before the first episode."""
+
+    def __post_init__(self) -> None:
+        if self.frame_hz <= 0 or self.frame_hz > 60:
+            raise ValueError(f"frame_hz={self.frame_hz} must be in (0, 60]")
+
+
+class Episode:
+    """Book-keeping of one episode in the dynamic mode."""
+
+    def __init__(self, cmd: EpisodeCommand, episode_id: int, world: World, motion: DynamicMotion, grid: NavGrid, hold_s: float) -> None:
+        self.cmd = cmd
+        self.id = episode_id
+        self.world = world
+        self.motion = motion
+        self.grid = grid
+        self.t0_s: float | None = None
+        self.hold_s = hold_s
+        self.path_m = 0.0
+        self.last_pos = motion.position_m
+        self.move_frames: set[int] = set()
+        self.coverage = CoverageMap(grid, world.camera)
+        self.shortest_m = 0.0
+        self.last_instances: np.ndarray | None = None
+
+    def elapsed_s(self, t_s: float) -> float:
+        return 0.0 if self.t0_s is None else t_s - self.t0_s
+
+
+class SimService:
+    def __init__(self, cfg: SimConfig, node: Node) -> None:
+        self.cfg = cfg
+        self.node = node
+        self.camera = CameraConfig(width_px=cfg.image_size, height_px=cfg.image_size, pitch_deg=cfg.pitch_deg)
+        self.t_s = 0.0
+        self.episode: Episode | None = None
+        self.next_episode_id = 1
+        self._load(cfg.idle_scene)
+        self.vehicle = Px4Vehicle(self.motion, cfg.mavlink_target)
+        ns = cfg.ns
+        self.queries = node.session.declare_queryable(K.episode_control(ns), zenoh.handlers.FifoChannel(64))
+        self.setpoints = node.subscribe(K.setpoints(ns), VelocitySetpoint, latest=False)
+        self._last_frame_t = -math.inf
+
+    def _load(self, scene_id: str) -> None:
+        if getattr(self, "world", None) is not None and self.world.spec.scene_id == scene_id:
+            return
+        if getattr(self, "world", None) is not None:
+            self.world.close()
+        spec = load_scene(scene_id)
+        self.world = World(spec, self.camera)
+        self.motion = DynamicMotion(self.world, physics_hz=self.cfg.physics_hz, hold_s=self.cfg.action_hold_s)
+        self.grid = NavGrid.build(spec)
+        nodes = self.grid.start_nodes()
+        self.motion.reset(self.grid.node_xyz(nodes[:1])[0], 0.0)
+        if hasattr(self, "vehicle"):
+            self.vehicle.motion = self.motion
+
+    # -- episode control ------------------------------------------------------------------
+    def _handle_queries(self) -> None:
+        while (q := self.queries.try_recv()) is not None:
+            payload = q.payload.to_bytes() if q.payload is not None else b""
+            try:
+                cmd = EpisodeCommand.from_bytes(payload)
+            except MessageError as e:
+                self.node.counters[f"decode_errors/{K.episode_control(self.cfg.ns)}"] += 1
+                q.reply_err(f"malformed EpisodeCommand: {e}".encode())
+                continue
+            try:
+                reply = self._command(cmd)
+            except ValueError as e:  # unknown scene or target: tell the caller, keep running
+                q.reply_err(str(e).encode())
+                continue
+            q.reply(q.key_expr, reply.to_bytes())
+
+    def _command(self, cmd: EpisodeCommand) -> EpisodeCommand:
+        if cmd.command == "reset":
+            return self._reset(cmd)
+        ep = self.episode
+        if ep is not None and cmd.episode_id in (0, ep.id):
+            self._finish(success=cmd.command == "done" and self._judge(), reason=cmd.command)
+        return EpisodeCommand(header=self.node.header("episode"), command=cmd.command, episode_id=cmd.episode_id)
+
+    def _reset(self, cmd: EpisodeCommand) -> EpisodeCommand:
+        catalog.check_target(cmd.target_class)
+        if self.episode is not None:
+            self._finish(success=False, reason="preempted")
+        self._load(cmd.scene_id)
+        rng = np.random.default_rng(cmd.seed)
+        nodes = self.grid.start_nodes()
+        start = self.grid.node_xyz(np.array([nodes[rng.integers(len(nodes))]]))[0]
+        yaw = float(rng.integers(12)) * math.pi / 6
+        self.motion.reset(start, yaw)
+        self.vehicle.reset()
+        ep = Episode(cmd, self.next_episode_id, self.world, self.motion, self.grid, self.cfg.action_hold_s)
+        self.next_episode_id += 1
+        goal = self.grid.success_nodes(cmd.target_class, self.camera.pitch_rad, math.radians(self.camera.fov_deg))
+        ep.shortest_m = float(self.grid.distances_from(goal)[self.grid.nearest_node(start)])
+        ep.t0_s = self.t_s
+        self.episode = ep
+        self._last_frame_t = -math.inf
+        log.info("episode %d: %s target %s seed %d", ep.id, cmd.scene_id, cmd.target_class, cmd.seed)
+        return EpisodeCommand(
+            header=self.node.header("episode"), command="reset", scene_id=cmd.scene_id, target_class=cmd.target_class,
+            seed=cmd.seed, max_steps=cmd.max_steps, motion_mode=cmd.motion_mode, episode_id=ep.id,
+        )
+
+    def _judge(self) -> bool:
+        ep = self.episode
+        if ep is None:
+            return False
+        _, _, inst = self.world.render(self.motion.position_m, self.motion.yaw_rad)  # what the drone sees now
+        mask = self.world.class_seg(inst) == catalog.CLASS_INDEX[ep.cmd.target_class]
+        return judge_done(self.world.spec, ep.cmd.target_class, inst, mask, self.motion.position_m)
+
+    def _finish(self, success: bool, reason: str) -> None:
+        ep = self.episode
+        if ep is None:
+            return
+        self.episode = None
+        steps = int(round(ep.elapsed_s(self.t_s) / ep.hold_s))
+        res = EpisodeResult(
+            header=self.node.header("result"), episode_id=ep.id, scene_id=ep.cmd.scene_id, target_class=ep.cmd.target_class,
+            seed=ep.cmd.seed, success=success, steps=steps, move_steps=len(ep.move_frames), collisions=ep.motion.collisions,
+            path_length_m=ep.path_m, shortest_path_m=ep.shortest_m if math.isfinite(ep.shortest_m) else 0.0,
+            fcr=ep.coverage.fcr(), reason=reason,
+        )
+        self.node.publish(K.episode_results(self.cfg.ns), res)
+        log.info("episode %d ended (%s): success=%s steps=%d collisions=%d", ep.id, reason, success, steps, ep.motion.collisions)
+
+    # -- the loop -----------------------------------------------------------------------------
+    def step(self, dt_s: float) -> None:
+        self._handle_queries()
+        self.vehicle.tick(self.t_s)
+        self.motion.advance(dt_s)
+        self.t_s += dt_s
+        ep = self.episode
+        for sp in self.setpoints.poll():
+            if ep is not None and (abs(sp.forward_m_s) > 1e-6 or abs(sp.up_m_s) > 1e-6 or abs(sp.left_m_s) > 1e-6):
+                ep.move_frames.add(sp.frame_seq)
+        if ep is None:
+            return
+        pos = self.motion.position_m
+        ep.path_m += float(np.linalg.norm(pos - ep.last_pos))
+        ep.last_pos = pos
+        if ep.elapsed_s(self.t_s) >= ep.cmd.max_steps * ep.hold_s:
+            self._finish(success=False, reason="timeout")
+            return
+        if self.t_s - self._last_frame_t >= 1.0 / self.cfg.frame_hz - 1e-9:
+            self._last_frame_t = self.t_s
+            self._publish_frame(ep)
+
+    def _publish_frame(self, ep: Episode) -> None:
+        hdr = self.node.header("frame")  # stamped at capture, before rendering
+        pos, yaw = self.motion.position_m, self.motion.yaw_rad
+        rgb, depth, inst = self.world.render(pos, yaw)
+        ep.coverage.update(pos, yaw, depth)
+        cam = self.camera
+        classes = {iid: name for iid, name in self.world.instance_class.items()}
+        frame = RgbdFrame(
+            header=hdr,
+            episode_id=ep.id, rgb=rgb, depth_m=depth, instance_seg=inst, instance_classes=classes,
+            intrinsics=CameraIntrinsics(cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px, cam.width_px, cam.height_px),
+            camera_pitch_rad=cam.pitch_rad, altitude_m=float(pos[2]), target_class=ep.cmd.target_class,
+            gt_pose=Pose(float(pos[0]), float(pos[1]), float(pos[2]), float(yaw)),
+        )
+        self.node.publish(K.frames(self.cfg.ns), frame, large=True)
+        n, e, d, vn, ve, vd, yaw_ned = self.vehicle.ned_state()
+        self.node.publish(K.telemetry(self.cfg.ns), Telemetry(
+            self.node.header("telemetry"), n, e, d, vn, ve, vd, yaw_ned, float(pos[2]), self.vehicle.armed, self.vehicle.mode_name, ep.motion.collisions,
+        ))
+
+    def close(self) -> None:
+        self.vehicle.close()
+        self.world.close()
+
+
+def main(cfg: SimConfig) -> None:
+    with Node("sim", cfg) as node:
+        svc = SimService(cfg, node)
+        log.info("sim up: MAVLink to %s, frames at %.1f Hz", cfg.mavlink_target, cfg.frame_hz)
+        last = time.monotonic()
+        try:
+            for _ in node.loop(0.005):
+                t = time.monotonic()
+                svc.step(min(t - last, 0.1))  # real time; a stall is not replayed as one huge step
+                last = t
+                node.counters["vehicle_setpoints"] = svc.vehicle.stats.setpoints
+                node.counters["vehicle_failsafes"] = svc.vehicle.stats.failsafes
+        finally:
+            svc.close()
+
+
+if __name__ == "__main__":
+    run_main(main, SimConfig, "python -m services.sim", __doc__ or "")

@@ -1,0 +1,189 @@
+"""Starting, driving and stopping the four services as separate processes.
+
+Used by ``make run-stack`` (services.run_stack), ``make sweep`` and the
+integration tests. Processes are started with subprocess (never forked after
+a Zenoh session exists) on free loopback ports, in their own namespace.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from aion_msgs import EpisodeCommand, EpisodeResult, MessageError
+from aion_msgs import keys as K
+
+from .common import Node, ServiceConfig, free_port
+
+log = logging.getLogger("aion.stack")
+ROLES = ("sim", "perception", "policy", "flight_control")
+
+
+@dataclass
+class StackSpec:
+    """How to start one stack; ``extra`` adds flags per role (e.g. injected latency)."""
+
+    ns: str = field(default_factory=lambda: f"aion{os.getpid()}")
+    zenoh_port: int = field(default_factory=free_port)
+    mavlink_port: int = field(default_factory=free_port)
+    extra: dict[str, list[str]] = field(default_factory=dict)
+    log_dir: Path | None = None
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.zenoh_port}"
+
+    def argv(self, role: str, instance: str | None = None) -> list[str]:
+        base = [sys.executable, "-m", f"services.{role}", "--ns", self.ns, "--instance", instance or f"{role}-1"]
+        if role == "sim":
+            base += ["--listen", self.endpoint, "--mavlink-target", f"127.0.0.1:{self.mavlink_port}"]
+        else:
+            base += ["--connect", self.endpoint]
+        if role == "flight_control":
+            base += ["--mavlink-url", f"udpin://127.0.0.1:{self.mavlink_port}"]
+        return base + list(self.extra.get(role, []))
+
+
+class Stack:
+    """The four services plus a driver session. Use as a context manager."""
+
+    def __init__(self, spec: StackSpec | None = None) -> None:
+        self.spec = spec or StackSpec()
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.node: Node | None = None
+
+    def start_role(self, role: str, instance: str | None = None) -> subprocess.Popen:
+        name = instance or f"{role}-1"
+        out = subprocess.DEVNULL
+        if self.spec.log_dir is not None:
+            self.spec.log_dir.mkdir(parents=True, exist_ok=True)
+            out = open(self.spec.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - owned by the process
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+        proc = subprocess.Popen(self.spec.argv(role, instance), stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        self.procs[name] = proc
+        return proc
+
+    def start(self, timeout_s: float = 60.0) -> None:
+        self.start_role("sim")
+        _wait_port(self.spec.zenoh_port, timeout_s, self.procs["sim-1"])
+        self.node = Node("driver", ServiceConfig(instance="driver", ns=self.spec.ns, connect=self.spec.endpoint, log_level="WARNING"))
+        for role in ROLES[1:]:
+            self.start_role(role)
+        self.wait_alive(ROLES, timeout_s)
+
+    def wait_alive(self, roles: Sequence[str], timeout_s: float) -> None:
+        assert self.node is not None
+        watches = {r: self.node.watch(r) for r in roles}
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            if all(w.poll() for w in watches.values()):
+                return
+            for name, p in self.procs.items():
+                if p.poll() is not None and name.rsplit("-", 1)[0] in roles:
+                    raise RuntimeError(f"service {name} exited with code {p.returncode} during start-up (logs: {self.spec.log_dir})")
+            time.sleep(0.1)
+        missing = [r for r, w in watches.items() if not w.poll()]
+        raise TimeoutError(f"services {missing} not alive after {timeout_s} s")
+
+    def stop_role(self, name: str, sig: int = signal.SIGTERM) -> None:
+        p = self.procs.pop(name)
+        if p.poll() is None:
+            p.send_signal(sig)
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def close(self) -> None:
+        for name in list(self.procs):
+            self.stop_role(name)
+        if self.node is not None:
+            self.node.close()
+            self.node = None
+
+    def __enter__(self) -> Stack:
+        try:
+            self.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- driving episodes -------------------------------------------------------------------
+    def command(self, cmd: EpisodeCommand, timeout_s: float = 30.0) -> EpisodeCommand:
+        """Query the sim's episode control; retried while no queryable answers yet."""
+        assert self.node is not None
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            replies = self.node.session.get(K.episode_control(self.spec.ns), payload=cmd.to_bytes(), timeout=timeout_s)
+            for r in replies:
+                if r.ok is not None:
+                    return EpisodeCommand.from_bytes(r.ok.payload.to_bytes())
+                raise RuntimeError(f"sim refused {cmd.command}: {r.err.payload.to_bytes().decode(errors='replace')}")
+            time.sleep(0.2)
+        raise TimeoutError(f"no reply from the sim to {cmd.command} within {timeout_s} s")
+
+    def results(self) -> ResultWaiter:
+        assert self.node is not None
+        return ResultWaiter(self.node, self.spec.ns)
+
+    def run_episode(self, scene_id: str, target: str, seed: int, max_steps: int, waiter: ResultWaiter, timeout_s: float) -> EpisodeResult:
+        assert self.node is not None
+        ack = self.command(EpisodeCommand(header=self.node.header("cmd"), command="reset", scene_id=scene_id, target_class=target, seed=seed, max_steps=max_steps))
+        return waiter.wait(ack.episode_id, timeout_s)
+
+
+class ResultWaiter:
+    def __init__(self, node: Node, ns: str) -> None:
+        self.node = node
+        self.inbox = node.subscribe(K.episode_results(ns), EpisodeResult, latest=False)
+        self.got: dict[int, EpisodeResult] = {}
+
+    def poll(self) -> None:
+        for r in self.inbox.poll():
+            self.got[r.episode_id] = r
+
+    def wait(self, episode_id: int, timeout_s: float, on_tick=None) -> EpisodeResult:  # noqa: ANN001
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            self.poll()
+            if episode_id in self.got:
+                return self.got.pop(episode_id)
+            if on_tick is not None:
+                on_tick()
+            time.sleep(0.02)
+        raise TimeoutError(f"episode {episode_id} gave no result within {timeout_s} s")
+
+
+def _wait_port(port: int, timeout_s: float, proc: subprocess.Popen) -> None:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"sim exited with code {proc.returncode} during start-up")
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise TimeoutError(f"sim did not listen on {port} within {timeout_s} s")
+
+
+def raw_put(node: Node, key: str, payload: bytes) -> None:
+    """Publish arbitrary bytes (tests use it to send malformed frames)."""
+    node.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+__all__ = ["ROLES", "MessageError", "ResultWaiter", "Stack", "StackSpec", "raw_put"]

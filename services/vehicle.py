@@ -1,0 +1,237 @@
+"""A PX4-compatible vehicle on a MAVLink 2 UDP endpoint, flying sim.drone.DynamicMotion.
+
+It speaks the part of PX4 that offboard control uses (FACTS.md section 6):
+heartbeat with PX4's autopilot id and custom-mode encoding, ARM and
+DO_SET_MODE acknowledged, OFFBOARD accepted only after the setpoint stream
+has run for about a second at > 2 Hz, velocity + yaw-rate setpoints in
+BODY_NED or LOCAL_NED (type_mask 1479), the telemetry MAVSDK and
+QGroundControl wait for, AUTOPILOT_VERSION / message-interval requests, and
+the failsafe: no setpoint for COM_OF_LOSS_T leaves OFFBOARD for Hold.
+
+Like PX4 SITL it sends to the offboard port (default udp 14540) where MAVSDK
+(``udpin://0.0.0.0:14540``) or our flight control listens.
+
+Frames: world x = north, world y = west (z up), so NED east = -y, down = -z,
+and NED yaw (clockwise from north) = -world yaw.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported: MAVLink 2
+
+from pymavlink import mavutil  # noqa: E402
+
+from sim.drone import DynamicMotion  # noqa: E402
+
+mavlink = mavutil.mavlink
+
+PX4_MAIN_MANUAL, PX4_MAIN_ALTCTL, PX4_MAIN_POSCTL, PX4_MAIN_AUTO, PX4_MAIN_ACRO, PX4_MAIN_OFFBOARD, PX4_MAIN_STABILIZED = 1, 2, 3, 4, 5, 6, 7
+PX4_SUB_AUTO_LOITER, PX4_SUB_AUTO_LAND = 3, 6
+MODE_NAMES = {(PX4_MAIN_OFFBOARD, 0): "OFFBOARD", (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER): "HOLD", (PX4_MAIN_POSCTL, 0): "POSCTL",
+              (PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND): "LAND", (PX4_MAIN_MANUAL, 0): "MANUAL", (PX4_MAIN_ALTCTL, 0): "ALTCTL"}
+TYPE_MASK_VEL_YAWRATE = 1479
+COM_OF_LOSS_T_S = 1.0
+OFFBOARD_PRESTREAM_S = 1.0
+MIN_STREAM_HZ = 2.0
+# Home of the local frame (a spot in Singapore, where AION was made); only for GLOBAL_POSITION_INT.
+HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 1.2966, 103.7764, 10.0
+
+
+def custom_mode(main: int, sub: int = 0) -> int:
+    return (main << 16) | (sub << 24)
+
+
+def decode_custom_mode(mode: int) -> tuple[int, int]:
+    return (mode >> 16) & 0xFF, (mode >> 24) & 0xFF
+
+
+@dataclass
+class VehicleStats:
+    setpoints: int = 0
+    commands: int = 0
+    failsafes: int = 0
+    rejected_offboard: int = 0
+
+
+class Px4Vehicle:
+    """MAVLink side of the simulated drone. Call :meth:`tick` from the sim loop with sim time."""
+
+    def __init__(self, motion: DynamicMotion, target: str = "127.0.0.1:14540", telemetry_hz: float = 30.0) -> None:
+        host, _, port = target.rpartition(":")
+        if not host or not port.isdigit():
+            raise ValueError(f"mavlink target {target!r} must be host:port, e.g. 127.0.0.1:14540")
+        self.motion = motion
+        self.conn = mavutil.mavlink_connection(f"udpout:{host}:{port}", source_system=1, source_component=1, dialect="common")
+        self.armed = False
+        self.main_mode, self.sub_mode = PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER
+        self.failsafe = False
+        self.stats = VehicleStats()
+        self.telemetry_period_s = 1.0 / telemetry_hz
+        self._last_hb = -math.inf
+        self._last_tel = -math.inf
+        self._last_sp = -math.inf
+        self._stream_start = math.inf
+        self._sp_times: list[float] = []
+        self.setpoint = (0.0, 0.0, 0.0, 0.0)
+        self.t_s = 0.0
+
+    @property
+    def mode_name(self) -> str:
+        return MODE_NAMES.get((self.main_mode, self.sub_mode), f"{self.main_mode}.{self.sub_mode}")
+
+    @property
+    def offboard(self) -> bool:
+        return self.main_mode == PX4_MAIN_OFFBOARD
+
+    def close(self) -> None:
+        self.conn.close()
+
+    # -- main hook ----------------------------------------------------------------------
+    def tick(self, t_s: float) -> None:
+        """Read MAVLink, apply the mode logic, command the motion, send heartbeat and telemetry."""
+        self.t_s = t_s
+        while True:
+            try:
+                msg = self.conn.recv_match(blocking=False)
+            except (OSError, ValueError, mavlink.MAVError):
+                msg = None  # not MAVLink, or nobody listening yet: ignore like PX4 does
+            if msg is None:
+                break
+            self._handle(msg)
+        if self.offboard and t_s - self._last_sp > COM_OF_LOSS_T_S:
+            self._enter_failsafe()
+        if self.armed and self.offboard:
+            self.motion.set_velocity_body(*self.setpoint)
+        else:
+            self.motion.set_velocity_body(0.0, 0.0, 0.0, 0.0)  # Hold: the position controller stops it
+        if t_s - self._last_hb >= 1.0:
+            self._last_hb = t_s
+            self._heartbeat()
+        if t_s - self._last_tel >= self.telemetry_period_s:
+            self._last_tel = t_s
+            self._telemetry()
+
+    def reset(self) -> None:
+        """A new episode: keep arming and mode, forget the stream."""
+        self.setpoint = (0.0, 0.0, 0.0, 0.0)
+
+    # -- inbound ----------------------------------------------------------------------------
+    def _handle(self, msg) -> None:  # noqa: ANN001 - pymavlink message classes
+        kind = msg.get_type()
+        if kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self._on_setpoint(msg)
+        elif kind in ("COMMAND_LONG", "COMMAND_INT"):
+            self.stats.commands += 1
+            self._on_command(msg)
+        elif kind == "SET_MODE":
+            self._set_mode(msg.custom_mode >> 16 & 0xFF, msg.custom_mode >> 24 & 0xFF)
+
+    def _on_setpoint(self, msg) -> None:  # noqa: ANN001
+        if msg.type_mask & 0b111000 == 0b111000 or msg.coordinate_frame not in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_LOCAL_NED):
+            return  # only velocity setpoints in these frames are supported
+        self.stats.setpoints += 1
+        if self.t_s - self._last_sp > 0.5:  # a new stream begins after a gap
+            self._stream_start = self.t_s
+        self._last_sp = self.t_s
+        self._sp_times = [t for t in self._sp_times if self.t_s - t < 1.0] + [self.t_s]
+        yaw_rate = 0.0 if msg.type_mask & (1 << 11) else -float(msg.yaw_rate)  # NED clockwise -> FLU
+        if msg.coordinate_frame == mavlink.MAV_FRAME_BODY_NED:
+            fwd, left, up = float(msg.vx), -float(msg.vy), -float(msg.vz)
+        else:  # LOCAL_NED: rotate north/east into the body frame
+            yaw = self.motion.yaw_rad
+            vx_w, vy_w = float(msg.vx), -float(msg.vy)  # world x north, y west
+            fwd = math.cos(yaw) * vx_w + math.sin(yaw) * vy_w
+            left = -math.sin(yaw) * vx_w + math.cos(yaw) * vy_w
+            up = -float(msg.vz)
+        self.setpoint = (fwd, left, up, yaw_rate)
+
+    def _stream_ok(self) -> bool:
+        recent = [t for t in self._sp_times if self.t_s - t < 1.0]
+        return self.t_s - self._last_sp < 0.5 and self.t_s - self._stream_start >= OFFBOARD_PRESTREAM_S and len(recent) > MIN_STREAM_HZ
+
+    def _on_command(self, msg) -> None:  # noqa: ANN001
+        cmd = msg.command
+        result = mavlink.MAV_RESULT_ACCEPTED
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            self.armed = msg.param1 >= 0.5
+            if not self.armed:
+                self.main_mode, self.sub_mode = PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER
+        elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            result = self._set_mode(int(msg.param2), int(msg.param3))
+        elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            result = self._send_requested(int(msg.param1))
+        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = mavlink.MAV_RESULT_ACCEPTED
+        elif cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._autopilot_version()
+        else:
+            result = mavlink.MAV_RESULT_UNSUPPORTED
+        self.conn.mav.command_ack_send(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+
+    def _set_mode(self, main: int, sub: int) -> int:
+        if main == PX4_MAIN_OFFBOARD:
+            if not self._stream_ok():
+                self.stats.rejected_offboard += 1
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+            self.failsafe = False
+            self._last_sp = self.t_s
+        self.main_mode, self.sub_mode = main, (sub if main == PX4_MAIN_AUTO else 0)
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _enter_failsafe(self) -> None:
+        self.stats.failsafes += 1
+        self.failsafe = True
+        self.main_mode, self.sub_mode = PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER
+        self.setpoint = (0.0, 0.0, 0.0, 0.0)
+        self._stream_start = math.inf
+
+    def _send_requested(self, msg_id: int) -> int:
+        if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            self._autopilot_version()
+        elif msg_id == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
+            self._home()
+        elif msg_id in (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE):
+            self._telemetry()
+        else:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    # -- outbound -----------------------------------------------------------------------------
+    def _heartbeat(self) -> None:
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        status = mavlink.MAV_STATE_CRITICAL if self.failsafe else (mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY)
+        self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, custom_mode(self.main_mode, self.sub_mode), status)
+
+    def ned_state(self) -> tuple[float, float, float, float, float, float, float]:
+        p = self.motion.position_m
+        v = self.motion.velocity_m_s
+        return (float(p[0]), float(-p[1]), float(-p[2]), float(v[0]), float(-v[1]), float(-v[2]), float(-self.motion.yaw_rad))
+
+    def _telemetry(self) -> None:
+        ms = int(self.t_s * 1000) & 0xFFFFFFFF
+        us = int(self.t_s * 1e6)
+        n, e, d, vn, ve, vd, yaw = self.ned_state()
+        m = self.conn.mav
+        m.local_position_ned_send(ms, n, e, d, vn, ve, vd)
+        m.attitude_send(ms, 0.0, 0.0, yaw, 0.0, 0.0, -self.motion.yaw_rate_rad_s)
+        m.altitude_send(us, HOME_ALT_M - d, HOME_ALT_M - d, -d, -d, -d, -d)
+        landed = mavlink.MAV_LANDED_STATE_IN_AIR if self.armed else mavlink.MAV_LANDED_STATE_ON_GROUND
+        m.extended_sys_state_send(mavlink.MAV_VTOL_STATE_MC, landed)
+        m.sys_status_send(0, 0, 0, 100, 16000, 500, 90, 0, 0, 0, 0, 0, 0)
+        lat = HOME_LAT_DEG + n / 111_320.0
+        lon = HOME_LON_DEG + e / (111_320.0 * math.cos(math.radians(HOME_LAT_DEG)))
+        hdg = int((math.degrees(yaw) % 360) * 100)
+        m.global_position_int_send(ms, int(lat * 1e7), int(lon * 1e7), int((HOME_ALT_M - d) * 1000), int(-d * 1000), int(vn * 100), int(ve * 100), int(vd * 100), hdg)
+        if int(self.t_s) != int(self.t_s - self.telemetry_period_s):
+            self._home()
+
+    def _home(self) -> None:
+        self.conn.mav.home_position_send(int(HOME_LAT_DEG * 1e7), int(HOME_LON_DEG * 1e7), int(HOME_ALT_M * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
+
+    def _autopilot_version(self) -> None:
+        caps = mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+        self.conn.mav.autopilot_version_send(caps, 0x010E0000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1)
