@@ -1,0 +1,169 @@
+"""The PX4-compatible vehicle over real MAVLink bytes on loopback UDP, driven by sim time."""
+
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from services.common import free_port  # noqa: E402
+from services.vehicle import PX4_MAIN_OFFBOARD, Px4Vehicle, decode_custom_mode  # noqa: E402
+from sim.drone import DynamicMotion  # noqa: E402
+from sim.world import World  # noqa: E402
+from tests.helpers import empty_room  # noqa: E402
+
+mav = mavutil.mavlink
+
+
+def _udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def rig():
+    world = World(empty_room(10.0, 6.0))
+    motion = DynamicMotion(world)
+    motion.reset(np.array([2.0, 3.0, 1.2]), 0.0)
+    port = _udp_port()
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+    vehicle = Px4Vehicle(motion, f"127.0.0.1:{port}")
+    yield world, motion, vehicle, gcs
+    vehicle.close()
+    gcs.close()
+    world.close()
+
+
+def _run(vehicle, motion, gcs, seconds, t0, setpoint=None, dt=0.02):
+    """Advance sim time; optionally stream a BODY_NED velocity setpoint at 1/dt Hz. Returns msgs seen."""
+    seen = []
+    t = t0
+    while t < t0 + seconds:
+        if setpoint is not None:
+            gcs.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_BODY_NED, 1479, 0, 0, 0, *setpoint, 0, 0, 0, 0, 0)
+        time.sleep(0.001)
+        vehicle.tick(t)
+        motion.advance(dt)
+        t += dt
+        while (m := gcs.recv_match(blocking=False)) is not None:
+            seen.append(m)
+    return t, seen
+
+
+def _ack(seen, cmd):
+    acks = [m for m in seen if m.get_type() == "COMMAND_ACK" and m.command == cmd]
+    return acks[-1].result if acks else None
+
+
+def test_px4_heartbeat_arming_offboard_and_failsafe(rig):
+    world, motion, vehicle, gcs = rig
+    t, seen = _run(vehicle, motion, gcs, 1.1, 0.0)
+    hb = [m for m in seen if m.get_type() == "HEARTBEAT"][-1]
+    assert hb.autopilot == mav.MAV_AUTOPILOT_PX4 and hb.type == mav.MAV_TYPE_QUADROTOR
+    assert hb.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    kinds = {m.get_type() for m in seen}
+    assert {"LOCAL_POSITION_NED", "ATTITUDE", "EXTENDED_SYS_STATE", "ALTITUDE", "SYS_STATUS", "HOME_POSITION", "GLOBAL_POSITION_INT"} <= kinds
+    # OFFBOARD before any setpoint stream is refused
+    gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, PX4_MAIN_OFFBOARD, 0, 0, 0, 0, 0)
+    t, seen = _run(vehicle, motion, gcs, 0.2, t)
+    assert _ack(seen, mav.MAV_CMD_DO_SET_MODE) == mav.MAV_RESULT_TEMPORARILY_REJECTED
+    gcs.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    t, seen = _run(vehicle, motion, gcs, 1.2, t, setpoint=(0.0, 0.0, 0.0, 0.0))
+    assert _ack(seen, mav.MAV_CMD_COMPONENT_ARM_DISARM) == mav.MAV_RESULT_ACCEPTED
+    gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, PX4_MAIN_OFFBOARD, 0, 0, 0, 0, 0)
+    t, seen = _run(vehicle, motion, gcs, 0.3, t, setpoint=(0.0, 0.0, 0.0, 0.0))
+    assert _ack(seen, mav.MAV_CMD_DO_SET_MODE) == mav.MAV_RESULT_ACCEPTED and vehicle.mode_name == "OFFBOARD"
+    # forward 0.8 m/s in BODY_NED for 3 s: the drone (yaw 0 = north = world +x) moves +x
+    x0 = motion.position_m[0]
+    t, seen = _run(vehicle, motion, gcs, 3.0, t, setpoint=(0.8, 0.0, 0.0, 0.0))
+    assert motion.position_m[0] - x0 > 1.2
+    hb = [m for m in seen if m.get_type() == "HEARTBEAT"][-1]
+    assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED and decode_custom_mode(hb.custom_mode)[0] == PX4_MAIN_OFFBOARD
+    lpn = [m for m in seen if m.get_type() == "LOCAL_POSITION_NED"][-1]
+    assert lpn.vx > 0.5 and abs(lpn.vy) < 0.1
+    # the stream stops: after COM_OF_LOSS_T (1 s) the vehicle leaves OFFBOARD and holds
+    t, seen = _run(vehicle, motion, gcs, 0.9, t)
+    assert vehicle.mode_name == "OFFBOARD"
+    t, seen = _run(vehicle, motion, gcs, 0.3, t)
+    assert vehicle.mode_name == "HOLD" and vehicle.failsafe and vehicle.stats.failsafes == 1
+    t, seen = _run(vehicle, motion, gcs, 2.5, t)
+    assert np.linalg.norm(motion.velocity_m_s) < 0.1
+    hb = [m for m in seen if m.get_type() == "HEARTBEAT"][-1]
+    assert hb.system_status == mav.MAV_STATE_CRITICAL
+
+
+def test_unknown_commands_are_acked_unsupported_and_garbage_ignored(rig):
+    world, motion, vehicle, gcs = rig
+    t, _ = _run(vehicle, motion, gcs, 0.2, 0.0)
+    gcs.mav.command_long_send(1, 1, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 5)
+    gcs.mav.command_long_send(1, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
+    gcs.port.sendto(b"\x00\xffnot mavlink at all" * 10, vehicle.conn.port.getsockname())
+    t, seen = _run(vehicle, motion, gcs, 0.3, t)
+    assert _ack(seen, mav.MAV_CMD_NAV_TAKEOFF) == mav.MAV_RESULT_UNSUPPORTED
+    assert _ack(seen, mav.MAV_CMD_REQUEST_MESSAGE) == mav.MAV_RESULT_ACCEPTED
+    assert any(m.get_type() == "AUTOPILOT_VERSION" for m in seen)
+
+
+def test_mavsdk_arms_starts_offboard_and_moves_forward(rig):
+    """The real MAVSDK library against the vehicle, stepped in real time on a thread."""
+    import asyncio
+
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action.action import ActionAsync
+    from mavsdk.asyncio.plugins.offboard.offboard import OffboardAsync, VelocityBodyYawspeed
+
+    world, motion, vehicle, gcs = rig
+    gcs.close()  # free the port: MAVSDK listens there instead
+    port = vehicle.conn.destination_addr[1]
+    stop = threading.Event()
+
+    def physics():
+        t, last = 0.0, time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            vehicle.tick(t)
+            motion.advance(now - last)
+            t += now - last
+            last = now
+            time.sleep(0.005)
+
+    th = threading.Thread(target=physics, daemon=True)
+    th.start()
+
+    async def fly():
+        sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
+        await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = await sdk.first_autopilot(timeout_s=10.0)
+        assert system is not None
+        action, offboard = ActionAsync(system), OffboardAsync(system)
+        await action.arm()
+        await offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
+        await asyncio.sleep(1.3)  # PX4 wants the stream to run ~1 s before OFFBOARD
+        await offboard.start()
+        x0 = motion.position_m[0]
+        await offboard.set_velocity_body(VelocityBodyYawspeed(0.8, 0.0, 0.0, 0.0))
+        await asyncio.sleep(2.5)
+        moved = motion.position_m[0] - x0
+        await offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
+        destroy = getattr(sdk, "destroy", None)
+        if destroy is not None:
+            r = destroy()
+            if asyncio.iscoroutine(r):
+                await r
+        return moved
+
+    try:
+        moved = asyncio.run(asyncio.wait_for(fly(), 40))
+    finally:
+        stop.set()
+        th.join(5)
+    assert vehicle.armed and vehicle.mode_name == "OFFBOARD"
+    assert moved > 0.8, moved
+    assert vehicle.stats.setpoints > 20
