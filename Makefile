@@ -33,12 +33,11 @@ lint: $(STAMP)  ## ruff and mypy
 	$(PY) -m ruff check aion_msgs sim agents services tests bench scripts
 	$(PY) -m mypy
 
-demo: $(STAMP)  ## a few ObjectNav episodes with the scripted policy in test rooms, unseen targets (stands in for run-stack until the services land)
+demo: $(STAMP)  ## in-process: a few ObjectNav episodes with the scripted policy in test rooms, unseen targets
 	$(PY) -m agents.demo
 
-run-stack:  ## the four-service Zenoh stack (not built yet: see the services issue); runs the in-process demo meanwhile
-	@echo "run-stack: the Zenoh services are not built yet; running the in-process demo instead (make demo)."
-	@$(MAKE) --no-print-directory demo
+run-stack: $(STAMP)  ## start sim, perception, policy and flight control; fly episodes in a held-out house; print metrics
+	$(PY) -m services.run_stack $(ARGS)
 
 bench: $(STAMP)  ## simulator throughput against the raw render rate
 	$(PY) bench/sim_throughput.py

@@ -77,7 +77,7 @@ def build_parser(cls: type[ServiceConfig], prog: str, description: str) -> argpa
     for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
         t = hints[f.name]
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[operator]
         if t is bool:
             ap.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=docs.get(f.name, ""))
         else:
@@ -107,7 +107,7 @@ def _field_docs(cls: type) -> dict[str, str]:
             continue
         body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
         for a, b in zip(body, body[1:], strict=False):
-            if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr) and isinstance(getattr(b, "value", None), ast.Constant):
+            if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
                 docs[a.target.id] = str(b.value.value).strip()
     return docs
 
@@ -163,7 +163,7 @@ class Inbox(Generic[M]):
         self.key = key
         self.cls = cls
         self.latest = latest
-        handler = zenoh.handlers.RingChannel(1) if latest and not node.injector.active else zenoh.handlers.FifoChannel(256)
+        handler: Any = zenoh.handlers.RingChannel(1) if latest and not node.injector.active else zenoh.handlers.FifoChannel(256)
         self.sub = node.session.declare_subscriber(key, handler)
         self._pending: list[tuple[int, int, M]] = []
         self._n = 0

@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import zenoh
 
@@ -151,13 +152,13 @@ class FlightControl:
             if a.action == DONE and a.episode_id not in self.done_episodes:
                 self.done_episodes.add(a.episode_id)
                 self._report_done(a)
-        ref, a = self.reference(t_ns)
+        ref, held = self.reference(t_ns)
         self.link.send_velocity_body(*ref)
         self.node.tick("setpoints_out")
-        if a is not None:
+        if held is not None:
             self.node.publish(K.setpoints(self.cfg.ns), VelocitySetpoint(
                 header=self.node.header("setpoint"), forward_m_s=ref[0], left_m_s=ref[1], up_m_s=ref[2], yaw_rate_rad_s=ref[3],
-                frame_seq=a.frame_seq, frame_stamp_ns=a.frame_stamp_ns,
+                frame_seq=held.frame_seq, frame_stamp_ns=held.frame_stamp_ns,
             ))
         self._manage_mode(t_ns)
 
@@ -179,6 +180,7 @@ class FlightControl:
 
 
 def main(cfg: FlightConfig) -> None:
+    link: Any
     if cfg.backend == "mavsdk":
         from .mavsdk_link import MavsdkLink
 
@@ -186,7 +188,7 @@ def main(cfg: FlightConfig) -> None:
     else:
         link = PymavlinkLink(cfg.mavlink_url)
     with Node("flight_control", cfg) as node:
-        fc = FlightControl(cfg, node, link)  # type: ignore[arg-type]
+        fc = FlightControl(cfg, node, link)
         log.info("flight control up: %s on %s, hold %.2f s, %g Hz", cfg.backend, cfg.mavlink_url, cfg.action_hold_s, cfg.setpoint_hz)
         try:
             for t in node.loop(1.0 / cfg.setpoint_hz):

@@ -9,7 +9,6 @@ MAVLink wire (end to end). Writes JSON (percentiles) and CSV (samples).
 
 from __future__ import annotations
 
-
 import json
 import os
 import tempfile

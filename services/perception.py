@@ -68,7 +68,7 @@ class PerceptionService:
         key = (i.width_px, i.height_px, i.fx_px, i.fy_px, i.cx_px, i.cy_px, frame.camera_pitch_rad)
         if self.extractor is None or key != self._geo_key:
             geo = DepthGeometry(i.width_px, i.height_px, i.fx_px, i.fy_px, i.cx_px, i.cy_px, frame.camera_pitch_rad)
-            kwargs = {"encoder": self.encoder}
+            kwargs: dict[str, object] = {"encoder": self.encoder}
             if self.cfg.backend == "sim":
                 kwargs["noise"] = DetectorNoise(self.cfg.miss_rate, self.cfg.box_jitter, self.cfg.false_positive_rate)
             self.extractor = FeatureExtractor(geo, make_backend(self.cfg.backend, **kwargs), self.encoder, self.cfg.rgb_size)

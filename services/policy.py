@@ -59,12 +59,13 @@ class PolicyService:
         self.episode_id = -1
         self.last_seq = -1
         self.next_ok_ns = 0
+        self._pending: Features | None = None
 
     def step(self) -> Action | None:
         f = self.features.latest_msg()
         if f is not None:
             self._pending = f
-        f = getattr(self, "_pending", None)
+        f = self._pending
         if f is None or now_ns() < self.next_ok_ns:
             return None
         self._pending = None

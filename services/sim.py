@@ -18,7 +18,16 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from aion_msgs import CameraIntrinsics, EpisodeCommand, EpisodeResult, MessageError, Pose, RgbdFrame, Telemetry, VelocitySetpoint
+from aion_msgs import (
+    CameraIntrinsics,
+    EpisodeCommand,
+    EpisodeResult,
+    MessageError,
+    Pose,
+    RgbdFrame,
+    Telemetry,
+    VelocitySetpoint,
+)
 from aion_msgs import keys as K
 from sim import catalog
 from sim.drone import ACTION_HOLD_S, DynamicMotion
@@ -89,6 +98,9 @@ class SimService:
         self.t_s = 0.0
         self.episode: Episode | None = None
         self.next_episode_id = 1
+        self.world: World
+        self.motion: DynamicMotion
+        self.grid: NavGrid
         self._load(cfg.idle_scene)
         self.vehicle = Px4Vehicle(self.motion, cfg.mavlink_target)
         ns = cfg.ns
@@ -97,9 +109,9 @@ class SimService:
         self._last_frame_t = -math.inf
 
     def _load(self, scene_id: str) -> None:
-        if getattr(self, "world", None) is not None and self.world.spec.scene_id == scene_id:
-            return
-        if getattr(self, "world", None) is not None:
+        if hasattr(self, "world"):
+            if self.world.spec.scene_id == scene_id:
+                return
             self.world.close()
         spec = load_scene(scene_id)
         self.world = World(spec, self.camera)
@@ -241,6 +253,8 @@ def main(cfg: SimConfig) -> None:
                 last = t
                 node.counters["vehicle_setpoints"] = svc.vehicle.stats.setpoints
                 node.counters["vehicle_failsafes"] = svc.vehicle.stats.failsafes
+                node.counters["vehicle_armed"] = int(svc.vehicle.armed)
+                node.counters["vehicle_offboard"] = int(svc.vehicle.offboard)
         finally:
             svc.close()
 

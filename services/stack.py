@@ -17,10 +17,11 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
-from aion_msgs import EpisodeCommand, EpisodeResult, MessageError
+from aion_msgs import EpisodeCommand, EpisodeResult, Health, MessageError
 from aion_msgs import keys as K
 
 from .common import Node, ServiceConfig, free_port
@@ -64,7 +65,7 @@ class Stack:
 
     def start_role(self, role: str, instance: str | None = None) -> subprocess.Popen:
         name = instance or f"{role}-1"
-        out = subprocess.DEVNULL
+        out: Any = subprocess.DEVNULL
         if self.spec.log_dir is not None:
             self.spec.log_dir.mkdir(parents=True, exist_ok=True)
             out = open(self.spec.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - owned by the process
@@ -80,6 +81,23 @@ class Stack:
         for role in ROLES[1:]:
             self.start_role(role)
         self.wait_alive(ROLES, timeout_s)
+        self.wait_offboard(timeout_s)
+
+    def wait_offboard(self, timeout_s: float) -> None:
+        """Until the vehicle reports armed and OFFBOARD (flight control's handshake takes ~2 s)."""
+        assert self.node is not None
+        sub = self.node.session.declare_subscriber(K.health("sim", "*", self.spec.ns), zenoh.handlers.FifoChannel(16))
+        t_end = time.monotonic() + timeout_s
+        try:
+            while time.monotonic() < t_end:
+                while (s := sub.try_recv()) is not None:
+                    h = self.node.decode(str(s.key_expr), Health, s.payload.to_bytes())
+                    if h is not None and h.counters.get("vehicle_armed") and h.counters.get("vehicle_offboard"):
+                        return
+                time.sleep(0.05)
+        finally:
+            sub.undeclare()
+        raise TimeoutError(f"the vehicle was not armed in OFFBOARD after {timeout_s} s (logs: {self.spec.log_dir})")
 
     def wait_alive(self, roles: Sequence[str], timeout_s: float) -> None:
         assert self.node is not None
@@ -133,7 +151,8 @@ class Stack:
             for r in replies:
                 if r.ok is not None:
                     return EpisodeCommand.from_bytes(r.ok.payload.to_bytes())
-                raise RuntimeError(f"sim refused {cmd.command}: {r.err.payload.to_bytes().decode(errors='replace')}")
+                err = r.err.payload.to_bytes().decode(errors="replace") if r.err is not None else "?"
+                raise RuntimeError(f"sim refused {cmd.command}: {err}")
             time.sleep(0.2)
         raise TimeoutError(f"no reply from the sim to {cmd.command} within {timeout_s} s")
 

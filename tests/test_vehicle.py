@@ -10,7 +10,6 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from services.common import free_port  # noqa: E402
 from services.vehicle import PX4_MAIN_OFFBOARD, Px4Vehicle, decode_custom_mode  # noqa: E402
 from sim.drone import DynamicMotion  # noqa: E402
 from sim.world import World  # noqa: E402

@@ -1,0 +1,138 @@
+"""Integration: the four services as real processes over real Zenoh sessions and MAVLink on loopback."""
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from aion_msgs import EpisodeCommand, Health, Telemetry
+from aion_msgs import keys as K
+from services.stack import Stack, StackSpec, raw_put
+
+SCENE, TARGET = "Beechwood", "Laptop"
+
+
+@pytest.fixture
+def stack(tmp_path):
+    spec = StackSpec(log_dir=tmp_path / "logs")
+    with Stack(spec) as s:
+        yield s
+
+
+def _reset(stack, max_steps, seed=1):
+    return stack.command(EpisodeCommand(header=stack.node.header("cmd"), command="reset", scene_id=SCENE, target_class=TARGET, seed=seed, max_steps=max_steps))
+
+
+def _health(stack, role, seconds=2.5):
+    sub = stack.node.session.declare_subscriber(K.health(role, "*", stack.spec.ns), zenoh.handlers.FifoChannel(64))
+    t_end = time.monotonic() + seconds
+    last = None
+    while time.monotonic() < t_end:
+        while (s := sub.try_recv()) is not None:
+            last = Health.from_bytes(s.payload.to_bytes())
+        time.sleep(0.05)
+    sub.undeclare()
+    return last
+
+
+def _telemetry(stack, seconds):
+    inbox = stack.node.subscribe(K.telemetry(stack.spec.ns), Telemetry, latest=False)
+    t_end = time.monotonic() + seconds
+    out = []
+    while time.monotonic() < t_end:
+        out += inbox.poll()
+        time.sleep(0.02)
+    inbox.sub.undeclare()
+    return out
+
+
+def _speed(t: Telemetry) -> float:
+    return float(np.hypot(t.north_m_s, t.east_m_s))
+
+
+def test_short_episode_end_to_end(stack):
+    waiter = stack.results()
+    ack = _reset(stack, max_steps=24)
+    assert ack.episode_id >= 1 and ack.scene_id == SCENE
+    tel = _telemetry(stack, 4.0)  # the scripted pilot starts with a scan: it turns
+    assert tel and tel[-1].armed and tel[-1].mode == "OFFBOARD"
+    assert len({round(t.yaw_rad, 2) for t in tel}) > 5
+    res = waiter.wait(ack.episode_id, timeout_s=60)
+    assert res.scene_id == SCENE and res.target_class == TARGET and res.reason in ("timeout", "done")
+    assert 1 <= res.steps <= 24
+    assert res.path_length_m > 0.05 and res.move_steps >= 1  # frames -> features -> actions -> MAVLink -> physics
+    assert res.shortest_path_m > 0 and res.fcr is not None and res.fcr > 0
+    # same seed, same start: the judge's geodesic is reproducible
+    ack2 = _reset(stack, max_steps=2)
+    assert waiter.wait(ack2.episode_id, 30).shortest_path_m == pytest.approx(res.shortest_path_m)
+
+
+def test_policy_swap_mid_episode(stack):
+    waiter = stack.results()
+    ack = _reset(stack, max_steps=40)
+    time.sleep(3.0)
+    stack.start_role("policy", "policy-2")
+    stack.wait_alive(["policy"], 30)
+    time.sleep(2.0)
+    stack.stop_role("policy-1")  # the old one retires
+    h = _health(stack, "flight_control")
+    assert h is not None and h.counters.get("handovers", 0) >= 1
+    tel = _telemetry(stack, 3.0)
+    assert tel and max(_speed(t) for t in tel) > 0.1 or any(abs(t.yaw_rad - tel[0].yaw_rad) > 0.05 for t in tel)
+    stack.command(EpisodeCommand(header=stack.node.header("cmd"), command="stop", episode_id=ack.episode_id))
+    assert waiter.wait(ack.episode_id, 30).reason == "stop"
+
+
+def test_killed_policy_drone_hovers_then_recovers(stack):
+    waiter = stack.results()
+    ack = _reset(stack, max_steps=80, seed=3)
+    time.sleep(3.0)
+    os.kill(stack.procs["policy-1"].pid, signal.SIGKILL)
+    stack.procs.pop("policy-1").wait()
+    time.sleep(1.0)  # failsafe time: the hold of the last action has run out, flight control hovers
+    tel = _telemetry(stack, 2.0)
+    assert tel and max(_speed(t) for t in tel) < 0.15
+    assert all(t.mode == "OFFBOARD" for t in tel)  # flight control kept streaming: no PX4 failsafe needed
+    stack.start_role("policy", "policy-3")
+    stack.wait_alive(["policy"], 30)
+    tel = _telemetry(stack, 6.0)
+    moving = [t for t in tel if _speed(t) > 0.1]
+    turning = len({round(t.yaw_rad, 2) for t in tel}) > 3
+    assert moving or turning, "the stack did not recover when a policy returned"
+    stack.command(EpisodeCommand(header=stack.node.header("cmd"), command="stop", episode_id=ack.episode_id))
+    waiter.wait(ack.episode_id, 30)
+
+
+def test_killed_flight_control_triggers_px4_failsafe(stack):
+    _reset(stack, max_steps=80, seed=4)
+    time.sleep(3.0)
+    stack.stop_role("flight_control-1", signal.SIGKILL)
+    tel = _telemetry(stack, 2.5)
+    assert tel[-1].mode == "HOLD"
+    assert _speed(tel[-1]) < 0.2
+
+
+def test_malformed_burst_on_every_key_is_dropped(stack):
+    ns = stack.spec.ns
+    rng = np.random.default_rng(0)
+    keys = [K.frames(ns), K.features(ns), K.actions(ns), K.setpoints(ns), K.telemetry(ns), K.episode_results(ns)]
+    for _ in range(30):
+        for key in keys:
+            raw_put(stack.node, key, bytes(rng.integers(0, 256, int(rng.integers(0, 300)), dtype=np.uint8)))
+        raw_put(stack.node, keys[1], EpisodeCommand(header=stack.node.header("x"), command="stop").to_bytes())  # foreign type
+    replies = list(stack.node.session.get(K.episode_control(ns), payload=b"\x93garbage", timeout=5))
+    assert replies and replies[0].err is not None
+    time.sleep(1.5)
+    for name, p in stack.procs.items():
+        assert p.poll() is None, f"{name} died"
+    h = _health(stack, "perception")
+    assert h is not None and h.counters.get(f"decode_errors/{K.frames(ns)}", 0) > 0
+    h = _health(stack, "flight_control")
+    assert h is not None and h.counters.get(f"decode_errors/{K.actions(ns)}", 0) > 0
+    # and the stack still flies an episode
+    waiter = stack.results()
+    ack = _reset(stack, max_steps=4)
+    assert waiter.wait(ack.episode_id, 30).steps >= 1
