@@ -44,6 +44,16 @@ def episode_results(ns: str = DEFAULT_NS) -> str:
     return f"{ns}/sim/result"
 
 
+def clock(ns: str = DEFAULT_NS) -> str:
+    """Clock, published by the simulator in lockstep mode (one per tick)."""
+    return f"{ns}/sim/clock"
+
+
+def clock_ack(role: str, instance: str, ns: str = DEFAULT_NS) -> str:
+    """ClockAck of one service instance in lockstep mode."""
+    return f"{ns}/clock_ack/{role}/{instance}"
+
+
 def health(role: str, instance: str, ns: str = DEFAULT_NS) -> str:
     """1 Hz health of one service instance."""
     return f"{ns}/health/{role}/{instance}"

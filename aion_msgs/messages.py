@@ -105,6 +105,7 @@ class RgbdFrame(Message):
     altitude_m: float = field(float_spec(-100.0, 1000.0), doc="height of the camera above the floor")
     target_class: str = field(str_spec(64), doc="class the drone is looking for")
     gt_pose: Pose | None = field(optional(nested(Pose)), default=None)
+    episode_seed: int = field(int_spec(0, _U64), default=0, doc="seed of the episode: perception noise derives from it")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -239,6 +240,29 @@ class Health(Message):
     counters: dict[str, int] = field(dict_spec(str_spec(64), int_spec(0, _U64)), doc="drops, decode errors per key, ...")
 
 
+@dataclass(frozen=True)
+class Clock(Message):
+    """Lockstep sim clock: tick ``tick`` starts at ``sim_time_ns``. ``published`` maps
+    "<key>|<instance>" to the last header.seq published there before this tick, so a
+    receiver can wait until it has seen everything it must process in this tick."""
+
+    TYPE = "Clock"
+    header: Header = field(header_spec())
+    tick: int = field(int_spec(0, _U64))
+    sim_time_ns: int = field(int_spec(0, _U64))
+    published: dict[str, int] = field(dict_spec(str_spec(256), int_spec(0, _U64)))
+
+
+@dataclass(frozen=True)
+class ClockAck(Message):
+    """A service finished tick ``tick``; ``published`` as in Clock, for what it sent."""
+
+    TYPE = "ClockAck"
+    header: Header = field(header_spec())
+    tick: int = field(int_spec(0, _U64))
+    published: dict[str, int] = field(dict_spec(str_spec(256), int_spec(0, _U64)))
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     Header,
     CameraIntrinsics,
@@ -251,4 +275,6 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     EpisodeCommand,
     EpisodeResult,
     Health,
+    Clock,
+    ClockAck,
 )

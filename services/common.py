@@ -28,7 +28,7 @@ from typing import Any, Generic, TypeVar
 import numpy as np
 import zenoh
 
-from aion_msgs import Header, Health, Message, MessageError
+from aion_msgs import Clock, ClockAck, Header, Health, Message, MessageError
 from aion_msgs import keys as K
 
 log = logging.getLogger("aion")
@@ -66,7 +66,13 @@ class ServiceConfig:
     """Probability of dropping each received message."""
     inject_seed: int = 0
     """Seed of the injection noise."""
+    clock: str = "wall"
+    """wall: real time. sim: lockstep on the simulator's clock (faster than real time, reproducible)."""
     log_level: str = "INFO"
+
+    def __post_init__(self) -> None:
+        if self.clock not in ("wall", "sim"):
+            raise ValueError(f"clock {self.clock!r} unknown; valid: ['sim', 'wall']")
 
 
 def build_parser(cls: type[ServiceConfig], prog: str, description: str) -> argparse.ArgumentParser:
@@ -163,11 +169,16 @@ class Inbox(Generic[M]):
         self.key = key
         self.cls = cls
         self.latest = latest
-        handler: Any = zenoh.handlers.RingChannel(1) if latest and not node.injector.active else zenoh.handlers.FifoChannel(256)
+        ring = latest and not node.injector.active and node.cfg.clock == "wall"
+        handler: Any = zenoh.handlers.RingChannel(1) if ring else zenoh.handlers.FifoChannel(1024)
         self.sub = node.session.declare_subscriber(key, handler)
         self._pending: list[tuple[int, int, M]] = []
         self._n = 0
         self.received = 0
+        self.seen: dict[str, int] = {}  # source -> highest header.seq received (lockstep barrier)
+        self.allowed: dict[str, int] = {}  # lockstep: source -> highest seq this tick may process
+        self._held: list[M] = []  # lockstep: arrived, not yet announced by the clock
+        node.inboxes.append(self)
 
     def _pull(self) -> None:
         while True:
@@ -178,18 +189,39 @@ class Inbox(Generic[M]):
             if msg is None:
                 continue
             self.received += 1
-            t = now_ns()
-            rel = self.node.injector.release_at(t) if self.node.injector.active else t
-            if rel is None:
-                self.node.counters[f"injected_drops/{self.key}"] += 1
-                continue
-            self._n += 1
-            heapq.heappush(self._pending, (rel, self._n, msg))
+            hdr = getattr(msg, "header", None)
+            if hdr is not None:
+                self.seen[hdr.source] = max(self.seen.get(hdr.source, -1), hdr.seq)
+            if self.node.cfg.clock == "sim":
+                self._held.append(msg)  # processed in the tick whose clock announces it
+            else:
+                self._admit(msg)
+
+    def _admit(self, msg: M) -> None:
+        t = self.node.now_ns()
+        rel = self.node.injector.release_at(t) if self.node.injector.active else t
+        if rel is None:
+            self.node.counters[f"injected_drops/{self.key}"] += 1
+            return
+        self._n += 1
+        heapq.heappush(self._pending, (rel, self._n, msg))
+
+    def _release_announced(self) -> None:
+        keep = []
+        for msg in self._held:
+            hdr = getattr(msg, "header", None)
+            if hdr is not None and hdr.seq <= self.allowed.get(hdr.source, -1):
+                self._admit(msg)
+            else:
+                keep.append(msg)
+        self._held = keep
 
     def poll(self) -> list[M]:
         """Messages released by now, oldest first (only the newest one for latest-value inboxes)."""
         self._pull()
-        t = now_ns()
+        if self._held:
+            self._release_announced()
+        t = self.node.now_ns()
         out = []
         while self._pending and self._pending[0][0] <= t:
             out.append(heapq.heappop(self._pending)[2])
@@ -257,6 +289,10 @@ class Node:
         self._errors_logged: set[tuple[str, str]] = set()
         self.stop = False
         self._publishers: dict[str, Any] = {}
+        self.inboxes: list[Inbox[Any]] = []
+        self.published: dict[str, int] = {}  # "<key>|<instance>" -> last header.seq (lockstep)
+        self.sim_time_ns = 0
+        self.lockstep_timeouts = 0
         self.session = zenoh.open(zenoh_config(cfg))
         self.token: Any = None
         self._last_health = 0
@@ -287,10 +323,14 @@ class Node:
             self.session.close()
 
     # -- messages -----------------------------------------------------------------
+    def now_ns(self) -> int:
+        """The stack clock: wall time, or the simulator's tick time in lockstep."""
+        return self.sim_time_ns if self.cfg.clock == "sim" else time.time_ns()
+
     def header(self, stream: str) -> Header:
         seq = self._seq[stream]
         self._seq[stream] += 1
-        return Header(seq=seq, stamp_ns=now_ns(), source=self.instance)
+        return Header(seq=seq, stamp_ns=self.now_ns(), source=self.instance)
 
     def decode(self, key: str, cls: type[M], data: bytes) -> M | None:
         try:
@@ -312,6 +352,9 @@ class Node:
             cc = zenoh.CongestionControl.BLOCK if large else zenoh.CongestionControl.DROP
             pub = self._publishers[key] = self.session.declare_publisher(key, congestion_control=cc)
         pub.put(msg.to_bytes())
+        hdr = getattr(msg, "header", None)
+        if hdr is not None:
+            self.published[f"{key}|{hdr.source}"] = hdr.seq
         self.tick(f"{key}_out")
 
     def tick(self, name: str) -> None:
@@ -334,6 +377,58 @@ class Node:
 
     def watch(self, role: str) -> LivelinessWatch:
         return LivelinessWatch(self, role)
+
+    def run(self, period_s: float) -> Iterator[int]:
+        """The service loop: every ``period_s`` of wall time, or every sim tick in lockstep.
+        Yields the stack time in ns."""
+        return self._ticks() if self.cfg.clock == "sim" else self.loop(period_s)
+
+    def _ticks(self) -> Iterator[int]:
+        """Lockstep: wait for each Clock, then for every message it announces, run one step, ack."""
+        self.ready()
+        sub = self.session.declare_subscriber(K.clock(self.cfg.ns), zenoh.handlers.FifoChannel(4096))
+        ack_key = K.clock_ack(self.role, self.instance, self.cfg.ns)
+        while not self.stop:
+            sample = sub.try_recv()
+            if sample is None:
+                self.health()
+                time.sleep(0.0003)
+                continue
+            clock = self.decode(K.clock(self.cfg.ns), Clock, sample.payload.to_bytes())
+            if clock is None:
+                continue
+            self.sim_time_ns = clock.sim_time_ns
+            self._await(clock.published)
+            yield clock.sim_time_ns
+            ack = ClockAck(header=self.header("clock_ack"), tick=clock.tick, published=dict(self.published))
+            self.session.put(ack_key, ack.to_bytes())
+
+    def announce(self, published: dict[str, int]) -> list[tuple[Inbox[Any], str, int]]:
+        """Lockstep: let each inbox process what ``published`` lists; returns what is still to arrive."""
+        want = []
+        for inbox in self.inboxes:
+            for k, seq in published.items():
+                key, _, src = k.rpartition("|")
+                if key == inbox.key and src != self.instance:
+                    inbox.allowed[src] = seq
+                    want.append((inbox, src, seq))
+        return want
+
+    def _await(self, published: dict[str, int], timeout_s: float = 2.0) -> None:
+        """Until every inbox has received what the clock says was published to it."""
+        want = self.announce(published)
+        t_end = time.monotonic() + timeout_s
+        while want:
+            for inbox in {w[0] for w in want}:
+                inbox._pull()
+            want = [w for w in want if w[0].seen.get(w[1], -1) < w[2]]
+            if not want:
+                return
+            if time.monotonic() > t_end:
+                self.lockstep_timeouts += 1
+                self.counters["lockstep_timeouts"] += 1
+                return
+            time.sleep(0.0002)
 
     def loop(self, period_s: float) -> Iterator[int]:
         """Yields at a fixed rate until a signal arrives; publishes health on the way.

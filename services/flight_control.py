@@ -22,7 +22,7 @@ from typing import Any
 
 import zenoh
 
-from aion_msgs import Action, EpisodeCommand, VelocitySetpoint
+from aion_msgs import Action, EpisodeCommand, EpisodeResult, VelocitySetpoint
 from aion_msgs import keys as K
 from sim.drone import DONE, action_velocity
 
@@ -114,8 +114,12 @@ class FlightControl:
         self.leader: str | None = None
         self.policies = node.watch("policy")
         self.done_episodes: set[int] = set()
-        self.stream_start_ns = now_ns()
-        self._last_mode_req = 0
+        self.episode_id = 0
+        self.finished: set[int] = set()
+        self.results = node.subscribe(K.episode_results(cfg.ns), EpisodeResult, latest=False)
+        self.stream_start_ns: int | None = None  # stack time of the first setpoint
+        self._last_sp_ns = -(1 << 62)
+        self._last_mode_req = -(1 << 62)
         self.episode_control = K.episode_control(cfg.ns)
 
     def _refresh_leader(self) -> None:
@@ -142,16 +146,26 @@ class FlightControl:
         return (fwd, 0.0, up, yaw_rate), a
 
     def step(self, t_ns: int) -> None:
+        if self.stream_start_ns is None:
+            self.stream_start_ns = t_ns
         self.link.poll()
         self._refresh_leader()
+        for r in self.results.poll():
+            self.finished.add(r.episode_id)
         for a in self.actions.poll():
-            if not self._accept(a):
-                continue
+            if not self._accept(a) or a.episode_id < self.episode_id or a.episode_id in self.finished:
+                continue  # from another policy, or a late action of a finished episode
+            self.episode_id = a.episode_id
             self.current = a
             self.current_start_ns = t_ns
             if a.action == DONE and a.episode_id not in self.done_episodes:
                 self.done_episodes.add(a.episode_id)
                 self._report_done(a)
+        if t_ns - self._last_sp_ns < 0.999e9 / self.cfg.setpoint_hz:
+            return  # lockstep ticks run faster than the setpoint rate
+        self._last_sp_ns = t_ns
+        if self.episode_id in self.finished:
+            self.current = None  # the judge has spoken: hover until the next episode's first action
         ref, held = self.reference(t_ns)
         self.link.send_velocity_body(*ref)
         self.node.tick("setpoints_out")
@@ -164,6 +178,7 @@ class FlightControl:
 
     def _manage_mode(self, t_ns: int) -> None:
         """Arm, then ask for OFFBOARD once the stream has run 1.2 s; again after any failsafe."""
+        assert self.stream_start_ns is not None
         if not self.link.connected or t_ns - self.stream_start_ns < 1.2e9 or t_ns - self._last_mode_req < 1e9:
             return
         if not self.link.armed:
@@ -191,7 +206,7 @@ def main(cfg: FlightConfig) -> None:
         fc = FlightControl(cfg, node, link)
         log.info("flight control up: %s on %s, hold %.2f s, %g Hz", cfg.backend, cfg.mavlink_url, cfg.action_hold_s, cfg.setpoint_hz)
         try:
-            for t in node.loop(1.0 / cfg.setpoint_hz):
+            for t in node.run(1.0 / cfg.setpoint_hz):
                 fc.step(t)
                 node.counters["armed"] = int(link.armed)
                 node.counters["offboard"] = int(link.offboard)

@@ -80,7 +80,7 @@ class PerceptionService:
         ex = self._extractor_for(frame)
         if frame.episode_id != self.episode_id:
             try:
-                ex.reset(frame.target_class, seed=frame.episode_id)
+                ex.reset(frame.target_class, seed=frame.episode_seed)
             except ValueError as e:
                 self.node.counters["bad_target"] += 1
                 log.warning("cannot embed target %r: %s", frame.target_class, e)
@@ -99,7 +99,7 @@ def main(cfg: PerceptionConfig) -> None:
     with Node("perception", cfg) as node:
         svc = PerceptionService(cfg, node)
         log.info("perception up: backend %s", cfg.backend)
-        for _ in node.loop(0.002):
+        for _ in node.run(0.002):
             frame = svc.frames.latest_msg()
             if frame is None:
                 continue

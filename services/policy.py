@@ -18,10 +18,10 @@ import numpy as np
 
 from agents.dual import DualPolicy
 from agents.scripted import ScriptedPolicy
-from aion_msgs import Action, Features
+from aion_msgs import Action, EpisodeResult, Features
 from aion_msgs import keys as K
 
-from .common import Node, ServiceConfig, now_ns, run_main
+from .common import Node, ServiceConfig, run_main
 
 log = logging.getLogger("aion.policy")
 IMPLS = ("scripted",)
@@ -60,21 +60,28 @@ class PolicyService:
         self.last_seq = -1
         self.next_ok_ns = 0
         self._pending: Features | None = None
+        self.finished: set[int] = set()
+        self.results = node.subscribe(K.episode_results(cfg.ns), EpisodeResult, latest=False)
 
     def step(self) -> Action | None:
         f = self.features.latest_msg()
         if f is not None:
             self._pending = f
+        for r in self.results.poll():
+            self.finished.add(r.episode_id)
         f = self._pending
-        if f is None or now_ns() < self.next_ok_ns:
-            return None
-        self._pending = None
-        if f.episode_id != self.episode_id:
+        if f is not None and f.episode_id in self.finished:
+            self._pending = f = None  # nothing to decide for an episode the judge has closed
+        if f is not None and f.episode_id != self.episode_id:
             self.policy.reset()
             self.episode_id = f.episode_id
+            self.next_ok_ns = 0  # a new episode gets its first decision at once
+        if f is None or self.node.now_ns() < self.next_ok_ns:
+            return None
+        self._pending = None
         a = self.policy.act(obs_of(f), f.detection_count)
         if self.cfg.inference_hz > 0:
-            self.next_ok_ns = now_ns() + int(1e9 / self.cfg.inference_hz)
+            self.next_ok_ns = self.node.now_ns() + int(1e9 / self.cfg.inference_hz)
         return Action(header=self.node.header("action"), episode_id=f.episode_id, action=int(a), policy=self.policy.active_name,
                       frame_seq=f.frame_seq, frame_stamp_ns=f.frame_stamp_ns)
 
@@ -83,7 +90,7 @@ def main(cfg: PolicyConfig) -> None:
     with Node("policy", cfg) as node:
         svc = PolicyService(cfg, node)
         log.info("policy up: %s at <= %.1f Hz", svc.policy.name, cfg.inference_hz)
-        for _ in node.loop(0.002):
+        for _ in node.run(0.002):
             act = svc.step()
             if act is not None:
                 node.publish(K.actions(cfg.ns), act)

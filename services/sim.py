@@ -20,6 +20,8 @@ import zenoh
 
 from aion_msgs import (
     CameraIntrinsics,
+    Clock,
+    ClockAck,
     EpisodeCommand,
     EpisodeResult,
     MessageError,
@@ -40,6 +42,7 @@ from .common import DEFAULT_ENDPOINT, Node, ServiceConfig, run_main
 from .vehicle import Px4Vehicle
 
 log = logging.getLogger("aion.sim")
+EPISODE_ALIGN_S = 10.0
 
 
 @dataclass
@@ -62,8 +65,15 @@ class SimConfig(ServiceConfig):
     """Seconds one action lasts: an episode of max_steps lasts max_steps * action_hold_s of sim time."""
     idle_scene: str = "Beechwood"
     """Scene loaded before the first episode."""
+    tick_s: float = 0.025
+    """Lockstep (--clock sim): sim time advanced per tick; every service steps once per tick."""
+    ack_timeout_s: float = 2.0
+    """Lockstep: wall seconds to wait for a service's ack before going on without it."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0.001 <= self.tick_s <= 0.1:
+            raise ValueError(f"tick_s={self.tick_s} must be in [0.001, 0.1]")
         if self.frame_hz <= 0 or self.frame_hz > 60:
             raise ValueError(f"frame_hz={self.frame_hz} must be in (0, 60]")
 
@@ -152,6 +162,12 @@ class SimService:
         if self.episode is not None:
             self._finish(success=False, reason="preempted")
         self._load(cmd.scene_id)
+        if self.cfg.clock == "sim":
+            # Lockstep: start every episode on a 10 s boundary of sim time, so the phase of every
+            # timer in the stack (setpoints, holds, inference slots) is the same whenever the
+            # reset arrived: same seed and latency, same episode.
+            self.t_s = math.ceil(self.t_s / EPISODE_ALIGN_S + 1e-9) * EPISODE_ALIGN_S
+            self.vehicle.rebase(self.t_s)
         rng = np.random.default_rng(cmd.seed)
         nodes = self.grid.start_nodes()
         start = self.grid.node_xyz(np.array([nodes[rng.integers(len(nodes))]]))[0]
@@ -229,6 +245,7 @@ class SimService:
             intrinsics=CameraIntrinsics(cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px, cam.width_px, cam.height_px),
             camera_pitch_rad=cam.pitch_rad, altitude_m=float(pos[2]), target_class=ep.cmd.target_class,
             gt_pose=Pose(float(pos[0]), float(pos[1]), float(pos[2]), float(yaw)),
+            episode_seed=ep.cmd.seed,
         )
         self.node.publish(K.frames(self.cfg.ns), frame, large=True)
         n, e, d, vn, ve, vd, yaw_ned = self.vehicle.ned_state()
@@ -241,20 +258,70 @@ class SimService:
         self.world.close()
 
 
+def _count(node: Node, svc: SimService) -> None:
+    node.counters["vehicle_setpoints"] = svc.vehicle.stats.setpoints
+    node.counters["vehicle_failsafes"] = svc.vehicle.stats.failsafes
+    node.counters["vehicle_armed"] = int(svc.vehicle.armed)
+    node.counters["vehicle_offboard"] = int(svc.vehicle.offboard)
+
+
+def run_realtime(node: Node, svc: SimService) -> None:
+    last = time.monotonic()
+    for _ in node.loop(0.005):
+        t = time.monotonic()
+        svc.step(min(t - last, 0.1))  # a stall is not replayed as one huge step
+        last = t
+        _count(node, svc)
+
+
+def run_lockstep(node: Node, svc: SimService, cfg: SimConfig) -> None:
+    """Advance sim time one tick at a time; each tick waits for every joined service's ack.
+
+    A service joins with its first ack; one that stops acking (killed) is waited for
+    ``ack_timeout_s`` once and then dropped until it acks again."""
+    node.ready()
+    acks = node.session.declare_subscriber(f"{cfg.ns}/clock_ack/**", zenoh.handlers.FifoChannel(4096))
+    joined: dict[str, int] = {}
+    published: dict[str, int] = {}
+    tick = 0
+    while not node.stop:
+        node.sim_time_ns = int(round(svc.t_s * 1e9))
+        svc.step(cfg.tick_s) if tick > 0 else svc.step(0.0)
+        node.sim_time_ns = int(round(svc.t_s * 1e9))
+        published.update(node.published)
+        node.publish(K.clock(cfg.ns), Clock(header=node.header("clock"), tick=tick, sim_time_ns=node.sim_time_ns, published=dict(published)))
+        waiting = set(joined)
+        t_end = time.monotonic() + cfg.ack_timeout_s
+        while not node.stop:
+            while (s := acks.try_recv()) is not None:
+                ack = node.decode(str(s.key_expr), ClockAck, s.payload.to_bytes())
+                if ack is None:
+                    continue
+                joined[ack.header.source] = ack.tick
+                published.update(ack.published)
+                if ack.tick == tick:
+                    waiting.discard(ack.header.source)
+            if not waiting:
+                break
+            if time.monotonic() > t_end:
+                for name in waiting:
+                    log.warning("lockstep: no ack from %s for tick %d; going on without it", name, tick)
+                    joined.pop(name, None)
+                node.counters["lockstep_timeouts"] += 1
+                break
+            time.sleep(0.0002)
+        node.announce(published)  # the next step may process what the services sent in this tick
+        node.health()
+        _count(node, svc)
+        tick += 1
+
+
 def main(cfg: SimConfig) -> None:
     with Node("sim", cfg) as node:
         svc = SimService(cfg, node)
-        log.info("sim up: MAVLink to %s, frames at %.1f Hz", cfg.mavlink_target, cfg.frame_hz)
-        last = time.monotonic()
+        log.info("sim up: MAVLink to %s, frames at %.1f Hz, clock %s", cfg.mavlink_target, cfg.frame_hz, cfg.clock)
         try:
-            for _ in node.loop(0.005):
-                t = time.monotonic()
-                svc.step(min(t - last, 0.1))  # real time; a stall is not replayed as one huge step
-                last = t
-                node.counters["vehicle_setpoints"] = svc.vehicle.stats.setpoints
-                node.counters["vehicle_failsafes"] = svc.vehicle.stats.failsafes
-                node.counters["vehicle_armed"] = int(svc.vehicle.armed)
-                node.counters["vehicle_offboard"] = int(svc.vehicle.offboard)
+            run_lockstep(node, svc, cfg) if cfg.clock == "sim" else run_realtime(node, svc)
         finally:
             svc.close()
 

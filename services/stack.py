@@ -39,13 +39,15 @@ class StackSpec:
     mavlink_port: int = field(default_factory=free_port)
     extra: dict[str, list[str]] = field(default_factory=dict)
     log_dir: Path | None = None
+    clock: str = "wall"
+    """wall or sim (lockstep) for every service."""
 
     @property
     def endpoint(self) -> str:
         return f"tcp/127.0.0.1:{self.zenoh_port}"
 
     def argv(self, role: str, instance: str | None = None) -> list[str]:
-        base = [sys.executable, "-m", f"services.{role}", "--ns", self.ns, "--instance", instance or f"{role}-1"]
+        base = [sys.executable, "-m", f"services.{role}", "--ns", self.ns, "--instance", instance or f"{role}-1", "--clock", self.clock]
         if role == "sim":
             base += ["--listen", self.endpoint, "--mavlink-target", f"127.0.0.1:{self.mavlink_port}"]
         else:

@@ -116,8 +116,18 @@ class Px4Vehicle:
             self._telemetry()
 
     def reset(self) -> None:
-        """A new episode: keep arming and mode, forget the stream."""
+        """A new episode: keep arming and mode, forget the last setpoint."""
         self.setpoint = (0.0, 0.0, 0.0, 0.0)
+
+    def rebase(self, t_s: float) -> None:
+        """The sim clock jumped forward (lockstep episode alignment): carry the stream over."""
+        shift = t_s - self.t_s
+        self._last_sp += shift
+        self._stream_start += shift
+        self._sp_times = [t + shift for t in self._sp_times]
+        self._last_hb += shift
+        self._last_tel += shift
+        self.t_s = t_s
 
     # -- inbound ----------------------------------------------------------------------------
     def _handle(self, msg) -> None:  # noqa: ANN001 - pymavlink message classes

@@ -100,9 +100,8 @@ class DynamicMotion:
         self.dt_s = 1.0 / physics_hz
         self.hold_s = hold_s
         self.bc.setTimeStep(self.dt_s)
-        col = self.bc.createCollisionShape(p.GEOM_SPHERE, radius=DRONE_RADIUS_M)
-        self.body = self.bc.createMultiBody(1.0, col, -1, [0, 0, -5])
-        self.bc.changeDynamics(self.body, -1, linearDamping=0.0, angularDamping=0.0, restitution=0.0, lateralFriction=0.0)
+        self._shape = self.bc.createCollisionShape(p.GEOM_SPHERE, radius=DRONE_RADIUS_M)
+        self.body = self._new_body([0.0, 0.0, -5.0], 0.0)
         self.time_s = 0.0
         self.velocity_m_s = np.zeros(3)  # world frame
         self.yaw_rate_rad_s = 0.0
@@ -120,9 +119,15 @@ class DynamicMotion:
         q = self.bc.getBasePositionAndOrientation(self.body)[1]
         return float(p.getEulerFromQuaternion(q)[2])
 
+    def _new_body(self, position_m: list[float], yaw_rad: float) -> int:
+        body = self.bc.createMultiBody(1.0, self._shape, -1, position_m, yaw_quat(yaw_rad))
+        self.bc.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, restitution=0.0, lateralFriction=0.0)
+        return body
+
     def reset(self, position_m: np.ndarray, yaw_rad: float) -> None:
-        self.bc.resetBasePositionAndOrientation(self.body, list(map(float, position_m)), yaw_quat(yaw_rad))
-        self.bc.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0])
+        """A fresh body: no contact cache or solver state carries over, so episodes replay exactly."""
+        self.bc.removeBody(self.body)
+        self.body = self._new_body(list(map(float, position_m)), float(yaw_rad))
         self.velocity_m_s = np.zeros(3)
         self.yaw_rate_rad_s = 0.0
         self.setpoint = (0.0, 0.0, 0.0, 0.0)

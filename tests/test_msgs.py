@@ -10,6 +10,8 @@ from aion_msgs import (
     ALL_MESSAGES,
     Action,
     CameraIntrinsics,
+    Clock,
+    ClockAck,
     EpisodeCommand,
     EpisodeResult,
     Features,
@@ -70,6 +72,8 @@ def samples():
         EpisodeCommand(header=hdr(), command="reset", scene_id="Beechwood", target_class="Laptop", seed=4),
         EpisodeResult(hdr(), 1, "Beechwood", "Laptop", 4, True, 10, 8, 1, 3.2, 2.9, 0.5, "done"),
         Health(hdr(), "policy", "policy-1", {"actions_out": 2.7}, {"decode_errors/aion/perception/features": 3}),
+        Clock(hdr(), 7, 175_000_000, {"aion/sim/frame|sim-1": 3}),
+        ClockAck(hdr(), 7, {"aion/perception/features|perception-1": 3}),
     ]
 
 

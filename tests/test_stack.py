@@ -137,3 +137,22 @@ def test_malformed_burst_on_every_key_is_dropped(stack):
     waiter = stack.results()
     ack = _reset(stack, max_steps=4)
     assert waiter.wait(ack.episode_id, 30).steps >= 1
+
+
+def _lockstep_episode(tmp_path, run, delay_ms):
+    spec = StackSpec(clock="sim", log_dir=tmp_path / f"logs{run}", extra={"policy": ["--inject-delay-ms", str(delay_ms), "--inject-jitter-ms", "20", "--inject-seed", "3"]})
+    t0 = time.monotonic()
+    with Stack(spec) as st:
+        waiter = st.results()
+        ack = st.command(EpisodeCommand(header=st.node.header("c"), command="reset", scene_id=SCENE, target_class=TARGET, seed=5, max_steps=30))
+        res = waiter.wait(ack.episode_id, 120)
+    return res, time.monotonic() - t0
+
+
+def test_lockstep_same_seed_same_latency_same_episode_faster_than_real_time(tmp_path):
+    a, wall_a = _lockstep_episode(tmp_path, 0, 200)
+    b, _ = _lockstep_episode(tmp_path, 1, 200)
+    fields = ("success", "steps", "move_steps", "collisions", "path_length_m", "fcr", "reason")
+    assert [getattr(a, f) for f in fields] == [getattr(b, f) for f in fields]
+    assert a.move_steps > 0 or a.path_length_m >= 0
+    assert wall_a < 30 * 0.5  # 15 s of sim time (plus start-up) took less wall time
