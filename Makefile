@@ -7,7 +7,7 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help venv test test-all lint demo bench stats embeddings clean run-stack
+.PHONY: help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/' | expand -t 14
@@ -39,8 +39,15 @@ demo: $(STAMP)  ## in-process: a few ObjectNav episodes with the scripted policy
 run-stack: $(STAMP)  ## start sim, perception, policy and flight control; fly episodes in a held-out house; print metrics
 	$(PY) -m services.run_stack $(ARGS)
 
-bench: $(STAMP)  ## simulator throughput against the raw render rate
+sweep: $(STAMP)  ## episodes at 0-800 ms injected latency, lockstep on the sim clock; CSV/JSON and plots in runs/sweep
+	$(PY) -m services.sweep $(ARGS)
+
+swap: $(STAMP)  ## start another policy instance into a running stack (NS=... ZENOH=tcp/127.0.0.1:7447)
+	$(PY) -m services.policy --instance policy-$$$$ $(if $(NS),--ns $(NS)) $(if $(ZENOH),--connect $(ZENOH))
+
+bench: $(STAMP)  ## simulator throughput and stack latency against their references
 	$(PY) bench/sim_throughput.py
+	$(PY) bench/stack_latency.py
 
 stats: $(STAMP)  ## difficulty statistics of the generated rooms and houses
 	$(PY) -m sim.stats

@@ -216,6 +216,8 @@ class SimService:
         self.vehicle.tick(self.t_s)
         self.motion.advance(dt_s)
         self.t_s += dt_s
+        if self.cfg.clock == "sim":
+            self.node.sim_time_ns = int(round(self.t_s * 1e9))  # stamps below carry this tick's time
         ep = self.episode
         for sp in self.setpoints.poll():
             if ep is not None and (abs(sp.forward_m_s) > 1e-6 or abs(sp.up_m_s) > 1e-6 or abs(sp.left_m_s) > 1e-6):
@@ -285,9 +287,7 @@ def run_lockstep(node: Node, svc: SimService, cfg: SimConfig) -> None:
     published: dict[str, int] = {}
     tick = 0
     while not node.stop:
-        node.sim_time_ns = int(round(svc.t_s * 1e9))
-        svc.step(cfg.tick_s) if tick > 0 else svc.step(0.0)
-        node.sim_time_ns = int(round(svc.t_s * 1e9))
+        svc.step(cfg.tick_s if tick > 0 else 0.0)
         published.update(node.published)
         node.publish(K.clock(cfg.ns), Clock(header=node.header("clock"), tick=tick, sim_time_ns=node.sim_time_ns, published=dict(published)))
         waiting = set(joined)
