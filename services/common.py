@@ -18,6 +18,7 @@ import logging
 import os
 import signal
 import socket
+import threading
 import time
 import typing
 from collections import Counter, deque
@@ -170,8 +171,16 @@ class Inbox(Generic[M]):
         self.cls = cls
         self.latest = latest
         ring = latest and not node.injector.active and node.cfg.clock == "wall"
-        handler: Any = zenoh.handlers.RingChannel(1) if ring else zenoh.handlers.FifoChannel(1024)
-        self.sub = node.session.declare_subscriber(key, handler)
+        # The callback only hands the sample over (a one-slot deque is the latest-value channel)
+        # and wakes the service loop, so a frame is handled as soon as it lands.
+        self._q: deque[Any] = deque(maxlen=1 if ring else 4096)
+        wake = node.wake
+
+        def hand_over(sample: Any, q: deque[Any] = self._q) -> None:
+            q.append(sample)
+            wake.set()
+
+        self.sub = node.session.declare_subscriber(key, hand_over)
         self._pending: list[tuple[int, int, M]] = []
         self._n = 0
         self.received = 0
@@ -181,10 +190,8 @@ class Inbox(Generic[M]):
         node.inboxes.append(self)
 
     def _pull(self) -> None:
-        while True:
-            sample = self.sub.try_recv()
-            if sample is None:
-                return
+        while self._q:
+            sample = self._q.popleft()
             msg = self.node.decode(self.key, self.cls, sample.payload.to_bytes())
             if msg is None:
                 continue
@@ -290,6 +297,7 @@ class Node:
         self.stop = False
         self._publishers: dict[str, Any] = {}
         self.inboxes: list[Inbox[Any]] = []
+        self.wake = threading.Event()
         self.published: dict[str, int] = {}  # "<key>|<instance>" -> last header.seq (lockstep)
         self.sim_time_ns = 0
         self.lockstep_timeouts = 0
@@ -350,7 +358,8 @@ class Node:
         pub = self._publishers.get(key)
         if pub is None:
             cc = zenoh.CongestionControl.BLOCK if large else zenoh.CongestionControl.DROP
-            pub = self._publishers[key] = self.session.declare_publisher(key, congestion_control=cc)
+            # express: no batching delay; every message here is latency-relevant
+            pub = self._publishers[key] = self.session.declare_publisher(key, congestion_control=cc, express=True)
         pub.put(msg.to_bytes())
         hdr = getattr(msg, "header", None)
         if hdr is not None:
@@ -431,20 +440,14 @@ class Node:
             time.sleep(0.0002)
 
     def loop(self, period_s: float) -> Iterator[int]:
-        """Yields at a fixed rate until a signal arrives; publishes health on the way.
+        """Yields every ``period_s`` or as soon as a message arrives, until a signal; publishes health.
         Declares the liveliness token first (the service is set up by now)."""
         self.ready()
-        period_ns = int(period_s * 1e9)
-        next_t = now_ns()
         while not self.stop:
-            yield next_t
+            yield now_ns()
             self.health()
-            next_t += period_ns
-            delay = next_t - now_ns()
-            if delay > 0:
-                time.sleep(delay / 1e9)
-            else:
-                next_t = now_ns()
+            self.wake.wait(period_s)  # a message arriving ends the wait early
+            self.wake.clear()
 
 
 def run_main(main: Callable[[Any], None], cls: type[ServiceConfig], prog: str, doc: str) -> None:

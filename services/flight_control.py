@@ -34,6 +34,8 @@ from pymavlink import mavutil  # noqa: E402
 mavlink = mavutil.mavlink
 log = logging.getLogger("aion.flight")
 PX4_OFFBOARD = 6
+POLL_S = 0.002
+"""Actions are polled this often; the 20 Hz stream and new actions go out from the same loop."""
 
 
 @dataclass
@@ -152,17 +154,19 @@ class FlightControl:
         self._refresh_leader()
         for r in self.results.poll():
             self.finished.add(r.episode_id)
+        fresh = False
         for a in self.actions.poll():
             if not self._accept(a) or a.episode_id < self.episode_id or a.episode_id in self.finished:
                 continue  # from another policy, or a late action of a finished episode
             self.episode_id = a.episode_id
             self.current = a
             self.current_start_ns = t_ns
+            fresh = True
             if a.action == DONE and a.episode_id not in self.done_episodes:
                 self.done_episodes.add(a.episode_id)
                 self._report_done(a)
-        if t_ns - self._last_sp_ns < 0.999e9 / self.cfg.setpoint_hz:
-            return  # lockstep ticks run faster than the setpoint rate
+        if not fresh and t_ns - self._last_sp_ns < 0.999e9 / self.cfg.setpoint_hz:
+            return  # between stream setpoints; a new action goes out at once
         self._last_sp_ns = t_ns
         if self.episode_id in self.finished:
             self.current = None  # the judge has spoken: hover until the next episode's first action
@@ -206,7 +210,7 @@ def main(cfg: FlightConfig) -> None:
         fc = FlightControl(cfg, node, link)
         log.info("flight control up: %s on %s, hold %.2f s, %g Hz", cfg.backend, cfg.mavlink_url, cfg.action_hold_s, cfg.setpoint_hz)
         try:
-            for t in node.run(1.0 / cfg.setpoint_hz):
+            for t in node.run(POLL_S):
                 fc.step(t)
                 node.counters["armed"] = int(link.armed)
                 node.counters["offboard"] = int(link.offboard)

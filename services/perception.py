@@ -43,14 +43,19 @@ class PerceptionConfig(ServiceConfig):
             raise ValueError(f"backend {self.backend!r} unknown; valid: {sorted(BACKENDS)}")
 
 
-def class_map(frame: RgbdFrame) -> np.ndarray:
-    """Instance ids -> catalog class indices (-1 for background and unknown classes)."""
-    n = max([0, *frame.instance_classes]) + 2
+def class_lut(instance_classes: dict[int, str]) -> np.ndarray:
+    """Lookup table: instance id + 1 -> catalog class index (-1 for background and unknown classes)."""
+    n = max([0, *instance_classes]) + 2
     lut = np.full(n, -1, dtype=np.int32)
-    for iid, name in frame.instance_classes.items():
+    for iid, name in instance_classes.items():
         lut[iid + 1] = catalog.CLASS_INDEX.get(name, -1)
-    seg = np.clip(frame.instance_seg + 1, 0, n - 1)
-    return lut[seg]
+    return lut
+
+
+def class_map(frame: RgbdFrame, lut: np.ndarray | None = None) -> np.ndarray:
+    """Instance ids -> catalog class indices."""
+    lut = class_lut(frame.instance_classes) if lut is None else lut
+    return lut[np.clip(frame.instance_seg + 1, 0, len(lut) - 1)]
 
 
 class PerceptionService:
@@ -62,6 +67,7 @@ class PerceptionService:
         self.extractor: FeatureExtractor | None = None
         self._geo_key: tuple | None = None
         self.episode_id = -1
+        self._lut: np.ndarray | None = None
 
     def _extractor_for(self, frame: RgbdFrame) -> FeatureExtractor:
         i = frame.intrinsics
@@ -86,7 +92,8 @@ class PerceptionService:
                 log.warning("cannot embed target %r: %s", frame.target_class, e)
                 return None
             self.episode_id = frame.episode_id
-        f = ex(frame.rgb, frame.depth_m, class_map(frame), frame.altitude_m)
+            self._lut = class_lut(frame.instance_classes)  # the scene, so the table, is fixed per episode
+        f = ex(frame.rgb, frame.depth_m, class_map(frame, self._lut), frame.altitude_m)
         return Features(
             header=self.node.header("features"), episode_id=frame.episode_id, frame_seq=frame.header.seq,
             frame_stamp_ns=frame.header.stamp_ns, target_class=frame.target_class, f_dist=f["f_dist"], f_roi=f["f_roi"],

@@ -238,18 +238,17 @@ class SimService:
         hdr = self.node.header("frame")  # stamped at capture, before rendering
         pos, yaw = self.motion.position_m, self.motion.yaw_rad
         rgb, depth, inst = self.world.render(pos, yaw)
-        ep.coverage.update(pos, yaw, depth)
         cam = self.camera
-        classes = {iid: name for iid, name in self.world.instance_class.items()}
         frame = RgbdFrame(
             header=hdr,
-            episode_id=ep.id, rgb=rgb, depth_m=depth, instance_seg=inst, instance_classes=classes,
+            episode_id=ep.id, rgb=rgb, depth_m=depth, instance_seg=inst, instance_classes=self.world.instance_class,
             intrinsics=CameraIntrinsics(cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px, cam.width_px, cam.height_px),
             camera_pitch_rad=cam.pitch_rad, altitude_m=float(pos[2]), target_class=ep.cmd.target_class,
             gt_pose=Pose(float(pos[0]), float(pos[1]), float(pos[2]), float(yaw)),
             episode_seed=ep.cmd.seed,
         )
         self.node.publish(K.frames(self.cfg.ns), frame, large=True)
+        ep.coverage.update(pos, yaw, depth)  # after publishing: not on the latency path
         n, e, d, vn, ve, vd, yaw_ned = self.vehicle.ned_state()
         self.node.publish(K.telemetry(self.cfg.ns), Telemetry(
             self.node.header("telemetry"), n, e, d, vn, ve, vd, yaw_ned, float(pos[2]), self.vehicle.armed, self.vehicle.mode_name, ep.motion.collisions,

@@ -1,0 +1,161 @@
+"""End-to-end latency through the four service processes against the same pipeline in one process.
+
+    python bench/stack_latency.py [--seconds 25] [--frames 300]
+
+End to end = camera capture -> the setpoint of the action answering that frame
+written to the MAVLink socket. In process: render, RgbdFrame and Features
+through msgpack, the perception backend, the policy, the flight-control
+reference and a pymavlink send, back to back. Across processes: the real
+stack (wall clock) with the policy unthrottled. Backends: the sim perception
+backend (masks + detector noise, MiniLM patch similarities) and the scripted
+policy. Also the unthrottled inference rate (frames at 60 Hz) and the four
+processes' resident memory. The last line is machine-readable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from pymavlink import mavutil  # noqa: E402
+
+from aion_msgs import Action, CameraIntrinsics, EpisodeCommand, Features, Header, RgbdFrame  # noqa: E402
+from services.common import ServiceConfig, free_port  # noqa: E402
+from services.monitor import LatencyMonitor, percentiles  # noqa: E402
+from services.perception import PerceptionConfig, PerceptionService  # noqa: E402
+from services.policy import make_policy, obs_of  # noqa: E402
+from services.stack import Stack, StackSpec  # noqa: E402
+from sim.drone import action_velocity  # noqa: E402
+from sim.envs import load_scene  # noqa: E402
+from sim.navgrid import NavGrid  # noqa: E402
+from sim.world import CameraConfig, World  # noqa: E402
+
+SCENE, TARGET = "Beechwood", "Laptop"
+REF_P50_RATIO, REF_P99_OVER_P50, REF_HZ, REF_RSS_MB = 1.2, 2.0, 30.0, 2048.0
+
+
+class _FakeNode:
+    """Just enough of services.common.Node for PerceptionService to run without Zenoh."""
+
+    def __init__(self) -> None:
+        from collections import Counter
+
+        self.counters: Counter[str] = Counter()
+        self.cfg = ServiceConfig()
+        self.seq = 0
+
+    def header(self, stream: str) -> Header:
+        self.seq += 1
+        return Header(seq=self.seq, stamp_ns=time.time_ns(), source="inproc")
+
+    def subscribe(self, *a, **k):  # noqa: ANN002, ANN003, ANN201
+        return None
+
+
+def in_process(frames: int) -> list[float]:
+    spec = load_scene(SCENE)
+    cam = CameraConfig()
+    world = World(spec, cam)
+    grid = NavGrid.build(spec)
+    nodes = grid.start_nodes()
+    rng = np.random.default_rng(0)
+    node = _FakeNode()
+    perception = PerceptionService(PerceptionConfig(), node)  # type: ignore[arg-type]
+    policy = make_policy("scripted")
+    port = free_port()
+    rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
+    tx = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=191)
+    out = []
+    for i in range(frames):
+        pos = grid.node_xyz(np.array([nodes[rng.integers(len(nodes))]]))[0]
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        t0 = time.time_ns()
+        rgb, depth, inst = world.render(pos, yaw)
+        frame = RgbdFrame(
+            header=Header(seq=i, stamp_ns=t0, source="inproc"), episode_id=1, rgb=rgb, depth_m=depth, instance_seg=inst,
+            instance_classes=dict(world.instance_class), intrinsics=CameraIntrinsics(cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px, cam.width_px, cam.height_px),
+            camera_pitch_rad=cam.pitch_rad, altitude_m=float(pos[2]), target_class=TARGET, episode_seed=1,
+        )
+        frame = RgbdFrame.from_bytes(frame.to_bytes())
+        feats = perception.handle(frame)
+        assert feats is not None
+        feats = Features.from_bytes(feats.to_bytes())
+        a = policy.act(obs_of(feats), feats.detection_count)
+        act = Action.from_bytes(Action(header=node.header("a"), episode_id=1, action=int(a), policy="x", frame_seq=i, frame_stamp_ns=t0).to_bytes())
+        fwd, up, yaw_rate = action_velocity(act.action)
+        tx.mav.set_position_target_local_ned_send(0, 1, 1, 8, 1479, 0, 0, 0, fwd, 0, -up, 0, 0, 0, 0, -yaw_rate)
+        out.append((time.time_ns() - t0) / 1e6)
+    world.close()
+    rx.close()
+    tx.close()
+    return out
+
+
+def rss_mb(pids: list[int]) -> float:
+    total = 0
+    for pid in pids:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+    return total / 1024.0
+
+
+def across_processes(seconds: float, frame_hz: float, log_dir: Path) -> tuple[dict, float, float]:
+    spec = StackSpec(log_dir=log_dir, extra={"policy": ["--inference-hz", "0"], "sim": ["--frame-hz", str(frame_hz)]})
+    with Stack(spec) as st:
+        assert st.node is not None
+        mon = LatencyMonitor(st.node)
+        st.command(EpisodeCommand(header=st.node.header("c"), command="reset", scene_id=SCENE, target_class=TARGET, seed=1, max_steps=10_000))
+        time.sleep(1.0)
+        mon.poll()
+        mon.reset()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            mon.poll()
+            time.sleep(0.01)
+        mon.poll()
+        rate = mon.actions / (time.monotonic() - t0)
+        mem = rss_mb([p.pid for p in st.procs.values()])
+        st.command(EpisodeCommand(header=st.node.header("c"), command="stop"))
+    return mon.summary(), rate, mem
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=25.0, help="seconds of flight per stack phase (default %(default)s)")
+    ap.add_argument("--frames", type=int, default=300, help="frames through the in-process pipeline (default %(default)s)")
+    ap.add_argument("--out", type=Path, default=Path("runs/bench"), help="logs (default %(default)s)")
+    args = ap.parse_args()
+    inproc = percentiles(in_process(args.frames))
+    lat, _, mem = across_processes(args.seconds, 10.0, args.out / "logs_10hz")
+    _, rate, _ = across_processes(args.seconds / 2, 60.0, args.out / "logs_60hz")
+    e2e = lat["frame_to_setpoint"]
+    ratio = e2e["p50"] / inproc["p50"]
+    p99_over = e2e["p99"] / e2e["p50"]
+    print(f"{'':34s}{'measured':>10s}{'reference':>11s}")
+    print(f"{'in-process p50 / p99 (ms)':34s}{inproc['p50']:10.1f} / {inproc['p99']:.1f}")
+    print(f"{'4 processes e2e p50 / p99 (ms)':34s}{e2e['p50']:10.1f} / {e2e['p99']:.1f}   (n={e2e['n']})")
+    for hop in ("frame_to_features", "frame_to_action"):
+        print(f"{'  ' + hop + ' p50 (ms)':34s}{lat[hop]['p50']:10.1f}")
+    print(f"{'p50 ratio (4 processes / 1)':34s}{ratio:10.2f}{'<= ' + str(REF_P50_RATIO):>11s}")
+    print(f"{'p99 / p50 (4 processes)':34s}{p99_over:10.2f}{'<= ' + str(REF_P99_OVER_P50):>11s}")
+    print(f"{'unthrottled inference (Hz)':34s}{rate:10.1f}{'>= ' + str(REF_HZ):>11s}   (frames at 60 Hz; paper: 2.7 Hz on a GPU with YOLO/CLIP/DINOv2)")
+    print(f"{'RSS of the 4 processes (MB)':34s}{mem:10.0f}{'< ' + str(int(REF_RSS_MB)):>11s}")
+    print("backends: perception=sim (masks + detector noise, MiniLM patch similarities), policy=scripted, flight=pymavlink")
+    print(
+        f"stack_latency: e2e_p50_ms={e2e['p50']:.2f} e2e_p99_ms={e2e['p99']:.2f} inproc_p50_ms={inproc['p50']:.2f} "
+        f"p50_ratio={ratio:.3f} p99_over_p50={p99_over:.3f} unthrottled_hz={rate:.1f} rss_mb={mem:.0f}"
+    )
+
+
+if __name__ == "__main__":
+    main()
