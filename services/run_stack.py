@@ -23,8 +23,22 @@ from sim import catalog, houses
 from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
 
+from .common import free_port
 from .monitor import LatencyMonitor
 from .stack import Stack, StackSpec
+
+DEFAULT_ZENOH_PORT = 7447
+
+
+def _port_free(port: int) -> bool:
+    import socket
+
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
 
 
 def episode_list(scene: str, n: int, seed: int) -> list[tuple[str, int]]:
@@ -46,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--inference-hz", type=float, default=2.7, help="policy rate cap (default %(default)s)")
     ap.add_argument("--flight-backend", default="pymavlink", choices=["pymavlink", "mavsdk"], help="MAVLink library of flight control")
     ap.add_argument("--out", type=Path, default=Path("runs/stack"), help="logs, latency JSON/CSV and results (default %(default)s)")
+    ap.add_argument("--ns", default="aion", help="Zenoh key namespace (default %(default)s)")
     args = ap.parse_args(argv)
     if args.episodes < 1 or args.max_steps < 1:
         ap.error("--episodes and --max-steps must be >= 1")
@@ -55,10 +70,13 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         ap.error(str(e))
     spec = StackSpec(
+        ns=args.ns,
+        zenoh_port=DEFAULT_ZENOH_PORT if _port_free(DEFAULT_ZENOH_PORT) else free_port(),
         extra={"policy": ["--inference-hz", str(args.inference_hz)], "flight_control": ["--backend", args.flight_backend]},
         log_dir=args.out / "logs",
     )
     print(f"starting sim, perception, policy, flight_control (logs in {spec.log_dir}) ...", flush=True)
+    print(f"to swap the policy while it flies, in another terminal: make swap NS={spec.ns} ZENOH={spec.endpoint}", flush=True)
     records, rows = [], []
     t0 = time.monotonic()
     with Stack(spec) as stack:

@@ -1,0 +1,41 @@
+"""The commands users type: --help everywhere, and tiny runs of run_stack and sweep."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+MODULES = ["services.sim", "services.perception", "services.policy", "services.flight_control", "services.monitor",
+           "services.run_stack", "services.sweep", "sim.stats", "agents.demo"]
+
+
+@pytest.mark.parametrize("mod", MODULES)
+def test_help(mod):
+    out = subprocess.run([sys.executable, "-m", mod, "--help"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "usage" in out.stdout.lower()
+
+
+def test_bad_flag_value_is_a_clear_error():
+    out = subprocess.run([sys.executable, "-m", "services.flight_control", "--backend", "ardupilot"], capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0 and "backend" in out.stderr and "pymavlink" in out.stderr
+
+
+def test_run_stack_tiny(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "services.run_stack", "--episodes", "1", "--max-steps", "4", "--out", str(tmp_path), "--ns", "aiontest"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    assert "SR" in out.stdout and "latency frame_to_setpoint" in out.stdout
+    data = json.loads((tmp_path / "episodes.json").read_text())
+    assert len(data["episodes"]) == 1 and (tmp_path / "latency.csv").exists()
+
+
+def test_sweep_tiny(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "services.sweep", "--latencies-ms", "0,300", "--episodes", "1", "--max-steps", "4", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    pts = json.loads((tmp_path / "sweep.json").read_text())["points"]
+    assert [p["delay_ms"] for p in pts] == [0.0, 300.0]
+    assert pts[1]["e2e_p50_ms"] >= pts[0]["e2e_p50_ms"] + 250  # the injected delay shows up in the measured latency
+    assert (tmp_path / "sweep_metrics.png").stat().st_size > 1000 and (tmp_path / "sweep_latency.png").exists()
