@@ -7,7 +7,7 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap
+.PHONY: help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap train-g train-e
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/' | expand -t 14
@@ -38,6 +38,12 @@ demo: $(STAMP)  ## in-process: a few ObjectNav episodes with the scripted policy
 
 run-stack: $(STAMP)  ## start sim, perception, policy and flight control; fly episodes in a held-out house; print metrics
 	$(PY) -m services.run_stack $(ARGS)
+
+train-g: $(STAMP)  ## A3C training of AION-g in the training rooms (resumes from runs/train-g)
+	$(PY) -m agents.train --policy g $(ARGS)
+
+train-e: $(STAMP)  ## A3C training of AION-e in the training houses (resumes from runs/train-e)
+	$(PY) -m agents.train --policy e $(ARGS)
 
 sweep: $(STAMP)  ## episodes at 0-800 ms injected latency, lockstep on the sim clock; CSV/JSON and plots in runs/sweep
 	$(PY) -m services.sweep $(ARGS)

@@ -1,0 +1,159 @@
+"""AION-g and AION-e networks (FACTS.md section 3).
+
+Goal reaching: f_rgb -> 128, f_semantic 9 (raw), f_bbox MLP 6->64->64,
+f_dist Conv1d(1->16, k5) -> Conv1d(16->32, k3) -> global average pool -> 32,
+previous action embedding 32; concatenated (265) -> LSTMCell(512) -> actor (6)
+and critic (1). Exploration: f_rgb 128, f_ROI MLP 4->32->32, f_dist 32,
+previous action 32 -> LSTMCell(512) -> actor (5), critic.
+
+f_rgb is a small CNN trained with the policy by default; ``rgb_encoder`` can
+name a frozen TorchScript encoder file instead (the seam for DINOv2-small,
+384-d, projected to 128). Any input can be switched off for ablations; the
+concatenation then shrinks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+N_SECTORS = 30
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    kind: str = "g"
+    """g: goal reaching (6 actions); e: exploration (5 actions)."""
+    rgb: bool = True
+    semantic: bool = True
+    bbox: bool = True
+    dist: bool = True
+    roi: bool = True
+    prev_action: bool = True
+    rgb_encoder: str = "cnn"
+    """cnn (trained with the policy) or a path to a frozen TorchScript image encoder."""
+    hidden: int = 512
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("g", "e"):
+            raise ValueError(f"kind {self.kind!r} unknown; valid: ['e', 'g']")
+
+    @property
+    def n_actions(self) -> int:
+        return 6 if self.kind == "g" else 5
+
+
+class SmallCnn(nn.Module):
+    """64x64 RGB -> 128, trained end to end."""
+
+    def __init__(self, out: int = 128) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(3, 16, 5, stride=2, padding=2), nn.ReLU(),
+            nn.Conv2d(16, 32, 5, stride=2, padding=2), nn.ReLU(),
+            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.ReLU(),
+            nn.AdaptiveAvgPool2d(2), nn.Flatten(), nn.Linear(256, out), nn.ReLU(),
+        )
+
+    def forward(self, rgb_u8: torch.Tensor) -> torch.Tensor:
+        x = rgb_u8.permute(0, 3, 1, 2).float() / 255.0
+        return self.net(x)
+
+
+class FrozenEncoder(nn.Module):
+    """A frozen TorchScript image encoder (e.g. DINOv2-small exported to a local file) + a trained projection."""
+
+    def __init__(self, path: str, out: int = 128) -> None:
+        super().__init__()
+        self.encoder = torch.jit.load(path, map_location="cpu").eval()
+        for p in self.encoder.parameters():
+            p.requires_grad_(False)
+        with torch.no_grad():
+            dim = self.encoder(torch.zeros(1, 3, 64, 64)).shape[-1]
+        self.proj = nn.Linear(dim, out)
+
+    def forward(self, rgb_u8: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            feats = self.encoder(rgb_u8.permute(0, 3, 1, 2).float() / 255.0)
+        return torch.relu(self.proj(feats))
+
+
+class DistEncoder(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.c1 = nn.Conv1d(1, 16, 5, padding=2)
+        self.c2 = nn.Conv1d(16, 32, 3, padding=1)
+
+    def forward(self, f_dist: torch.Tensor) -> torch.Tensor:
+        x = torch.relu(self.c1(f_dist.unsqueeze(1)))
+        return torch.relu(self.c2(x)).mean(dim=2)
+
+
+def mlp(i: int, h: int, o: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(i, h), nn.ReLU(), nn.Linear(h, o), nn.ReLU())
+
+
+class AionNet(nn.Module):
+    def __init__(self, cfg: NetConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        size = 0
+        if cfg.rgb:
+            self.rgb_enc: nn.Module = SmallCnn() if cfg.rgb_encoder == "cnn" else FrozenEncoder(cfg.rgb_encoder)
+            size += 128
+        if cfg.kind == "g" and cfg.semantic:
+            size += 9
+        if cfg.kind == "g" and cfg.bbox:
+            self.bbox_enc = mlp(6, 64, 64)
+            size += 64
+        if cfg.kind == "e" and cfg.roi:
+            self.roi_enc = mlp(4, 32, 32)
+            size += 32
+        if cfg.dist:
+            self.dist_enc = DistEncoder()
+            size += 32
+        if cfg.prev_action:
+            self.act_emb = nn.Embedding(cfg.n_actions + 1, 32)  # index n_actions = "no action yet"
+            size += 32
+        if size == 0:
+            raise ValueError("every input is switched off")
+        self.input_size = size
+        self.lstm = nn.LSTMCell(size, cfg.hidden)
+        self.actor = nn.Linear(cfg.hidden, cfg.n_actions)
+        self.critic = nn.Linear(cfg.hidden, 1)
+
+    def initial_state(self, batch: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+        z = torch.zeros(batch, self.cfg.hidden)
+        return z, z.clone()
+
+    def forward(
+        self, obs: dict[str, torch.Tensor], prev_action: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        cfg = self.cfg
+        parts = []
+        if cfg.rgb:
+            parts.append(self.rgb_enc(obs["rgb"]))
+        if cfg.kind == "g" and cfg.semantic:
+            parts.append(obs["f_semantic"])
+        if cfg.kind == "g" and cfg.bbox:
+            parts.append(self.bbox_enc(obs["f_bbox"]))
+        if cfg.kind == "e" and cfg.roi:
+            parts.append(self.roi_enc(obs["f_roi"]))
+        if cfg.dist:
+            parts.append(self.dist_enc(obs["f_dist"]))
+        if cfg.prev_action:
+            parts.append(self.act_emb(prev_action))
+        h, c = self.lstm(torch.cat(parts, dim=1), state)
+        return self.actor(h), self.critic(h).squeeze(1), (h, c)
+
+
+def obs_to_tensors(obs: dict, keys: tuple[str, ...] = ("rgb", "f_semantic", "f_bbox", "f_roi", "f_dist")) -> dict[str, torch.Tensor]:
+    """One observation dict (numpy) -> a batch of one."""
+    out = {}
+    for k in keys:
+        if k in obs:
+            t = torch.from_numpy(obs[k].copy() if not obs[k].flags.writeable else obs[k])
+            out[k] = t.unsqueeze(0)
+    return out

@@ -1,0 +1,262 @@
+"""A3C training of AION-g (goal reaching, rooms) and AION-e (exploration, houses).
+
+    python -m agents.train --policy g [--total-steps 1e7] [--workers 2] [--out runs/train-g]
+
+Worker processes (spawn) share one model and one Adam (amsgrad, shared
+state); each rolls out up to ``rollout`` steps, computes GAE (tau 1.0) and
+the loss = policy + 0.5 value - 0.01 entropy, clips the gradient norm and
+steps the shared optimiser (FACTS.md section 3). Checkpoints are written
+atomically and loaded with weights_only=True; a run resumes from the last
+one in ``--out``. Logs: progress.csv, and a progress bar with steps/s and
+recent SR. Unseen classes of the split never become training targets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.multiprocessing as mp
+from torch import nn
+from tqdm import tqdm
+
+from .networks import AionNet, NetConfig, obs_to_tensors
+
+
+@dataclass
+class TrainConfig:
+    policy: str = "g"
+    """g: AION-g in iTHOR-style training rooms; e: AION-e in ProcTHOR-style training houses."""
+    total_steps: int = 200_000
+    """Environment steps over all workers (paper: 1e7 for g, 4e6 for e; sized for 2 CPU cores here)."""
+    workers: int = 2
+    """A3C worker processes."""
+    rollout: int = 32
+    """Steps per update (the reference uses up to 128)."""
+    lr: float = 1e-4
+    gamma: float = 0.99
+    gae_tau: float = 1.0
+    entropy_coef: float = 0.01
+    value_coef: float = 0.5
+    max_grad_norm: float = 50.0
+    max_episode_steps: int = 50
+    """50 steps per goal-reaching training episode (FACTS.md section 1); exploration uses 150."""
+    split: str = "18/4"
+    """Seen/unseen split; only seen classes are training targets."""
+    seed: int = 0
+    checkpoint_every: int = 20_000
+    """Steps between checkpoints."""
+    out: str = ""
+    """Output folder (default runs/train-<policy>)."""
+
+    def __post_init__(self) -> None:
+        if self.policy not in ("g", "e"):
+            raise ValueError(f"policy {self.policy!r} unknown; valid: ['e', 'g']")
+        for name in ("total_steps", "workers", "rollout", "max_episode_steps", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if not self.out:
+            self.out = f"runs/train-{self.policy}"
+
+
+def make_env(cfg: TrainConfig, worker: int):  # noqa: ANN201
+    from sim import catalog, houses, rooms
+    from sim.envs import EnvConfig, ExplorationEnv, ObjectNavEnv
+
+    from .rewards import ExploreReward, GoalReward
+    from .wrappers import AionFeatures
+
+    if cfg.policy == "g":
+        seen = catalog.split_classes(cfg.split, "seen")
+        goal = ObjectNavEnv(EnvConfig(scene_ids=tuple(rooms.room_ids("train")), target_classes=seen, max_steps=cfg.max_episode_steps))
+        return GoalReward(AionFeatures(goal)), set(catalog.split_classes(cfg.split, "unseen"))
+    explore = ExplorationEnv(EnvConfig(scene_ids=tuple(houses.house_ids()), max_steps=150, turn_deg=15.0, geodesics=False))
+    return ExploreReward(AionFeatures(explore)), set()
+
+
+class SharedAdam(torch.optim.Adam):
+    """Adam whose state lives in shared memory, so all workers step the same moments."""
+
+    def __init__(self, params: Any, lr: float) -> None:
+        super().__init__(params, lr=lr, amsgrad=True)
+        for group in self.param_groups:
+            for p in group["params"]:
+                st = self.state[p]
+                st["step"] = torch.zeros(1)
+                st["exp_avg"] = torch.zeros_like(p.data)
+                st["exp_avg_sq"] = torch.zeros_like(p.data)
+                st["max_exp_avg_sq"] = torch.zeros_like(p.data)
+                for v in st.values():
+                    v.share_memory_()
+
+
+def worker(rank: int, cfg: TrainConfig, shared: AionNet, optim: SharedAdam, counter: Any, lock: Any, stats: Any) -> None:
+    torch.set_num_threads(1)
+    torch.manual_seed(cfg.seed + rank)
+    env, unseen = make_env(cfg, rank)
+    local = AionNet(shared.cfg)
+    n_act = shared.cfg.n_actions
+    obs, info = env.reset(seed=cfg.seed * 1000 + rank)
+    assert info["target_class"] not in unseen, "an unseen class became a training target"
+    state = local.initial_state()
+    prev_a = torch.tensor([n_act])
+    ep_ret, ep_len = 0.0, 0
+    while counter.value < cfg.total_steps:
+        local.load_state_dict(shared.state_dict())
+        state = (state[0].detach(), state[1].detach())
+        logps, values, rewards, entropies = [], [], [], []
+        done = False
+        for _ in range(cfg.rollout):
+            logits, value, state = local(obs_to_tensors(obs), prev_a, state)
+            dist = torch.distributions.Categorical(logits=logits)
+            a = dist.sample()
+            obs, r, term, trunc, info = env.step(int(a.item()))
+            logps.append(dist.log_prob(a))
+            values.append(value)
+            entropies.append(dist.entropy())
+            rewards.append(float(r))
+            prev_a = a.detach()
+            ep_ret += float(r)
+            ep_len += 1
+            done = term or trunc
+            if done:
+                stats.put((rank, ep_ret, ep_len, bool(info.get("success", False)), float(info.get("fcr", math.nan))))
+                obs, info = env.reset()
+                assert info["target_class"] not in unseen, "an unseen class became a training target"
+                state = local.initial_state()
+                prev_a = torch.tensor([n_act])
+                ep_ret, ep_len = 0.0, 0
+                break
+        with torch.no_grad():
+            boot = 0.0 if done else float(local(obs_to_tensors(obs), prev_a, state)[1].item())
+        # GAE over the rollout, then the A3C loss, in plain sight
+        R = torch.tensor([boot])
+        gae = torch.zeros(1)
+        next_v = torch.tensor([boot])
+        policy_loss = torch.zeros(1)
+        value_loss = torch.zeros(1)
+        for t in reversed(range(len(rewards))):
+            R = cfg.gamma * R + rewards[t]
+            value_loss = value_loss + 0.5 * (R - values[t]).pow(2)
+            delta = rewards[t] + cfg.gamma * next_v - values[t].detach()
+            gae = gae * cfg.gamma * cfg.gae_tau + delta
+            policy_loss = policy_loss - logps[t] * gae - cfg.entropy_coef * entropies[t]
+            next_v = values[t].detach()
+        loss = policy_loss + cfg.value_coef * value_loss
+        local.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(local.parameters(), cfg.max_grad_norm)
+        with lock:
+            for lp, sp in zip(local.parameters(), shared.parameters(), strict=True):
+                sp._grad = lp.grad.clone() if lp.grad is not None else None
+            optim.step()
+            counter.value += len(rewards)
+
+
+def save_checkpoint(path: Path, model: AionNet, optim: SharedAdam, steps: int, cfg: TrainConfig, curve: list[dict]) -> None:
+    payload = {
+        "model": model.state_dict(),
+        "optim": optim.state_dict(),
+        "steps": steps,
+        "net": dataclasses.asdict(model.cfg),
+        "train": dataclasses.asdict(cfg),
+    }
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    os.close(fd)
+    torch.save(payload, tmp)
+    os.replace(tmp, path)  # atomic: a crash never leaves half a checkpoint
+
+
+def load_checkpoint(path: Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def train(cfg: TrainConfig) -> Path:
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / "checkpoint.pt"
+    model = AionNet(NetConfig(kind=cfg.policy))
+    optim = SharedAdam(model.parameters(), cfg.lr)
+    start = 0
+    if ckpt.exists():
+        data = load_checkpoint(ckpt)
+        model.load_state_dict(data["model"])
+        optim.load_state_dict(data["optim"])
+        start = int(data["steps"])
+        print(f"resuming from {ckpt} at {start} steps")
+    model.share_memory()
+    for st in optim.state.values():
+        for v in st.values():
+            if torch.is_tensor(v):
+                v.share_memory_()
+    ctx = mp.get_context("spawn")
+    counter = ctx.Value("l", start)
+    lock = ctx.Lock()
+    stats = ctx.Queue()
+    procs = [ctx.Process(target=worker, args=(r, cfg, model, optim, counter, lock, stats), daemon=True) for r in range(cfg.workers)]
+    for p in procs:
+        p.start()
+    log_path = out / "progress.csv"
+    new_log = not log_path.exists()
+    recent: list[tuple] = []
+    t0 = time.monotonic()
+    next_ckpt = start + cfg.checkpoint_every
+    with open(log_path, "a", newline="") as f, tqdm(total=cfg.total_steps, initial=start, desc=f"train-{cfg.policy}", unit="step") as bar:
+        w = csv.writer(f)
+        if new_log:
+            w.writerow(["steps", "wall_s", "episodes", "recent_sr", "recent_return", "recent_len", "recent_fcr"])
+        episodes, last = 0, start
+        while any(p.is_alive() for p in procs):
+            time.sleep(0.5)
+            while not stats.empty():
+                recent.append(stats.get())
+                episodes += 1
+            recent = recent[-100:]
+            steps = counter.value
+            if steps != last:  # one row per tick with progress; episode figures once some ended
+                sr = 100 * float(np.mean([r[3] for r in recent])) if recent else math.nan
+                ret = float(np.mean([r[1] for r in recent])) if recent else math.nan
+                length = float(np.mean([r[2] for r in recent])) if recent else math.nan
+                fcr = float(np.nanmean([r[4] for r in recent])) if recent and cfg.policy == "e" else math.nan
+                bar.set_postfix(sr=f"{sr:.0f}%", ret=f"{ret:.2f}", eps=episodes)
+                w.writerow([steps, round(time.monotonic() - t0, 1), episodes, round(sr, 2), round(ret, 4), round(length, 1), round(fcr, 4)])
+                f.flush()
+            bar.update(steps - last)
+            last = steps
+            if steps >= next_ckpt:
+                with lock:
+                    save_checkpoint(ckpt, model, optim, counter.value, cfg, [])
+                next_ckpt += cfg.checkpoint_every
+        for p in procs:
+            p.join()
+            if p.exitcode not in (0, None):
+                raise RuntimeError(f"a training worker exited with code {p.exitcode}")
+    save_checkpoint(ckpt, model, optim, counter.value, cfg, [])
+    print(f"{counter.value} steps in {time.monotonic() - t0:.0f} s; checkpoint {ckpt}; log {log_path}")
+    return ckpt
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m agents.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in dataclasses.fields(TrainConfig):
+        ap.add_argument("--" + f.name.replace("_", "-"), type=type(f.default) if f.default is not None else str, default=f.default)
+    args = ap.parse_args(argv)
+    try:
+        cfg = TrainConfig(**vars(args))
+    except ValueError as e:
+        ap.error(str(e))
+    train(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,92 @@
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from agents import rewards as R
+from agents.networks import AionNet, NetConfig, obs_to_tensors
+from agents.train import load_checkpoint
+from sim.drone import FORWARD, TURN_LEFT
+
+
+def test_goal_reward_terms_match_the_formula():
+    t = R.goal_reward(R.GoalRewardConfig(), prev_dist_m=2.0, dist_m=1.85, target="Laptop", newly_seen_parents={"Desk", "Wall"},
+                      bbox_area=0.3, success=False, collided=True)
+    assert t["distance"] == pytest.approx(0.15)
+    assert t["parent"] == pytest.approx(0.43)  # Laptop -> Desk prior; Wall gives nothing
+    assert t["bbox"] == pytest.approx(0.1)  # min(area, 0.1)
+    assert t["success"] == 0.0 and t["collision"] == pytest.approx(-0.1) and t["step"] == pytest.approx(-0.02)
+    assert t["total"] == pytest.approx(0.15 + 0.43 + 0.1 - 0.1 - 0.02)
+    s = R.goal_reward(R.GoalRewardConfig(), prev_dist_m=1.0, dist_m=1.0, target="Laptop", newly_seen_parents=set(), bbox_area=0.02, success=True, collided=False)
+    assert s["success"] == 5.0 and s["bbox"] == pytest.approx(0.02)
+
+
+def test_goal_reward_ablation_switches_terms_off():
+    off = R.GoalRewardConfig(collision=False, bbox=False)
+    t = R.goal_reward(off, prev_dist_m=2.0, dist_m=2.0, target="Laptop", newly_seen_parents=set(), bbox_area=0.3, success=False, collided=True)
+    assert t["collision"] == 0.0 and t["bbox"] == 0.0 and t["total"] == pytest.approx(-0.02)
+
+
+def test_explore_reward_terms_match_the_formula():
+    fd = np.ones(30, np.float32)
+    fd[5] = 0.2  # 0.6 m: inside the 1 m safety threshold
+    t = R.explore_reward(R.ExploreRewardConfig(), prev_roi=np.array([0, 0, 0.4, 1]), roi=np.array([0.3, 0.1, 0.7, 1]), f_dist=fd, action=FORWARD)
+    assert t["forward"] == pytest.approx(0.2)  # clipped from 0.3
+    d = math.hypot(0.3, 0.2)
+    assert t["direction"] == pytest.approx(-0.75 * d)
+    assert t["safety"] == pytest.approx(1 - math.exp(2 * (1 / 3 - 0.2)))
+    assert t["step"] == pytest.approx(-0.01)
+    calm = R.explore_reward(R.ExploreRewardConfig(), prev_roi=np.array([0, 0, 0.4, 1]), roi=np.array([0.1, 0.05, 0.3, 1]), f_dist=np.ones(30), action=TURN_LEFT)
+    assert calm["forward"] == 0.0 and calm["direction"] == 0.0 and calm["safety"] == 0.0  # not Forward; d = 0.14 <= 0.3
+    no_roi = R.r_direction(-1.0, -1.0)
+    assert no_roi == 0.0
+
+
+@pytest.mark.parametrize("kind,size,n", [("g", 265, 6), ("e", 224, 5)])
+def test_network_shapes_match_the_reference(kind, size, n):
+    net = AionNet(NetConfig(kind=kind))
+    assert net.input_size == size
+    obs = {"rgb": np.zeros((64, 64, 3), np.uint8), "f_semantic": np.zeros(9, np.float32), "f_bbox": np.zeros(6, np.float32),
+           "f_roi": np.zeros(4, np.float32), "f_dist": np.ones(30, np.float32)}
+    logits, value, (h, c) = net(obs_to_tensors(obs), torch.tensor([n]), net.initial_state())
+    assert logits.shape == (1, n) and value.shape == (1,) and h.shape == (1, 512)
+
+
+def test_ablation_shrinks_the_input():
+    assert AionNet(NetConfig(kind="g", bbox=False)).input_size == 265 - 64
+    with pytest.raises(ValueError, match="kind"):
+        NetConfig(kind="x")
+
+
+def test_frozen_encoder_seam(tmp_path):
+    class Tiny(torch.nn.Module):
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return x.mean(dim=(2, 3)).repeat(1, 4)  # 12-d "embedding"
+
+    path = tmp_path / "tiny_encoder.pt"
+    torch.jit.script(Tiny()).save(str(path))
+    net = AionNet(NetConfig(kind="g", rgb_encoder=str(path)))
+    obs = {"rgb": np.full((64, 64, 3), 128, np.uint8), "f_semantic": np.zeros(9, np.float32), "f_bbox": np.zeros(6, np.float32), "f_dist": np.ones(30, np.float32)}
+    logits, _, _ = net(obs_to_tensors(obs), torch.tensor([6]), net.initial_state())
+    assert logits.shape == (1, 6)
+    assert not any(p.requires_grad for p in net.rgb_enc.encoder.parameters())
+
+
+@pytest.mark.parametrize("policy", ["g", "e"])
+def test_training_entry_point_tiny_budget_and_resume(tmp_path, policy):
+    out = tmp_path / f"train-{policy}"
+    cmd = [sys.executable, "-m", "agents.train", "--policy", policy, "--workers", "1", "--rollout", "8", "--out", str(out)]
+    r = subprocess.run([*cmd, "--total-steps", "24"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    first = load_checkpoint(out / "checkpoint.pt")
+    assert first["steps"] >= 24 and first["net"]["kind"] == policy
+    r = subprocess.run([*cmd, "--total-steps", "40"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "resuming" in r.stdout
+    second = load_checkpoint(out / "checkpoint.pt")
+    assert second["steps"] > first["steps"]
+    changed = any(not torch.equal(first["model"][k], second["model"][k]) for k in first["model"])
+    assert changed  # it learned something (the weights moved)
+    assert (out / "progress.csv").read_text().count("\n") >= 2
