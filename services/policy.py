@@ -24,13 +24,17 @@ from aion_msgs import keys as K
 from .common import Node, ServiceConfig, run_main
 
 log = logging.getLogger("aion.policy")
-IMPLS = ("scripted",)
+IMPLS = ("scripted", "aion")
 
 
 @dataclass
 class PolicyConfig(ServiceConfig):
     impl: str = "scripted"
-    """Which policies fly: scripted (hand-written, for now the only one)."""
+    """scripted: the hand-written pilot; aion: trained AION-e then AION-g from the checkpoints below."""
+    g_checkpoint: str = "checkpoints/aion-g.pt"
+    """AION-g checkpoint (impl aion)."""
+    e_checkpoint: str = "checkpoints/aion-e.pt"
+    """AION-e checkpoint (impl aion); if missing, the scripted explorer stands in and the log says so."""
     inference_hz: float = 2.7
     """Upper bound on decisions per second (the paper's rate); 0 = unthrottled."""
 
@@ -41,20 +45,33 @@ class PolicyConfig(ServiceConfig):
             raise ValueError(f"inference_hz={self.inference_hz} must be >= 0")
 
 
-def make_policy(impl: str) -> DualPolicy:
-    return DualPolicy(ScriptedPolicy(allow_done=False), ScriptedPolicy(allow_done=True))
+def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "") -> DualPolicy:
+    if impl == "scripted":
+        return DualPolicy(ScriptedPolicy(allow_done=False), ScriptedPolicy(allow_done=True))
+    from pathlib import Path
+
+    from agents.aion_policy import AionPolicy
+
+    goal = AionPolicy(g_checkpoint)
+    if Path(e_checkpoint).exists():
+        return DualPolicy(AionPolicy(e_checkpoint), goal)
+    log.warning("no AION-e checkpoint at %s: the scripted explorer stands in for AION-e", e_checkpoint)
+    return DualPolicy(ScriptedPolicy(allow_done=False), goal)
 
 
 def obs_of(f: Features) -> dict[str, np.ndarray]:
-    return {"f_dist": f.f_dist, "f_roi": f.f_roi, "f_bbox": f.f_bbox, "f_semantic": f.f_semantic,
-            "detected": np.array([float(f.target_detected)], np.float32), "altitude": np.array([f.altitude_m], np.float32)}
+    obs = {"f_dist": f.f_dist, "f_roi": f.f_roi, "f_bbox": f.f_bbox, "f_semantic": f.f_semantic,
+           "detected": np.array([float(f.target_detected)], np.float32), "altitude": np.array([f.altitude_m], np.float32)}
+    if f.rgb is not None:
+        obs["rgb"] = f.rgb
+    return obs
 
 
 class PolicyService:
     def __init__(self, cfg: PolicyConfig, node: Node) -> None:
         self.cfg = cfg
         self.node = node
-        self.policy = make_policy(cfg.impl)
+        self.policy = make_policy(cfg.impl, cfg.g_checkpoint, cfg.e_checkpoint)
         self.features = node.subscribe(K.features(cfg.ns), Features, latest=True)
         self.episode_id = -1
         self.last_seq = -1

@@ -90,3 +90,13 @@ def test_training_entry_point_tiny_budget_and_resume(tmp_path, policy):
     changed = any(not torch.equal(first["model"][k], second["model"][k]) for k in first["model"])
     assert changed  # it learned something (the weights moved)
     assert (out / "progress.csv").read_text().count("\n") >= 2
+
+
+def test_evaluate_entry_point_tiny(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--g-checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    last = r.stdout.strip().splitlines()[-1]
+    assert last.startswith("eval: g_sr_seen=") and "dual_sr=" in last
+    md = (tmp_path / "table2_quick.md").read_text()
+    assert "scripted pilot" in md and "CR (collision rate)" in md

@@ -7,7 +7,7 @@ import sys
 import pytest
 
 MODULES = ["services.sim", "services.perception", "services.policy", "services.flight_control", "services.monitor",
-           "services.run_stack", "services.sweep", "sim.stats", "agents.demo"]
+           "services.run_stack", "services.sweep", "sim.stats", "agents.demo", "agents.train", "agents.evaluate"]
 
 
 @pytest.mark.parametrize("mod", MODULES)
