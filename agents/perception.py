@@ -56,19 +56,20 @@ class DetectorNoise:
         return cls(0.0, 0.0, 0.0, 1.0)
 
 
+@functools.lru_cache(maxsize=8)
+def _patch_base(shape: tuple[int, int], n_cls: int) -> np.ndarray:
+    """Per pixel: its 3x3 patch index times the class count (the bincount offset)."""
+    h, w = shape
+    ys = np.minimum(np.arange(h) * PATCH_GRID // h, PATCH_GRID - 1)
+    xs = np.minimum(np.arange(w) * PATCH_GRID // w, PATCH_GRID - 1)
+    return ((ys[:, None] * PATCH_GRID + xs[None, :]) * n_cls).ravel()
+
+
 class PerceptionBackend(Protocol):
     def reset(self, seed: int | None) -> None: ...
 
     def detect_target(self, rgb: np.ndarray, semantic: np.ndarray, target: str) -> np.ndarray | None:
         """Pixel box (x0, y0, x1, y1) of the target or None."""
-
-    @functools.lru_cache(maxsize=8)  # noqa: B019 - a handful of image sizes per process
-    def _patch_base(self, shape: tuple[int, int], n_cls: int) -> np.ndarray:
-        """Per pixel: its 3x3 patch index times the class count (the bincount offset)."""
-        h, w = shape
-        ys = np.minimum(np.arange(h) * PATCH_GRID // h, PATCH_GRID - 1)
-        xs = np.minimum(np.arange(w) * PATCH_GRID // w, PATCH_GRID - 1)
-        return ((ys[:, None] * PATCH_GRID + xs[None, :]) * n_cls).ravel()
 
     def patch_similarity(self, rgb: np.ndarray, semantic: np.ndarray, target_embedding: np.ndarray) -> np.ndarray:
         """3x3 cosine similarities, row-major from the top-left patch."""
@@ -117,18 +118,10 @@ class SimPerception:
             return np.array([x0, y0, x0 + bw, y0 + bh])
         return None
 
-    @functools.lru_cache(maxsize=8)  # noqa: B019 - a handful of image sizes per process
-    def _patch_base(self, shape: tuple[int, int], n_cls: int) -> np.ndarray:
-        """Per pixel: its 3x3 patch index times the class count (the bincount offset)."""
-        h, w = shape
-        ys = np.minimum(np.arange(h) * PATCH_GRID // h, PATCH_GRID - 1)
-        xs = np.minimum(np.arange(w) * PATCH_GRID // w, PATCH_GRID - 1)
-        return ((ys[:, None] * PATCH_GRID + xs[None, :]) * n_cls).ravel()
-
     def patch_similarity(self, rgb: np.ndarray, semantic: np.ndarray, target_embedding: np.ndarray) -> np.ndarray:
         n_cls = len(self._class_emb)
         codes = np.where(semantic >= 0, semantic, n_cls - 1)
-        base = self._patch_base(semantic.shape, n_cls)
+        base = _patch_base(semantic.shape, n_cls)
         hist = np.bincount(base + codes.ravel(), minlength=PATCH_GRID * PATCH_GRID * n_cls)
         weights = hist.reshape(PATCH_GRID * PATCH_GRID, n_cls).astype(np.float32)
         vec = weights @ self._class_emb
