@@ -208,6 +208,9 @@ def train(cfg: TrainConfig) -> Path:
         p.start()
     log_path = out / "progress.csv"
     new_log = not log_path.exists()
+    from torch.utils.tensorboard import SummaryWriter
+
+    tb = SummaryWriter(log_dir=str(out / "tb"), purge_step=start)
     recent: list[tuple] = []
     t0 = time.monotonic()
     next_ckpt = start + cfg.checkpoint_every
@@ -231,6 +234,9 @@ def train(cfg: TrainConfig) -> Path:
                 bar.set_postfix(sr=f"{sr:.0f}%", ret=f"{ret:.2f}", eps=episodes)
                 w.writerow([steps, round(time.monotonic() - t0, 1), episodes, round(sr, 2), round(ret, 4), round(length, 1), round(fcr, 4)])
                 f.flush()
+                for tag, v in (("recent/sr", sr), ("recent/return", ret), ("recent/episode_length", length), ("recent/fcr", fcr)):
+                    if math.isfinite(v):
+                        tb.add_scalar(tag, v, steps)
             bar.update(steps - last)
             last = steps
             if steps >= next_ckpt:
@@ -242,8 +248,39 @@ def train(cfg: TrainConfig) -> Path:
             if p.exitcode not in (0, None):
                 raise RuntimeError(f"a training worker exited with code {p.exitcode}")
     save_checkpoint(ckpt, model, optim, counter.value, cfg, [])
+    tb.close()
+    plot_curve(log_path, out / "learning_curve.png")
     print(f"{counter.value} steps in {time.monotonic() - t0:.0f} s; checkpoint {ckpt}; log {log_path}")
     return ckpt
+
+
+def plot_curve(log_path: Path, png: Path) -> None:
+    """Learning curve (recent SR and return against steps) from progress.csv."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(log_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return
+    steps = [int(r["steps"]) for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(steps, [float(r["recent_sr"]) for r in rows], label="recent SR (%)")
+    ax2 = ax.twinx()
+    ax2.plot(steps, [float(r["recent_return"]) for r in rows], color="tab:orange", label="recent return")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("SR (%)")
+    ax2.set_ylabel("return")
+    ax.set_title(log_path.parent.name)
+    fig.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    fd, tmp = tempfile.mkstemp(dir=png.parent, suffix=".png")
+    os.close(fd)
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, png)
 
 
 def main(argv: list[str] | None = None) -> None:

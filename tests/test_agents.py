@@ -100,3 +100,11 @@ def test_evaluate_entry_point_tiny(tmp_path):
     assert last.startswith("eval: g_sr_seen=") and "dual_sr=" in last
     md = (tmp_path / "table2_quick.md").read_text()
     assert "scripted pilot" in md and "CR (collision rate)" in md
+
+
+def test_training_writes_tensorboard_and_curve(tmp_path):
+    out = tmp_path / "tb-run"
+    r = subprocess.run([sys.executable, "-m", "agents.train", "--policy", "g", "--workers", "1", "--rollout", "8", "--total-steps", "24", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert any((out / "tb").iterdir()) and (out / "learning_curve.png").stat().st_size > 1000
