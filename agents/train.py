@@ -18,6 +18,7 @@ import csv
 import dataclasses
 import math
 import os
+import signal
 import tempfile
 import time
 from dataclasses import dataclass
@@ -100,7 +101,10 @@ class SharedAdam(torch.optim.Adam):
                     v.share_memory_()
 
 
-def worker(rank: int, cfg: TrainConfig, shared: AionNet, optim: SharedAdam, counter: Any, lock: Any, stats: Any) -> None:
+def worker(rank: int, cfg: TrainConfig, shared: AionNet, optim: SharedAdam, counter: Any, lock: Any, stats: Any, stop: Any) -> None:
+    parent = os.getppid()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the trainer decides when to stop
     torch.set_num_threads(1)
     torch.manual_seed(cfg.seed + rank)
     env, unseen = make_env(cfg, rank)
@@ -111,7 +115,9 @@ def worker(rank: int, cfg: TrainConfig, shared: AionNet, optim: SharedAdam, coun
     state = local.initial_state()
     prev_a = torch.tensor([n_act])
     ep_ret, ep_len = 0.0, 0
-    while counter.value < cfg.total_steps:
+    while counter.value < cfg.total_steps and not stop.is_set():
+        if os.getppid() != parent:
+            return  # the trainer died: do not train on as an orphan
         local.load_state_dict(shared.state_dict())
         state = (state[0].detach(), state[1].detach())
         logps, values, rewards, entropies = [], [], [], []
@@ -203,7 +209,14 @@ def train(cfg: TrainConfig) -> Path:
     counter = ctx.Value("l", start)
     lock = ctx.Lock()
     stats = ctx.Queue()
-    procs = [ctx.Process(target=worker, args=(r, cfg, model, optim, counter, lock, stats), daemon=True) for r in range(cfg.workers)]
+    stop = ctx.Event()
+    procs = [ctx.Process(target=worker, args=(r, cfg, model, optim, counter, lock, stats, stop), daemon=True) for r in range(cfg.workers)]
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop.set()  # workers finish their rollout; the checkpoint below is then written
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
     for p in procs:
         p.start()
     log_path = out / "progress.csv"
@@ -245,9 +258,10 @@ def train(cfg: TrainConfig) -> Path:
                 next_ckpt += cfg.checkpoint_every
         for p in procs:
             p.join()
-            if p.exitcode not in (0, None):
-                raise RuntimeError(f"a training worker exited with code {p.exitcode}")
-    save_checkpoint(ckpt, model, optim, counter.value, cfg, [])
+    save_checkpoint(ckpt, model, optim, counter.value, cfg, [])  # whatever happened, keep what was learned
+    failed = [p.exitcode for p in procs if p.exitcode not in (0, None)]
+    if failed and not stop.is_set():
+        raise RuntimeError(f"training workers exited with codes {failed}; checkpoint kept at {ckpt}")
     tb.close()
     plot_curve(log_path, out / "learning_curve.png")
     print(f"{counter.value} steps in {time.monotonic() - t0:.0f} s; checkpoint {ckpt}; log {log_path}")
