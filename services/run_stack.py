@@ -60,6 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
     ap.add_argument("--inference-hz", type=float, default=2.7, help="policy rate cap (default %(default)s)")
     ap.add_argument("--flight-backend", default="pymavlink", choices=["pymavlink", "mavsdk"], help="MAVLink library of flight control")
+    ap.add_argument("--impl", default="auto", choices=["auto", "aion", "scripted"],
+                    help="policies: aion (shipped checkpoints), scripted, or auto = aion when checkpoints/aion-g.pt exists (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/stack"), help="logs, latency JSON/CSV and results (default %(default)s)")
     ap.add_argument("--ns", default="aion", help="Zenoh key namespace (default %(default)s)")
     args = ap.parse_args(argv)
@@ -70,10 +72,11 @@ def main(argv: list[str] | None = None) -> int:
         episodes = episode_list(args.scene, args.episodes, args.seed)
     except ValueError as e:
         ap.error(str(e))
+    impl = args.impl if args.impl != "auto" else ("aion" if Path("checkpoints/aion-g.pt").exists() else "scripted")
     spec = StackSpec(
         ns=args.ns,
         zenoh_port=DEFAULT_ZENOH_PORT if _port_free(DEFAULT_ZENOH_PORT) else free_port(),
-        extra={"policy": ["--inference-hz", str(args.inference_hz)], "flight_control": ["--backend", args.flight_backend]},
+        extra={"policy": ["--inference-hz", str(args.inference_hz), "--impl", impl], "flight_control": ["--backend", args.flight_backend]},
         log_dir=args.out / "logs",
     )
     print(f"starting sim, perception, policy, flight_control (logs in {spec.log_dir}) ...", flush=True)
@@ -104,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
         rate = mon.actions / ep_time if ep_time > 0 else 0.0
         js, cs = mon.write(args.out)
     s = summarize(records)
-    print(f"\n{len(records)} episodes in {args.scene} (held-out), unseen targets, dual policy = scripted pilot (no learned policy yet)")
+    who = "scripted pilot (no learned policy)" if impl == "scripted" else "AION-g from checkpoints/aion-g.pt (AION-e from checkpoints/aion-e.pt, else the scripted explorer)"
+    print(f"\n{len(records)} episodes in {args.scene} (held-out), unseen targets, dual policy: {who}")
     print(f"  SR {s['sr']:.1f} %  SPL {s['spl']:.1f} %  CR {s['cr']:.1f} %  FCR {s.get('fcr', float('nan')):.1f} %")
     print(f"  inference rate {rate:.2f} Hz (cap {args.inference_hz} Hz)")
     for hop in ("frame_to_features", "frame_to_action", "frame_to_setpoint"):

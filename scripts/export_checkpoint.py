@@ -1,0 +1,33 @@
+"""Strip a training checkpoint to what a policy needs (weights, network config, steps, training config).
+
+    python scripts/export_checkpoint.py runs/train-g/checkpoint.pt checkpoints/aion-g.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("src", type=Path, help="training checkpoint (agents.train)")
+    ap.add_argument("dst", type=Path, help="policy checkpoint to write")
+    args = ap.parse_args()
+    data = torch.load(args.src, map_location="cpu", weights_only=True)
+    slim = {k: data[k] for k in ("model", "net", "steps", "train")}
+    args.dst.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=args.dst.parent, suffix=".tmp")
+    os.close(fd)
+    torch.save(slim, tmp)
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, args.dst)
+    print(f"wrote {args.dst} ({args.dst.stat().st_size / 1e6:.1f} MB, {slim['steps']} training steps)")
+
+
+if __name__ == "__main__":
+    main()
