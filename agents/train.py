@@ -59,6 +59,9 @@ class TrainConfig:
     """Steps between checkpoints."""
     out: str = ""
     """Output folder (default runs/train-<policy>)."""
+    init_from: str = ""
+    """A policy checkpoint (e.g. checkpoints/aion-g.pt) to start from when --out holds no training
+    checkpoint: its weights and step count, with a fresh optimiser."""
 
     def __post_init__(self) -> None:
         if self.policy not in ("g", "e"):
@@ -200,6 +203,13 @@ def train(cfg: TrainConfig) -> Path:
         optim.load_state_dict(data["optim"])
         start = int(data["steps"])
         print(f"resuming from {ckpt} at {start} steps")
+    elif cfg.init_from:
+        data = load_checkpoint(Path(cfg.init_from))
+        if data["net"]["kind"] != cfg.policy:
+            raise ValueError(f"init_from {cfg.init_from!r} is an AION-{data['net']['kind']} checkpoint, not AION-{cfg.policy}")
+        model.load_state_dict(data["model"])
+        start = int(data["steps"])
+        print(f"starting from the weights of {cfg.init_from} ({start} steps), fresh optimiser")
     model.share_memory()
     for st in optim.state.values():
         for v in st.values():
