@@ -183,7 +183,6 @@ class Inbox(Generic[M]):
         self.sub = node.session.declare_subscriber(key, hand_over)
         self._pending: list[tuple[int, int, M]] = []
         self._n = 0
-        self.received = 0
         self.seen: dict[str, int] = {}  # source -> highest header.seq received (lockstep barrier)
         self.allowed: dict[str, int] = {}  # lockstep: source -> highest seq this tick may process
         self._held: list[M] = []  # lockstep: arrived, not yet announced by the clock
@@ -195,7 +194,6 @@ class Inbox(Generic[M]):
             msg = self.node.decode(self.key, self.cls, sample.payload.to_bytes())
             if msg is None:
                 continue
-            self.received += 1
             hdr = getattr(msg, "header", None)
             if hdr is not None:
                 self.seen[hdr.source] = max(self.seen.get(hdr.source, -1), hdr.seq)

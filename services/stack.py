@@ -21,7 +21,7 @@ from typing import Any
 
 import zenoh
 
-from aion_msgs import EpisodeCommand, EpisodeResult, Health, MessageError
+from aion_msgs import EpisodeCommand, EpisodeResult, Health
 from aion_msgs import keys as K
 
 from .common import Node, ServiceConfig, free_port
@@ -162,11 +162,6 @@ class Stack:
         assert self.node is not None
         return ResultWaiter(self.node, self.spec.ns)
 
-    def run_episode(self, scene_id: str, target: str, seed: int, max_steps: int, waiter: ResultWaiter, timeout_s: float) -> EpisodeResult:
-        assert self.node is not None
-        ack = self.command(EpisodeCommand(header=self.node.header("cmd"), command="reset", scene_id=scene_id, target_class=target, seed=seed, max_steps=max_steps))
-        return waiter.wait(ack.episode_id, timeout_s)
-
 
 class ResultWaiter:
     def __init__(self, node: Node, ns: str) -> None:
@@ -207,4 +202,4 @@ def raw_put(node: Node, key: str, payload: bytes) -> None:
     node.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
-__all__ = ["ROLES", "MessageError", "ResultWaiter", "Stack", "StackSpec", "raw_put"]
+__all__ = ["ROLES", "ResultWaiter", "Stack", "StackSpec", "raw_put"]

@@ -148,12 +148,6 @@ class SceneSpec:
     def instances_of(self, class_name: str) -> list[SceneObject]:
         return [o for o in self.objects if o.class_name == class_name]
 
-    def object(self, instance_id: int) -> SceneObject:
-        for o in self.objects:
-            if o.instance_id == instance_id:
-                return o
-        raise KeyError(instance_id)
-
     def target_classes(self) -> list[str]:
         from .catalog import TARGETS
 

@@ -285,15 +285,15 @@ class World:
         return self.instance_to_class[instances + 1]
 
     # -- collision ----------------------------------------------------------------
-    def sphere_collides(self, position_m: np.ndarray, radius_m: float = DRONE_RADIUS_M) -> bool:
+    def sphere_collides(self, position_m: np.ndarray) -> bool:
         """True when a sphere of the drone's radius at ``position_m`` touches any solid."""
         pos = np.asarray(position_m, dtype=float)
         self.bc.resetBasePositionAndOrientation(self.probe, pos.tolist(), (0, 0, 0, 1))
-        r = radius_m + 1e-3
+        r = DRONE_RADIUS_M + 1e-3
         hits = self.bc.getOverlappingObjects((pos - r).tolist(), (pos + r).tolist()) or []
         for uid, _link in hits:
             if uid == self.probe:
                 continue
-            if self.bc.getClosestPoints(self.probe, uid, radius_m - DRONE_RADIUS_M):
+            if self.bc.getClosestPoints(self.probe, uid, 0.0):
                 return True
         return False
