@@ -1,4 +1,4 @@
-"""A trained AION-g or AION-e network as a policy: features in, action out.
+"""A trained network (AION-g, AION-e or a Table 2 baseline) as a policy: features in, action out.
 
 Checkpoints come from agents.train and are loaded with weights_only=True.
 """
@@ -10,33 +10,39 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .networks import AionNet, NetConfig, obs_to_tensors
+from .networks import NetConfig, make_net, obs_keys, obs_to_tensors
 
 
 class AionPolicy:
-    def __init__(self, checkpoint: str | Path, greedy: bool = True, seed: int = 0) -> None:
+    def __init__(self, checkpoint: str | Path, greedy: bool = True, seed: int = 0, no_done: bool = False) -> None:
         path = Path(checkpoint)
         if not path.exists():
             raise ValueError(f"checkpoint {str(path)!r} not found; train one with `make train-g` / `make train-e`")
         data = torch.load(path, map_location="cpu", weights_only=True)
-        self.net = AionNet(NetConfig(**data["net"]))
+        self.cfg = NetConfig(**data["net"])
+        self.net = make_net(self.cfg)
         self.net.load_state_dict(data["model"])
         self.net.eval()
-        self.name = f"aion-{self.net.cfg.kind}"
+        self.keys = obs_keys(self.cfg)
+        self.name = f"aion-{self.cfg.kind}" if self.cfg.arch == "aion" else self.cfg.arch
         self.steps_trained = int(data.get("steps", 0))
         self.greedy = greedy
+        self.no_done = no_done and self.cfg.n_actions == 6
+        """Mask Done (exploration runs of a goal policy: 150 steps that never end early)."""
         self.gen = torch.Generator().manual_seed(seed)
         self.reset()
 
     def reset(self) -> None:
         self.state = self.net.initial_state()
-        self.prev = torch.tensor([self.net.cfg.n_actions])
+        self.prev = torch.tensor([self.cfg.n_actions])
 
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray]) -> int:
-        if self.net.cfg.rgb and "rgb" not in obs:
-            raise ValueError("this policy needs the 64x64 RGB thumbnail in the features (perception --rgb-size 64)")
-        logits, _, self.state = self.net(obs_to_tensors(obs), self.prev, self.state)
+        if missing := [k for k in self.keys if k not in obs]:
+            raise ValueError(f"{self.name} needs {missing} in its observation (rgb: perception --rgb-size 64; f_objects: perception --objects)")
+        logits, _, self.state = self.net(obs_to_tensors(obs, self.keys), self.prev, self.state)
+        if self.no_done:
+            logits[:, 5] = -torch.inf
         if self.greedy:
             a = int(torch.argmax(logits, dim=1).item())
         else:

@@ -4,7 +4,8 @@ trajectory plots.
 
     python -m agents.demo [--episodes N] [--seed S] [--out DIR]
 
-This stands in for ``make run-stack`` until the Zenoh services exist.
+The quickest look at the simulator and the features without any trained
+weights; ``make run-stack`` flies the trained policies through the services.
 """
 
 from __future__ import annotations
@@ -12,19 +13,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from tqdm import tqdm
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
+from sim import catalog, rooms
+from sim.envs import EnvConfig, ObjectNavEnv
+from sim.metrics import CR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
 
-from sim import catalog, rooms  # noqa: E402
-from sim.envs import EnvConfig, ObjectNavEnv  # noqa: E402
-from sim.metrics import CR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize  # noqa: E402
-
-from .scripted import ScriptedPolicy  # noqa: E402
-from .wrappers import AionFeatures  # noqa: E402
+from .figures import Track, plot_tracks
+from .scripted import ScriptedPolicy
+from .wrappers import AionFeatures
 
 
 def run(episodes: int, seed: int, out: Path) -> dict[str, float]:
@@ -47,7 +45,8 @@ def run(episodes: int, seed: int, out: Path) -> dict[str, float]:
             done = term or trunc
         rec = EpisodeRecord(info["success"], info["shortest_path_m"], info["path_length_m"], info["collisions"], info["move_steps"])
         records.append(rec)
-        tracks.append((scene, target, np.array(track), env.unwrapped.world.spec, rec))  # type: ignore[attr-defined]
+        spec = env.unwrapped.world.spec  # type: ignore[attr-defined]
+        tracks.append(Track(spec, np.array(track), f"{scene} -> {target} ({'success' if rec.success else 'fail'})", target))
         tqdm.write(f"  {scene:16s} {target:12s} success={rec.success!s:5s} steps={info['steps']:3d} "
                    f"path={rec.path_length_m:5.2f} m shortest={rec.shortest_path_m:5.2f} m collisions={rec.collisions}")
     env.close()
@@ -56,34 +55,9 @@ def run(episodes: int, seed: int, out: Path) -> dict[str, float]:
     print(f"  SR {s['sr']:.1f} %   SPL {s['spl']:.1f} %   CR {s['cr']:.1f} %")
     print(f"  {CR_DEFINITION}\n  {SPL_DEFINITION}")
     out.mkdir(parents=True, exist_ok=True)
-    plot(tracks, out / "demo_trajectories.png")
+    plot_tracks(tracks, out / "demo_trajectories.png")
     print(f"  trajectories: {out / 'demo_trajectories.png'}")
     return s
-
-
-def plot(tracks, path: Path) -> None:
-    n = len(tracks)
-    cols = min(4, n)
-    rows = (n + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 4 * rows), squeeze=False)
-    for ax, (scene, target, tr, spec, rec) in zip(axes.ravel(), tracks, strict=False):
-        for o in spec.objects:
-            lo, hi = o.aabb()
-            is_t = o.class_name == target
-            ax.add_patch(plt.Rectangle(lo[:2], *(hi - lo)[:2], color="red" if is_t else "0.6", alpha=0.9 if is_t else 0.4))
-        x0, y0, x1, y1 = spec.bounds_xy
-        ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], "k-")
-        ax.plot(tr[:, 0], tr[:, 1], "b.-", ms=3)
-        ax.plot(tr[0, 0], tr[0, 1], "go")
-        ax.set_title(f"{scene} -> {target} ({'success' if rec.success else 'fail'})", fontsize=9)
-        ax.set_aspect("equal")
-    for ax in axes.ravel()[n:]:
-        ax.axis("off")
-    fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=80)
-    plt.close(fig)
-    tmp.replace(path)
 
 
 def main() -> None:

@@ -1,14 +1,22 @@
-"""Evaluation in the paper's table formats; results under results/ (Markdown + CSV).
+"""Evaluation in the paper's table formats; results under results/ (Markdown + CSV + PNG).
 
-    python -m agents.evaluate [--quick] [--g-checkpoint checkpoints/aion-g.pt]
+    python -m agents.evaluate [--quick] [--tables 2,3,4,5] [--checkpoints checkpoints]
 
-Table 2 format: SR/SPL/CR of goal-reaching policies on the test rooms (21-30
-of each type), seen and unseen classes, both splits, over the committed
-episode list (data/episodes/objectnav_test.json, 150 per room type; --quick
-takes the first 10 per type). Rows: AION-g (when a checkpoint exists) and the
-scripted pilot as a reference floor. Tables 3-5 (ablations, exploration,
-dual policy) come with their training runs. The last line is machine-readable;
-figures not computed yet print as nan.
+Table 2: SR/SPL/CR of the goal-reaching policies (AION-g, the baselines with a
+checkpoint, the scripted pilot as a floor) on the test rooms (21-30 of each
+type), seen and unseen classes, both splits, over the committed episode list
+(data/episodes/objectnav_test.json, 150 per room type; --quick: 10).
+Table 3: AION-g against its ablations (checkpoints/ablations/*.pt, made with
+`make train-g ARGS="--no-input bbox"` and the like), same episodes, 18/4.
+Table 4: FCR/CR of AION-e against the goal policies in the held-out houses,
+150 steps, the target set to a class absent from the house (paper: 5 runs
+per house; --quick: 2).
+Table 5: the dual policy through the four-service stack (services.dual_eval,
+run as its own process: the services sit above agents).
+Trajectory figures: trajectories_rooms.png (AION-g, per room type) and
+trajectories_houses.png (AION-e and AION-g, per house).
+
+The last line is machine-readable; a figure not computed prints as nan.
 """
 
 from __future__ import annotations
@@ -18,20 +26,29 @@ import csv
 import json
 import math
 import os
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
-from sim import catalog
-from sim.envs import EnvConfig, ObjectNavEnv
-from sim.metrics import CR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
+from sim import catalog, houses
+from sim.envs import EnvConfig, ExplorationEnv, ObjectNavEnv, load_scene
+from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
 
+from .baselines import ARCHS, LABELS
+from .figures import Track, plot_tracks
 from .scripted import ScriptedPolicy
 from .wrappers import AionFeatures
 
 EPISODES = Path(__file__).resolve().parent.parent / "data" / "episodes" / "objectnav_test.json"
-SUMMARY_KEYS = ("g_sr_seen", "g_sr_unseen", "g_spl_seen", "g_spl_unseen", "g_cr", "e_fcr_min", "e_cr_max", "g_fcr_max", "dual_sr")
+SUMMARY_KEYS = ("g_sr_seen", "g_sr_unseen", "g_spl_seen", "g_spl_unseen", "g_cr", "e_fcr_min", "e_cr_max", "g_fcr_max", "dual_sr",
+                *(f"{a}_{m}" for a in ARCHS for m in ("sr_seen", "spl_seen", "cr")))
+NOTES = ("Perception: simulator masks through the detector-error model (as the reference builds f_bbox from ground truth); "
+         "f_semantic from MiniLM class-name embeddings instead of CLIP. Baselines: MiniLM embeddings instead of GloVe, "
+         "a CNN trained with the policy instead of frozen ResNet-18 features (agents/baselines.py).")
 
 
 def episode_list(per_type: int) -> list[dict]:
@@ -45,24 +62,42 @@ def episode_list(per_type: int) -> list[dict]:
     return out
 
 
-def run_policy(policy, episodes: list[dict], desc: str) -> list[tuple[dict, EpisodeRecord]]:  # noqa: ANN001
-    env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=tuple(sorted({e["scene_id"] for e in episodes})), max_steps=100)))
-    out = []
+def load_policy(path: Path, **kw):  # noqa: ANN003, ANN201
+    from .aion_policy import AionPolicy
+
+    return AionPolicy(path, **kw)
+
+
+def label_of(policy) -> str:  # noqa: ANN001
+    base = {"aion-g": "AION-g", "aion-e": "AION-e"}.get(policy.name) or f"{LABELS.get(policy.name, policy.name)} (w/ f_bbox)"
+    return f"{base} ({policy.steps_trained:,} steps)"
+
+
+def run_policy(policy, episodes: list[dict], desc: str, tracks_per_type: int = 0) -> tuple[list[tuple[dict, EpisodeRecord]], list[Track]]:  # noqa: ANN001
+    objects = getattr(policy, "cfg", None) is not None and policy.cfg.arch != "aion"
+    env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=tuple(sorted({e["scene_id"] for e in episodes})), max_steps=100)), objects=objects)
+    out, tracks, shown = [], [], dict.fromkeys(catalog.ROOM_TYPES, 0)
     for e in tqdm(episodes, desc=desc, unit="ep"):
         obs, info = env.reset(seed=e["seed"], options={"scene_id": e["scene_id"], "target_class": e["target_class"]})
         policy.reset()
-        done = False
+        poses, done = [info["pose"]], False
         while not done:
             obs, _, term, trunc, info = env.step(policy.act(obs))
+            poses.append(info["pose"])
             done = term or trunc
-        out.append((e, EpisodeRecord(info["success"], info["shortest_path_m"], info["path_length_m"], info["collisions"], info["move_steps"])))
+        rec = EpisodeRecord(info["success"], info["shortest_path_m"], info["path_length_m"], info["collisions"], info["move_steps"])
+        out.append((e, rec))
+        if shown[e["room_type"]] < tracks_per_type:
+            shown[e["room_type"]] += 1
+            spec = env.unwrapped.world.spec  # type: ignore[attr-defined]
+            tracks.append(Track(spec, np.array(poses), f"{e['scene_id']} -> {e['target_class']}: {'success' if rec.success else 'fail'}", e["target_class"]))
     env.close()
-    return out
+    return out, tracks
 
 
-def table2_rows(name: str, results: list[tuple[dict, EpisodeRecord]]) -> list[dict]:
+def split_rows(name: str, results: list[tuple[dict, EpisodeRecord]], splits: tuple[str, ...] = tuple(catalog.SPLITS)) -> list[dict]:
     rows = []
-    for split in catalog.SPLITS:
+    for split in splits:
         unseen = set(catalog.split_classes(split, "unseen"))
         row: dict[str, object] = {"model": name, "split": split}
         for which in ("seen", "unseen"):
@@ -73,29 +108,65 @@ def table2_rows(name: str, results: list[tuple[dict, EpisodeRecord]]) -> list[di
     return rows
 
 
-def write_table2(rows: list[dict], out: Path, quick: bool) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    lines = [
-        f"# Table 2 format: goal reaching on the test rooms ({'quick subset, 10' if quick else '150'} episodes per room type)",
-        "",
-        "| Model | Split | Seen SR | Seen SPL | Seen CR | Unseen SR | Unseen SPL | Unseen CR | n seen/unseen |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+def write_split_table(rows: list[dict], out: Path, stem: str, title: str) -> None:
+    lines = [f"# {title}", "",
+             "| Model | Split | Seen SR | Seen SPL | Seen CR | Unseen SR | Unseen SPL | Unseen CR | n seen/unseen |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['model']} | {r['split']} | {r['seen_sr']:.1f} | {r['seen_spl']:.1f} | {r['seen_cr']:.1f} | "
                      f"{r['unseen_sr']:.1f} | {r['unseen_spl']:.1f} | {r['unseen_cr']:.1f} | {r['seen_n']}/{r['unseen_n']} |")
-    lines += ["", CR_DEFINITION, "", SPL_DEFINITION, "",
-              "Perception: simulator masks through the detector-error model (as the reference builds f_bbox from ground truth); "
-              "f_semantic from MiniLM class-name embeddings instead of CLIP.", ""]
-    stem = "table2_quick" if quick else "table2"
+    lines += ["", CR_DEFINITION, "", SPL_DEFINITION, "", NOTES, ""]
     _atomic(out / f"{stem}.md", "\n".join(lines))
-    keys = list(rows[0])
-    fd, tmp = tempfile.mkstemp(dir=out, suffix=".csv")
-    with os.fdopen(fd, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, out / f"{stem}.csv")
+    _write_csv(out / f"{stem}.csv", rows)
+    print("\n".join(lines))
+
+
+def explore_target(house: str) -> str:
+    """A catalog class absent from the house (Sofa when it is, as in the paper's IsaacSim runs), so nothing ends the search."""
+    present = {o.class_name for o in load_scene(house).objects}
+    return next(c for c in ("Sofa", *catalog.CLASS_NAMES) if c not in present)
+
+
+def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = False) -> tuple[list[dict], list[Track]]:  # noqa: ANN001
+    """``runs`` seeded 150-step episodes per held-out house; FCR and CR per house."""
+    env = AionFeatures(ExplorationEnv(EnvConfig(scene_ids=tuple(houses.EVAL_HOUSES), max_steps=150, turn_deg=turn_deg, geodesics=False)), objects=objects)
+    rows, tracks = [], []
+    for house in houses.EVAL_HOUSES:
+        target = explore_target(house)
+        fcrs, coll, moves = [], 0, 0
+        for k in tqdm(range(runs), desc=f"{name} in {house}", unit="ep", leave=False):
+            obs, info = env.reset(seed=1000 + k, options={"scene_id": house, "target_class": target})
+            policy.reset()
+            poses, done = [info["pose"]], False
+            while not done:
+                obs, _, term, trunc, info = env.step(min(policy.act(obs), 4))
+                poses.append(info["pose"])
+                done = term or trunc
+            fcrs.append(100.0 * info["fcr"])
+            coll += info["collisions"]
+            moves += info["move_steps"]
+            if k == 0:
+                spec = env.unwrapped.world.spec  # type: ignore[attr-defined]
+                tracks.append(Track(spec, np.array(poses), f"{name}\n{house}: FCR {fcrs[-1]:.0f} %, {info['collisions']} collisions"))
+        rows.append({"model": name, "house": house, "target_absent": target, "runs": runs, "fcr": float(np.mean(fcrs)),
+                     "cr": 100.0 * coll / moves if moves else 0.0})
+    env.close()
+    return rows, tracks
+
+
+def write_table4(rows: list[dict], out: Path) -> None:
+    models = list(dict.fromkeys(r["model"] for r in rows))
+    hs = houses.EVAL_HOUSES
+    lines = [f"# Table 4 format: exploration in the held-out houses, 150 steps, target absent ({rows[0]['runs']} runs per house)", "",
+             "| Algorithm | " + " | ".join(f"{h} FCR | {h} CR" for h in hs) + " |", "|---|" + "---|---|" * len(hs)]
+    for m in models:
+        by = {r["house"]: r for r in rows if r["model"] == m}
+        lines.append(f"| {m} | " + " | ".join(f"{by[h]['fcr']:.1f} | {by[h]['cr']:.1f}" for h in hs) + " |")
+    lines += ["", FCR_DEFINITION, "", CR_DEFINITION, "",
+              "Discrete mode; each policy turns by the angle it was trained with (AION-e 15 deg, goal policies 30 deg); "
+              "a goal policy's Done is masked (exploration runs never end early).", ""]
+    _atomic(out / "table4.md", "\n".join(lines))
+    _write_csv(out / "table4.csv", rows)
     print("\n".join(lines))
 
 
@@ -106,33 +177,119 @@ def _atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".csv")
+    with os.fdopen(fd, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+
+
+def goal_checkpoints(ckpts: Path) -> list[Path]:
+    return [p for p in [ckpts / "aion-g.pt", *(ckpts / f"{a}.pt" for a in ARCHS)] if p.exists()]
+
+
+def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
+    episodes = episode_list(args.per_type)
+    quick = args.per_type < 150
+    rows, ablation_rows, g_results = [], [], None
+    for path in goal_checkpoints(args.checkpoints) if 2 in args.tables else []:
+        policy = load_policy(path)
+        res, tracks = run_policy(policy, episodes, label_of(policy), tracks_per_type=2 if policy.name == "aion-g" else 0)
+        rows += split_rows(label_of(policy), res)
+        r184 = rows[-2]
+        key = "g" if policy.name == "aion-g" else policy.name
+        summary |= {f"{key}_sr_seen": r184["seen_sr"], f"{key}_spl_seen": r184["seen_spl"], f"{key}_cr": (r184["seen_cr"] + r184["unseen_cr"]) / 2}
+        if policy.name == "aion-g":
+            g_results = res
+            summary |= {"g_sr_unseen": r184["unseen_sr"], "g_spl_unseen": r184["unseen_spl"]}
+            plot_tracks(tracks, args.out / "trajectories_rooms.png", suptitle=f"{label_of(policy)} in the test rooms (green start, X end)")
+    if 2 in args.tables:
+        if not (args.checkpoints / "aion-g.pt").exists():
+            print(f"no AION-g checkpoint in {args.checkpoints}: its rows are missing (train with `make train-g`)")
+        rows += split_rows("scripted pilot (reference floor, no learning)", run_policy(ScriptedPolicy(), episodes, "scripted")[0])
+        n = "quick subset, 10" if quick else "150"
+        write_split_table(rows, args.out, "table2_quick" if quick else "table2", f"Table 2 format: goal reaching on the test rooms ({n} episodes per room type)")
+    ablations = sorted((args.checkpoints / "ablations").glob("*.pt")) if 3 in args.tables else []
+    if ablations:
+        if g_results is None and (args.checkpoints / "aion-g.pt").exists():
+            g_results = run_policy(load_policy(args.checkpoints / "aion-g.pt"), episodes, "AION-g")[0]
+        if g_results is not None:
+            ablation_rows += split_rows(label_of(load_policy(args.checkpoints / "aion-g.pt")), g_results, ("18/4",))
+        for path in ablations:
+            policy = load_policy(path)
+            name = path.stem.replace("aion-g-", "w/o ").replace("-", " ")
+            ablation_rows += split_rows(f"{name} ({policy.steps_trained:,} steps)", run_policy(policy, episodes, name)[0], ("18/4",))
+        write_split_table(ablation_rows, args.out, "table3_quick" if quick else "table3", "Table 3 format: ablations of AION-g's inputs and reward terms (18/4)")
+    elif 3 in args.tables:
+        print(f"no ablation checkpoints in {args.checkpoints / 'ablations'}: Table 3 skipped "
+              "(train them with e.g. `make train-g ARGS=\"--no-input bbox --total-steps N\"`, then scripts/export_checkpoint.py)")
+
+
+def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
+    runs = args.explore_runs or (2 if args.quick else 5)
+    rows, tracks = [], []
+    e_path = args.checkpoints / "aion-e.pt"
+    if e_path.exists():
+        e = load_policy(e_path)
+        r, t = run_explore(e, label_of(e), runs, 15.0)
+        rows += r
+        tracks += t
+        summary |= {"e_fcr_min": min(x["fcr"] for x in r), "e_cr_max": max(x["cr"] for x in r)}
+    else:
+        print(f"no AION-e checkpoint at {e_path}: its rows are missing (train with `make train-e`)")
+    for path in [p for p in goal_checkpoints(args.checkpoints) if p.stem in ("aion-g", "mjo", "ssnet")]:
+        g = load_policy(path, no_done=True)
+        r, t = run_explore(g, label_of(g), runs, 30.0, objects=g.cfg.arch != "aion")
+        rows += r
+        if g.name == "aion-g":
+            tracks += t
+            summary["g_fcr_max"] = max(x["fcr"] for x in r)
+    r, _ = run_explore(ScriptedPolicy(allow_done=False), "scripted explorer (reference, no learning)", runs, 15.0)
+    rows += r
+    write_table4(rows, args.out)
+    if tracks:
+        plot_tracks(tracks, args.out / "trajectories_houses.png", cols=3, suptitle="Exploration in the held-out houses, 150 steps, target absent")
+
+
+def table_5(args: argparse.Namespace, summary: dict[str, float]) -> None:
+    cmd = [sys.executable, "-m", "services.dual_eval", "--episodes", str(args.dual_episodes or (1 if args.quick else 5)), "--out", str(args.out)]
+    r = subprocess.run(cmd, check=False)
+    if r.returncode != 0:
+        print(f"dual-policy evaluation failed (exit {r.returncode}): {' '.join(cmd)}")
+        return
+    overall = json.loads((args.out / "table5.json").read_text())["overall_sr"]
+    summary["dual_sr"] = overall.get("AION-e & AION-g", math.nan)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agents.evaluate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="10 episodes per room type instead of 150")
-    ap.add_argument("--per-type", type=int, default=0, help="episodes per room type (overrides --quick; default 150)")
-    ap.add_argument("--g-checkpoint", default="checkpoints/aion-g.pt", help="AION-g checkpoint (default %(default)s)")
+    ap.add_argument("--quick", action="store_true", help="a small seeded subset: 10 episodes per room type, 2 runs per house, 1 dual episode per target")
+    ap.add_argument("--per-type", type=int, default=0, help="Table 2/3 episodes per room type (overrides --quick; default 150)")
+    ap.add_argument("--tables", default="2,3,4,5", help="which tables to make (default %(default)s)")
+    ap.add_argument("--explore-runs", type=int, default=0, help="Table 4 runs per house (default 5, quick 2)")
+    ap.add_argument("--dual-episodes", type=int, default=0, help="Table 5 episodes per (house, target) (default 5, quick 1)")
+    ap.add_argument("--checkpoints", type=Path, default=Path("checkpoints"), help="folder of aion-g.pt, aion-e.pt, <baseline>.pt, ablations/ (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results"), help="output folder (default %(default)s)")
     args = ap.parse_args(argv)
-    per_type = args.per_type or (10 if args.quick else 150)
-    if not 1 <= per_type <= 150:
-        ap.error(f"--per-type {per_type} must be in 1..150")
-    args.quick = per_type < 150
-    episodes = episode_list(per_type)
-    rows = []
-    summary = {k: math.nan for k in SUMMARY_KEYS}
-    if Path(args.g_checkpoint).exists():
-        from .aion_policy import AionPolicy
-
-        g = AionPolicy(args.g_checkpoint)
-        res = run_policy(g, episodes, f"AION-g ({g.steps_trained} steps)")
-        rows += table2_rows(f"AION-g ({g.steps_trained:,} training steps)", res)
-        r184 = rows[-2]
-        summary |= {"g_sr_seen": r184["seen_sr"], "g_sr_unseen": r184["unseen_sr"], "g_spl_seen": r184["seen_spl"],
-                    "g_spl_unseen": r184["unseen_spl"], "g_cr": (r184["seen_cr"] + r184["unseen_cr"]) / 2}
-    else:
-        print(f"no AION-g checkpoint at {args.g_checkpoint}: its rows are missing (train with `make train-g`)")
-    rows += table2_rows("scripted pilot (reference floor, no learning)", run_policy(ScriptedPolicy(), episodes, "scripted"))
-    write_table2(rows, args.out, args.quick)
+    args.per_type = args.per_type or (10 if args.quick else 150)
+    if not 1 <= args.per_type <= 150:
+        ap.error(f"--per-type {args.per_type} must be in 1..150")
+    try:
+        args.tables = {int(t) for t in args.tables.split(",") if t}
+    except ValueError:
+        ap.error(f"--tables {args.tables!r} must be comma-separated numbers from 2, 3, 4, 5")
+    if not args.tables or not args.tables <= {2, 3, 4, 5}:
+        ap.error(f"--tables {sorted(args.tables)} must be a subset of [2, 3, 4, 5]")
+    args.out.mkdir(parents=True, exist_ok=True)
+    summary = dict.fromkeys(SUMMARY_KEYS, math.nan)
+    if args.tables & {2, 3}:
+        tables_2_3(args, summary)
+    if 4 in args.tables:
+        table_4(args, summary)
+    if 5 in args.tables:
+        table_5(args, summary)
     print("eval: " + " ".join(f"{k}={v:.1f}" for k, v in summary.items()))
     return 0
 

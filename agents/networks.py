@@ -20,12 +20,15 @@ import torch
 from torch import nn
 
 N_SECTORS = 30
+ARCHS = ("aion", "basemodel", "sceneprior", "mjo", "ssnet")
 
 
 @dataclass(frozen=True)
 class NetConfig:
     kind: str = "g"
     """g: goal reaching (6 actions); e: exploration (5 actions)."""
+    arch: str = "aion"
+    """aion, or a Table 2 baseline (agents.baselines.ARCHS: basemodel, sceneprior, mjo, ssnet; goal reaching only)."""
     rgb: bool = True
     semantic: bool = True
     bbox: bool = True
@@ -39,6 +42,10 @@ class NetConfig:
     def __post_init__(self) -> None:
         if self.kind not in ("g", "e"):
             raise ValueError(f"kind {self.kind!r} unknown; valid: ['e', 'g']")
+        if self.arch not in ARCHS:
+            raise ValueError(f"arch {self.arch!r} unknown; valid: {list(ARCHS)}")
+        if self.arch != "aion" and self.kind != "g":
+            raise ValueError(f"arch {self.arch!r} is a goal-reaching baseline: kind must be 'g', not {self.kind!r}")
 
     @property
     def n_actions(self) -> int:
@@ -95,7 +102,19 @@ def mlp(i: int, h: int, o: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(i, h), nn.ReLU(), nn.Linear(h, o), nn.ReLU())
 
 
-class AionNet(nn.Module):
+class PolicyNet(nn.Module):
+    """What the trainer, evaluation and the policy service rely on: forward(obs, prev_action, state)
+    -> (logits, value, state), an initial LSTM state and the config it was built from."""
+
+    cfg: NetConfig
+    input_size: int
+
+    def initial_state(self, batch: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+        z = torch.zeros(batch, self.cfg.hidden)
+        return z, z.clone()
+
+
+class AionNet(PolicyNet):
     def __init__(self, cfg: NetConfig) -> None:
         super().__init__()
         self.cfg = cfg
@@ -124,10 +143,6 @@ class AionNet(nn.Module):
         self.actor = nn.Linear(cfg.hidden, cfg.n_actions)
         self.critic = nn.Linear(cfg.hidden, 1)
 
-    def initial_state(self, batch: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
-        z = torch.zeros(batch, self.cfg.hidden)
-        return z, z.clone()
-
     def forward(
         self, obs: dict[str, torch.Tensor], prev_action: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]
     ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
@@ -147,6 +162,24 @@ class AionNet(nn.Module):
             parts.append(self.act_emb(prev_action))
         h, c = self.lstm(torch.cat(parts, dim=1), state)
         return self.actor(h), self.critic(h).squeeze(1), (h, c)
+
+
+def make_net(cfg: NetConfig) -> PolicyNet:
+    """The network a config names: AionNet, or one of the baselines (same forward signature)."""
+    if cfg.arch == "aion":
+        return AionNet(cfg)
+    from .baselines import BUILDERS
+
+    return BUILDERS[cfg.arch](cfg)
+
+
+def obs_keys(cfg: NetConfig) -> tuple[str, ...]:
+    """Observation entries the network reads (what a policy must be given)."""
+    if cfg.arch != "aion":
+        return ("rgb", "f_bbox", "f_objects", "target_embedding") if cfg.arch in ("basemodel", "sceneprior") else ("f_bbox", "f_objects", "target_embedding")
+    g = cfg.kind == "g"
+    used = {"rgb": cfg.rgb, "f_semantic": g and cfg.semantic, "f_bbox": g and cfg.bbox, "f_roi": not g and cfg.roi, "f_dist": cfg.dist}
+    return tuple(k for k, on in used.items() if on)
 
 
 def obs_to_tensors(obs: dict, keys: tuple[str, ...] = ("rgb", "f_semantic", "f_bbox", "f_roi", "f_dist")) -> dict[str, torch.Tensor]:

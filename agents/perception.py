@@ -21,6 +21,7 @@ from typing import Any, Protocol
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from sim import catalog
 
@@ -28,6 +29,8 @@ from .features import DepthGeometry, bbox_feature, bbox_from_mask, f_dist, f_roi
 from .text import STRUCTURE_NAME, TextEncoder
 
 PATCH_GRID = 3
+N_OBJECTS = len(catalog.CLASS_NAMES)
+"""Rows of the per-class object states (the baselines' detector output), in catalog order."""
 
 
 @dataclass(frozen=True)
@@ -74,6 +77,9 @@ class PerceptionBackend(Protocol):
     def patch_similarity(self, rgb: np.ndarray, semantic: np.ndarray, target_embedding: np.ndarray) -> np.ndarray:
         """3x3 cosine similarities, row-major from the top-left patch."""
 
+    def detect_objects(self, rgb: np.ndarray, semantic: np.ndarray) -> np.ndarray:
+        """Per catalog class (N_OBJECTS rows): [detected, box cx, box cy, area ratio], image-normalised."""
+
 
 class SimPerception:
     """Ground-truth masks + detector noise; class-name embeddings for patches."""
@@ -85,16 +91,36 @@ class SimPerception:
         emb = self.encoder.matrix(names)
         self._class_emb = emb  # row -1 (last) = structure
         self.rng = np.random.default_rng(seed)
+        self.objects_rng = np.random.default_rng(seed)
 
     def reset(self, seed: int | None) -> None:
         self.rng = np.random.default_rng(seed)
+        # its own stream, so object states never shift the target detector's noise
+        self.objects_rng = np.random.default_rng(None if seed is None else [seed, 1])
+
+    def _miss_rate(self, rgb: np.ndarray) -> float:
+        n = self.noise
+        return min(1.0, n.miss_rate * (n.dim_miss_factor if float(rgb.mean()) < n.dim_brightness else 1.0))
+
+    def detect_objects(self, rgb: np.ndarray, semantic: np.ndarray) -> np.ndarray:
+        h, w = semantic.shape
+        out = np.zeros((N_OBJECTS, 4), np.float32)
+        counts = np.bincount(semantic[semantic >= 0].ravel(), minlength=N_OBJECTS)
+        # one C pass for every class's bounding box (labels are class index + 1)
+        boxes = ndimage.find_objects(semantic + 1, max_label=N_OBJECTS)
+        kept = self.objects_rng.random(N_OBJECTS) >= self._miss_rate(rgb)
+        for c, sl in enumerate(boxes):
+            if sl is None or not kept[c]:
+                continue
+            ys, xs = sl
+            out[c] = (1.0, (xs.start + xs.stop) / (2 * w), (ys.start + ys.stop) / (2 * h), counts[c] / (h * w))
+        return out
 
     def detect_target(self, rgb: np.ndarray, semantic: np.ndarray, target: str) -> np.ndarray | None:
         n = self.noise
         mask = semantic == catalog.CLASS_INDEX[target]
         h, w = semantic.shape
-        dim = float(rgb.mean()) < n.dim_brightness
-        miss = min(1.0, n.miss_rate * (n.dim_miss_factor if dim else 1.0))
+        miss = self._miss_rate(rgb)
         if mask.any():
             if self.rng.random() < miss:
                 return None
@@ -143,8 +169,11 @@ def make_backend(name: str, **kwargs: Any) -> PerceptionBackend:
 class FeatureExtractor:
     """One frame in, the AION feature dict out; keeps the per-episode detection count."""
 
-    def __init__(self, geometry: DepthGeometry, backend: PerceptionBackend | None = None, encoder: TextEncoder | None = None, rgb_size: int = 64) -> None:
+    def __init__(self, geometry: DepthGeometry, backend: PerceptionBackend | None = None, encoder: TextEncoder | None = None, rgb_size: int = 64,
+                 objects: bool = False) -> None:
         self.geo = geometry
+        self.objects = objects
+        """Also output f_objects, the per-class states the object-graph baselines read."""
         self.encoder = encoder or TextEncoder()
         self.backend = backend or SimPerception(encoder=self.encoder)
         self.rgb_size = rgb_size
@@ -179,6 +208,8 @@ class FeatureExtractor:
             "f_semantic": self.backend.patch_similarity(rgb, semantic, self._target_emb),
             "detected": np.array([float(detected)], dtype=np.float32),
         }
+        if self.objects:
+            out["f_objects"] = self.backend.detect_objects(rgb, semantic)
         if self.rgb_size:
             out["rgb"] = cv2.resize(rgb, (self.rgb_size, self.rgb_size), interpolation=cv2.INTER_AREA)
         return out

@@ -31,13 +31,21 @@ import torch.multiprocessing as mp
 from torch import nn
 from tqdm import tqdm
 
-from .networks import AionNet, NetConfig, obs_to_tensors
+from .networks import NetConfig, PolicyNet, make_net, obs_keys, obs_to_tensors
+from .rewards import ExploreRewardConfig, GoalRewardConfig
 
 
 @dataclass
 class TrainConfig:
     policy: str = "g"
     """g: AION-g in iTHOR-style training rooms; e: AION-e in ProcTHOR-style training houses."""
+    arch: str = "aion"
+    """Network: aion, or a Table 2 baseline (basemodel, sceneprior, mjo, ssnet; with --policy g)."""
+    no_input: str = ""
+    """Ablation: comma-separated inputs to switch off (rgb, semantic, bbox, dist, roi, prev_action)."""
+    no_reward: str = ""
+    """Ablation: comma-separated reward terms to switch off (g: distance, parent, bbox, success, collision, step;
+    e: forward, direction, safety, step)."""
     total_steps: int = 200_000
     """Environment steps over all workers (paper: 1e7 for g, 4e6 for e; sized for 2 CPU cores here)."""
     workers: int = 2
@@ -69,8 +77,38 @@ class TrainConfig:
         for name in ("total_steps", "workers", "rollout", "max_episode_steps", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        self.net_config()  # validates arch and inputs
+        self.reward_config()
         if not self.out:
-            self.out = f"runs/train-{self.policy}"
+            self.out = f"runs/{self.run_name()}"
+
+    def run_name(self) -> str:
+        """train-g, train-e, train-mjo, train-g-no-bbox, ... (also the default output folder)."""
+        name = "train-" + (self.policy if self.arch == "aion" else self.arch)
+        for flag in (*_names(self.no_input), *_names(self.no_reward)):
+            name += f"-no-{flag}"
+        return name
+
+    def net_config(self) -> NetConfig:
+        off = _names(self.no_input)
+        known = {"rgb", "semantic", "bbox", "dist", "roi", "prev_action"}
+        if bad := off - known:
+            raise ValueError(f"no_input {sorted(bad)} unknown; valid: {sorted(known)}")
+        if off and self.arch != "aion":
+            raise ValueError(f"no_input ablates AION's inputs; arch {self.arch!r} has its own")
+        return NetConfig(kind=self.policy, arch=self.arch, **{k: False for k in off})  # type: ignore[arg-type]
+
+    def reward_config(self) -> GoalRewardConfig | ExploreRewardConfig:
+        cls = GoalRewardConfig if self.policy == "g" else ExploreRewardConfig
+        off = _names(self.no_reward)
+        known = {f.name for f in dataclasses.fields(cls)}
+        if bad := off - known:
+            raise ValueError(f"no_reward {sorted(bad)} unknown for policy {self.policy!r}; valid: {sorted(known)}")
+        return cls(**{k: False for k in off})
+
+
+def _names(csv_list: str) -> set[str]:
+    return {n.strip() for n in csv_list.split(",") if n.strip()}
 
 
 def make_env(cfg: TrainConfig, worker: int):  # noqa: ANN201
@@ -83,9 +121,10 @@ def make_env(cfg: TrainConfig, worker: int):  # noqa: ANN201
     if cfg.policy == "g":
         seen = catalog.split_classes(cfg.split, "seen")
         goal = ObjectNavEnv(EnvConfig(scene_ids=tuple(rooms.room_ids("train")), target_classes=seen, max_steps=cfg.max_episode_steps))
-        return GoalReward(AionFeatures(goal)), set(catalog.split_classes(cfg.split, "unseen"))
+        features = AionFeatures(goal, objects=cfg.arch != "aion")
+        return GoalReward(features, cfg.reward_config()), set(catalog.split_classes(cfg.split, "unseen"))  # type: ignore[arg-type]
     explore = ExplorationEnv(EnvConfig(scene_ids=tuple(houses.house_ids()), max_steps=150, turn_deg=15.0, geodesics=False))
-    return ExploreReward(AionFeatures(explore)), set()
+    return ExploreReward(AionFeatures(explore), cfg.reward_config()), set()  # type: ignore[arg-type]
 
 
 class SharedAdam(torch.optim.Adam):
@@ -104,15 +143,19 @@ class SharedAdam(torch.optim.Adam):
                     v.share_memory_()
 
 
-def worker(rank: int, cfg: TrainConfig, shared: AionNet, optim: SharedAdam, counter: Any, lock: Any, stats: Any, stop: Any) -> None:
+def worker(rank: int, cfg: TrainConfig, shared: PolicyNet, optim: SharedAdam, counter: Any, lock: Any, stats: Any, stop: Any) -> None:
     parent = os.getppid()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the trainer decides when to stop
     torch.set_num_threads(1)
     torch.manual_seed(cfg.seed + rank)
     env, unseen = make_env(cfg, rank)
-    local = AionNet(shared.cfg)
-    n_act = shared.cfg.n_actions
+    net_cfg = cfg.net_config()
+    local = make_net(net_cfg)
+    if (hide := getattr(local, "hide_objects", None)) is not None:
+        hide(sorted(unseen))  # zero-shot baselines never see unseen classes in their object list
+    keys = obs_keys(net_cfg)
+    n_act = net_cfg.n_actions
     obs, info = env.reset(seed=cfg.seed * 1000 + rank)
     assert info["target_class"] not in unseen, "an unseen class became a training target"
     state = local.initial_state()
@@ -126,7 +169,7 @@ def worker(rank: int, cfg: TrainConfig, shared: AionNet, optim: SharedAdam, coun
         logps, values, rewards, entropies = [], [], [], []
         done = False
         for _ in range(cfg.rollout):
-            logits, value, state = local(obs_to_tensors(obs), prev_a, state)
+            logits, value, state = local(obs_to_tensors(obs, keys), prev_a, state)
             dist = torch.distributions.Categorical(logits=logits)
             a = dist.sample()
             obs, r, term, trunc, info = env.step(int(a.item()))
@@ -147,7 +190,7 @@ def worker(rank: int, cfg: TrainConfig, shared: AionNet, optim: SharedAdam, coun
                 ep_ret, ep_len = 0.0, 0
                 break
         with torch.no_grad():
-            boot = 0.0 if done else float(local(obs_to_tensors(obs), prev_a, state)[1].item())
+            boot = 0.0 if done else float(local(obs_to_tensors(obs, keys), prev_a, state)[1].item())
         # GAE over the rollout, then the A3C loss, in plain sight
         R = torch.tensor([boot])
         gae = torch.zeros(1)
@@ -172,12 +215,12 @@ def worker(rank: int, cfg: TrainConfig, shared: AionNet, optim: SharedAdam, coun
             counter.value += len(rewards)
 
 
-def save_checkpoint(path: Path, model: AionNet, optim: SharedAdam, steps: int, cfg: TrainConfig, curve: list[dict]) -> None:
+def save_checkpoint(path: Path, model: PolicyNet, optim: SharedAdam, steps: int, cfg: TrainConfig, curve: list[dict]) -> None:
     payload = {
         "model": model.state_dict(),
         "optim": optim.state_dict(),
         "steps": steps,
-        "net": dataclasses.asdict(model.cfg),
+        "net": dataclasses.asdict(cfg.net_config()),
         "train": dataclasses.asdict(cfg),
     }
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
@@ -194,7 +237,7 @@ def train(cfg: TrainConfig) -> Path:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
-    model = AionNet(NetConfig(kind=cfg.policy))
+    model = make_net(cfg.net_config())
     optim = SharedAdam(model.parameters(), cfg.lr)
     start = 0
     if ckpt.exists():
@@ -205,8 +248,11 @@ def train(cfg: TrainConfig) -> Path:
         print(f"resuming from {ckpt} at {start} steps")
     elif cfg.init_from:
         data = load_checkpoint(Path(cfg.init_from))
-        if data["net"]["kind"] != cfg.policy:
-            raise ValueError(f"init_from {cfg.init_from!r} is an AION-{data['net']['kind']} checkpoint, not AION-{cfg.policy}")
+        theirs = NetConfig(**data["net"])
+        if (theirs.kind, theirs.arch) != (cfg.policy, cfg.arch):
+            raise ValueError(f"init_from {cfg.init_from!r} holds a {theirs.arch}-{theirs.kind} network, not {cfg.arch}-{cfg.policy}")
+        if theirs != cfg.net_config():
+            raise ValueError(f"init_from {cfg.init_from!r} has inputs {theirs}, this run wants {cfg.net_config()}")
         model.load_state_dict(data["model"])
         start = int(data["steps"])
         print(f"starting from the weights of {cfg.init_from} ({start} steps), fresh optimiser")
@@ -237,7 +283,7 @@ def train(cfg: TrainConfig) -> Path:
     recent: list[tuple] = []
     t0 = time.monotonic()
     next_ckpt = start + cfg.checkpoint_every
-    with open(log_path, "a", newline="") as f, tqdm(total=cfg.total_steps, initial=start, desc=f"train-{cfg.policy}", unit="step") as bar:
+    with open(log_path, "a", newline="") as f, tqdm(total=cfg.total_steps, initial=start, desc=cfg.run_name(), unit="step") as bar:
         w = csv.writer(f)
         if new_log:
             w.writerow(["steps", "wall_s", "episodes", "recent_sr", "recent_return", "recent_len", "recent_fcr"])

@@ -11,7 +11,7 @@ from gymnasium import spaces
 from sim.world import CameraConfig
 
 from .features import N_SECTORS, DepthGeometry
-from .perception import DetectorNoise, FeatureExtractor, SimPerception
+from .perception import N_OBJECTS, DetectorNoise, FeatureExtractor, SimPerception
 from .text import EMBED_DIM, TextEncoder
 
 
@@ -26,11 +26,11 @@ class AionFeatures(gym.Wrapper):
     reset options overrides it), so episodes stay reproducible.
     """
 
-    def __init__(self, env: gym.Env, noise: DetectorNoise | None = None, rgb_size: int = 64) -> None:
+    def __init__(self, env: gym.Env, noise: DetectorNoise | None = None, rgb_size: int = 64, objects: bool = False) -> None:
         super().__init__(env)
         camera: CameraConfig = env.unwrapped.config.camera  # type: ignore[attr-defined]
         encoder = TextEncoder()
-        self.extractor = FeatureExtractor(geometry_of(camera), SimPerception(noise, encoder), encoder, rgb_size)
+        self.extractor = FeatureExtractor(geometry_of(camera), SimPerception(noise, encoder), encoder, rgb_size, objects)
         f = np.float32
         obs: dict[str, spaces.Space] = {
             "f_dist": spaces.Box(0.0, 1.0, (N_SECTORS,), f),
@@ -41,6 +41,8 @@ class AionFeatures(gym.Wrapper):
             "target_embedding": spaces.Box(-1.0, 1.0, (EMBED_DIM,), f),
             "altitude": spaces.Box(0.0, 10.0, (1,), f),
         }
+        if objects:
+            obs["f_objects"] = spaces.Box(0.0, 1.0, (N_OBJECTS, 4), f)
         if rgb_size:
             obs["rgb"] = spaces.Box(0, 255, (rgb_size, rgb_size, 3), np.uint8)
         self.observation_space = spaces.Dict(obs)

@@ -136,6 +136,8 @@ class Features(Message):
     detection_count: int = field(int_spec(0, _U64), doc="frames with the target detected so far this episode")
     altitude_m: float = field(float_spec())
     rgb: np.ndarray | None = field(optional(array_spec("uint8", (None, None, 3))), default=None, doc="optional downsampled RGB for an f_rgb encoder in the policy")
+    f_objects: np.ndarray | None = field(optional(array_spec("float32", (None, 4), finite=True)), default=None,
+                                         doc="per catalog class: [detected, box cx, box cy, area ratio] (object-graph baselines)")
 
 
 @dataclass(frozen=True)

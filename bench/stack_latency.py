@@ -1,6 +1,6 @@
 """End-to-end latency through the four service processes against the same pipeline in one process.
 
-    python bench/stack_latency.py [--seconds 25] [--frames 300]
+    python bench/stack_latency.py [--seconds 10] [--frames 120] [--repeats 3]
 
 End to end = camera capture -> the setpoint of the action answering that frame
 written to the MAVLink socket. In process: render, RgbdFrame and Features
@@ -27,6 +27,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
+from agents.text import TextEncoder  # noqa: E402
 from aion_msgs import Action, CameraIntrinsics, EpisodeCommand, Features, Header, RgbdFrame  # noqa: E402
 from services.common import ServiceConfig, free_port  # noqa: E402
 from services.monitor import LatencyMonitor, percentiles  # noqa: E402
@@ -40,6 +41,7 @@ from sim.world import CameraConfig, World  # noqa: E402
 
 SCENE, TARGET = "Beechwood", "Laptop"
 REF_P50_RATIO, REF_P99_OVER_P50, REF_HZ, REF_RSS_MB = 1.2, 2.0, 30.0, 2048.0
+EMBEDDING = TextEncoder()(TARGET)
 
 
 class _FakeNode:
@@ -88,7 +90,7 @@ def in_process(frames: int) -> list[float]:
         feats = perception.handle(frame)
         assert feats is not None
         feats = Features.from_bytes(feats.to_bytes())
-        a = policy.act(obs_of(feats), feats.detection_count)
+        a = policy.act(obs_of(feats, EMBEDDING), feats.detection_count)
         act = Action.from_bytes(Action(header=node.header("a"), episode_id=1, action=int(a), policy="x", frame_seq=i, frame_stamp_ns=t0).to_bytes())
         fwd, up, yaw_rate = action_velocity(act.action)
         tx.mav.set_position_target_local_ned_send(0, 1, 1, 8, 1479, 0, 0, 0, fwd, 0, -up, 0, 0, 0, 0, -yaw_rate)
@@ -121,7 +123,7 @@ def across_processes(seconds: float, frame_hz: float, log_dir: Path) -> tuple[di
         t0 = time.monotonic()
         while time.monotonic() - t0 < seconds:
             mon.poll()
-            time.sleep(0.01)
+            time.sleep(0.05)  # the monitor batches its decoding, away from each hop
         mon.poll()
         rate = mon.actions / (time.monotonic() - t0)
         mem = rss_mb([p.pid for p in st.procs.values()])
@@ -131,29 +133,40 @@ def across_processes(seconds: float, frame_hz: float, log_dir: Path) -> tuple[di
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=25.0, help="seconds of flight per stack phase (default %(default)s)")
-    ap.add_argument("--frames", type=int, default=300, help="frames through the in-process pipeline (default %(default)s)")
+    ap.add_argument("--seconds", type=float, default=10.0, help="seconds of flight per stack phase (default %(default)s)")
+    ap.add_argument("--frames", type=int, default=120, help="frames through the in-process pipeline per repeat (default %(default)s)")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved in-process / 4-process repeats; medians reported (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/bench"), help="logs (default %(default)s)")
     args = ap.parse_args()
-    inproc = percentiles(in_process(args.frames))
-    lat, _, mem = across_processes(args.seconds, 10.0, args.out / "logs_10hz")
-    _, rate, _ = across_processes(args.seconds / 2, 60.0, args.out / "logs_60hz")
-    e2e = lat["frame_to_setpoint"]
-    ratio = e2e["p50"] / inproc["p50"]
-    p99_over = e2e["p99"] / e2e["p50"]
-    print(f"{'':34s}{'measured':>10s}{'reference':>11s}")
-    print(f"{'in-process p50 / p99 (ms)':34s}{inproc['p50']:10.1f} / {inproc['p99']:.1f}")
-    print(f"{'4 processes e2e p50 / p99 (ms)':34s}{e2e['p50']:10.1f} / {e2e['p99']:.1f}   (n={e2e['n']})")
-    for hop in ("frame_to_features", "frame_to_action"):
-        print(f"{'  ' + hop + ' p50 (ms)':34s}{lat[hop]['p50']:10.1f}")
-    print(f"{'p50 ratio (4 processes / 1)':34s}{ratio:10.2f}{'<= ' + str(REF_P50_RATIO):>11s}")
-    print(f"{'p99 / p50 (4 processes)':34s}{p99_over:10.2f}{'<= ' + str(REF_P99_OVER_P50):>11s}")
-    print(f"{'unthrottled inference (Hz)':34s}{rate:10.1f}{'>= ' + str(REF_HZ):>11s}   (frames at 60 Hz; paper: 2.7 Hz on a GPU with YOLO/CLIP/DINOv2)")
-    print(f"{'RSS of the 4 processes (MB)':34s}{mem:10.0f}{'< ' + str(int(REF_RSS_MB)):>11s}")
-    print("backends: perception=sim (masks + detector noise, MiniLM patch similarities), policy=scripted, flight=pymavlink")
+    # The machine is shared: each repeat pairs an in-process run with a 4-process run taken right
+    # after it, and the figures are medians over repeats (a ratio in one run, as the reference asks).
+    reps = []
+    for i in range(args.repeats):
+        inproc = percentiles(in_process(args.frames))
+        lat, _, mem = across_processes(args.seconds, 10.0, args.out / f"logs_10hz_{i}")
+        _, rate, _ = across_processes(args.seconds / 2, 60.0, args.out / f"logs_60hz_{i}")
+        e2e = lat["frame_to_setpoint"]
+        reps.append({"inproc_p50": inproc["p50"], "inproc_p99": inproc["p99"], "e2e_p50": e2e["p50"], "e2e_p99": e2e["p99"], "n": e2e["n"],
+                     "features_p50": lat["frame_to_features"]["p50"], "action_p50": lat["frame_to_action"]["p50"], "ratio": e2e["p50"] / inproc["p50"],
+                     "p99_over": e2e["p99"] / e2e["p50"], "rate": rate, "mem": mem})
+        r = reps[-1]
+        print(f"repeat {i + 1}/{args.repeats}: in-process p50 {r['inproc_p50']:.1f} ms, 4 processes p50 {r['e2e_p50']:.1f} / p99 {r['e2e_p99']:.1f} ms, "
+              f"ratio {r['ratio']:.2f}, unthrottled {r['rate']:.1f} Hz", flush=True)
+    m = {k: float(np.median([r[k] for r in reps])) for k in reps[0]}
+    print(f"\nmedians over {args.repeats} repeats{'':4s}{'measured':>10s}{'reference':>11s}")
+    print(f"{'in-process p50 / p99 (ms)':34s}{m['inproc_p50']:10.1f} / {m['inproc_p99']:.1f}")
+    print(f"{'4 processes e2e p50 / p99 (ms)':34s}{m['e2e_p50']:10.1f} / {m['e2e_p99']:.1f}   (n={int(sum(r['n'] for r in reps))})")
+    for hop, key in (("frame_to_features", "features_p50"), ("frame_to_action", "action_p50")):
+        print(f"{'  ' + hop + ' p50 (ms)':34s}{m[key]:10.1f}")
+    print(f"{'p50 ratio (4 processes / 1)':34s}{m['ratio']:10.2f}{'<= ' + str(REF_P50_RATIO):>11s}")
+    print(f"{'p99 / p50 (4 processes)':34s}{m['p99_over']:10.2f}{'<= ' + str(REF_P99_OVER_P50):>11s}")
+    print(f"{'unthrottled inference (Hz)':34s}{m['rate']:10.1f}{'>= ' + str(REF_HZ):>11s}   (frames at 60 Hz; paper: 2.7 Hz on a GPU with YOLO/CLIP/DINOv2)")
+    print(f"{'RSS of the 4 processes (MB)':34s}{m['mem']:10.0f}{'< ' + str(int(REF_RSS_MB)):>11s}")
+    print("backends: perception=sim (masks + detector noise, MiniLM patch similarities), policy=scripted, flight=pymavlink; "
+          f"render of the {SCENE} house is on both paths (capture stamp before rendering)")
     print(
-        f"stack_latency: e2e_p50_ms={e2e['p50']:.2f} e2e_p99_ms={e2e['p99']:.2f} inproc_p50_ms={inproc['p50']:.2f} "
-        f"p50_ratio={ratio:.3f} p99_over_p50={p99_over:.3f} unthrottled_hz={rate:.1f} rss_mb={mem:.0f}"
+        f"stack_latency: e2e_p50_ms={m['e2e_p50']:.2f} e2e_p99_ms={m['e2e_p99']:.2f} inproc_p50_ms={m['inproc_p50']:.2f} "
+        f"p50_ratio={m['ratio']:.3f} p99_over_p50={m['p99_over']:.3f} unthrottled_hz={m['rate']:.1f} rss_mb={m['mem']:.0f}"
     )
 
 

@@ -18,6 +18,7 @@ import logging
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 import typing
@@ -32,6 +33,7 @@ import zenoh
 from aion_msgs import Clock, ClockAck, Header, Health, Message, MessageError
 from aion_msgs import keys as K
 
+GIL_SWITCH_S = 0.0005
 log = logging.getLogger("aion")
 
 M = TypeVar("M", bound=Message)
@@ -286,6 +288,9 @@ class Node:
         logging.basicConfig(level=getattr(logging, cfg.log_level.upper(), logging.INFO), format=f"%(asctime)s {role} %(levelname)s %(message)s")
         self.role = role
         self.cfg = cfg
+        # A sample landing while the loop computes waits for the GIL up to the switch interval
+        # (5 ms by default); 0.5 ms keeps that hand-over off the latency budget.
+        sys.setswitchinterval(GIL_SWITCH_S)
         self.instance = cfg.instance or f"{role}-{os.getpid()}"
         self.injector = Injector(cfg.inject_delay_ms, cfg.inject_jitter_ms, cfg.inject_drop, cfg.inject_seed)
         self.counters: Counter[str] = Counter()

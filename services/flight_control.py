@@ -150,7 +150,6 @@ class FlightControl:
     def step(self, t_ns: int) -> None:
         if self.stream_start_ns is None:
             self.stream_start_ns = t_ns
-        self.link.poll()
         self._refresh_leader()
         for r in self.results.poll():
             self.finished.add(r.episode_id)
@@ -166,6 +165,7 @@ class FlightControl:
                 self.done_episodes.add(a.episode_id)
                 self._report_done(a)
         if not fresh and t_ns - self._last_sp_ns < 0.999e9 / self.cfg.setpoint_hz:
+            self.link.poll()  # telemetry is read between setpoints, never ahead of a new action
             return  # between stream setpoints; a new action goes out at once
         self._last_sp_ns = t_ns
         if self.episode_id in self.finished:
@@ -178,6 +178,7 @@ class FlightControl:
                 header=self.node.header("setpoint"), forward_m_s=ref[0], left_m_s=ref[1], up_m_s=ref[2], yaw_rate_rad_s=ref[3],
                 frame_seq=held.frame_seq, frame_stamp_ns=held.frame_stamp_ns,
             ))
+        self.link.poll()
         self._manage_mode(t_ns)
 
     def _manage_mode(self, t_ns: int) -> None:

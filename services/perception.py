@@ -77,7 +77,7 @@ class PerceptionService:
             kwargs: dict[str, object] = {"encoder": self.encoder}
             if self.cfg.backend == "sim":
                 kwargs["noise"] = DetectorNoise(self.cfg.miss_rate, self.cfg.box_jitter, self.cfg.false_positive_rate)
-            self.extractor = FeatureExtractor(geo, make_backend(self.cfg.backend, **kwargs), self.encoder, self.cfg.rgb_size)
+            self.extractor = FeatureExtractor(geo, make_backend(self.cfg.backend, **kwargs), self.encoder, self.cfg.rgb_size, objects=True)
             self._geo_key = key
             self.episode_id = -1
         return self.extractor
@@ -98,7 +98,7 @@ class PerceptionService:
             header=self.node.header("features"), episode_id=frame.episode_id, frame_seq=frame.header.seq,
             frame_stamp_ns=frame.header.stamp_ns, target_class=frame.target_class, f_dist=f["f_dist"], f_roi=f["f_roi"],
             f_bbox=f["f_bbox"], f_semantic=f["f_semantic"], target_detected=bool(f["detected"][0] > 0),
-            detection_count=ex.detection_count, altitude_m=frame.altitude_m, rgb=f.get("rgb"),
+            detection_count=ex.detection_count, altitude_m=frame.altitude_m, rgb=f.get("rgb"), f_objects=f["f_objects"],
         )
 
 

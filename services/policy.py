@@ -1,11 +1,13 @@
 """Policy service: features in, discrete actions out, at a capped inference rate.
 
-    python -m services.policy --impl scripted --inference-hz 2.7
+    python -m services.policy --impl aion --inference-hz 2.7
 
 The dual policy explores until the target has been detected in two frames,
-then goal-reaches. ``--impl scripted`` is the hand-written pilot of
-agents.scripted (no learning); trained checkpoints plug in with the policies
-issue. Each action carries the sequence number and capture stamp of the
+then goal-reaches. ``--impl aion`` flies AION-e then AION-g from their
+checkpoints; ``--impl mjo`` (or basemodel, sceneprior, ssnet) puts that
+Table 2 baseline in the goal-reaching seat (checkpoints/<impl>.pt) behind
+AION-e; ``--impl scripted`` is the hand-written pilot of agents.scripted (no
+learning). Each action carries the sequence number and capture stamp of the
 frame it answers.
 """
 
@@ -16,23 +18,26 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents.baselines import ARCHS
 from agents.dual import DualPolicy
 from agents.scripted import ScriptedPolicy
+from agents.text import TextEncoder
 from aion_msgs import Action, EpisodeResult, Features
 from aion_msgs import keys as K
 
 from .common import Node, ServiceConfig, run_main
 
 log = logging.getLogger("aion.policy")
-IMPLS = ("scripted", "aion")
+IMPLS = ("scripted", "aion", *ARCHS)
 
 
 @dataclass
 class PolicyConfig(ServiceConfig):
     impl: str = "scripted"
-    """scripted: the hand-written pilot; aion: trained AION-e then AION-g from the checkpoints below."""
-    g_checkpoint: str = "checkpoints/aion-g.pt"
-    """AION-g checkpoint (impl aion)."""
+    """scripted: the hand-written pilot; aion: trained AION-e then AION-g from the checkpoints below;
+    basemodel, sceneprior, mjo, ssnet: that baseline (checkpoints/<impl>.pt) reaches the goal after AION-e."""
+    g_checkpoint: str = ""
+    """Goal-reaching checkpoint (default checkpoints/aion-g.pt for aion, checkpoints/<impl>.pt for a baseline)."""
     e_checkpoint: str = "checkpoints/aion-e.pt"
     """AION-e checkpoint (impl aion); if missing, the scripted explorer stands in and the log says so."""
     inference_hz: float = 2.7
@@ -43,6 +48,8 @@ class PolicyConfig(ServiceConfig):
             raise ValueError(f"impl {self.impl!r} unknown; valid: {list(IMPLS)}")
         if self.inference_hz < 0:
             raise ValueError(f"inference_hz={self.inference_hz} must be >= 0")
+        if not self.g_checkpoint and self.impl != "scripted":
+            self.g_checkpoint = f"checkpoints/{'aion-g' if self.impl == 'aion' else self.impl}.pt"
 
 
 def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "") -> DualPolicy:
@@ -53,17 +60,21 @@ def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "") -> Du
     from agents.aion_policy import AionPolicy
 
     goal = AionPolicy(g_checkpoint)
+    if impl not in ("aion", goal.name):
+        raise ValueError(f"impl {impl!r} but {g_checkpoint!r} holds {goal.name!r}")
     if Path(e_checkpoint).exists():
         return DualPolicy(AionPolicy(e_checkpoint), goal)
     log.warning("no AION-e checkpoint at %s: the scripted explorer stands in for AION-e", e_checkpoint)
     return DualPolicy(ScriptedPolicy(allow_done=False), goal)
 
 
-def obs_of(f: Features) -> dict[str, np.ndarray]:
-    obs = {"f_dist": f.f_dist, "f_roi": f.f_roi, "f_bbox": f.f_bbox, "f_semantic": f.f_semantic,
+def obs_of(f: Features, target_embedding: np.ndarray) -> dict[str, np.ndarray]:
+    obs = {"target_embedding": target_embedding, "f_dist": f.f_dist, "f_roi": f.f_roi, "f_bbox": f.f_bbox, "f_semantic": f.f_semantic,
            "detected": np.array([float(f.target_detected)], np.float32), "altitude": np.array([f.altitude_m], np.float32)}
     if f.rgb is not None:
         obs["rgb"] = f.rgb
+    if f.f_objects is not None:
+        obs["f_objects"] = f.f_objects
     return obs
 
 
@@ -79,6 +90,8 @@ class PolicyService:
         self._pending: Features | None = None
         self.finished: set[int] = set()
         self.results = node.subscribe(K.episode_results(cfg.ns), EpisodeResult, latest=False)
+        self.encoder = TextEncoder()
+        self.target_embedding = np.zeros(0, np.float32)
 
     def step(self) -> Action | None:
         f = self.features.latest_msg()
@@ -91,12 +104,18 @@ class PolicyService:
             self._pending = f = None  # nothing to decide for an episode the judge has closed
         if f is not None and f.episode_id != self.episode_id:
             self.policy.reset()
+            try:
+                self.target_embedding = self.encoder(f.target_class)
+            except ValueError as e:  # a name the text model cannot take: the goal policy then sees zeros
+                self.node.counters["bad_target"] += 1
+                log.warning("cannot embed target %r: %s", f.target_class, e)
+                self.target_embedding = np.zeros(384, np.float32)
             self.episode_id = f.episode_id
             self.next_ok_ns = 0  # a new episode gets its first decision at once
         if f is None or self.node.now_ns() < self.next_ok_ns:
             return None
         self._pending = None
-        a = self.policy.act(obs_of(f), f.detection_count)
+        a = self.policy.act(obs_of(f, self.target_embedding), f.detection_count)
         if self.cfg.inference_hz > 0:
             self.next_ok_ns = self.node.now_ns() + int(1e9 / self.cfg.inference_hz)
         return Action(header=self.node.header("action"), episode_id=f.episode_id, action=int(a), policy=self.policy.active_name,

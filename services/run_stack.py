@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from agents.baselines import ARCHS, LABELS
 from sim import catalog, houses
 from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
@@ -60,8 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
     ap.add_argument("--inference-hz", type=float, default=2.7, help="policy rate cap (default %(default)s)")
     ap.add_argument("--flight-backend", default="pymavlink", choices=["pymavlink", "mavsdk"], help="MAVLink library of flight control")
-    ap.add_argument("--impl", default="auto", choices=["auto", "aion", "scripted"],
-                    help="policies: aion (shipped checkpoints), scripted, or auto = aion when checkpoints/aion-g.pt exists (default %(default)s)")
+    ap.add_argument("--impl", default="auto", choices=["auto", "aion", "scripted", *ARCHS],
+                    help="policies: aion (shipped checkpoints), scripted, a baseline (checkpoints/<name>.pt reaches the goal after AION-e), "
+                         "or auto = aion when checkpoints/aion-g.pt exists (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/stack"), help="logs, latency JSON/CSV and results (default %(default)s)")
     ap.add_argument("--ns", default="aion", help="Zenoh key namespace (default %(default)s)")
     args = ap.parse_args(argv)
@@ -107,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
         rate = mon.actions / ep_time if ep_time > 0 else 0.0
         js, cs = mon.write(args.out)
     s = summarize(records)
-    who = "scripted pilot (no learned policy)" if impl == "scripted" else "AION-g from checkpoints/aion-g.pt (AION-e from checkpoints/aion-e.pt, else the scripted explorer)"
+    goal = "AION-g from checkpoints/aion-g.pt" if impl == "aion" else f"{LABELS.get(impl, impl)} from checkpoints/{impl}.pt"
+    who = "scripted pilot (no learned policy)" if impl == "scripted" else f"{goal} (AION-e from checkpoints/aion-e.pt, else the scripted explorer)"
     print(f"\n{len(records)} episodes in {args.scene} (held-out), unseen targets, dual policy: {who}")
     print(f"  SR {s['sr']:.1f} %  SPL {s['spl']:.1f} %  CR {s['cr']:.1f} %  FCR {s.get('fcr', float('nan')):.1f} %")
     print(f"  inference rate {rate:.2f} Hz (cap {args.inference_hz} Hz)")

@@ -28,12 +28,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from aion_msgs import EpisodeCommand  # noqa: E402
+from aion_msgs import EpisodeCommand, EpisodeResult  # noqa: E402
 from sim import catalog, houses  # noqa: E402
 from sim.envs import load_scene  # noqa: E402
 from sim.metrics import CR_DEFINITION, EpisodeRecord, summarize  # noqa: E402
 
 from .monitor import LatencyMonitor  # noqa: E402
+from .policy import IMPLS  # noqa: E402
 from .stack import Stack, StackSpec  # noqa: E402
 
 
@@ -49,35 +50,54 @@ def episode_list(n: int, seed: int) -> list[tuple[str, str, int]]:
     return out
 
 
-def run_point(delay_ms: float, jitter_ms: float, hz: float, episodes: list[tuple[str, str, int]], max_steps: int, out: Path, bar: tqdm) -> dict:
+def record_of(r: EpisodeResult) -> EpisodeRecord:
+    return EpisodeRecord(r.success, r.shortest_path_m, r.path_length_m, r.collisions, r.move_steps, r.fcr)
+
+
+def fly_episodes(st: Stack, episodes: list[tuple[str, str, int]], max_steps: int, mon: LatencyMonitor, bar: tqdm, label: str) -> list[EpisodeResult]:
+    """Fly (scene, target, seed) episodes through a running stack; the judge's results in order."""
+    assert st.node is not None
+    waiter = st.results()
+    out: list[EpisodeResult] = []
+    for scene, target, seed in episodes:
+        ack = st.command(EpisodeCommand(header=st.node.header("c"), command="reset", scene_id=scene, target_class=target, seed=seed, max_steps=max_steps))
+        out.append(waiter.wait(ack.episode_id, max_steps * 0.5 * 4 + 120, on_tick=mon.poll))
+        bar.update()
+        bar.set_postfix_str(f"{label} SR={summarize([record_of(r) for r in out])['sr']:.0f}%")
+    mon.poll()
+    return out
+
+
+def resolve_impl(impl: str) -> str:
+    """auto: the trained AION policies when their checkpoint ships, else the scripted pilot."""
+    if impl != "auto":
+        return impl
+    return "aion" if Path("checkpoints/aion-g.pt").exists() else "scripted"
+
+
+def run_point(delay_ms: float, jitter_ms: float, hz: float, episodes: list[tuple[str, str, int]], max_steps: int, out: Path, bar: tqdm,
+              impl: str = "scripted") -> dict:
     spec = StackSpec(
         clock="sim",
         log_dir=out / "logs" / f"d{int(delay_ms)}_hz{hz:g}",
-        extra={"policy": ["--inference-hz", str(hz), "--inject-delay-ms", str(delay_ms), "--inject-jitter-ms", str(jitter_ms), "--inject-seed", "0"]},
+        extra={"policy": ["--impl", impl, "--inference-hz", str(hz), "--inject-delay-ms", str(delay_ms), "--inject-jitter-ms", str(jitter_ms),
+                          "--inject-seed", "0"]},
     )
-    records = []
     t0 = time.monotonic()
     with Stack(spec) as st:
         assert st.node is not None
         mon = LatencyMonitor(st.node)
-        waiter = st.results()
-        for house, target, seed in episodes:
-            ack = st.command(EpisodeCommand(header=st.node.header("c"), command="reset", scene_id=house, target_class=target, seed=seed, max_steps=max_steps))
-            r = waiter.wait(ack.episode_id, max_steps * 0.5 * 4 + 120, on_tick=mon.poll)
-            records.append(EpisodeRecord(r.success, r.shortest_path_m, r.path_length_m, r.collisions, r.move_steps, r.fcr))
-            bar.update()
-            bar.set_postfix_str(f"delay={delay_ms:g}ms hz={hz:g} SR={summarize(records)['sr']:.0f}%")
-        mon.poll()
+        results = fly_episodes(st, episodes, max_steps, mon, bar, f"delay={delay_ms:g}ms hz={hz:g}")
         lat = mon.summary()
         mon.write(out, f"latency_d{int(delay_ms)}_hz{hz:g}")
         e2e = [v for _, v in mon.samples["frame_to_setpoint"]]
-    s = summarize(records)
-    return {"delay_ms": delay_ms, "jitter_ms": jitter_ms, "inference_hz": hz, "episodes": len(records), "sr": s["sr"], "spl": s["spl"],
+    s = summarize([record_of(r) for r in results])
+    return {"delay_ms": delay_ms, "jitter_ms": jitter_ms, "inference_hz": hz, "episodes": len(results), "sr": s["sr"], "spl": s["spl"],
             "cr": s["cr"], "fcr": s.get("fcr", float("nan")), "e2e_p50_ms": lat["frame_to_setpoint"]["p50"], "e2e_p90_ms": lat["frame_to_setpoint"]["p90"],
             "e2e_p99_ms": lat["frame_to_setpoint"]["p99"], "e2e_max_ms": lat["frame_to_setpoint"]["max"], "wall_s": time.monotonic() - t0, "_e2e": e2e}
 
 
-def plot(rows: list[dict], out: Path) -> list[Path]:
+def plot(rows: list[dict], out: Path, who: str) -> list[Path]:
     paths = []
     fig, ax = plt.subplots(figsize=(6, 4))
     for hz in sorted({r["inference_hz"] for r in rows}):
@@ -87,7 +107,7 @@ def plot(rows: list[dict], out: Path) -> list[Path]:
             ax.plot(x, [r[key] for r in rr], style, label=f"{key.upper()} @ {hz:g} Hz")
     ax.set_xlabel("injected latency on the policy's input (ms)")
     ax.set_ylabel("%")
-    ax.set_title("Dual policy (scripted pilot), held-out houses, unseen targets")
+    ax.set_title(f"Dual policy ({who}), held-out houses, unseen targets", fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     paths.append(_save(fig, out / "sweep_metrics.png"))
@@ -119,6 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=20, help="episodes per point (default %(default)s)")
     ap.add_argument("--max-steps", type=int, default=80, help="actions per episode, each held 0.5 s (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
+    ap.add_argument("--impl", default="auto", choices=["auto", *IMPLS],
+                    help="policy service --impl; auto = aion when checkpoints/aion-g.pt exists, else scripted (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/sweep"), help="output folder (default %(default)s)")
     args = ap.parse_args(argv)
     try:
@@ -131,12 +153,15 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING)
     args.out.mkdir(parents=True, exist_ok=True)
     episodes = episode_list(args.episodes, args.seed)
+    impl = resolve_impl(args.impl)
+    who = "scripted pilot, no learning" if impl == "scripted" else f"AION-e + {'AION-g' if impl == 'aion' else impl}"
+    print(f"sweep: policy {who}")
     rows = []
     t0 = time.monotonic()
     with tqdm(total=len(delays) * len(rates) * len(episodes), desc="sweep", unit="ep") as bar:
         for hz in rates:
             for d in delays:
-                rows.append(run_point(d, args.jitter_ms, hz, episodes, args.max_steps, args.out, bar))
+                rows.append(run_point(d, args.jitter_ms, hz, episodes, args.max_steps, args.out, bar, impl))
     keys = [k for k in rows[0] if not k.startswith("_")]
     fd, tmp = tempfile.mkstemp(dir=args.out, suffix=".csv")
     with os.fdopen(fd, "w", newline="") as f:
@@ -146,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
             w.writerow({k: r[k] for k in keys})
     os.replace(tmp, args.out / "sweep.csv")
     (args.out / "sweep.json").write_text(json.dumps({"points": [{k: r[k] for k in keys} for r in rows], "cr_definition": CR_DEFINITION}, indent=2))
-    pngs = plot(rows, args.out)
+    pngs = plot(rows, args.out, who)
     print(f"\n{'delay ms':>9}{'Hz':>6}{'SR %':>7}{'SPL %':>7}{'CR %':>7}{'FCR %':>7}{'e2e p50':>9}{'e2e p99':>9}{'wall s':>8}")
     for r in rows:
         print(f"{r['delay_ms']:9g}{r['inference_hz']:6g}{r['sr']:7.1f}{r['spl']:7.1f}{r['cr']:7.1f}{r['fcr']:7.1f}{r['e2e_p50_ms']:9.1f}{r['e2e_p99_ms']:9.1f}{r['wall_s']:8.0f}")

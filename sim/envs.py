@@ -171,8 +171,11 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
             if not pool:
                 raise ValueError(f"scene {scene_id!r} holds none of the targets {list(self.config.target_classes)}")
             target = str(self.np_random.choice(pool))
-        catalog.check_target(target)
+        self._check_target(target)
         return scene_id, target
+
+    def _check_target(self, name: str) -> None:
+        catalog.check_target(name)
 
     def _draw_start(self) -> tuple[np.ndarray, float]:
         assert self.grid is not None
@@ -329,6 +332,11 @@ class ExplorationEnv(_DroneEnv):
             config.scene_ids = tuple(houses.house_ids(houses.N_TRAIN_HOUSES))
         self._coverage: CoverageMap | None = None
         super().__init__(config, render_mode)
+
+    def _check_target(self, name: str) -> None:
+        """Any catalog class may condition exploration (e.g. one absent from the house, paper Table 4)."""
+        if name not in catalog.CLASS_INDEX:
+            raise ValueError(f"target class {name!r} unknown; valid: any catalog class {sorted(catalog.CLASS_INDEX)}")
 
     def _on_reset(self) -> None:
         assert self.grid is not None

@@ -93,8 +93,8 @@ def test_training_entry_point_tiny_budget_and_resume(tmp_path, policy):
 
 
 def test_evaluate_entry_point_tiny(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--g-checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path)],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--tables", "2,3", "--checkpoints", str(tmp_path / "none"),
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     last = r.stdout.strip().splitlines()[-1]
     assert last.startswith("eval: g_sr_seen=") and "dual_sr=" in last

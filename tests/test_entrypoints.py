@@ -7,7 +7,7 @@ import sys
 import pytest
 
 MODULES = ["services.sim", "services.perception", "services.policy", "services.flight_control", "services.monitor",
-           "services.run_stack", "services.sweep", "sim.stats", "agents.demo", "agents.train", "agents.evaluate"]
+           "services.run_stack", "services.sweep", "services.dual_eval", "sim.stats", "agents.demo", "agents.train", "agents.evaluate"]
 
 
 @pytest.mark.parametrize("mod", MODULES)
@@ -39,3 +39,23 @@ def test_sweep_tiny(tmp_path):
     assert [p["delay_ms"] for p in pts] == [0.0, 300.0]
     assert pts[1]["e2e_p50_ms"] >= pts[0]["e2e_p50_ms"] + 250  # the injected delay shows up in the measured latency
     assert (tmp_path / "sweep_metrics.png").stat().st_size > 1000 and (tmp_path / "sweep_latency.png").exists()
+
+
+def test_dual_eval_tiny(tmp_path):
+    """Table 5 through the stack: the shipped AION-g behind the AION-e seat, one house, a few actions per episode."""
+    out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--impls", "aion", "--episodes", "1", "--max-steps", "3", "--houses", "Ihlen",
+                          "--out", str(tmp_path), "--logs", str(tmp_path / "logs")], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    data = json.loads((tmp_path / "table5.json").read_text())
+    assert {r["house"] for r in data["rows"]} == {"Ihlen"} and len(data["rows"]) >= 1
+    assert "AION-e & AION-g" in data["overall_sr"] and "CR (collision rate)" in (tmp_path / "table5.md").read_text()
+
+
+def test_evaluate_table4_tiny(tmp_path):
+    """Exploration table with no checkpoints: the scripted explorer row, FCR and CR per held-out house."""
+    out = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "4", "--explore-runs", "1", "--checkpoints", str(tmp_path / "none"),
+                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    md = (tmp_path / "table4.md").read_text()
+    assert "scripted explorer" in md and "FCR" in md and all(h in md for h in ("Chemistry", "Beechwood", "Ihlen"))
+    assert "e_fcr_min=nan" in out.stdout.strip().splitlines()[-1]

@@ -1,0 +1,141 @@
+"""Table 5 format: the dual policy through the four-service stack, unseen targets, held-out houses.
+
+    python -m services.dual_eval [--impls aion,mjo,ssnet] [--episodes 5] [--out results]
+
+For each goal-reaching policy paired with AION-e (``--impl`` of the policy
+service), a fresh stack in lockstep on the sim clock (dynamic mode: the
+paper's velocity references, 0.5 s holds, 2.7 Hz inference) flies the same
+seeded episodes: every unseen target (18/4) present in each held-out house,
+``--episodes`` times from seeded starts. Writes table5.md / table5.csv /
+table5.json; agents.evaluate folds the JSON into its summary line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from agents.baselines import LABELS
+from sim import catalog, houses
+from sim.envs import load_scene
+from sim.metrics import CR_DEFINITION
+
+from .monitor import LatencyMonitor
+from .policy import IMPLS
+from .stack import Stack, StackSpec
+from .sweep import fly_episodes
+
+
+def episode_list(per_target: int, seed: int, house_ids: tuple[str, ...] = houses.EVAL_HOUSES) -> list[tuple[str, str, int]]:
+    rng = np.random.default_rng(seed)
+    unseen = catalog.split_classes("18/4", "unseen")
+    out = []
+    for house in house_ids:
+        for target in (t for t in unseen if t in load_scene(house).target_classes()):
+            out += [(house, target, int(rng.integers(2**31))) for _ in range(per_target)]
+    return out
+
+
+def label(impl: str) -> str:
+    return f"AION-e & {'AION-g' if impl == 'aion' else LABELS.get(impl, impl)}"
+
+
+def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, logs: Path) -> list[dict]:
+    rows = []
+    with tqdm(total=len(impls) * len(episodes), desc="dual policy (stack)", unit="ep") as bar:
+        for impl in impls:
+            spec = StackSpec(clock="sim", log_dir=logs / impl, extra={"policy": ["--impl", impl]})
+            with Stack(spec) as st:
+                assert st.node is not None
+                results = fly_episodes(st, episodes, max_steps, LatencyMonitor(st.node), bar, impl)
+            for (house, target, _), r in zip(episodes, results, strict=True):
+                rows.append({"pairing": label(impl), "impl": impl, "house": house, "target": target, "success": bool(r.success),
+                             "collisions": r.collisions, "move_steps": r.move_steps, "steps": r.steps})
+    return rows
+
+
+def write(rows: list[dict], out: Path, per_target: int, max_steps: int) -> dict[str, float]:
+    out.mkdir(parents=True, exist_ok=True)
+    pairings = list(dict.fromkeys(r["pairing"] for r in rows))
+    lines = [f"# Table 5 format: dual policy through the four-service stack (dynamic mode, lockstep), unseen targets (18/4), held-out houses, "
+             f"{per_target} episode(s) per target and house, at most {max_steps} actions", "",
+             "| Pairing | Object | " + " | ".join(f"{h} SR | {h} CR" for h in houses.EVAL_HOUSES) + " |",
+             "|---|---|" + "---|---|" * len(houses.EVAL_HOUSES)]
+    overall: dict[str, float] = {}
+    for p in pairings:
+        mine = [r for r in rows if r["pairing"] == p]
+        for target in dict.fromkeys(r["target"] for r in mine):
+            cells = []
+            for h in houses.EVAL_HOUSES:
+                rr = [r for r in mine if r["house"] == h and r["target"] == target]
+                if not rr:
+                    cells.append("- | -")
+                    continue
+                moves = sum(r["move_steps"] for r in rr)
+                cr = 100.0 * sum(r["collisions"] for r in rr) / moves if moves else 0.0
+                cells.append(f"{sum(r['success'] for r in rr)}/{len(rr)} | {cr:.1f}")
+            lines.append(f"| {p} | {target} | " + " | ".join(cells) + " |")
+        moves = sum(r["move_steps"] for r in mine)
+        overall[p] = 100.0 * sum(r["success"] for r in mine) / len(mine)
+        lines.append(f"| {p} | **all** | SR {overall[p]:.1f} % over {len(mine)} episodes, CR "
+                     f"{100.0 * sum(r['collisions'] for r in mine) / max(moves, 1):.1f} % |" + " |" * (2 * len(houses.EVAL_HOUSES) - 1))
+    lines += ["", CR_DEFINITION, ""]
+    _atomic(out / "table5.md", "\n".join(lines))
+    _atomic(out / "table5.json", json.dumps({"rows": rows, "overall_sr": overall, "per_target": per_target, "max_steps": max_steps}, indent=1))
+    fd, tmp = tempfile.mkstemp(dir=out, suffix=".csv")
+    with os.fdopen(fd, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, out / "table5.csv")
+    print("\n".join(lines))
+    return overall
+
+
+def _atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m services.dual_eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--impls", default="aion,mjo,ssnet", help="goal-reaching policies paired with AION-e, as policy --impl (default %(default)s)")
+    ap.add_argument("--episodes", type=int, default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")
+    ap.add_argument("--max-steps", type=int, default=150, help="actions per episode, each held 0.5 s (default %(default)s)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
+    ap.add_argument("--houses", default=",".join(houses.EVAL_HOUSES), help="held-out houses (default %(default)s)")
+    ap.add_argument("--out", type=Path, default=Path("results"), help="table folder (default %(default)s)")
+    ap.add_argument("--logs", type=Path, default=Path("runs/dual_eval"), help="service logs (default %(default)s)")
+    args = ap.parse_args(argv)
+    impls = [i for i in args.impls.split(",") if i]
+    if bad := [i for i in impls if i not in IMPLS or i == "scripted"]:
+        ap.error(f"--impls {bad} unknown; valid: {[i for i in IMPLS if i != 'scripted']}")
+    if missing := [i for i in impls if not Path(f"checkpoints/{'aion-g' if i == 'aion' else i}.pt").exists()]:
+        print(f"no checkpoint for {missing}: left out (train them first)")
+        impls = [i for i in impls if i not in missing]
+    if not impls or args.episodes < 1 or args.max_steps < 1:
+        ap.error("need >= 1 trained goal policy, --episodes >= 1 and --max-steps >= 1")
+    house_ids = tuple(h for h in args.houses.split(",") if h)
+    if bad_h := [h for h in house_ids if h not in houses.EVAL_HOUSES]:
+        ap.error(f"--houses {bad_h} unknown; valid: {list(houses.EVAL_HOUSES)}")
+    logging.basicConfig(level=logging.WARNING)
+    t0 = time.monotonic()
+    rows = run(impls, episode_list(args.episodes, args.seed, house_ids), args.max_steps, args.logs)
+    overall = write(rows, args.out, args.episodes, args.max_steps)
+    print(f"dual_eval took {time.monotonic() - t0:.0f} s: " + ", ".join(f"{k} SR {v:.1f} %" for k, v in overall.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
