@@ -7,7 +7,7 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap train-g train-e eval
+.PHONY: help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap train-g train-e train-baseline eval
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/' | expand -t 14
@@ -45,7 +45,11 @@ train-g: $(STAMP)  ## A3C training of AION-g in the training rooms (resumes from
 train-e: $(STAMP)  ## A3C training of AION-e in the training houses (resumes from runs/train-e)
 	$(PY) -m agents.train --policy e $(ARGS)
 
-eval: $(STAMP)  ## evaluation tables under results/ (QUICK=1: a small seeded subset)
+train-baseline: $(STAMP)  ## A3C for a Table 2 baseline, ARCH=basemodel|sceneprior|mjo|ssnet (resumes from runs/train-<arch>)
+	@test -n "$(ARCH)" || { echo "set ARCH=basemodel|sceneprior|mjo|ssnet" >&2; exit 2; }
+	$(PY) -m agents.train --policy g --arch $(ARCH) $(ARGS)
+
+eval: $(STAMP)  ## Tables 2-5 and trajectory figures under results/ (QUICK=1: a small seeded subset)
 	$(PY) -m agents.evaluate $(if $(QUICK),--quick) $(ARGS)
 
 sweep: $(STAMP)  ## episodes at 0-800 ms injected latency, lockstep on the sim clock; CSV/JSON and plots in runs/sweep

@@ -190,41 +190,66 @@ def goal_checkpoints(ckpts: Path) -> list[Path]:
     return [p for p in [ckpts / "aion-g.pt", *(ckpts / f"{a}.pt" for a in ARCHS)] if p.exists()]
 
 
+def goal_job(path: Path | None, episodes: list[dict], tracks_per_type: int) -> tuple[str, str, list[tuple[dict, EpisodeRecord]], list[Track]]:
+    """One goal-reaching policy over the episodes (a checkpoint, or None for the scripted pilot): label, name, results, tracks."""
+    if path is None:
+        return "scripted pilot (reference floor, no learning)", "scripted", run_policy(ScriptedPolicy(), episodes, "scripted")[0], []
+    policy = load_policy(path)
+    res, tracks = run_policy(policy, episodes, label_of(policy), tracks_per_type if policy.name == "aion-g" else 0)
+    return label_of(policy), policy.name, res, tracks
+
+
+def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int) -> list[tuple[str, str, list[tuple[dict, EpisodeRecord]], list[Track]]]:
+    """Each policy's episodes in its own spawned process when jobs > 1 (results come back in order)."""
+    if jobs <= 1 or len(paths) <= 1:
+        return [goal_job(p, episodes, 2) for p in paths]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+        return list(pool.map(goal_job, paths, [episodes] * len(paths), [2] * len(paths)))
+
+
 def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
     episodes = episode_list(args.per_type)
     quick = args.per_type < 150
     rows, ablation_rows, g_results = [], [], None
-    for path in goal_checkpoints(args.checkpoints) if 2 in args.tables else []:
-        policy = load_policy(path)
-        res, tracks = run_policy(policy, episodes, label_of(policy), tracks_per_type=2 if policy.name == "aion-g" else 0)
-        rows += split_rows(label_of(policy), res)
-        r184 = rows[-2]
-        key = "g" if policy.name == "aion-g" else policy.name
-        summary |= {f"{key}_sr_seen": r184["seen_sr"], f"{key}_spl_seen": r184["seen_spl"], f"{key}_cr": (r184["seen_cr"] + r184["unseen_cr"]) / 2}
-        if policy.name == "aion-g":
-            g_results = res
-            summary |= {"g_sr_unseen": r184["unseen_sr"], "g_spl_unseen": r184["unseen_spl"]}
-            plot_tracks(tracks, args.out / "trajectories_rooms.png", suptitle=f"{label_of(policy)} in the test rooms (green start, X end)")
     if 2 in args.tables:
+        paths: list[Path | None] = [*goal_checkpoints(args.checkpoints), None]
+        for label, name, res, tracks in run_jobs(paths, episodes, args.jobs):
+            rows += split_rows(label, res)
+            r184 = rows[-2]
+            if name == "scripted":
+                continue
+            key = "g" if name == "aion-g" else name
+            summary |= {f"{key}_sr_seen": r184["seen_sr"], f"{key}_spl_seen": r184["seen_spl"], f"{key}_cr": (r184["seen_cr"] + r184["unseen_cr"]) / 2}
+            if name == "aion-g":
+                g_results = res
+                summary |= {"g_sr_unseen": r184["unseen_sr"], "g_spl_unseen": r184["unseen_spl"]}
+                plot_tracks(tracks, args.out / "trajectories_rooms.png", suptitle=f"{label} in the test rooms (green start, X end)")
         if not (args.checkpoints / "aion-g.pt").exists():
             print(f"no AION-g checkpoint in {args.checkpoints}: its rows are missing (train with `make train-g`)")
-        rows += split_rows("scripted pilot (reference floor, no learning)", run_policy(ScriptedPolicy(), episodes, "scripted")[0])
         n = "quick subset, 10" if quick else "150"
         write_split_table(rows, args.out, "table2_quick" if quick else "table2", f"Table 2 format: goal reaching on the test rooms ({n} episodes per room type)")
     ablations = sorted((args.checkpoints / "ablations").glob("*.pt")) if 3 in args.tables else []
     if ablations:
-        if g_results is None and (args.checkpoints / "aion-g.pt").exists():
-            g_results = run_policy(load_policy(args.checkpoints / "aion-g.pt"), episodes, "AION-g")[0]
+        g_path = args.checkpoints / "aion-g.pt"
+        todo: list[Path | None] = [*([g_path] if g_results is None and g_path.exists() else []), *ablations]
+        done = run_jobs(todo, episodes, args.jobs)
         if g_results is not None:
-            ablation_rows += split_rows(label_of(load_policy(args.checkpoints / "aion-g.pt")), g_results, ("18/4",))
-        for path in ablations:
-            policy = load_policy(path)
-            name = path.stem.replace("aion-g-", "w/o ").replace("-", " ")
-            ablation_rows += split_rows(f"{name} ({policy.steps_trained:,} steps)", run_policy(policy, episodes, name)[0], ("18/4",))
+            ablation_rows += split_rows(label_of(load_policy(g_path)), g_results, ("18/4",))
+        for path, (label, _, res, _) in zip(todo, done, strict=True):
+            assert path is not None
+            if path == g_path:
+                ablation_rows += split_rows(label, res, ("18/4",))
+                continue
+            off = path.stem.removeprefix("aion-g-no-").split("-no-")
+            ablation_rows += split_rows(" ".join(f"w/o {o.replace('-', '_')}" for o in off) + f" ({load_policy(path).steps_trained:,} steps)", res, ("18/4",))
         write_split_table(ablation_rows, args.out, "table3_quick" if quick else "table3", "Table 3 format: ablations of AION-g's inputs and reward terms (18/4)")
     elif 3 in args.tables:
         print(f"no ablation checkpoints in {args.checkpoints / 'ablations'}: Table 3 skipped "
-              "(train them with e.g. `make train-g ARGS=\"--no-input bbox --total-steps N\"`, then scripts/export_checkpoint.py)")
+              "(train e.g. `make train-g ARGS=\"--no-input bbox\"`, then `python scripts/export_checkpoint.py "
+              "runs/train-g-no-bbox/checkpoint.pt checkpoints/ablations/aion-g-no-bbox.pt`)")
 
 
 def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
@@ -270,6 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tables", default="2,3,4,5", help="which tables to make (default %(default)s)")
     ap.add_argument("--explore-runs", type=int, default=0, help="Table 4 runs per house (default 5, quick 2)")
     ap.add_argument("--dual-episodes", type=int, default=0, help="Table 5 episodes per (house, target) (default 5, quick 1)")
+    ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="Table 2 policies evaluated in parallel processes (default %(default)s)")
     ap.add_argument("--checkpoints", type=Path, default=Path("checkpoints"), help="folder of aion-g.pt, aion-e.pt, <baseline>.pt, ablations/ (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results"), help="output folder (default %(default)s)")
     args = ap.parse_args(argv)

@@ -101,6 +101,79 @@ def in_process(frames: int) -> list[float]:
     return out
 
 
+def echo_peer(port: int, seconds: float) -> None:
+    """The far end of the transport probe: the services' pattern (callback hands over, loop wakes) answering 16 bytes."""
+    import collections
+    import threading
+
+    import zenoh
+
+    from services.common import ServiceConfig, zenoh_config
+
+    session = zenoh.open(zenoh_config(ServiceConfig(connect=f"tcp/127.0.0.1:{port}")))
+    q: collections.deque = collections.deque()
+    wake = threading.Event()
+
+    def hand_over(sample: object) -> None:
+        q.append(sample)
+        wake.set()
+
+    sub = session.declare_subscriber("bench/ping", hand_over)
+    pub = session.declare_publisher("bench/pong", congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        wake.wait(0.002)
+        wake.clear()
+        while q:
+            pub.put(q.popleft().payload.to_bytes()[:16])
+    sub.undeclare()
+    session.close()
+
+
+def transport_floor(sizes: tuple[int, ...] = (200, 182_000), n: int = 100) -> dict[int, float]:
+    """One-way Zenoh hop between two idle processes on loopback (half the ping-pong round trip), p50 ms per payload size."""
+    import collections
+    import subprocess
+    import sys
+    import threading
+
+    import zenoh
+
+    from services.common import ServiceConfig, zenoh_config
+
+    port = free_port()
+    session = zenoh.open(zenoh_config(ServiceConfig(listen=f"tcp/127.0.0.1:{port}")))
+    arrivals: collections.deque = collections.deque()
+    got = threading.Event()
+
+    def on_pong(sample: object) -> None:
+        arrivals.append(time.perf_counter_ns())
+        got.set()
+
+    sub = session.declare_subscriber("bench/pong", on_pong)
+    pub = session.declare_publisher("bench/ping", congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    peer = subprocess.Popen([sys.executable, __file__, "--echo-port", str(port), "--echo-seconds", str(10 + 0.05 * n * len(sizes))])
+    out = {}
+    try:
+        time.sleep(3.0)  # the peer connects
+        for size in sizes:
+            payload, rtts = bytes(size), []
+            for _ in range(n):
+                arrivals.clear()
+                got.clear()
+                t0 = time.perf_counter_ns()
+                pub.put(payload)
+                if got.wait(1.0):
+                    rtts.append((arrivals[0] - t0) / 1e6)
+                time.sleep(0.02)
+            out[size] = float(np.median(rtts)) / 2 if rtts else float("nan")
+    finally:
+        peer.wait(60)
+        sub.undeclare()
+        session.close()
+    return out
+
+
 def rss_mb(pids: list[int]) -> float:
     total = 0
     for pid in pids:
@@ -137,7 +210,12 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=120, help="frames through the in-process pipeline per repeat (default %(default)s)")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved in-process / 4-process repeats; medians reported (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/bench"), help="logs (default %(default)s)")
+    ap.add_argument("--echo-port", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--echo-seconds", type=float, default=0.0, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.echo_port:
+        echo_peer(args.echo_port, args.echo_seconds)
+        return
     # The machine is shared: each repeat pairs an in-process run with a 4-process run taken right
     # after it, and the figures are medians over repeats (a ratio in one run, as the reference asks).
     reps = []
@@ -153,11 +231,13 @@ def main() -> None:
         print(f"repeat {i + 1}/{args.repeats}: in-process p50 {r['inproc_p50']:.1f} ms, 4 processes p50 {r['e2e_p50']:.1f} / p99 {r['e2e_p99']:.1f} ms, "
               f"ratio {r['ratio']:.2f}, unthrottled {r['rate']:.1f} Hz", flush=True)
     m = {k: float(np.median([r[k] for r in reps])) for k in reps[0]}
+    floor = transport_floor()
     print(f"\nmedians over {args.repeats} repeats{'':4s}{'measured':>10s}{'reference':>11s}")
     print(f"{'in-process p50 / p99 (ms)':34s}{m['inproc_p50']:10.1f} / {m['inproc_p99']:.1f}")
     print(f"{'4 processes e2e p50 / p99 (ms)':34s}{m['e2e_p50']:10.1f} / {m['e2e_p99']:.1f}   (n={int(sum(r['n'] for r in reps))})")
     for hop, key in (("frame_to_features", "features_p50"), ("frame_to_action", "action_p50")):
         print(f"{'  ' + hop + ' p50 (ms)':34s}{m[key]:10.1f}")
+    print(f"{'  one Zenoh hop, idle peers (ms)':34s}{floor[200]:10.2f} (200 B) / {floor[182_000]:.2f} (182 KB, one RgbdFrame)")
     print(f"{'p50 ratio (4 processes / 1)':34s}{m['ratio']:10.2f}{'<= ' + str(REF_P50_RATIO):>11s}")
     print(f"{'p99 / p50 (4 processes)':34s}{m['p99_over']:10.2f}{'<= ' + str(REF_P99_OVER_P50):>11s}")
     print(f"{'unthrottled inference (Hz)':34s}{m['rate']:10.1f}{'>= ' + str(REF_HZ):>11s}   (frames at 60 Hz; paper: 2.7 Hz on a GPU with YOLO/CLIP/DINOv2)")

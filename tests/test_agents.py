@@ -108,3 +108,31 @@ def test_training_writes_tensorboard_and_curve(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert any((out / "tb").iterdir()) and (out / "learning_curve.png").stat().st_size > 1000
+
+
+def test_ablation_flags_are_validated_and_named():
+    from agents.train import TrainConfig
+
+    assert TrainConfig(no_input="bbox", no_reward="collision").run_name() == "train-g-no-bbox-no-collision"
+    assert not TrainConfig(no_input="bbox").net_config().bbox
+    assert not TrainConfig(no_reward="collision").reward_config().collision  # type: ignore[union-attr]
+    with pytest.raises(ValueError, match="no_input.*valid"):
+        TrainConfig(no_input="lidar")
+    with pytest.raises(ValueError, match="no_reward.*valid"):
+        TrainConfig(policy="e", no_reward="collision")  # exploration has no collision term
+
+
+def test_table3_from_an_ablation_checkpoint(tmp_path):
+    import shutil
+
+    ckpts = tmp_path / "checkpoints"
+    (ckpts / "ablations").mkdir(parents=True)
+    r = subprocess.run([sys.executable, "-m", "agents.train", "--no-input", "bbox", "--workers", "1", "--rollout", "8", "--total-steps", "8",
+                        "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    shutil.copy(tmp_path / "run" / "checkpoint.pt", ckpts / "ablations" / "aion-g-no-bbox.pt")
+    r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--tables", "3", "--jobs", "1", "--checkpoints", str(ckpts),
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    md = (tmp_path / "table3_quick.md").read_text()
+    assert "w/o bbox (" in md and "| 18/4 |" in md and "14/8" not in md

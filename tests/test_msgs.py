@@ -59,6 +59,7 @@ def samples():
         target_detected=True,
         detection_count=2,
         altitude_m=1.2,
+        f_objects=np.tile(np.array([[1.0, 0.5, 0.4, 0.02]], np.float32), (65, 1)),
     )
     return [
         hdr(),
@@ -182,3 +183,11 @@ def test_keys_are_distinct():
     assert len(set(topics)) == len(topics)
     assert all(t.startswith("aion/") for t in topics)
     assert keys.frames("lab2") == "lab2/sim/frame"
+
+
+def test_object_states_must_be_rows_of_four_finite_values():
+    good = next(m for m in samples() if isinstance(m, Features))
+    with pytest.raises(MessageError, match="f_objects"):
+        dataclasses.replace(good, f_objects=np.zeros((65, 3), np.float32))
+    with pytest.raises(MessageError, match="f_objects"):
+        dataclasses.replace(good, f_objects=np.full((65, 4), np.nan, np.float32))
