@@ -45,15 +45,29 @@ def episode_list(per_target: int, seed: int, house_ids: tuple[str, ...] = houses
     return out
 
 
-def label(impl: str) -> str:
-    return f"AION-e & {'AION-g' if impl == 'aion' else LABELS.get(impl, impl)}"
+E_CHECKPOINT = Path("checkpoints/aion-e.pt")
+SCRIPTED_EXPLORER = "scripted-explorer"
+"""Pairing suffix: the scripted explorer (no learning) in AION-e's seat, a reference for the explorer's share."""
+
+
+def label(pairing: str) -> str:
+    impl, _, explorer = pairing.partition("+")
+    goal = "AION-g" if impl == "aion" else LABELS.get(impl, impl)
+    if explorer != SCRIPTED_EXPLORER and not E_CHECKPOINT.is_file():
+        return f"scripted explorer (no {E_CHECKPOINT}) & {goal}"
+    return f"{'scripted explorer' if explorer == SCRIPTED_EXPLORER else 'AION-e'} & {goal}"
+
+
+def policy_args(pairing: str) -> list[str]:
+    impl, _, explorer = pairing.partition("+")
+    return ["--impl", impl, *(["--e-checkpoint", ""] if explorer == SCRIPTED_EXPLORER else [])]
 
 
 def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, logs: Path) -> list[dict]:
     rows = []
     with tqdm(total=len(impls) * len(episodes), desc="dual policy (stack)", unit="ep") as bar:
         for impl in impls:
-            spec = StackSpec(clock="sim", log_dir=logs / impl, extra={"policy": ["--impl", impl]})
+            spec = StackSpec(clock="sim", log_dir=logs / impl, extra={"policy": policy_args(impl)})
             with Stack(spec) as st:
                 assert st.node is not None
                 results = fly_episodes(st, episodes, max_steps, LatencyMonitor(st.node), bar, impl)
@@ -110,7 +124,9 @@ def _atomic(path: Path, text: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.dual_eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--impls", default="aion,mjo,ssnet", help="goal-reaching policies paired with AION-e, as policy --impl (default %(default)s)")
+    ap.add_argument("--impls", default=f"aion,mjo,ssnet,aion+{SCRIPTED_EXPLORER}",
+                    help="goal-reaching policies paired with AION-e, as policy --impl; '+scripted-explorer' seats the scripted explorer "
+                         "instead (default %(default)s)")
     ap.add_argument("--episodes", type=int, default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")
     ap.add_argument("--max-steps", type=int, default=150, help="actions per episode, each held 0.5 s (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
@@ -119,9 +135,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--logs", type=Path, default=Path("runs/dual_eval"), help="service logs (default %(default)s)")
     args = ap.parse_args(argv)
     impls = [i for i in args.impls.split(",") if i]
-    if bad := [i for i in impls if i not in IMPLS or i == "scripted"]:
-        ap.error(f"--impls {bad} unknown; valid: {[i for i in IMPLS if i != 'scripted']}")
-    if missing := [i for i in impls if not Path(f"checkpoints/{'aion-g' if i == 'aion' else i}.pt").exists()]:
+    goal_of = {i: i.partition("+")[0] for i in impls}
+    if bad := [i for i, g in goal_of.items() if g not in IMPLS or g == "scripted" or i.partition("+")[2] not in ("", SCRIPTED_EXPLORER)]:
+        ap.error(f"--impls {bad} unknown; valid: {[i for i in IMPLS if i != 'scripted']}, each optionally with +{SCRIPTED_EXPLORER}")
+    if missing := [i for i, g in goal_of.items() if not Path(f"checkpoints/{'aion-g' if g == 'aion' else g}.pt").exists()]:
         print(f"no checkpoint for {missing}: left out (train them first)")
         impls = [i for i in impls if i not in missing]
     if not impls or args.episodes < 1 or args.max_steps < 1:

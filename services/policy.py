@@ -39,7 +39,7 @@ class PolicyConfig(ServiceConfig):
     g_checkpoint: str = ""
     """Goal-reaching checkpoint (default checkpoints/aion-g.pt for aion, checkpoints/<impl>.pt for a baseline)."""
     e_checkpoint: str = "checkpoints/aion-e.pt"
-    """AION-e checkpoint (impl aion); if missing, the scripted explorer stands in and the log says so."""
+    """AION-e checkpoint; '' (or a missing file: the log says so) puts the scripted explorer in its seat."""
     inference_hz: float = 2.7
     """Upper bound on decisions per second (the paper's rate); 0 = unthrottled."""
 
@@ -62,9 +62,9 @@ def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "") -> Du
     goal = AionPolicy(g_checkpoint)
     if impl not in ("aion", goal.name):
         raise ValueError(f"impl {impl!r} but {g_checkpoint!r} holds {goal.name!r}")
-    if Path(e_checkpoint).exists():
+    if e_checkpoint and Path(e_checkpoint).is_file():
         return DualPolicy(AionPolicy(e_checkpoint), goal)
-    log.warning("no AION-e checkpoint at %s: the scripted explorer stands in for AION-e", e_checkpoint)
+    log.warning("no AION-e checkpoint at %r: the scripted explorer stands in for AION-e", e_checkpoint)
     return DualPolicy(ScriptedPolicy(allow_done=False), goal)
 
 
