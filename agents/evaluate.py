@@ -46,7 +46,8 @@ from .wrappers import AionFeatures
 EPISODES = Path(__file__).resolve().parent.parent / "data" / "episodes" / "objectnav_test.json"
 SUMMARY_KEYS = ("g_sr_seen", "g_sr_unseen", "g_spl_seen", "g_spl_unseen", "g_cr", "e_fcr_min", "e_cr_max", "g_fcr_max", "dual_sr",
                 *(f"{a}_{m}" for a in ARCHS for m in ("sr_seen", "spl_seen", "cr")))
-NOTES = ("Perception: simulator masks through the detector-error model (as the reference builds f_bbox from ground truth); "
+NOTES = ("A trained policy is scored only on the split it was trained on (under the other split some of its 'unseen' classes "
+         "were training targets); rows for the 14/8 split need policies trained with --split 14/8. Perception: simulator masks through the detector-error model (as the reference builds f_bbox from ground truth); "
          "f_semantic from MiniLM class-name embeddings instead of CLIP. Baselines: MiniLM embeddings instead of GloVe, "
          "a CNN trained with the policy instead of frozen ResNet-18 features (agents/baselines.py).")
 
@@ -190,16 +191,22 @@ def goal_checkpoints(ckpts: Path) -> list[Path]:
     return [p for p in [ckpts / "aion-g.pt", *(ckpts / f"{a}.pt" for a in ARCHS)] if p.exists()]
 
 
-def goal_job(path: Path | None, episodes: list[dict], tracks_per_type: int) -> tuple[str, str, list[tuple[dict, EpisodeRecord]], list[Track]]:
-    """One goal-reaching policy over the episodes (a checkpoint, or None for the scripted pilot): label, name, results, tracks."""
+Job = tuple[str, str, tuple[str, ...], list[tuple[dict, EpisodeRecord]], list[Track]]
+
+
+def goal_job(path: Path | None, episodes: list[dict], tracks_per_type: int) -> Job:
+    """One goal-reaching policy over the episodes (a checkpoint, or None for the scripted pilot):
+    label, name, the splits it may be scored on, results, tracks. A trained policy is scored only on
+    the split it was trained on: under another split some of its 'unseen' classes were training targets."""
     if path is None:
-        return "scripted pilot (reference floor, no learning)", "scripted", run_policy(ScriptedPolicy(), episodes, "scripted")[0], []
+        res = run_policy(ScriptedPolicy(), episodes, "scripted")[0]
+        return "scripted pilot (reference floor, no learning)", "scripted", tuple(catalog.SPLITS), res, []
     policy = load_policy(path)
     res, tracks = run_policy(policy, episodes, label_of(policy), tracks_per_type if policy.name == "aion-g" else 0)
-    return label_of(policy), policy.name, res, tracks
+    return label_of(policy), policy.name, (policy.train_split,), res, tracks
 
 
-def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int) -> list[tuple[str, str, list[tuple[dict, EpisodeRecord]], list[Track]]]:
+def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int) -> list[Job]:
     """Each policy's episodes in its own spawned process when jobs > 1 (results come back in order)."""
     if jobs <= 1 or len(paths) <= 1:
         return [goal_job(p, episodes, 2) for p in paths]
@@ -216,11 +223,11 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
     rows, ablation_rows, g_results = [], [], None
     if 2 in args.tables:
         paths: list[Path | None] = [*goal_checkpoints(args.checkpoints), None]
-        for label, name, res, tracks in run_jobs(paths, episodes, args.jobs):
-            rows += split_rows(label, res)
-            r184 = rows[-2]
-            if name == "scripted":
+        for label, name, splits, res, tracks in run_jobs(paths, episodes, args.jobs):
+            rows += split_rows(label, res, splits)
+            if name == "scripted" or "18/4" not in splits:
                 continue
+            r184 = next(r for r in rows if r["model"] == label and r["split"] == "18/4")
             key = "g" if name == "aion-g" else name
             summary |= {f"{key}_sr_seen": r184["seen_sr"], f"{key}_spl_seen": r184["seen_spl"], f"{key}_cr": (r184["seen_cr"] + r184["unseen_cr"]) / 2}
             if name == "aion-g":
@@ -238,7 +245,7 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
         done = run_jobs(todo, episodes, args.jobs)
         if g_results is not None:
             ablation_rows += split_rows(label_of(load_policy(g_path)), g_results, ("18/4",))
-        for path, (label, _, res, _) in zip(todo, done, strict=True):
+        for path, (label, _, _, res, _) in zip(todo, done, strict=True):
             assert path is not None
             if path == g_path:
                 ablation_rows += split_rows(label, res, ("18/4",))

@@ -135,4 +135,4 @@ def test_table3_from_an_ablation_checkpoint(tmp_path):
                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     md = (tmp_path / "table3_quick.md").read_text()
-    assert "w/o bbox (" in md and "| 18/4 |" in md and "14/8" not in md
+    assert "w/o bbox (" in md and "| 18/4 |" in md and "| 14/8 |" not in md
