@@ -285,11 +285,20 @@ def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
         plot_tracks(tracks, args.out / "trajectories_houses.png", cols=3, suptitle="Exploration in the held-out houses, 150 steps, target absent")
 
 
-def table_5(args: argparse.Namespace, summary: dict[str, float]) -> None:
-    cmd = [sys.executable, "-m", "services.dual_eval", "--episodes", str(args.dual_episodes or (1 if args.quick else 5)), "--out", str(args.out)]
-    r = subprocess.run(cmd, check=False)
-    if r.returncode != 0:
-        print(f"dual-policy evaluation failed (exit {r.returncode}): {' '.join(cmd)}")
+def start_table_5(args: argparse.Namespace) -> subprocess.Popen:
+    """The stack-based Table 5 runs as its own process tree, started first so it overlaps Tables 2-4."""
+    cmd = [sys.executable, "-m", "services.dual_eval", "--episodes", str(args.dual_episodes or (1 if args.quick else 5)),
+           "--max-steps", str(args.dual_max_steps), "--houses", args.dual_houses, "--out", str(args.out)]
+    print("Table 5 (dual policy through the stack) started alongside: " + " ".join(cmd))
+    return subprocess.Popen(cmd, stdout=open(args.out / "table5.log", "w"), stderr=subprocess.STDOUT)  # noqa: SIM115 - owned by the child
+
+
+def finish_table_5(proc: subprocess.Popen, args: argparse.Namespace, summary: dict[str, float]) -> None:
+    rc = proc.wait()
+    log = (args.out / "table5.log").read_text()
+    print(log[log.find("# Table 5"):] if "# Table 5" in log else log[-3000:])
+    if rc != 0:
+        print(f"dual-policy evaluation failed (exit {rc}); log: {args.out / 'table5.log'}")
         return
     overall = json.loads((args.out / "table5.json").read_text())["overall_sr"]
     summary["dual_sr"] = overall.get("AION-e & AION-g", math.nan)
@@ -303,6 +312,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--explore-runs", type=int, default=0, help="Table 4 runs per house (default 5, quick 2)")
     ap.add_argument("--dual-episodes", type=int, default=0, help="Table 5 episodes per (house, target) (default 5, quick 1)")
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="Table 2 policies evaluated in parallel processes (default %(default)s)")
+    ap.add_argument("--dual-max-steps", type=int, default=150, help="Table 5 actions per episode (default %(default)s)")
+    ap.add_argument("--dual-houses", default=",".join(houses.EVAL_HOUSES), help="Table 5 houses (default %(default)s)")
     ap.add_argument("--checkpoints", type=Path, default=Path("checkpoints"), help="folder of aion-g.pt, aion-e.pt, <baseline>.pt, ablations/ (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results"), help="output folder (default %(default)s)")
     args = ap.parse_args(argv)
@@ -317,12 +328,15 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--tables {sorted(args.tables)} must be a subset of [2, 3, 4, 5]")
     args.out.mkdir(parents=True, exist_ok=True)
     summary = dict.fromkeys(SUMMARY_KEYS, math.nan)
-    if args.tables & {2, 3}:
-        tables_2_3(args, summary)
-    if 4 in args.tables:
-        table_4(args, summary)
-    if 5 in args.tables:
-        table_5(args, summary)
+    dual = start_table_5(args) if 5 in args.tables else None
+    try:
+        if args.tables & {2, 3}:
+            tables_2_3(args, summary)
+        if 4 in args.tables:
+            table_4(args, summary)
+    finally:
+        if dual is not None:
+            finish_table_5(dual, args, summary)
     print("eval: " + " ".join(f"{k}={v:.1f}" for k, v in summary.items()))
     return 0
 
