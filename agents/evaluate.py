@@ -288,17 +288,18 @@ def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
 def start_table_5(args: argparse.Namespace) -> subprocess.Popen:
     """The stack-based Table 5 runs as its own process tree, started first so it overlaps Tables 2-4."""
     cmd = [sys.executable, "-m", "services.dual_eval", "--episodes", str(args.dual_episodes or (1 if args.quick else 5)),
-           "--max-steps", str(args.dual_max_steps), "--houses", args.dual_houses, "--out", str(args.out)]
-    print("Table 5 (dual policy through the stack) started alongside: " + " ".join(cmd))
-    return subprocess.Popen(cmd, stdout=open(args.out / "table5.log", "w"), stderr=subprocess.STDOUT)  # noqa: SIM115 - owned by the child
+           "--max-steps", str(args.dual_max_steps), "--houses", args.dual_houses, "--out", str(args.out), "--logs", str(args.logs)]
+    args.dual_log.parent.mkdir(parents=True, exist_ok=True)
+    print(f"Table 5 (dual policy through the stack) started alongside, log {args.dual_log}: " + " ".join(cmd))
+    return subprocess.Popen(cmd, stdout=open(args.dual_log, "w"), stderr=subprocess.STDOUT)  # noqa: SIM115 - owned by the child
 
 
 def finish_table_5(proc: subprocess.Popen, args: argparse.Namespace, summary: dict[str, float]) -> None:
     rc = proc.wait()
-    log = (args.out / "table5.log").read_text()
+    log = args.dual_log.read_text()
     print(log[log.find("# Table 5"):] if "# Table 5" in log else log[-3000:])
     if rc != 0:
-        print(f"dual-policy evaluation failed (exit {rc}); log: {args.out / 'table5.log'}")
+        print(f"dual-policy evaluation failed (exit {rc}); log: {args.dual_log}")
         return
     overall = json.loads((args.out / "table5.json").read_text())["overall_sr"]
     summary["dual_sr"] = overall.get("AION-e & AION-g", math.nan)
@@ -316,6 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dual-houses", default=",".join(houses.EVAL_HOUSES), help="Table 5 houses (default %(default)s)")
     ap.add_argument("--checkpoints", type=Path, default=Path("checkpoints"), help="folder of aion-g.pt, aion-e.pt, <baseline>.pt, ablations/ (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results"), help="output folder (default %(default)s)")
+    ap.add_argument("--logs", type=Path, default=Path("runs/dual_eval"), help="Table 5 stack logs (default %(default)s)")
     args = ap.parse_args(argv)
     args.per_type = args.per_type or (10 if args.quick else 150)
     if not 1 <= args.per_type <= 150:
@@ -327,6 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.tables or not args.tables <= {2, 3, 4, 5}:
         ap.error(f"--tables {sorted(args.tables)} must be a subset of [2, 3, 4, 5]")
     args.out.mkdir(parents=True, exist_ok=True)
+    args.dual_log = args.logs / "table5.log"
     summary = dict.fromkeys(SUMMARY_KEYS, math.nan)
     dual = start_table_5(args) if 5 in args.tables else None
     try:
