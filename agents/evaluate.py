@@ -22,13 +22,11 @@ The last line is machine-readable; a figure not computed prints as nan.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import os
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +38,7 @@ from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRe
 
 from .baselines import ARCHS, LABELS
 from .figures import Track, plot_tracks
+from .files import write_csv, write_text
 from .scripted import ScriptedPolicy
 from .wrappers import AionFeatures
 
@@ -117,8 +116,8 @@ def write_split_table(rows: list[dict], out: Path, stem: str, title: str) -> Non
         lines.append(f"| {r['model']} | {r['split']} | {r['seen_sr']:.1f} | {r['seen_spl']:.1f} | {r['seen_cr']:.1f} | "
                      f"{r['unseen_sr']:.1f} | {r['unseen_spl']:.1f} | {r['unseen_cr']:.1f} | {r['seen_n']}/{r['unseen_n']} |")
     lines += ["", CR_DEFINITION, "", SPL_DEFINITION, "", NOTES, ""]
-    _atomic(out / f"{stem}.md", "\n".join(lines))
-    _write_csv(out / f"{stem}.csv", rows)
+    write_text(out / f"{stem}.md", "\n".join(lines))
+    write_csv(out / f"{stem}.csv", rows)
     print("\n".join(lines))
 
 
@@ -166,25 +165,9 @@ def write_table4(rows: list[dict], out: Path) -> None:
     lines += ["", FCR_DEFINITION, "", CR_DEFINITION, "",
               "Discrete mode; each policy turns by the angle it was trained with (AION-e 15 deg, goal policies 30 deg); "
               "a goal policy's Done is masked (exploration runs never end early).", ""]
-    _atomic(out / "table4.md", "\n".join(lines))
-    _write_csv(out / "table4.csv", rows)
+    write_text(out / "table4.md", "\n".join(lines))
+    write_csv(out / "table4.csv", rows)
     print("\n".join(lines))
-
-
-def _atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
-def _write_csv(path: Path, rows: list[dict]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".csv")
-    with os.fdopen(fd, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, path)
 
 
 def goal_checkpoints(ckpts: Path) -> list[Path]:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,6 +12,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from sim.scene import SceneSpec  # noqa: E402
+
+from .files import save_figure  # noqa: E402
 
 
 @dataclass
@@ -39,12 +39,7 @@ def plot_tracks(tracks: list[Track], path: Path, cols: int = 4, suptitle: str = 
         fig.colorbar(sc, ax=axes.ravel().tolist(), shrink=0.6, label="altitude (m)")
     if suptitle:
         fig.suptitle(suptitle, fontsize=11)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png")
-    os.close(fd)
-    fig.savefig(tmp, dpi=80)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path, dpi=80)
 
 
 def _draw(ax, tr: Track):  # noqa: ANN001, ANN202

@@ -19,7 +19,6 @@ import dataclasses
 import math
 import os
 import signal
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ import torch.multiprocessing as mp
 from torch import nn
 from tqdm import tqdm
 
+from .files import atomic_write, save_figure
 from .networks import NetConfig, PolicyNet, make_net, obs_keys, obs_to_tensors
 from .rewards import ExploreRewardConfig, GoalRewardConfig
 
@@ -223,10 +223,7 @@ def save_checkpoint(path: Path, model: PolicyNet, optim: SharedAdam, steps: int,
         "net": dataclasses.asdict(cfg.net_config()),
         "train": dataclasses.asdict(cfg),
     }
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(fd)
-    torch.save(payload, tmp)
-    os.replace(tmp, path)  # atomic: a crash never leaves half a checkpoint
+    atomic_write(path, lambda p: torch.save(payload, p))  # a crash never leaves half a checkpoint
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -346,11 +343,7 @@ def plot_curve(log_path: Path, png: Path) -> None:
     ax.set_title(log_path.parent.name)
     fig.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(dir=png.parent, suffix=".png")
-    os.close(fd)
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, png)
+    save_figure(fig, png)
 
 
 def main(argv: list[str] | None = None) -> None:

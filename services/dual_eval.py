@@ -13,11 +13,8 @@ table5.json; agents.evaluate folds the JSON into its summary line.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import logging
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -25,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from agents.baselines import LABELS
+from agents.files import write_csv, write_text
 from sim import catalog, houses
 from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION
@@ -103,23 +101,11 @@ def write(rows: list[dict], out: Path, per_target: int, max_steps: int) -> dict[
         lines.append(f"| {p} | **all** | SR {overall[p]:.1f} % over {len(mine)} episodes, CR "
                      f"{100.0 * sum(r['collisions'] for r in mine) / max(moves, 1):.1f} % |" + " |" * (2 * len(houses.EVAL_HOUSES) - 1))
     lines += ["", CR_DEFINITION, ""]
-    _atomic(out / "table5.md", "\n".join(lines))
-    _atomic(out / "table5.json", json.dumps({"rows": rows, "overall_sr": overall, "per_target": per_target, "max_steps": max_steps}, indent=1))
-    fd, tmp = tempfile.mkstemp(dir=out, suffix=".csv")
-    with os.fdopen(fd, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, out / "table5.csv")
+    write_text(out / "table5.md", "\n".join(lines))
+    write_text(out / "table5.json", json.dumps({"rows": rows, "overall_sr": overall, "per_target": per_target, "max_steps": max_steps}, indent=1))
+    write_csv(out / "table5.csv", rows)
     print("\n".join(lines))
     return overall
-
-
-def _atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def main(argv: list[str] | None = None) -> int:

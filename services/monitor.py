@@ -10,14 +10,13 @@ MAVLink wire (end to end). Writes JSON (percentiles) and CSV (samples).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from agents.files import write_text
 from aion_msgs import Action, Features, VelocitySetpoint
 from aion_msgs import keys as K
 
@@ -73,17 +72,10 @@ class LatencyMonitor:
     def write(self, out_dir: Path, stem: str = "latency") -> tuple[Path, Path]:
         out_dir.mkdir(parents=True, exist_ok=True)
         js, cs = out_dir / f"{stem}.json", out_dir / f"{stem}.csv"
-        _atomic_write(js, json.dumps(self.summary(), indent=2))
+        write_text(js, json.dumps(self.summary(), indent=2))
         rows = ["hop,frame_seq,latency_ms"] + [f"{h},{seq},{v:.3f}" for h in HOPS for seq, v in self.samples[h]]
-        _atomic_write(cs, "\n".join(rows) + "\n")
+        write_text(cs, "\n".join(rows) + "\n")
         return js, cs
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 @dataclass

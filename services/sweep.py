@@ -13,11 +13,8 @@ against latency, and the end-to-end latency distribution per point.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import logging
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -28,6 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from agents.files import save_figure, write_csv  # noqa: E402
 from aion_msgs import EpisodeCommand, EpisodeResult  # noqa: E402
 from sim import catalog, houses  # noqa: E402
 from sim.envs import load_scene  # noqa: E402
@@ -122,13 +120,8 @@ def plot(rows: list[dict], out: Path, who: str) -> list[Path]:
 
 
 def _save(fig, path: Path) -> Path:  # noqa: ANN001
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png")
-    os.close(fd)
     fig.tight_layout()
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -163,13 +156,7 @@ def main(argv: list[str] | None = None) -> int:
             for d in delays:
                 rows.append(run_point(d, args.jitter_ms, hz, episodes, args.max_steps, args.out, bar, impl))
     keys = [k for k in rows[0] if not k.startswith("_")]
-    fd, tmp = tempfile.mkstemp(dir=args.out, suffix=".csv")
-    with os.fdopen(fd, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r[k] for k in keys})
-    os.replace(tmp, args.out / "sweep.csv")
+    write_csv(args.out / "sweep.csv", [{k: r[k] for k in keys} for r in rows])
     (args.out / "sweep.json").write_text(json.dumps({"points": [{k: r[k] for k in keys} for r in rows], "cr_definition": CR_DEFINITION}, indent=2))
     pngs = plot(rows, args.out, who)
     print(f"\n{'delay ms':>9}{'Hz':>6}{'SR %':>7}{'SPL %':>7}{'CR %':>7}{'FCR %':>7}{'e2e p50':>9}{'e2e p99':>9}{'wall s':>8}")
