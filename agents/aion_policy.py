@@ -48,6 +48,6 @@ class AionPolicy:
         if self.greedy:
             a = int(torch.argmax(logits, dim=1).item())
         else:
-            a = int(torch.distributions.Categorical(logits=logits).sample().item())
+            a = int(torch.multinomial(torch.softmax(logits, dim=1), 1, generator=self.gen).item())  # seeded: reproducible episodes
         self.prev = torch.tensor([a])
         return a
