@@ -171,7 +171,9 @@ def write_table4(rows: list[dict], out: Path) -> None:
 
 
 def goal_checkpoints(ckpts: Path) -> list[Path]:
-    return [p for p in [ckpts / "aion-g.pt", *(ckpts / f"{a}.pt" for a in ARCHS)] if p.exists()]
+    """AION-g and the baselines, 18/4-trained (<name>.pt) and 14/8-trained (<name>-14-8.pt), those that exist."""
+    names = ("aion-g", *ARCHS)
+    return [p for p in (*(ckpts / f"{n}.pt" for n in names), *(ckpts / f"{n}-14-8.pt" for n in names)) if p.exists()]
 
 
 Job = tuple[str, str, tuple[str, ...], list[tuple[dict, EpisodeRecord]], list[Track]]

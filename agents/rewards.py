@@ -54,6 +54,14 @@ class ExploreRewardConfig:
     direction: bool = True
     safety: bool = True
     step: bool = True
+    forward_sign: int = 1
+    """+1: R_forward as the paper's equation writes it, clip(z(t+1) - z(t)), which pays when deeper
+    space opens up and is slightly negative for flying at the ROI. -1: clip(z(t) - z(t+1)), paying
+    for closing on the ROI as the paper's text ("approaching reward") describes."""
+
+    def __post_init__(self) -> None:
+        if self.forward_sign not in (1, -1):
+            raise ValueError(f"forward_sign={self.forward_sign!r}; allowed: 1 (paper equation) or -1 (approach)")
 
 
 def r_distance(prev_dist_m: float, dist_m: float) -> float:
@@ -75,11 +83,11 @@ def r_parent(target: str, newly_seen: set[str]) -> float:
     return PARENT_REWARD_SCALE * sum(priors.get(p, 0.0) for p in newly_seen if p != "Wall")
 
 
-def r_forward(prev_roi_depth: float, roi_depth: float, action: int) -> float:
-    """R_forward = clip(z_ROI^{t+1} - z_ROI^t, -0.2, 0.2) on a Forward step (no ROI: 0)."""
+def r_forward(prev_roi_depth: float, roi_depth: float, action: int, sign: int = 1) -> float:
+    """R_forward = clip(sign (z_ROI^{t+1} - z_ROI^t), -0.2, 0.2) on a Forward step (no ROI: 0)."""
     if action != FORWARD or prev_roi_depth < 0 or roi_depth < 0:
         return 0.0
-    return float(np.clip(roi_depth - prev_roi_depth, -FORWARD_REWARD_CLIP, FORWARD_REWARD_CLIP))
+    return float(np.clip(sign * (roi_depth - prev_roi_depth), -FORWARD_REWARD_CLIP, FORWARD_REWARD_CLIP))
 
 
 def r_direction(dx: float, dy: float) -> float:
@@ -112,7 +120,7 @@ def goal_reward(cfg: GoalRewardConfig, *, prev_dist_m: float, dist_m: float, tar
 
 def explore_reward(cfg: ExploreRewardConfig, *, prev_roi: np.ndarray, roi: np.ndarray, f_dist: np.ndarray, action: int) -> dict[str, float]:
     terms = {
-        "forward": r_forward(float(prev_roi[2]), float(roi[2]), action) if cfg.forward else 0.0,
+        "forward": r_forward(float(prev_roi[2]), float(roi[2]), action, cfg.forward_sign) if cfg.forward else 0.0,
         "direction": r_direction(float(roi[0]), float(roi[1])) if cfg.direction else 0.0,
         "safety": r_safety(f_dist) if cfg.safety else 0.0,
         "step": STEP_PENALTY_E if cfg.step else 0.0,

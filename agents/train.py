@@ -46,6 +46,9 @@ class TrainConfig:
     no_reward: str = ""
     """Ablation: comma-separated reward terms to switch off (g: distance, parent, bbox, success, collision, step;
     e: forward, direction, safety, step)."""
+    forward_sign: int = 1
+    """AION-e's R_forward: 1 as the paper's equation (z(t+1) - z(t)), -1 rewards approaching the ROI
+    (run name gets -approach); see agents/rewards.py."""
     total_steps: int = 200_000
     """Environment steps over all workers (paper: 1e7 for g, 4e6 for e; sized for 2 CPU cores here)."""
     workers: int = 2
@@ -85,8 +88,12 @@ class TrainConfig:
     def run_name(self) -> str:
         """train-g, train-e, train-mjo, train-g-no-bbox, ... (also the default output folder)."""
         name = "train-" + (self.policy if self.arch == "aion" else self.arch)
+        if self.split != "18/4":
+            name += "-" + self.split.replace("/", "-")
         for flag in (*_names(self.no_input), *_names(self.no_reward)):
             name += f"-no-{flag}"
+        if self.forward_sign == -1:
+            name += "-approach"
         return name
 
     def net_config(self) -> NetConfig:
@@ -101,10 +108,14 @@ class TrainConfig:
     def reward_config(self) -> GoalRewardConfig | ExploreRewardConfig:
         cls = GoalRewardConfig if self.policy == "g" else ExploreRewardConfig
         off = _names(self.no_reward)
-        known = {f.name for f in dataclasses.fields(cls)}
+        known = {f.name for f in dataclasses.fields(cls) if f.type in (bool, "bool")}
         if bad := off - known:
             raise ValueError(f"no_reward {sorted(bad)} unknown for policy {self.policy!r}; valid: {sorted(known)}")
-        return cls(**{k: False for k in off})
+        if self.policy == "g":
+            if self.forward_sign != 1:
+                raise ValueError(f"forward_sign={self.forward_sign} applies to AION-e (--policy e) only")
+            return GoalRewardConfig(**{k: False for k in off})
+        return ExploreRewardConfig(**{k: False for k in off}, forward_sign=self.forward_sign)
 
 
 def _names(csv_list: str) -> set[str]:

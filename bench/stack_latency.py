@@ -3,7 +3,8 @@
     python bench/stack_latency.py [--seconds 10] [--frames 120] [--repeats 3]
 
 End to end = camera capture -> the setpoint of the action answering that frame
-written to the MAVLink socket. In process: render, RgbdFrame and Features
+written to the MAVLink socket. In process, at the camera poses the 4-process run flew
+just before (render cost depends on the view): render, RgbdFrame and Features
 through msgpack, the perception backend, the policy, the flight-control
 reference and a pymavlink send, back to back. Across processes: the real
 stack (wall clock) with the policy unthrottled. Backends: the sim perception
@@ -15,7 +16,6 @@ processes' resident memory. The last line is machine-readable.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import time
 from pathlib import Path
@@ -28,7 +28,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from agents.text import TextEncoder  # noqa: E402
-from aion_msgs import Action, CameraIntrinsics, EpisodeCommand, Features, Header, RgbdFrame  # noqa: E402
+from aion_msgs import Action, CameraIntrinsics, EpisodeCommand, Features, Header, RgbdFrame, Telemetry  # noqa: E402
+from aion_msgs import keys as K  # noqa: E402
 from services.common import ServiceConfig, free_port  # noqa: E402
 from services.monitor import LatencyMonitor, percentiles  # noqa: E402
 from services.perception import PerceptionConfig, PerceptionService  # noqa: E402
@@ -36,10 +37,10 @@ from services.policy import make_policy, obs_of  # noqa: E402
 from services.stack import Stack, StackSpec  # noqa: E402
 from sim.drone import action_velocity  # noqa: E402
 from sim.envs import load_scene  # noqa: E402
-from sim.navgrid import NavGrid  # noqa: E402
 from sim.world import CameraConfig, World  # noqa: E402
 
 SCENE, TARGET = "Beechwood", "Laptop"
+FRAME_HZ = 10.0  # camera rate for the latency phases, on both paths
 REF_P50_RATIO, REF_P99_OVER_P50, REF_HZ, REF_RSS_MB = 1.2, 2.0, 30.0, 2048.0
 EMBEDDING = TextEncoder()(TARGET)
 
@@ -62,13 +63,12 @@ class _FakeNode:
         return None
 
 
-def in_process(frames: int) -> list[float]:
+def in_process(poses: list[tuple[float, float, float, float]], frame_hz: float) -> list[float]:
+    """The pipeline at the poses the 4-process run flew (render cost depends on the view), one frame
+    every 1/frame_hz s as there (back to back, caches stay warm and the figure is flattered)."""
     spec = load_scene(SCENE)
     cam = CameraConfig()
     world = World(spec, cam)
-    grid = NavGrid.build(spec)
-    nodes = grid.start_nodes()
-    rng = np.random.default_rng(0)
     node = _FakeNode()
     perception = PerceptionService(PerceptionConfig(), node)  # type: ignore[arg-type]
     policy = make_policy("scripted")
@@ -76,9 +76,10 @@ def in_process(frames: int) -> list[float]:
     rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
     tx = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=191)
     out = []
-    for i in range(frames):
-        pos = grid.node_xyz(np.array([nodes[rng.integers(len(nodes))]]))[0]
-        yaw = float(rng.uniform(-math.pi, math.pi))
+    next_s = time.monotonic()
+    for i, (x_m, y_m, z_m, yaw) in enumerate(poses):
+        next_s += 1.0 / frame_hz
+        pos = np.array([x_m, y_m, z_m])
         t0 = time.time_ns()
         rgb, depth, inst = world.render(pos, yaw)
         frame = RgbdFrame(
@@ -95,6 +96,7 @@ def in_process(frames: int) -> list[float]:
         fwd, up, yaw_rate = action_velocity(act.action)
         tx.mav.set_position_target_local_ned_send(0, 1, 1, 8, 1479, 0, 0, 0, fwd, 0, -up, 0, 0, 0, 0, -yaw_rate)
         out.append((time.time_ns() - t0) / 1e6)
+        time.sleep(max(0.0, next_s - time.monotonic()))
     world.close()
     rx.close()
     tx.close()
@@ -184,30 +186,38 @@ def rss_mb(pids: list[int]) -> float:
     return total / 1024.0
 
 
-def across_processes(seconds: float, frame_hz: float, log_dir: Path) -> tuple[dict, float, float]:
+Pose = tuple[float, float, float, float]
+
+
+def across_processes(seconds: float, frame_hz: float, log_dir: Path) -> tuple[dict, float, float, list[Pose]]:
+    """Latency, action rate, RSS, and the camera poses of the frames (from the telemetry sent with each)."""
     spec = StackSpec(log_dir=log_dir, extra={"policy": ["--inference-hz", "0"], "sim": ["--frame-hz", str(frame_hz)]})
     with Stack(spec) as st:
         assert st.node is not None
         mon = LatencyMonitor(st.node)
+        telemetry = st.node.subscribe(K.telemetry(st.node.cfg.ns), Telemetry, latest=False)
         st.command(EpisodeCommand(header=st.node.header("c"), command="reset", scene_id=SCENE, target_class=TARGET, seed=1, max_steps=10_000))
         time.sleep(1.0)
         mon.poll()
         mon.reset()
+        telemetry.poll()
+        poses: list[Pose] = []
         t0 = time.monotonic()
         while time.monotonic() - t0 < seconds:
             mon.poll()
+            poses += [(t.north_m, -t.east_m, -t.down_m, -t.yaw_rad) for t in telemetry.poll()]  # NED back to the sim's frame
             time.sleep(0.05)  # the monitor batches its decoding, away from each hop
         mon.poll()
         rate = mon.actions / (time.monotonic() - t0)
         mem = rss_mb([p.pid for p in st.procs.values()])
         st.command(EpisodeCommand(header=st.node.header("c"), command="stop"))
-    return mon.summary(), rate, mem
+    return mon.summary(), rate, mem, poses
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=10.0, help="seconds of flight per stack phase (default %(default)s)")
-    ap.add_argument("--frames", type=int, default=120, help="frames through the in-process pipeline per repeat (default %(default)s)")
+    ap.add_argument("--frames", type=int, default=120, help="at most this many of the flown poses replayed in process per repeat (default %(default)s)")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved in-process / 4-process repeats; medians reported (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/bench"), help="logs (default %(default)s)")
     ap.add_argument("--echo-port", type=int, default=0, help=argparse.SUPPRESS)
@@ -220,9 +230,9 @@ def main() -> None:
     # after it, and the figures are medians over repeats (a ratio in one run, as the reference asks).
     reps = []
     for i in range(args.repeats):
-        inproc = percentiles(in_process(args.frames))
-        lat, _, mem = across_processes(args.seconds, 10.0, args.out / f"logs_10hz_{i}")
-        _, rate, _ = across_processes(args.seconds / 2, 60.0, args.out / f"logs_60hz_{i}")
+        lat, _, mem, poses = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_{i}")
+        inproc = percentiles(in_process(poses[: args.frames], FRAME_HZ))
+        _, rate, _, _ = across_processes(args.seconds / 2, 60.0, args.out / f"logs_60hz_{i}")
         e2e = lat["frame_to_setpoint"]
         reps.append({"inproc_p50": inproc["p50"], "inproc_p99": inproc["p99"], "e2e_p50": e2e["p50"], "e2e_p99": e2e["p99"], "n": e2e["n"],
                      "features_p50": lat["frame_to_features"]["p50"], "action_p50": lat["frame_to_action"]["p50"], "ratio": e2e["p50"] / inproc["p50"],
@@ -243,7 +253,7 @@ def main() -> None:
     print(f"{'unthrottled inference (Hz)':34s}{m['rate']:10.1f}{'>= ' + str(REF_HZ):>11s}   (frames at 60 Hz; paper: 2.7 Hz on a GPU with YOLO/CLIP/DINOv2)")
     print(f"{'RSS of the 4 processes (MB)':34s}{m['mem']:10.0f}{'< ' + str(int(REF_RSS_MB)):>11s}")
     print("backends: perception=sim (masks + detector noise, MiniLM patch similarities), policy=scripted, flight=pymavlink; "
-          f"render of the {SCENE} house is on both paths (capture stamp before rendering)")
+          f"render of the {SCENE} house at the same flown poses on both paths (capture stamp before rendering)")
     print(
         f"stack_latency: e2e_p50_ms={m['e2e_p50']:.2f} e2e_p99_ms={m['e2e_p99']:.2f} inproc_p50_ms={m['inproc_p50']:.2f} "
         f"p50_ratio={m['ratio']:.3f} p99_over_p50={m['p99_over']:.3f} unthrottled_hz={m['rate']:.1f} rss_mb={m['mem']:.0f}"

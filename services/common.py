@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import heapq
 import json
 import logging
@@ -309,8 +310,14 @@ class Node:
         self._last_health = 0
 
     def ready(self) -> None:
-        """Declare the liveliness token: others may now rely on this instance."""
+        """Declare the liveliness token: others may now rely on this instance.
+
+        Everything built during start-up (models, scenes, the text encoder's tables) is moved out of
+        the cyclic collector's reach first: a full collection over those objects is a pause of tens of
+        milliseconds that would land on a random frame."""
         if self.token is None:
+            gc.collect()
+            gc.freeze()
             self.token = self.session.liveliness().declare_token(K.liveliness(self.role, self.instance, self.cfg.ns))
 
     def __enter__(self) -> Node:

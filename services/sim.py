@@ -43,6 +43,7 @@ from .vehicle import Px4Vehicle
 
 log = logging.getLogger("aion.sim")
 EPISODE_ALIGN_S = 10.0
+COVERAGE_DEFER_S = 0.03  # a frame's coverage is applied this long after it is published
 
 
 @dataclass
@@ -93,11 +94,19 @@ class Episode:
         self.last_pos = motion.position_m
         self.move_frames: set[int] = set()
         self.coverage = CoverageMap(grid, world.camera)
+        self.pending_view: tuple[np.ndarray, float, np.ndarray] | None = None
         self.shortest_m = 0.0
         self.last_instances: np.ndarray | None = None
 
     def elapsed_s(self, t_s: float) -> float:
         return 0.0 if self.t0_s is None else t_s - self.t0_s
+
+    def flush_coverage(self) -> None:
+        """Coverage of the last frame's view, applied after the frame's pipeline has run: keeps this
+        CPU work off the capture-to-setpoint path (the union of views does not depend on when)."""
+        if self.pending_view is not None:
+            self.coverage.update(*self.pending_view)
+            self.pending_view = None
 
 
 class SimService:
@@ -200,6 +209,7 @@ class SimService:
         if ep is None:
             return
         self.episode = None
+        ep.flush_coverage()
         steps = int(round(ep.elapsed_s(self.t_s) / ep.hold_s))
         res = EpisodeResult(
             header=self.node.header("result"), episode_id=ep.id, scene_id=ep.cmd.scene_id, target_class=ep.cmd.target_class,
@@ -230,13 +240,21 @@ class SimService:
         if ep.elapsed_s(self.t_s) >= ep.cmd.max_steps * ep.hold_s:
             self._finish(success=False, reason="timeout")
             return
-        if self.t_s - self._last_frame_t >= 1.0 / self.cfg.frame_hz - 1e-9:
+        since_frame_s = self.t_s - self._last_frame_t
+        if since_frame_s >= 1.0 / self.cfg.frame_hz - 1e-9:
+            ep.flush_coverage()
             self._last_frame_t = self.t_s
             self._publish_frame(ep)
+        elif since_frame_s >= COVERAGE_DEFER_S:
+            ep.flush_coverage()
 
     def _publish_frame(self, ep: Episode) -> None:
         hdr = self.node.header("frame")  # stamped at capture, before rendering
         pos, yaw = self.motion.position_m, self.motion.yaw_rad
+        n, e, d, vn, ve, vd, yaw_ned = self.vehicle.ned_state()  # the pose at capture, sent before the frame
+        self.node.publish(K.telemetry(self.cfg.ns), Telemetry(
+            self.node.header("telemetry"), n, e, d, vn, ve, vd, yaw_ned, float(pos[2]), self.vehicle.armed, self.vehicle.mode_name, ep.motion.collisions,
+        ))
         rgb, depth, inst = self.world.render(pos, yaw)
         cam = self.camera
         frame = RgbdFrame(
@@ -248,11 +266,7 @@ class SimService:
             episode_seed=ep.cmd.seed,
         )
         self.node.publish(K.frames(self.cfg.ns), frame, large=True)
-        ep.coverage.update(pos, yaw, depth)  # after publishing: not on the latency path
-        n, e, d, vn, ve, vd, yaw_ned = self.vehicle.ned_state()
-        self.node.publish(K.telemetry(self.cfg.ns), Telemetry(
-            self.node.header("telemetry"), n, e, d, vn, ve, vd, yaw_ned, float(pos[2]), self.vehicle.armed, self.vehicle.mode_name, ep.motion.collisions,
-        ))
+        ep.pending_view = (pos, yaw, depth)
 
     def close(self) -> None:
         self.vehicle.close()

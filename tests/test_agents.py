@@ -120,6 +120,23 @@ def test_ablation_flags_are_validated_and_named():
         TrainConfig(no_input="lidar")
     with pytest.raises(ValueError, match="no_reward.*valid"):
         TrainConfig(policy="e", no_reward="collision")  # exploration has no collision term
+    assert TrainConfig(split="14/8").run_name() == "train-g-14-8"
+
+
+def test_forward_sign_flips_only_the_forward_term():
+    from agents.train import TrainConfig
+
+    prev, roi, fd = np.array([0, 0, 0.5, 1]), np.array([0, 0, 0.45, 1]), np.ones(30)
+    paper = R.explore_reward(R.ExploreRewardConfig(), prev_roi=prev, roi=roi, f_dist=fd, action=FORWARD)
+    approach = R.explore_reward(R.ExploreRewardConfig(forward_sign=-1), prev_roi=prev, roi=roi, f_dist=fd, action=FORWARD)
+    assert paper["forward"] == pytest.approx(-0.05) and approach["forward"] == pytest.approx(0.05)
+    assert paper["direction"] == approach["direction"] and paper["step"] == approach["step"]
+    assert R.r_forward(0.1, 0.9, FORWARD, sign=-1) == pytest.approx(-R.FORWARD_REWARD_CLIP)
+    assert TrainConfig(policy="e", forward_sign=-1).run_name() == "train-e-approach"
+    with pytest.raises(ValueError, match="forward_sign"):
+        R.ExploreRewardConfig(forward_sign=0)
+    with pytest.raises(ValueError, match="AION-e"):
+        TrainConfig(policy="g", forward_sign=-1)
 
 
 def test_table3_from_an_ablation_checkpoint(tmp_path):
