@@ -8,11 +8,13 @@ targets drawn over the room type's classes (seen and unseen of both splits).
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 
+from agents.files import write_text
 from sim import catalog, rooms
 
 OUT = Path(__file__).resolve().parent.parent / "data" / "episodes"
@@ -20,6 +22,7 @@ PER_TYPE = 150
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     rng = np.random.default_rng(20261212)
     episodes = []
     for rt in catalog.ROOM_TYPES:
@@ -30,7 +33,7 @@ def main() -> None:
                              "seed": int(rng.integers(2**31))})
     OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / "objectnav_test.json"
-    path.write_text(json.dumps({"per_room_type": PER_TYPE, "episodes": episodes}, indent=1) + "\n")
+    write_text(path, json.dumps({"per_room_type": PER_TYPE, "episodes": episodes}, indent=1) + "\n")
     print(f"wrote {len(episodes)} episodes to {path}")
 
 

@@ -3,8 +3,11 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
 
 MODULES = ["services.sim", "services.perception", "services.policy", "services.flight_control", "services.monitor",
            "services.run_stack", "services.sweep", "services.dual_eval", "sim.stats", "agents.demo", "agents.train", "agents.evaluate"]
@@ -15,6 +18,17 @@ def test_help(mod):
     out = subprocess.run([sys.executable, "-m", mod, "--help"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert "usage" in out.stdout.lower()
+
+
+SCRIPTS = sorted(str(p.relative_to(ROOT)) for d in ("scripts", "bench") for p in (ROOT / d).glob("*.py"))
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_script_help(script):
+    """Scripts and benchmarks print --help and do nothing else (none may run its job on --help)."""
+    out = subprocess.run([sys.executable, script, "--help"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert "usage" in out.stdout.lower() and "wrote" not in out.stdout
 
 
 def test_bad_flag_value_is_a_clear_error():
