@@ -43,6 +43,7 @@ SCENE, TARGET = "Beechwood", "Laptop"
 FRAME_HZ = 10.0  # camera rate for the latency phases, on both paths
 REF_P50_RATIO, REF_P99_OVER_P50, REF_HZ, REF_RSS_MB = 1.2, 2.0, 30.0, 2048.0
 EMBEDDING = TextEncoder()(TARGET)
+Pose = tuple[float, float, float, float]  # x, y, z (m), yaw (rad) in the sim's frame
 
 
 class _FakeNode:
@@ -63,7 +64,7 @@ class _FakeNode:
         return None
 
 
-def in_process(poses: list[tuple[float, float, float, float]], frame_hz: float) -> list[float]:
+def in_process(poses: list[Pose], frame_hz: float) -> list[float]:
     """The pipeline at the poses the 4-process run flew (render cost depends on the view), one frame
     every 1/frame_hz s as there (back to back, caches stay warm and the figure is flattered)."""
     spec = load_scene(SCENE)
@@ -184,9 +185,6 @@ def rss_mb(pids: list[int]) -> float:
                 if line.startswith("VmRSS:"):
                     total += int(line.split()[1])
     return total / 1024.0
-
-
-Pose = tuple[float, float, float, float]
 
 
 def across_processes(seconds: float, frame_hz: float, log_dir: Path) -> tuple[dict, float, float, list[Pose]]:

@@ -241,12 +241,12 @@ class SimService:
             self._finish(success=False, reason="timeout")
             return
         since_frame_s = self.t_s - self._last_frame_t
-        if since_frame_s >= 1.0 / self.cfg.frame_hz - 1e-9:
+        frame_due = since_frame_s >= 1.0 / self.cfg.frame_hz - 1e-9
+        if frame_due or since_frame_s >= COVERAGE_DEFER_S:  # at the latest before the next view replaces it
             ep.flush_coverage()
+        if frame_due:
             self._last_frame_t = self.t_s
             self._publish_frame(ep)
-        elif since_frame_s >= COVERAGE_DEFER_S:
-            ep.flush_coverage()
 
     def _publish_frame(self, ep: Episode) -> None:
         hdr = self.node.header("frame")  # stamped at capture, before rendering
