@@ -6,6 +6,8 @@ Table 2: SR/SPL/CR of the goal-reaching policies (AION-g, the baselines with a
 checkpoint, the scripted pilot as a floor) on the test rooms (21-30 of each
 type), seen and unseen classes, both splits, over the committed episode list
 (data/episodes/objectnav_test.json, 150 per room type; --quick: 10).
+--only sceneprior,aion-g-14-8 evaluates just those checkpoints and merges their rows
+into the existing table (one policy's 600 episodes take ~10 min here, all seven ~1 h).
 Table 3: AION-g against its ablations (checkpoints/ablations/*.pt, made with
 `make train-g ARGS="--no-input bbox"` and the like), same episodes, 18/4.
 Table 4: FCR/CR of AION-e against the goal policies in the held-out houses,
@@ -22,9 +24,11 @@ The last line is machine-readable; a figure not computed prints as nan.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -202,27 +206,72 @@ def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int) -> list[
         return list(pool.map(goal_job, paths, [episodes] * len(paths), [2] * len(paths)))
 
 
+def table2_paths(args: argparse.Namespace) -> list[Path | None]:
+    """The checkpoints Table 2 evaluates (None is the scripted pilot): all of them, or those --only names."""
+    paths: list[Path | None] = [*goal_checkpoints(args.checkpoints), None]
+    if not args.only:
+        return paths
+    names = {p.stem if p else "scripted": p for p in paths}
+    if bad := sorted(set(args.only) - set(names)):
+        raise SystemExit(f"--only {','.join(bad)}: no such checkpoint in {args.checkpoints}; valid: {','.join(names)}")
+    return [names[n] for n in args.only]
+
+
+def model_key(row: dict) -> tuple[str, str]:
+    """A Table 2 row's identity: the model without its step count, and the split."""
+    return re.sub(r" \([\d,]+ steps\)$", "", str(row["model"])), str(row["split"])
+
+
+def read_rows(csv_path: Path) -> list[dict]:
+    """Rows of an earlier Table 2 CSV (numbers as floats, counts as ints); none when it does not exist."""
+    if not csv_path.exists():
+        return []
+    with open(csv_path, newline="") as f:
+        return [{k: (v if k in ("model", "split") else int(v) if k.endswith("_n") else float(v)) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def merge_rows(old: list[dict], new: list[dict]) -> list[dict]:
+    """Old rows with each re-evaluated model replaced in place; models new to the table go before the scripted floor."""
+    fresh = {model_key(r): r for r in new}
+    out = [fresh.pop(model_key(r), r) for r in old]
+    at = next((i for i, r in enumerate(out) if str(r["model"]).startswith("scripted")), len(out))
+    return out[:at] + list(fresh.values()) + out[at:]
+
+
+def table2_summary(rows: list[dict]) -> dict[str, float]:
+    """The eval line's Table 2 figures, from the 18/4 rows of AION-g and the baselines."""
+    keys = {"AION-g": "g", **{f"{LABELS[a]} (w/ f_bbox)": a for a in ARCHS}}
+    out: dict[str, float] = {}
+    for r in rows:
+        model, split = model_key(r)
+        if split != "18/4" or model not in keys:
+            continue
+        key = keys[model]
+        out |= {f"{key}_sr_seen": r["seen_sr"], f"{key}_spl_seen": r["seen_spl"], f"{key}_cr": (r["seen_cr"] + r["unseen_cr"]) / 2}
+        if key == "g":
+            out |= {"g_sr_unseen": r["unseen_sr"], "g_spl_unseen": r["unseen_spl"]}
+    return out
+
+
 def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
     episodes = episode_list(args.per_type)
     quick = args.per_type < 150
     rows, ablation_rows, g_results = [], [], None
     if 2 in args.tables:
-        paths: list[Path | None] = [*goal_checkpoints(args.checkpoints), None]
+        paths = table2_paths(args)
+        stem = "table2_quick" if quick else "table2"
         for label, name, splits, res, tracks in run_jobs(paths, episodes, args.jobs):
             rows += split_rows(label, res, splits)
-            if name == "scripted" or "18/4" not in splits:
-                continue
-            r184 = next(r for r in rows if r["model"] == label and r["split"] == "18/4")
-            key = "g" if name == "aion-g" else name
-            summary |= {f"{key}_sr_seen": r184["seen_sr"], f"{key}_spl_seen": r184["seen_spl"], f"{key}_cr": (r184["seen_cr"] + r184["unseen_cr"]) / 2}
-            if name == "aion-g":
+            if name == "aion-g" and "18/4" in splits:
                 g_results = res
-                summary |= {"g_sr_unseen": r184["unseen_sr"], "g_spl_unseen": r184["unseen_spl"]}
                 plot_tracks(tracks, args.out / "trajectories_rooms.png", suptitle=f"{label} in the test rooms (green start, X end)")
+        if args.only:
+            rows = merge_rows(read_rows(args.out / f"{stem}.csv"), rows)
+        summary |= table2_summary(rows)
         if not (args.checkpoints / "aion-g.pt").exists():
             print(f"no AION-g checkpoint in {args.checkpoints}: its rows are missing (train with `make train-g`)")
         n = "quick subset, 10" if quick else "150"
-        write_split_table(rows, args.out, "table2_quick" if quick else "table2", f"Table 2 format: goal reaching on the test rooms ({n} episodes per room type)")
+        write_split_table(rows, args.out, stem, f"Table 2 format: goal reaching on the test rooms ({n} episodes per room type)")
     ablations = sorted((args.checkpoints / "ablations").glob("*.pt")) if 3 in args.tables else []
     if ablations:
         g_path = args.checkpoints / "aion-g.pt"
@@ -295,6 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="a small seeded subset: 10 episodes per room type, 2 runs per house, 1 dual episode per target")
     ap.add_argument("--per-type", type=int, default=0, help="Table 2/3 episodes per room type (overrides --quick; default 150)")
     ap.add_argument("--tables", default="2,3,4,5", help="which tables to make (default %(default)s)")
+    ap.add_argument("--only", default="", help="Table 2: evaluate only these checkpoint stems (e.g. sceneprior,aion-g-14-8; 'scripted' "
+                    "for the floor) and merge their rows into the existing table, keeping the other models' rows")
     ap.add_argument("--explore-runs", type=int, default=0, help="Table 4 runs per house (default 5, quick 2)")
     ap.add_argument("--dual-episodes", type=int, default=0, help="Table 5 episodes per (house, target) (default 5, quick 1)")
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="Table 2 policies evaluated in parallel processes (default %(default)s)")
@@ -313,6 +364,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--tables {args.tables!r} must be comma-separated numbers from 2, 3, 4, 5")
     if not args.tables or not args.tables <= {2, 3, 4, 5}:
         ap.error(f"--tables {sorted(args.tables)} must be a subset of [2, 3, 4, 5]")
+    args.only = [n.strip().removesuffix(".pt") for n in args.only.split(",") if n.strip()]
     args.out.mkdir(parents=True, exist_ok=True)
     args.dual_log = args.logs / "table5.log"
     summary = dict.fromkeys(SUMMARY_KEYS, math.nan)

@@ -27,6 +27,9 @@ from .scene import SceneSpec
 from .world import CameraConfig, World
 
 WORLD_CACHE = 8
+GRID_CACHE = 128
+"""Scenes whose nav grid and geodesic fields are kept: all 80 training rooms fit, because rebuilding
+them (start nodes, success nodes, distance fields) cost ~45 ms of every ~75 ms reset."""
 TARGET_CHARSET = "".join(sorted(set("".join(catalog.CLASS_NAMES)) | set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 _-")))
 
 
@@ -137,7 +140,7 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
         spec = load_scene(scene_id)
         self.world = World(spec, self.config.camera, self.config.renderer)
         if scene_id not in self._grids:
-            if len(self._grids) > 32:
+            if len(self._grids) >= GRID_CACHE:
                 self._grids.clear()
                 self._dist_fields.clear()
             self._grids[scene_id] = NavGrid.build(spec)

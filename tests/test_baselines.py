@@ -117,3 +117,20 @@ def test_evaluate_gives_a_baseline_its_table2_row(tmp_path):
     assert "MJO (w/ f_bbox)" in (tmp_path / "table2_quick.md").read_text()
     last = r.stdout.strip().splitlines()[-1]
     assert "mjo_sr_seen=nan" not in last and "g_sr_seen=nan" in last
+    # --only re-evaluates one model and keeps the others' rows (and their figures in the eval line)
+    from agents.evaluate import read_rows
+    from agents.files import write_csv
+
+    rows = read_rows(tmp_path / "table2_quick.csv")
+    kept = dict(rows[0], model="AION-g (9 steps)", seen_sr=42.0)
+    write_csv(tmp_path / "table2_quick.csv", [kept, *[dict(r, model="MJO (w/ f_bbox) (1 steps)", seen_sr=-1.0) for r in rows if r["model"].startswith("MJO")],
+                                              *[r for r in rows if r["model"].startswith("scripted")]])
+    r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--tables", "2", "--only", "mjo", "--checkpoints", str(ckpts), "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    models = [m["model"] for m in read_rows(tmp_path / "table2_quick.csv")]
+    assert models[0] == "AION-g (9 steps)" and models[1].startswith("MJO (w/ f_bbox) (8 steps)") and models[-1].startswith("scripted")
+    assert len(models) == 4 and "g_sr_seen=42.0" in r.stdout.strip().splitlines()[-1]
+    r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "2", "--only", "ssnet", "--checkpoints", str(ckpts), "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "--only ssnet" in r.stderr and "valid: mjo,scripted" in r.stderr
