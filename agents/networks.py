@@ -37,6 +37,10 @@ class NetConfig:
     prev_action: bool = True
     rgb_encoder: str = "cnn"
     """cnn (trained with the policy) or a path to a frozen TorchScript image encoder."""
+    rgb_norm: bool = False
+    """LayerNorm on the CNN's 128-d output instead of a ReLU, so f_rgb keeps the scale of a normalised
+    embedding (as DINOv2's is). Without it AION-e's CNN features grew to |x| ~ 26 and drowned f_ROI and
+    f_dist (gate-input spread 4.3 against 0.006, scripts/policy_inputs.py). False: checkpoints made before it."""
     hidden: int = 512
 
     def __post_init__(self) -> None:
@@ -53,15 +57,15 @@ class NetConfig:
 
 
 class SmallCnn(nn.Module):
-    """64x64 RGB -> 128, trained end to end."""
+    """RGB (any size) -> 128, trained end to end; ``norm`` ends in a LayerNorm instead of a ReLU."""
 
-    def __init__(self, out: int = 128) -> None:
+    def __init__(self, out: int = 128, norm: bool = False) -> None:
         super().__init__()
         self.net = nn.Sequential(
             nn.Conv2d(3, 16, 5, stride=2, padding=2), nn.ReLU(),
             nn.Conv2d(16, 32, 5, stride=2, padding=2), nn.ReLU(),
             nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.ReLU(),
-            nn.AdaptiveAvgPool2d(2), nn.Flatten(), nn.Linear(256, out), nn.ReLU(),
+            nn.AdaptiveAvgPool2d(2), nn.Flatten(), nn.Linear(256, out), nn.LayerNorm(out) if norm else nn.ReLU(),
         )
 
     def forward(self, rgb_u8: torch.Tensor) -> torch.Tensor:
@@ -120,7 +124,7 @@ class AionNet(PolicyNet):
         self.cfg = cfg
         size = 0
         if cfg.rgb:
-            self.rgb_enc: nn.Module = SmallCnn() if cfg.rgb_encoder == "cnn" else FrozenEncoder(cfg.rgb_encoder)
+            self.rgb_enc: nn.Module = SmallCnn(norm=cfg.rgb_norm) if cfg.rgb_encoder == "cnn" else FrozenEncoder(cfg.rgb_encoder)
             size += 128
         if cfg.kind == "g" and cfg.semantic:
             size += 9

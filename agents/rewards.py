@@ -18,6 +18,8 @@ import numpy as np
 from sim import catalog
 from sim.drone import FORWARD
 
+from .features import ROI_DEPTH_SCALE_M
+
 # goal reaching
 R_SUCCESS = 5.0
 R_COLLISION = -0.1
@@ -58,6 +60,13 @@ class ExploreRewardConfig:
     """+1: R_forward as the paper's equation writes it, clip(z(t+1) - z(t)), which pays when deeper
     space opens up and is slightly negative for flying at the ROI. -1: clip(z(t) - z(t+1)), paying
     for closing on the ROI as the paper's text ("approaching reward") describes."""
+    forward_depth_m: bool = False
+    """False: the change of f_ROI's depth entry (mean depth / 10, the reference's scale), at most 0.015
+    per 0.15 m Forward step. True: the change in metres, so one step can earn up to 0.15, the scale of R_dir."""
+    no_roi_penalty: bool = False
+    """False: no ROI in view scores R_dir = 0. True: the equation on f_ROI's no-ROI value (dx = dy = -1),
+    -0.75 sqrt(5) = -1.68, so facing a wall up close is no refuge from R_dir (with False, training on
+    R_dir alone learns exactly that: fly Forward into a wall and stay)."""
 
     def __post_init__(self) -> None:
         if self.forward_sign not in (1, -1):
@@ -83,16 +92,16 @@ def r_parent(target: str, newly_seen: set[str]) -> float:
     return PARENT_REWARD_SCALE * sum(priors.get(p, 0.0) for p in newly_seen if p != "Wall")
 
 
-def r_forward(prev_roi_depth: float, roi_depth: float, action: int, sign: int = 1) -> float:
-    """R_forward = clip(sign (z_ROI^{t+1} - z_ROI^t), -0.2, 0.2) on a Forward step (no ROI: 0)."""
+def r_forward(prev_roi_depth: float, roi_depth: float, action: int, sign: int = 1, scale: float = 1.0) -> float:
+    """R_forward = clip(sign scale (z_ROI^{t+1} - z_ROI^t), -0.2, 0.2) on a Forward step (no ROI: 0)."""
     if action != FORWARD or prev_roi_depth < 0 or roi_depth < 0:
         return 0.0
-    return float(np.clip(sign * (roi_depth - prev_roi_depth), -FORWARD_REWARD_CLIP, FORWARD_REWARD_CLIP))
+    return float(np.clip(sign * scale * (roi_depth - prev_roi_depth), -FORWARD_REWARD_CLIP, FORWARD_REWARD_CLIP))
 
 
-def r_direction(dx: float, dy: float) -> float:
-    """R_dir = -0.75 d when d = sqrt(dx^2 + (2 dy)^2) > 0.3, else 0 (no ROI: 0)."""
-    if dx == -1.0 and dy == -1.0:
+def r_direction(dx: float, dy: float, no_roi_penalty: bool = False) -> float:
+    """R_dir = -0.75 d when d = sqrt(dx^2 + (2 dy)^2) > 0.3, else 0 (no ROI: 0, or the equation on (-1, -1))."""
+    if dx == -1.0 and dy == -1.0 and not no_roi_penalty:
         return 0.0
     d = math.hypot(dx, DIRECTION_DY_WEIGHT * dy)
     return DIRECTION_COEF * d if d > DIRECTION_THRESHOLD else 0.0
@@ -120,8 +129,9 @@ def goal_reward(cfg: GoalRewardConfig, *, prev_dist_m: float, dist_m: float, tar
 
 def explore_reward(cfg: ExploreRewardConfig, *, prev_roi: np.ndarray, roi: np.ndarray, f_dist: np.ndarray, action: int) -> dict[str, float]:
     terms = {
-        "forward": r_forward(float(prev_roi[2]), float(roi[2]), action, cfg.forward_sign) if cfg.forward else 0.0,
-        "direction": r_direction(float(roi[0]), float(roi[1])) if cfg.direction else 0.0,
+        "forward": r_forward(float(prev_roi[2]), float(roi[2]), action, cfg.forward_sign, ROI_DEPTH_SCALE_M if cfg.forward_depth_m else 1.0)
+        if cfg.forward else 0.0,
+        "direction": r_direction(float(roi[0]), float(roi[1]), cfg.no_roi_penalty) if cfg.direction else 0.0,
         "safety": r_safety(f_dist) if cfg.safety else 0.0,
         "step": STEP_PENALTY_E if cfg.step else 0.0,
     }

@@ -49,6 +49,15 @@ class TrainConfig:
     forward_sign: int = 1
     """AION-e's R_forward: 1 as the paper's equation (z(t+1) - z(t)), -1 rewards approaching the ROI
     (run name gets -approach); see agents/rewards.py."""
+    forward_depth_m: bool = False
+    """AION-e's R_forward on the ROI depth in metres instead of f_ROI's depth / 10 (run name gets -metres)."""
+    rgb_norm: bool = True
+    """A LayerNorm ends the f_rgb CNN (agents.networks.NetConfig.rgb_norm); --no-rgb-norm for the old encoder."""
+    reward_scale: float = 1.0
+    """Rewards are multiplied by this in the loss (logged returns are not). The optimum is unchanged; with
+    AION-e's returns of -30..-100 per episode, 1.0 lets the critic's gradient swamp the actor's."""
+    no_roi_penalty: bool = False
+    """AION-e's R_dir when no ROI is in view: the equation on (-1, -1), -1.68, instead of 0 (run name gets -roipen)."""
     total_steps: int = 200_000
     """Environment steps over all workers (paper: 1e7 for g, 4e6 for e; sized for 2 CPU cores here)."""
     workers: int = 2
@@ -80,6 +89,8 @@ class TrainConfig:
         for name in ("total_steps", "workers", "rollout", "max_episode_steps", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if not self.reward_scale > 0:
+            raise ValueError(f"reward_scale={self.reward_scale} must be > 0")
         self.net_config()  # validates arch and inputs
         self.reward_config()
         if not self.out:
@@ -94,6 +105,12 @@ class TrainConfig:
             name += f"-no-{flag}"
         if self.forward_sign == -1:
             name += "-approach"
+        if self.forward_depth_m:
+            name += "-metres"
+        if self.no_roi_penalty:
+            name += "-roipen"
+        if self.reward_scale != 1.0:
+            name += f"-rs{self.reward_scale:g}"
         return name
 
     def net_config(self) -> NetConfig:
@@ -103,7 +120,7 @@ class TrainConfig:
             raise ValueError(f"no_input {sorted(bad)} unknown; valid: {sorted(known)}")
         if off and self.arch != "aion":
             raise ValueError(f"no_input ablates AION's inputs; arch {self.arch!r} has its own")
-        return NetConfig(kind=self.policy, arch=self.arch, **{k: False for k in off})  # type: ignore[arg-type]
+        return NetConfig(kind=self.policy, arch=self.arch, rgb_norm=self.rgb_norm and self.arch == "aion", **{k: False for k in off})  # type: ignore[arg-type]
 
     def reward_config(self) -> GoalRewardConfig | ExploreRewardConfig:
         cls = GoalRewardConfig if self.policy == "g" else ExploreRewardConfig
@@ -112,10 +129,12 @@ class TrainConfig:
         if bad := off - known:
             raise ValueError(f"no_reward {sorted(bad)} unknown for policy {self.policy!r}; valid: {sorted(known)}")
         if self.policy == "g":
-            if self.forward_sign != 1:
-                raise ValueError(f"forward_sign={self.forward_sign} applies to AION-e (--policy e) only")
+            if self.forward_sign != 1 or self.forward_depth_m or self.no_roi_penalty:
+                raise ValueError(f"forward_sign={self.forward_sign}, forward_depth_m={self.forward_depth_m}, no_roi_penalty={self.no_roi_penalty}: "
+                                 "exploration reward options apply to AION-e (--policy e) only")
             return GoalRewardConfig(**{k: False for k in off})
-        return ExploreRewardConfig(**{k: False for k in off}, forward_sign=self.forward_sign)
+        return ExploreRewardConfig(**{k: False for k in off}, forward_sign=self.forward_sign, forward_depth_m=self.forward_depth_m,
+                                   no_roi_penalty=self.no_roi_penalty)
 
 
 def _names(csv_list: str) -> set[str]:
@@ -187,7 +206,7 @@ def worker(rank: int, cfg: TrainConfig, shared: PolicyNet, optim: SharedAdam, co
             logps.append(dist.log_prob(a))
             values.append(value)
             entropies.append(dist.entropy())
-            rewards.append(float(r))
+            rewards.append(cfg.reward_scale * float(r))
             prev_a = a.detach()
             ep_ret += float(r)
             ep_len += 1
@@ -241,6 +260,18 @@ def load_checkpoint(path: Path) -> dict:
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
+def check_same_net(source: str, theirs: NetConfig, cfg: TrainConfig) -> None:
+    """A checkpoint continues only into the network it was trained as."""
+    if (theirs.kind, theirs.arch) != (cfg.policy, cfg.arch):
+        raise ValueError(f"{source} holds a {theirs.arch}-{theirs.kind} network, not {cfg.arch}-{cfg.policy}")
+    ours = cfg.net_config()
+    if theirs.rgb_norm != ours.rgb_norm:
+        flag = "--rgb-norm" if theirs.rgb_norm else "--no-rgb-norm"
+        raise ValueError(f"{source} was trained with rgb_norm={theirs.rgb_norm}; pass {flag} to continue it")
+    if theirs != ours:
+        raise ValueError(f"{source} has inputs {theirs}, this run wants {ours}")
+
+
 def train(cfg: TrainConfig) -> Path:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -250,17 +281,14 @@ def train(cfg: TrainConfig) -> Path:
     start = 0
     if ckpt.exists():
         data = load_checkpoint(ckpt)
+        check_same_net(str(ckpt), NetConfig(**data["net"]), cfg)
         model.load_state_dict(data["model"])
         optim.load_state_dict(data["optim"])
         start = int(data["steps"])
         print(f"resuming from {ckpt} at {start} steps")
     elif cfg.init_from:
         data = load_checkpoint(Path(cfg.init_from))
-        theirs = NetConfig(**data["net"])
-        if (theirs.kind, theirs.arch) != (cfg.policy, cfg.arch):
-            raise ValueError(f"init_from {cfg.init_from!r} holds a {theirs.arch}-{theirs.kind} network, not {cfg.arch}-{cfg.policy}")
-        if theirs != cfg.net_config():
-            raise ValueError(f"init_from {cfg.init_from!r} has inputs {theirs}, this run wants {cfg.net_config()}")
+        check_same_net(f"init_from {cfg.init_from!r}", NetConfig(**data["net"]), cfg)
         model.load_state_dict(data["model"])
         start = int(data["steps"])
         print(f"starting from the weights of {cfg.init_from} ({start} steps), fresh optimiser")
@@ -360,7 +388,11 @@ def plot_curve(log_path: Path, png: Path) -> None:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m agents.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in dataclasses.fields(TrainConfig):
-        ap.add_argument("--" + f.name.replace("_", "-"), type=type(f.default) if f.default is not None else str, default=f.default)
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(f.default, bool):
+            ap.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+        else:
+            ap.add_argument(flag, type=type(f.default) if f.default is not None else str, default=f.default)
     args = ap.parse_args(argv)
     try:
         cfg = TrainConfig(**vars(args))

@@ -55,6 +55,20 @@ def test_network_shapes_match_the_reference(kind, size, n):
     assert logits.shape == (1, n) and value.shape == (1,) and h.shape == (1, 512)
 
 
+def test_rgb_norm_keeps_f_rgb_at_unit_scale():
+    from agents.networks import SmallCnn
+
+    torch.manual_seed(0)
+    cnn, old = SmallCnn(norm=True), SmallCnn()
+    for m in (cnn, old):  # blow the last layer up, as training did to AION-e's encoder
+        m.net[-2].weight.data *= 100
+    rgb = torch.from_numpy(np.random.default_rng(0).integers(0, 255, (2, 64, 64, 3), dtype=np.uint8))
+    f = cnn(rgb)
+    assert f.shape == (2, 128) and torch.allclose(f.std(dim=1, unbiased=False), torch.ones(2), atol=1e-3)
+    assert old(rgb).abs().max() > 10 * f.abs().max() / 3  # without the norm the scale follows the weights
+    assert not AionNet(NetConfig(kind="e")).cfg.rgb_norm  # old checkpoints (no rgb_norm key) load as they were trained
+
+
 def test_ablation_shrinks_the_input():
     assert AionNet(NetConfig(kind="g", bbox=False)).input_size == 265 - 64
     with pytest.raises(ValueError, match="kind"):
@@ -90,6 +104,8 @@ def test_training_entry_point_tiny_budget_and_resume(tmp_path, policy):
     changed = any(not torch.equal(first["model"][k], second["model"][k]) for k in first["model"])
     assert changed  # it learned something (the weights moved)
     assert (out / "progress.csv").read_text().count("\n") >= 2
+    r = subprocess.run([*cmd, "--total-steps", "48", "--no-rgb-norm"], capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "rgb_norm=True; pass --rgb-norm" in r.stderr  # a checkpoint continues only as the network it is
 
 
 def test_evaluate_entry_point_tiny(tmp_path):
@@ -137,6 +153,31 @@ def test_forward_sign_flips_only_the_forward_term():
         R.ExploreRewardConfig(forward_sign=0)
     with pytest.raises(ValueError, match="AION-e"):
         TrainConfig(policy="g", forward_sign=-1)
+
+
+def test_forward_depth_in_metres_scales_only_the_forward_term():
+    from agents.train import TrainConfig, main
+
+    prev, roi, fd = np.array([0, 0, 0.5, 1]), np.array([0, 0, 0.49, 1]), np.ones(30)
+    ref = R.explore_reward(R.ExploreRewardConfig(forward_sign=-1), prev_roi=prev, roi=roi, f_dist=fd, action=FORWARD)
+    metres = R.explore_reward(R.ExploreRewardConfig(forward_sign=-1, forward_depth_m=True), prev_roi=prev, roi=roi, f_dist=fd, action=FORWARD)
+    assert ref["forward"] == pytest.approx(0.01) and metres["forward"] == pytest.approx(0.1)  # 0.1 m closer to the ROI
+    assert ref["direction"] == metres["direction"] and ref["safety"] == metres["safety"]
+    far = R.explore_reward(R.ExploreRewardConfig(forward_depth_m=True), prev_roi=prev, roi=np.array([0, 0, 0.9, 1]), f_dist=fd, action=FORWARD)
+    assert far["forward"] == pytest.approx(R.FORWARD_REWARD_CLIP)  # still clipped at 0.2
+    assert TrainConfig(policy="e", forward_sign=-1, forward_depth_m=True).run_name() == "train-e-approach-metres"
+    with pytest.raises(ValueError, match="AION-e"):
+        TrainConfig(policy="g", forward_depth_m=True)
+    none = np.array([-1, -1, -1, 1])
+    assert R.explore_reward(R.ExploreRewardConfig(), prev_roi=prev, roi=none, f_dist=fd, action=FORWARD)["direction"] == 0.0
+    pen = R.explore_reward(R.ExploreRewardConfig(no_roi_penalty=True), prev_roi=prev, roi=none, f_dist=fd, action=FORWARD)
+    assert pen["direction"] == pytest.approx(-0.75 * 5 ** 0.5) and pen["forward"] == 0.0
+    assert TrainConfig(policy="e", no_roi_penalty=True).run_name() == "train-e-roipen"
+    assert TrainConfig(policy="e", reward_scale=0.1).run_name() == "train-e-rs0.1"
+    with pytest.raises(ValueError, match="reward_scale"):
+        TrainConfig(reward_scale=0.0)
+    with pytest.raises(SystemExit):  # a boolean flag on the command line: --forward-depth-m / --no-forward-depth-m
+        main(["--policy", "g", "--forward-depth-m", "--total-steps", "1"])
 
 
 def test_table3_from_an_ablation_checkpoint(tmp_path):
