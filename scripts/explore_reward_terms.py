@@ -2,11 +2,14 @@
 
     python scripts/explore_reward_terms.py [--houses Beechwood,Chemistry] [--seed 3]
 
-Flies each policy (a checkpoint, or `scripted` for the hand-written explorer)
-for 150 steps in each house and prints the summed R_forward, R_dir, R_safe and
-step terms, the FCR reached and the actions taken. A policy that scores below
-the scripted explorer while exploring less is stuck in a local optimum of
-training, not at the reward's best.
+    python scripts/explore_reward_terms.py centre wiggle spin scripted wall \
+        --houses Beechwood,Chemistry,Ihlen,house_2,house_3,house_4,house_5,house_6,house_7,house_8,house_9,house_10
+
+Flies each policy (a checkpoint, `scripted` for the hand-written explorer, or a
+reference behaviour: centre, wiggle, spin, wall) for 150 steps in each house and
+prints the summed R_forward, R_dir, R_safe and step terms, the FCR reached and
+the actions taken, then each policy's median return and FCR. Which behaviour
+r_e ranks first says what training can be expected to find.
 """
 
 from __future__ import annotations
@@ -14,15 +17,44 @@ from __future__ import annotations
 import argparse
 from collections import Counter
 
+import numpy as np
+
 from agents.aion_policy import AionPolicy
-from agents.rewards import ExploreReward, ExploreRewardConfig
+from agents.rewards import SAFETY_RHO_THR, ExploreReward, ExploreRewardConfig
 from agents.scripted import ScriptedPolicy
 from agents.wrappers import AionFeatures
 from aion_msgs.messages import ACTION_NAMES
+from sim.drone import FORWARD, TURN_LEFT, TURN_RIGHT
 from sim.envs import EnvConfig, ExplorationEnv
 
 
-def episode(policy: AionPolicy | ScriptedPolicy, house: str, seed: int, steps: int,
+class Reflex:
+    """Hand-made reference behaviours that read only f_ROI and f_dist (no Done):
+    centre: turn towards the ROI, fly at it when it is within +-0.1 of the image centre and nothing is within 1 m;
+    wiggle: the same without ever flying; spin: TurnRight every step; wall: Forward every step."""
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, obs: dict) -> int:
+        if self.kind in ("spin", "wall"):
+            return TURN_RIGHT if self.kind == "spin" else FORWARD
+        dx, _, depth, _ = obs["f_roi"]
+        if depth < 0 or dx > 0.1:
+            return TURN_RIGHT
+        if dx < -0.1:
+            return TURN_LEFT
+        safe = float(obs["f_dist"].min()) > SAFETY_RHO_THR
+        return FORWARD if self.kind == "centre" and safe else TURN_LEFT
+
+
+REFLEXES = ("centre", "wiggle", "spin", "wall")
+
+
+def episode(policy: AionPolicy | ScriptedPolicy | Reflex, house: str, seed: int, steps: int,
             reward: ExploreRewardConfig | None = None) -> tuple[Counter[str], Counter[str], float]:
     env = ExploreReward(AionFeatures(ExplorationEnv(EnvConfig(scene_ids=(house,), max_steps=steps))), reward or ExploreRewardConfig())
     obs, info = env.reset(seed=seed, options={"scene_id": house, "target_class": "Toaster"})
@@ -42,7 +74,7 @@ def episode(policy: AionPolicy | ScriptedPolicy, house: str, seed: int, steps: i
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("policies", nargs="*", default=["checkpoints/aion-e.pt", "scripted"], help="checkpoints or 'scripted' (default: %(default)s)")
+    ap.add_argument("policies", nargs="*", default=["checkpoints/aion-e.pt", "scripted"], help="checkpoints, 'scripted' or a reference behaviour (centre, wiggle, spin, wall) (default: %(default)s)")
     ap.add_argument("--houses", default="Beechwood,Chemistry", help="houses (default %(default)s)")
     ap.add_argument("--seed", type=int, default=3, help="episode seed (default %(default)s)")
     ap.add_argument("--steps", type=int, default=150, help="steps per episode (default %(default)s)")
@@ -51,13 +83,24 @@ def main() -> None:
     ap.add_argument("--no-roi-penalty", action="store_true", help="score 'no ROI in view' with R_dir's equation (-1.68) instead of 0")
     args = ap.parse_args()
     reward = ExploreRewardConfig(forward_sign=args.forward_sign, forward_depth_m=args.forward_depth_m, no_roi_penalty=args.no_roi_penalty)
+    results: dict[str, list[tuple[float, float]]] = {}
     for house in args.houses.split(","):
         for name in args.policies:
-            policy = ScriptedPolicy(allow_done=False) if name == "scripted" else AionPolicy(name)
+            policy = make_policy(name)
             terms, actions, fcr = episode(policy, house, args.seed, args.steps, reward)
+            results.setdefault(name, []).append((terms["total"], 100 * fcr))
             sums = " ".join(f"{k}={v:+.1f}" for k, v in terms.items())
             print(f"{house:10s} {name:28s} FCR {100 * fcr:5.1f} %  {sums}  actions {dict(actions)}")
+    print(f"medians over {len(args.houses.split(','))} houses:")
+    for name, rows in results.items():
+        ret, fcr = np.median(np.array(rows), axis=0)
+        print(f"  {name:28s} return {ret:7.1f}  FCR {fcr:5.1f} %")
 
+
+def make_policy(name: str) -> AionPolicy | ScriptedPolicy | Reflex:
+    if name == "scripted":
+        return ScriptedPolicy(allow_done=False)
+    return Reflex(name) if name in REFLEXES else AionPolicy(name)
 
 if __name__ == "__main__":
     main()
