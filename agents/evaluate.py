@@ -7,7 +7,7 @@ checkpoint, the scripted pilot as a floor) on the test rooms (21-30 of each
 type), seen and unseen classes, both splits, over the committed episode list
 (data/episodes/objectnav_test.json, 150 per room type; --quick: 10).
 --only sceneprior,aion-g-14-8 evaluates just those checkpoints and merges their rows
-into the existing table (one policy's 600 episodes take ~10 min here, all seven ~1 h).
+into the existing table (two policies' 600 episodes each took 12 min on 2 cores, all seven ~1 h).
 Table 3: AION-g against its ablations (checkpoints/ablations/*.pt, made with
 `make train-g ARGS="--no-input bbox"` and the like), same episodes, 18/4.
 Table 4: FCR/CR of AION-e against the goal policies in the held-out houses,
