@@ -54,8 +54,8 @@ class TrainConfig:
     rgb_norm: bool = True
     """A LayerNorm ends the f_rgb CNN (agents.networks.NetConfig.rgb_norm); --no-rgb-norm for the old encoder."""
     reward_scale: float = 1.0
-    """Rewards are multiplied by this in the loss (logged returns are not). The optimum is unchanged; with
-    AION-e's returns of -30..-100 per episode, 1.0 lets the critic's gradient swamp the actor's."""
+    """Rewards are multiplied by this in the loss (logged returns are not). The optimum is unchanged; below
+    1 it shrinks AION-e's value targets (returns of -30..-100 an episode) against the entropy bonus."""
     no_roi_penalty: bool = False
     """AION-e's R_dir when no ROI is in view: the equation on (-1, -1), -1.68, instead of 0 (run name gets -roipen)."""
     total_steps: int = 200_000
