@@ -72,9 +72,13 @@ def load_policy(path: Path, **kw):  # noqa: ANN003, ANN201
     return AionPolicy(path, **kw)
 
 
+def model_label(name: str) -> str:
+    """A policy's name in the tables: AION-g, AION-e, or a baseline with the f_bbox it was given."""
+    return {"aion-g": "AION-g", "aion-e": "AION-e"}.get(name) or f"{LABELS.get(name, name)} (w/ f_bbox)"
+
+
 def label_of(policy) -> str:  # noqa: ANN001
-    base = {"aion-g": "AION-g", "aion-e": "AION-e"}.get(policy.name) or f"{LABELS.get(policy.name, policy.name)} (w/ f_bbox)"
-    return f"{base} ({policy.steps_trained:,} steps)"
+    return f"{model_label(policy.name)} ({policy.steps_trained:,} steps)"
 
 
 def run_policy(policy, episodes: list[dict], desc: str, tracks_per_type: int = 0) -> tuple[list[tuple[dict, EpisodeRecord]], list[Track]]:  # noqa: ANN001
@@ -240,7 +244,7 @@ def merge_rows(old: list[dict], new: list[dict]) -> list[dict]:
 
 def table2_summary(rows: list[dict]) -> dict[str, float]:
     """The eval line's Table 2 figures, from the 18/4 rows of AION-g and the baselines."""
-    keys = {"AION-g": "g", **{f"{LABELS[a]} (w/ f_bbox)": a for a in ARCHS}}
+    keys = {model_label("aion-g"): "g", **{model_label(a): a for a in ARCHS}}
     out: dict[str, float] = {}
     for r in rows:
         model, split = model_key(r)

@@ -122,24 +122,26 @@ class AionNet(PolicyNet):
     def __init__(self, cfg: NetConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        size = 0
+        self.blocks: list[tuple[str, int]] = []
+        """(name, width) of the LSTM input's feature blocks, in forward's order."""
         if cfg.rgb:
             self.rgb_enc: nn.Module = SmallCnn(norm=cfg.rgb_norm) if cfg.rgb_encoder == "cnn" else FrozenEncoder(cfg.rgb_encoder)
-            size += 128
+            self.blocks.append(("f_rgb", 128))
         if cfg.kind == "g" and cfg.semantic:
-            size += 9
+            self.blocks.append(("f_semantic", 9))
         if cfg.kind == "g" and cfg.bbox:
             self.bbox_enc = mlp(6, 64, 64)
-            size += 64
+            self.blocks.append(("f_bbox", 64))
         if cfg.kind == "e" and cfg.roi:
             self.roi_enc = mlp(4, 32, 32)
-            size += 32
+            self.blocks.append(("f_ROI", 32))
         if cfg.dist:
             self.dist_enc = DistEncoder()
-            size += 32
+            self.blocks.append(("f_dist", 32))
         if cfg.prev_action:
             self.act_emb = nn.Embedding(cfg.n_actions + 1, 32)  # index n_actions = "no action yet"
-            size += 32
+            self.blocks.append(("prev_action", 32))
+        size = sum(w for _, w in self.blocks)
         if size == 0:
             raise ValueError("every input is switched off")
         self.input_size = size

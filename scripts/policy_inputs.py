@@ -24,14 +24,6 @@ from sim import houses, rooms
 from sim.envs import EnvConfig, ExplorationEnv, ObjectNavEnv
 
 
-def blocks(policy: AionPolicy) -> list[tuple[str, int]]:
-    """(name, width) of the LSTM input blocks, in AionNet.forward's order."""
-    cfg, g = policy.cfg, policy.cfg.kind == "g"
-    parts = [("f_rgb", 128, cfg.rgb), ("f_semantic", 9, g and cfg.semantic), ("f_bbox", 64, g and cfg.bbox),
-             ("f_ROI", 32, not g and cfg.roi), ("f_dist", 32, cfg.dist), ("prev_action", 32, cfg.prev_action)]
-    return [(n, w) for n, w, on in parts if on]
-
-
 def lstm_inputs(policy: AionPolicy, steps: int, seed: int) -> torch.Tensor:
     g = policy.cfg.kind == "g"
     scenes = tuple(rooms.room_ids("train"))[:10] if g else tuple(houses.house_ids(10))
@@ -68,12 +60,11 @@ def main() -> None:
         w = policy.net.lstm.weight_ih.detach()
         off = 0
         print(f"{path} ({policy.cfg.kind}, rgb_norm={policy.cfg.rgb_norm}, {policy.steps_trained:,} steps)")
-        for name, width in blocks(policy):
+        for name, width in policy.net.blocks:
             xb = x[:, off:off + width]
             spread = (xb @ w[:, off:off + width].T).std(dim=0).mean()
             print(f"  {name:12s} {width:4d} dims  mean |x| {xb.abs().mean():7.3f}  gate-input spread {spread:6.3f}")
             off += width
-        assert off == x.shape[1], f"blocks cover {off} of {x.shape[1]} LSTM inputs"
 
 
 if __name__ == "__main__":
