@@ -7,7 +7,7 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap train-g train-e train-baseline eval
+.PHONY: help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap train-g train-e imitate-e train-baseline eval
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/' | expand -t 14
@@ -44,6 +44,9 @@ train-g: $(STAMP)  ## A3C training of AION-g in the training rooms (resumes from
 
 train-e: $(STAMP)  ## A3C training of AION-e in the training houses (resumes from runs/train-e)
 	$(PY) -m agents.train --policy e $(ARGS)
+
+imitate-e: $(STAMP)  ## behaviour cloning of the scripted explorer into AION-e, the warm start of the shipped AION-e (runs/imitate-e)
+	$(PY) -m agents.imitate $(ARGS)
 
 train-baseline: $(STAMP)  ## A3C for a Table 2 baseline, ARCH=basemodel|sceneprior|mjo|ssnet (resumes from runs/train-<arch>)
 	@test -n "$(ARCH)" || { echo "set ARCH=basemodel|sceneprior|mjo|ssnet" >&2; exit 2; }

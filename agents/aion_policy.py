@@ -26,6 +26,8 @@ class AionPolicy:
         self.keys = obs_keys(self.cfg)
         self.name = f"aion-{self.cfg.kind}" if self.cfg.arch == "aion" else self.cfg.arch
         self.steps_trained = int(data.get("steps", 0))
+        self.imitation_steps = int(data.get("imitation", {}).get("env_steps", 0))
+        """Environment steps of behaviour cloning (agents.imitate) before the A3C steps, if any."""
         self.train_split = str(data.get("train", {}).get("split", "18/4"))
         """The seen/unseen split it was trained on: its unseen classes are unseen only under this split."""
         self.greedy = greedy

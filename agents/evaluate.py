@@ -8,11 +8,13 @@ type), seen and unseen classes, both splits, over the committed episode list
 (data/episodes/objectnav_test.json, 150 per room type; --quick: 10).
 --only sceneprior,aion-g-14-8 evaluates just those checkpoints and merges their rows
 into the existing table (two policies' 600 episodes each took 12 min on 2 cores, all seven ~1 h).
-Table 3: AION-g against its ablations (checkpoints/ablations/*.pt, made with
+Table 3: AION-g against its ablations (checkpoints/ablations/aion-g-no-*.pt, made with
 `make train-g ARGS="--no-input bbox"` and the like), same episodes, 18/4.
 Table 4: FCR/CR of AION-e against the goal policies in the held-out houses,
 150 steps, the target set to a class absent from the house (paper: 5 runs
-per house; --quick: 2).
+per house; --quick: 2), in dynamic mode as the paper's IsaacSim runs
+(--explore-motion discrete for 0.15 m moves); other AION-e variants in
+checkpoints/ablations/aion-e-*.pt get rows of their own.
 Table 5: the dual policy through the four-service stack (services.dual_eval,
 run as its own process: the services sit above agents).
 Trajectory figures: trajectories_rooms.png (AION-g, per room type) and
@@ -77,8 +79,15 @@ def model_label(name: str) -> str:
     return {"aion-g": "AION-g", "aion-e": "AION-e"}.get(name) or f"{LABELS.get(name, name)} (w/ f_bbox)"
 
 
+def steps_text(policy) -> str:  # noqa: ANN001
+    """How much training a policy had: A3C steps, after behaviour-cloning steps when it was warm-started."""
+    if getattr(policy, "imitation_steps", 0):
+        return f"{policy.imitation_steps:,} imitation + {policy.steps_trained:,} A3C steps"
+    return f"{policy.steps_trained:,} steps"
+
+
 def label_of(policy) -> str:  # noqa: ANN001
-    return f"{model_label(policy.name)} ({policy.steps_trained:,} steps)"
+    return f"{model_label(policy.name)} ({steps_text(policy)})"
 
 
 def run_policy(policy, episodes: list[dict], desc: str, tracks_per_type: int = 0) -> tuple[list[tuple[dict, EpisodeRecord]], list[Track]]:  # noqa: ANN001
@@ -135,9 +144,10 @@ def explore_target(house: str) -> str:
     return next(c for c in ("Sofa", *catalog.CLASS_NAMES) if c not in present)
 
 
-def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = False) -> tuple[list[dict], list[Track]]:  # noqa: ANN001
+def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = False, motion: str = "dynamic") -> tuple[list[dict], list[Track]]:  # noqa: ANN001
     """``runs`` seeded 150-step episodes per held-out house; FCR and CR per house."""
-    env = AionFeatures(ExplorationEnv(EnvConfig(scene_ids=tuple(houses.EVAL_HOUSES), max_steps=150, turn_deg=turn_deg, geodesics=False)), objects=objects)
+    cfg = EnvConfig(scene_ids=tuple(houses.EVAL_HOUSES), max_steps=150, turn_deg=turn_deg, geodesics=False, motion=motion)
+    env = AionFeatures(ExplorationEnv(cfg), objects=objects)
     rows, tracks = [], []
     for house in houses.EVAL_HOUSES:
         target = explore_target(house)
@@ -162,17 +172,16 @@ def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = F
     return rows, tracks
 
 
-def write_table4(rows: list[dict], out: Path) -> None:
+def write_table4(rows: list[dict], out: Path, motion: str) -> None:
     models = list(dict.fromkeys(r["model"] for r in rows))
     hs = houses.EVAL_HOUSES
-    lines = [f"# Table 4 format: exploration in the held-out houses, 150 steps, target absent ({rows[0]['runs']} runs per house)", "",
+    lines = [f"# Table 4 format: exploration in the held-out houses, 150 steps, target absent ({rows[0]['runs']} runs per house, {motion} mode)", "",
              "| Algorithm | " + " | ".join(f"{h} FCR | {h} CR" for h in hs) + " |", "|---|" + "---|---|" * len(hs)]
     for m in models:
         by = {r["house"]: r for r in rows if r["model"] == m}
         lines.append(f"| {m} | " + " | ".join(f"{by[h]['fcr']:.1f} | {by[h]['cr']:.1f}" for h in hs) + " |")
     lines += ["", FCR_DEFINITION, "", CR_DEFINITION, "",
-              "Discrete mode; each policy turns by the angle it was trained with (AION-e 15 deg, goal policies 30 deg); "
-              "a goal policy's Done is masked (exploration runs never end early).", ""]
+              MOTION_NOTE[motion] + " A goal policy's Done is masked (exploration runs never end early).", ""]
     write_text(out / "table4.md", "\n".join(lines))
     write_csv(out / "table4.csv", rows)
     print("\n".join(lines))
@@ -276,7 +285,7 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
             print(f"no AION-g checkpoint in {args.checkpoints}: its rows are missing (train with `make train-g`)")
         n = "quick subset, 10" if quick else "150"
         write_split_table(rows, args.out, stem, f"Table 2 format: goal reaching on the test rooms ({n} episodes per room type)")
-    ablations = sorted((args.checkpoints / "ablations").glob("*.pt")) if 3 in args.tables else []
+    ablations = sorted((args.checkpoints / "ablations").glob("aion-g-no-*.pt")) if 3 in args.tables else []
     if ablations:
         g_path = args.checkpoints / "aion-g.pt"
         todo: list[Path | None] = [*([g_path] if g_results is None and g_path.exists() else []), *ablations]
@@ -297,28 +306,39 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
               "runs/train-g-no-bbox/checkpoint.pt checkpoints/ablations/aion-g-no-bbox.pt`)")
 
 
+MOTION_NOTE = {
+    "dynamic": "Dynamic mode, as the paper's IsaacSim runs: each action is a velocity reference held 0.5 s (Forward 0.8 m/s, "
+               "Ascend/Descend 0.15 m/s, turns 25 deg/s), so a step flies up to 0.4 m and turns 12.5 deg.",
+    "discrete": "Discrete mode: 0.15 m moves; each policy turns by the angle it was trained with (AION-e 15 deg, goal policies 30 deg).",
+}
+
+
 def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
     runs = args.explore_runs or (2 if args.quick else 5)
     rows, tracks = [], []
     e_path = args.checkpoints / "aion-e.pt"
     if e_path.exists():
         e = load_policy(e_path)
-        r, t = run_explore(e, label_of(e), runs, 15.0)
+        r, t = run_explore(e, label_of(e), runs, 15.0, motion=args.explore_motion)
         rows += r
         tracks += t
         summary |= {"e_fcr_min": min(x["fcr"] for x in r), "e_cr_max": max(x["cr"] for x in r)}
     else:
         print(f"no AION-e checkpoint at {e_path}: its rows are missing (train with `make train-e`)")
+    for path in sorted((args.checkpoints / "ablations").glob("aion-e-*.pt")):
+        v = load_policy(path)
+        rows += run_explore(v, f"AION-e, {path.stem.removeprefix('aion-e-').replace('-', ' ')} ({steps_text(v)})", runs, 15.0,
+                            motion=args.explore_motion)[0]
     for path in [p for p in goal_checkpoints(args.checkpoints) if p.stem in ("aion-g", "mjo", "ssnet")]:
         g = load_policy(path, no_done=True)
-        r, t = run_explore(g, label_of(g), runs, 30.0, objects=g.cfg.arch != "aion")
+        r, t = run_explore(g, label_of(g), runs, 30.0, objects=g.cfg.arch != "aion", motion=args.explore_motion)
         rows += r
         if g.name == "aion-g":
             tracks += t
             summary["g_fcr_max"] = max(x["fcr"] for x in r)
-    r, _ = run_explore(ScriptedPolicy(allow_done=False), "scripted explorer (reference, no learning)", runs, 15.0)
+    r, _ = run_explore(ScriptedPolicy(allow_done=False), "scripted explorer (reference, no learning)", runs, 15.0, motion=args.explore_motion)
     rows += r
-    write_table4(rows, args.out)
+    write_table4(rows, args.out, args.explore_motion)
     if tracks:
         plot_tracks(tracks, args.out / "trajectories_houses.png", cols=3, suptitle="Exploration in the held-out houses, 150 steps, target absent")
 
@@ -351,6 +371,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default="", help="Table 2: evaluate only these checkpoint stems (e.g. sceneprior,aion-g-14-8; 'scripted' "
                     "for the floor) and merge their rows into the existing table, keeping the other models' rows")
     ap.add_argument("--explore-runs", type=int, default=0, help="Table 4 runs per house (default 5, quick 2)")
+    ap.add_argument("--explore-motion", choices=tuple(MOTION_NOTE), default="dynamic",
+                    help="Table 4 motion: dynamic (velocity references held 0.5 s, the paper's IsaacSim protocol) or discrete (default %(default)s)")
     ap.add_argument("--dual-episodes", type=int, default=0, help="Table 5 episodes per (house, target) (default 5, quick 1)")
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="Table 2 policies evaluated in parallel processes (default %(default)s)")
     ap.add_argument("--dual-max-steps", type=int, default=150, help="Table 5 actions per episode (default %(default)s)")

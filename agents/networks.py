@@ -41,6 +41,10 @@ class NetConfig:
     """LayerNorm on the CNN's 128-d output instead of a ReLU, so f_rgb keeps the scale of a normalised
     embedding (as DINOv2's is). Without it AION-e's CNN features grew to |x| ~ 26 and drowned f_ROI and
     f_dist (gate-input spread 4.3 against 0.006, scripts/policy_inputs.py). False: checkpoints made before it."""
+    dist_bearing: bool = False
+    """Not the reference: the f_dist encoder flattens its 32 x 30 conv features and projects them to 32
+    instead of averaging over the sectors. The average is blind to where an obstacle is (left, ahead,
+    right), which an explorer must know to turn away from it. False: the reference encoder."""
     hidden: int = 512
 
     def __post_init__(self) -> None:
@@ -92,14 +96,18 @@ class FrozenEncoder(nn.Module):
 
 
 class DistEncoder(nn.Module):
-    def __init__(self) -> None:
+    """f_dist (N_SECTORS) -> 32: two 1-D convolutions, then the sector average (reference) or, with
+    ``bearing``, a linear map of all sectors that keeps where each obstacle is."""
+
+    def __init__(self, bearing: bool = False) -> None:
         super().__init__()
         self.c1 = nn.Conv1d(1, 16, 5, padding=2)
         self.c2 = nn.Conv1d(16, 32, 3, padding=1)
+        self.proj = nn.Linear(32 * N_SECTORS, 32) if bearing else None
 
     def forward(self, f_dist: torch.Tensor) -> torch.Tensor:
-        x = torch.relu(self.c1(f_dist.unsqueeze(1)))
-        return torch.relu(self.c2(x)).mean(dim=2)
+        x = torch.relu(self.c2(torch.relu(self.c1(f_dist.unsqueeze(1)))))
+        return x.mean(dim=2) if self.proj is None else torch.relu(self.proj(x.flatten(1)))
 
 
 def mlp(i: int, h: int, o: int) -> nn.Sequential:
@@ -136,7 +144,7 @@ class AionNet(PolicyNet):
             self.roi_enc = mlp(4, 32, 32)
             self.blocks.append(("f_ROI", 32))
         if cfg.dist:
-            self.dist_enc = DistEncoder()
+            self.dist_enc = DistEncoder(cfg.dist_bearing)
             self.blocks.append(("f_dist", 32))
         if cfg.prev_action:
             self.act_emb = nn.Embedding(cfg.n_actions + 1, 32)  # index n_actions = "no action yet"

@@ -1,7 +1,7 @@
 """AION rewards (paper eqs. r_g and r_e; FACTS.md section 3), every constant named here.
 
 Goal reaching: r_g = R_d + R_parent + R_bbox + R_suc + R_c + gamma_g
-Exploration:   r_e = R_forward + R_dir + R_safe + gamma_e
+Exploration:   r_e = R_forward + R_dir + R_safe + gamma_e  (+ R_cov, our departure, off by default)
 
 Each term can be switched off (ablations, paper Table 3) through the config.
 The functions take plain numbers so each term is testable against its formula.
@@ -67,10 +67,17 @@ class ExploreRewardConfig:
     """False: no ROI in view scores R_dir = 0. True: the equation on f_ROI's no-ROI value (dx = dy = -1),
     -0.75 sqrt(5) = -1.68, so facing a wall up close is no refuge from R_dir (with False, training on
     R_dir alone learns exactly that: fly Forward into a wall and stay)."""
+    coverage_per_m2: float = 0.0
+    """Not in the paper: R_cov = coverage_per_m2 x the free floor area first seen this step (m^2, the
+    FCR numerator's growth; the reward may use the map, the policy never sees it). 0 = the paper's r_e,
+    which ranks hovering with the ROI centred above flying through the house
+    (scripts/explore_reward_terms.py)."""
 
     def __post_init__(self) -> None:
         if self.forward_sign not in (1, -1):
             raise ValueError(f"forward_sign={self.forward_sign!r}; allowed: 1 (paper equation) or -1 (approach)")
+        if not (math.isfinite(self.coverage_per_m2) and self.coverage_per_m2 >= 0):
+            raise ValueError(f"coverage_per_m2={self.coverage_per_m2!r}; allowed: a finite number >= 0 (0 = the paper's r_e)")
 
 
 def r_distance(prev_dist_m: float, dist_m: float) -> float:
@@ -127,13 +134,15 @@ def goal_reward(cfg: GoalRewardConfig, *, prev_dist_m: float, dist_m: float, tar
     return terms
 
 
-def explore_reward(cfg: ExploreRewardConfig, *, prev_roi: np.ndarray, roi: np.ndarray, f_dist: np.ndarray, action: int) -> dict[str, float]:
+def explore_reward(cfg: ExploreRewardConfig, *, prev_roi: np.ndarray, roi: np.ndarray, f_dist: np.ndarray, action: int,
+                   new_area_m2: float = 0.0) -> dict[str, float]:
     terms = {
         "forward": r_forward(float(prev_roi[2]), float(roi[2]), action, cfg.forward_sign, ROI_DEPTH_SCALE_M if cfg.forward_depth_m else 1.0)
         if cfg.forward else 0.0,
         "direction": r_direction(float(roi[0]), float(roi[1]), cfg.no_roi_penalty) if cfg.direction else 0.0,
         "safety": r_safety(f_dist) if cfg.safety else 0.0,
         "step": STEP_PENALTY_E if cfg.step else 0.0,
+        "coverage": cfg.coverage_per_m2 * max(new_area_m2, 0.0),
     }
     terms["total"] = sum(terms.values())
     return terms
@@ -180,15 +189,19 @@ class ExploreReward(gym.Wrapper):
         super().__init__(env)
         self.cfg = cfg or ExploreRewardConfig()
         self._prev_roi = np.array([-1, -1, -1, 0], np.float32)
+        self._prev_area_m2 = 0.0
 
     def reset(self, **kw):  # noqa: ANN003, ANN201
         obs, info = self.env.reset(**kw)
         self._prev_roi = obs["f_roi"].copy()
+        self._prev_area_m2 = info["observed_free_m2"]
         return obs, info
 
     def step(self, action: int):  # noqa: ANN201
         obs, _, term, trunc, info = self.env.step(action)
-        terms = explore_reward(self.cfg, prev_roi=self._prev_roi, roi=obs["f_roi"], f_dist=obs["f_dist"], action=int(action))
+        terms = explore_reward(self.cfg, prev_roi=self._prev_roi, roi=obs["f_roi"], f_dist=obs["f_dist"], action=int(action),
+                               new_area_m2=info["observed_free_m2"] - self._prev_area_m2)
         self._prev_roi = obs["f_roi"].copy()
+        self._prev_area_m2 = info["observed_free_m2"]
         info["reward_terms"] = terms
         return obs, terms["total"], term, trunc, info

@@ -53,11 +53,20 @@ class TrainConfig:
     """AION-e's R_forward on the ROI depth in metres instead of f_ROI's depth / 10 (run name gets -metres)."""
     rgb_norm: bool = True
     """A LayerNorm ends the f_rgb CNN (agents.networks.NetConfig.rgb_norm); --no-rgb-norm for the old encoder."""
+    dist_bearing: bool = False
+    """f_dist's encoder keeps the sectors' order instead of averaging them (agents.networks.NetConfig.dist_bearing;
+    not the reference; run name gets -bearing)."""
     reward_scale: float = 1.0
     """Rewards are multiplied by this in the loss (logged returns are not). The optimum is unchanged; below
     1 it shrinks AION-e's value targets (returns of -30..-100 an episode) against the entropy bonus."""
     no_roi_penalty: bool = False
     """AION-e's R_dir when no ROI is in view: the equation on (-1, -1), -1.68, instead of 0 (run name gets -roipen)."""
+    coverage_per_m2: float = 0.0
+    """AION-e only, not in the paper: R_cov, this much reward per m^2 of free floor first seen in a step
+    (run name gets -cov<value>); 0 trains on the paper's r_e. See agents/rewards.py."""
+    motion: str = "discrete"
+    """discrete (0.15 m moves, as the paper's AI2-THOR training) or dynamic (velocity references held
+    0.5 s, as its IsaacSim evaluation; run name gets -dynamic)."""
     total_steps: int = 200_000
     """Environment steps over all workers (paper: 1e7 for g, 4e6 for e; sized for 2 CPU cores here)."""
     workers: int = 2
@@ -91,6 +100,8 @@ class TrainConfig:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
         if not self.reward_scale > 0:
             raise ValueError(f"reward_scale={self.reward_scale} must be > 0")
+        if self.motion not in ("discrete", "dynamic"):
+            raise ValueError(f"motion {self.motion!r} unknown; valid: ['discrete', 'dynamic']")
         self.net_config()  # validates arch and inputs
         self.reward_config()
         if not self.out:
@@ -111,6 +122,12 @@ class TrainConfig:
             name += "-roipen"
         if self.reward_scale != 1.0:
             name += f"-rs{self.reward_scale:g}"
+        if self.coverage_per_m2:
+            name += f"-cov{self.coverage_per_m2:g}"
+        if self.dist_bearing:
+            name += "-bearing"
+        if self.motion != "discrete":
+            name += f"-{self.motion}"
         return name
 
     def net_config(self) -> NetConfig:
@@ -118,9 +135,12 @@ class TrainConfig:
         known = {"rgb", "semantic", "bbox", "dist", "roi", "prev_action"}
         if bad := off - known:
             raise ValueError(f"no_input {sorted(bad)} unknown; valid: {sorted(known)}")
+        if self.dist_bearing and self.arch != "aion":
+            raise ValueError(f"dist_bearing changes AION's f_dist encoder; arch {self.arch!r} has its own")
         if off and self.arch != "aion":
             raise ValueError(f"no_input ablates AION's inputs; arch {self.arch!r} has its own")
-        return NetConfig(kind=self.policy, arch=self.arch, rgb_norm=self.rgb_norm and self.arch == "aion", **{k: False for k in off})  # type: ignore[arg-type]
+        return NetConfig(kind=self.policy, arch=self.arch, rgb_norm=self.rgb_norm and self.arch == "aion",
+                         dist_bearing=self.dist_bearing, **{k: False for k in off})  # type: ignore[arg-type]
 
     def reward_config(self) -> GoalRewardConfig | ExploreRewardConfig:
         cls = GoalRewardConfig if self.policy == "g" else ExploreRewardConfig
@@ -129,12 +149,12 @@ class TrainConfig:
         if bad := off - known:
             raise ValueError(f"no_reward {sorted(bad)} unknown for policy {self.policy!r}; valid: {sorted(known)}")
         if self.policy == "g":
-            if self.forward_sign != 1 or self.forward_depth_m or self.no_roi_penalty:
-                raise ValueError(f"forward_sign={self.forward_sign}, forward_depth_m={self.forward_depth_m}, no_roi_penalty={self.no_roi_penalty}: "
-                                 "exploration reward options apply to AION-e (--policy e) only")
+            if self.forward_sign != 1 or self.forward_depth_m or self.no_roi_penalty or self.coverage_per_m2:
+                raise ValueError(f"forward_sign={self.forward_sign}, forward_depth_m={self.forward_depth_m}, no_roi_penalty={self.no_roi_penalty}, "
+                                 f"coverage_per_m2={self.coverage_per_m2}: exploration reward options apply to AION-e (--policy e) only")
             return GoalRewardConfig(**{k: False for k in off})
         return ExploreRewardConfig(**{k: False for k in off}, forward_sign=self.forward_sign, forward_depth_m=self.forward_depth_m,
-                                   no_roi_penalty=self.no_roi_penalty)
+                                   no_roi_penalty=self.no_roi_penalty, coverage_per_m2=self.coverage_per_m2)
 
 
 def _names(csv_list: str) -> set[str]:
@@ -150,10 +170,11 @@ def make_env(cfg: TrainConfig, worker: int):  # noqa: ANN201
 
     if cfg.policy == "g":
         seen = catalog.split_classes(cfg.split, "seen")
-        goal = ObjectNavEnv(EnvConfig(scene_ids=tuple(rooms.room_ids("train")), target_classes=seen, max_steps=cfg.max_episode_steps))
+        goal = ObjectNavEnv(EnvConfig(scene_ids=tuple(rooms.room_ids("train")), target_classes=seen, max_steps=cfg.max_episode_steps,
+                                      motion=cfg.motion))
         features = AionFeatures(goal, objects=cfg.arch != "aion")
         return GoalReward(features, cfg.reward_config()), set(catalog.split_classes(cfg.split, "unseen"))  # type: ignore[arg-type]
-    explore = ExplorationEnv(EnvConfig(scene_ids=tuple(houses.house_ids()), max_steps=150, turn_deg=15.0, geodesics=False))
+    explore = ExplorationEnv(EnvConfig(scene_ids=tuple(houses.house_ids()), max_steps=150, turn_deg=15.0, geodesics=False, motion=cfg.motion))
     return ExploreReward(AionFeatures(explore), cfg.reward_config()), set()  # type: ignore[arg-type]
 
 
@@ -245,13 +266,15 @@ def worker(rank: int, cfg: TrainConfig, shared: PolicyNet, optim: SharedAdam, co
             counter.value += len(rewards)
 
 
-def save_checkpoint(path: Path, model: PolicyNet, optim: SharedAdam, steps: int, cfg: TrainConfig, curve: list[dict]) -> None:
+def save_checkpoint(path: Path, model: PolicyNet, optim: SharedAdam, steps: int, cfg: TrainConfig, imitation: dict | None = None) -> None:
+    """``imitation``: what agents.imitate recorded of the warm start, carried on so the steps are told apart."""
     payload = {
         "model": model.state_dict(),
         "optim": optim.state_dict(),
         "steps": steps,
         "net": dataclasses.asdict(cfg.net_config()),
         "train": dataclasses.asdict(cfg),
+        **({"imitation": imitation} if imitation else {}),
     }
     atomic_write(path, lambda p: torch.save(payload, p))  # a crash never leaves half a checkpoint
 
@@ -278,19 +301,21 @@ def train(cfg: TrainConfig) -> Path:
     ckpt = out / "checkpoint.pt"
     model = make_net(cfg.net_config())
     optim = SharedAdam(model.parameters(), cfg.lr)
-    start = 0
+    start, imitation = 0, None
     if ckpt.exists():
         data = load_checkpoint(ckpt)
         check_same_net(str(ckpt), NetConfig(**data["net"]), cfg)
         model.load_state_dict(data["model"])
         optim.load_state_dict(data["optim"])
         start = int(data["steps"])
+        imitation = data.get("imitation")
         print(f"resuming from {ckpt} at {start} steps")
     elif cfg.init_from:
         data = load_checkpoint(Path(cfg.init_from))
         check_same_net(f"init_from {cfg.init_from!r}", NetConfig(**data["net"]), cfg)
         model.load_state_dict(data["model"])
         start = int(data["steps"])
+        imitation = data.get("imitation")
         print(f"starting from the weights of {cfg.init_from} ({start} steps), fresh optimiser")
     model.share_memory()
     for st in optim.state.values():
@@ -346,11 +371,11 @@ def train(cfg: TrainConfig) -> Path:
             last = steps
             if steps >= next_ckpt:
                 with lock:
-                    save_checkpoint(ckpt, model, optim, counter.value, cfg, [])
+                    save_checkpoint(ckpt, model, optim, counter.value, cfg, imitation)
                 next_ckpt += cfg.checkpoint_every
         for p in procs:
             p.join()
-    save_checkpoint(ckpt, model, optim, counter.value, cfg, [])  # whatever happened, keep what was learned
+    save_checkpoint(ckpt, model, optim, counter.value, cfg, imitation)  # whatever happened, keep what was learned
     failed = [p.exitcode for p in procs if p.exitcode not in (0, None)]
     if failed and not stop.is_set():
         raise RuntimeError(f"training workers exited with codes {failed}; checkpoint kept at {ckpt}")

@@ -55,8 +55,8 @@ REFLEXES = ("centre", "wiggle", "spin", "wall")
 
 
 def episode(policy: AionPolicy | ScriptedPolicy | Reflex, house: str, seed: int, steps: int,
-            reward: ExploreRewardConfig | None = None) -> tuple[Counter[str], Counter[str], float]:
-    env = ExploreReward(AionFeatures(ExplorationEnv(EnvConfig(scene_ids=(house,), max_steps=steps))), reward or ExploreRewardConfig())
+            reward: ExploreRewardConfig | None = None, motion: str = "discrete") -> tuple[Counter[str], Counter[str], float]:
+    env = ExploreReward(AionFeatures(ExplorationEnv(EnvConfig(scene_ids=(house,), max_steps=steps, motion=motion))), reward or ExploreRewardConfig())
     obs, info = env.reset(seed=seed, options={"scene_id": house, "target_class": "Toaster"})
     policy.reset()
     terms: Counter[str] = Counter()
@@ -81,13 +81,16 @@ def main() -> None:
     ap.add_argument("--forward-sign", type=int, default=1, choices=(1, -1), help="score with this R_forward sign (default %(default)s)")
     ap.add_argument("--forward-depth-m", action="store_true", help="score R_forward on the ROI depth in metres")
     ap.add_argument("--no-roi-penalty", action="store_true", help="score 'no ROI in view' with R_dir's equation (-1.68) instead of 0")
+    ap.add_argument("--coverage-per-m2", type=float, default=0.0, help="score R_cov, this much per m^2 of free floor first seen (default %(default)s: the paper's r_e)")
+    ap.add_argument("--motion", choices=("discrete", "dynamic"), default="discrete", help="0.15 m steps or velocity references held 0.5 s (default %(default)s)")
     args = ap.parse_args()
-    reward = ExploreRewardConfig(forward_sign=args.forward_sign, forward_depth_m=args.forward_depth_m, no_roi_penalty=args.no_roi_penalty)
+    reward = ExploreRewardConfig(forward_sign=args.forward_sign, forward_depth_m=args.forward_depth_m, no_roi_penalty=args.no_roi_penalty,
+                                 coverage_per_m2=args.coverage_per_m2)
     results: dict[str, list[tuple[float, float]]] = {}
     for house in args.houses.split(","):
         for name in args.policies:
             policy = make_policy(name)
-            terms, actions, fcr = episode(policy, house, args.seed, args.steps, reward)
+            terms, actions, fcr = episode(policy, house, args.seed, args.steps, reward, args.motion)
             results.setdefault(name, []).append((terms["total"], 100 * fcr))
             sums = " ".join(f"{k}={v:+.1f}" for k, v in terms.items())
             print(f"{house:10s} {name:28s} FCR {100 * fcr:5.1f} %  {sums}  actions {dict(actions)}")

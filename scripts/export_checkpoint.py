@@ -1,4 +1,4 @@
-"""Strip a training checkpoint to what a policy needs (weights, network config, steps, training config).
+"""Strip a training checkpoint to what a policy needs (weights, network config, steps, training config, imitation warm start).
 
     python scripts/export_checkpoint.py runs/train-g/checkpoint.pt checkpoints/aion-g.pt
     python scripts/export_checkpoint.py --half runs/train-basemodel/checkpoint.pt checkpoints/basemodel.pt
@@ -23,7 +23,7 @@ def main() -> None:
     ap.add_argument("--half", action="store_true", help="store float weights as float16")
     args = ap.parse_args()
     data = torch.load(args.src, map_location="cpu", weights_only=True)
-    slim = {k: data[k] for k in ("model", "net", "steps", "train")}
+    slim = {k: data[k] for k in ("model", "net", "steps", "train", "imitation") if k in data}
     if args.half:
         slim["model"] = {k: v.half() if v.is_floating_point() else v for k, v in slim["model"].items()}
     args.dst.parent.mkdir(parents=True, exist_ok=True)

@@ -355,6 +355,7 @@ class ExplorationEnv(_DroneEnv):
         info = super()._info(res, success)
         assert self._coverage is not None
         info["fcr"] = self._coverage.fcr()
+        info["observed_free_m2"] = self._coverage.observed_free_m2()
         return info
 
     @property

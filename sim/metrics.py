@@ -116,6 +116,10 @@ class CoverageMap:
         if 0 <= ix0 < self.grid.nx and 0 <= iy0 < self.grid.ny:
             self.observed[iy0, ix0] = True
 
+    def observed_free_m2(self) -> float:
+        """Area of the free space seen so far (the numerator of FCR, in m^2)."""
+        return float((self.observed & self.free).sum()) * STEP_M**2
+
     def fcr(self) -> float:
         n = int(self.free.sum())
         return float((self.observed & self.free).sum()) / n if n else 0.0

@@ -69,6 +69,22 @@ def test_rgb_norm_keeps_f_rgb_at_unit_scale():
     assert not AionNet(NetConfig(kind="e")).cfg.rgb_norm  # old checkpoints (no rgb_norm key) load as they were trained
 
 
+def test_dist_bearing_tells_left_from_right():
+    from agents.networks import DistEncoder
+    from agents.train import TrainConfig
+
+    torch.manual_seed(0)
+    left, right = torch.ones(1, 30), torch.ones(1, 30)
+    left[0, 8], right[0, 20] = 0.1, 0.1  # one obstacle, away from the borders
+    mean, bearing = DistEncoder(), DistEncoder(bearing=True)
+    assert torch.allclose(mean(left), mean(right))  # the reference average cannot say where it is
+    assert not torch.allclose(bearing(left), bearing(right), atol=1e-4)
+    assert bearing(left).shape == mean(left).shape == (1, 32)
+    assert TrainConfig(policy="e", dist_bearing=True).run_name() == "train-e-bearing"
+    with pytest.raises(ValueError, match="dist_bearing"):
+        TrainConfig(arch="mjo", dist_bearing=True)
+
+
 def test_ablation_shrinks_the_input():
     assert AionNet(NetConfig(kind="g", bbox=False)).input_size == 265 - 64
     with pytest.raises(ValueError, match="kind"):
@@ -180,6 +196,40 @@ def test_forward_depth_in_metres_scales_only_the_forward_term():
         main(["--policy", "g", "--forward-depth-m", "--total-steps", "1"])
 
 
+def test_coverage_reward_pays_per_square_metre_first_seen():
+    from agents.train import TrainConfig
+
+    prev, roi, fd = np.array([0, 0, 0.5, 1]), np.array([0, 0, 0.5, 1]), np.ones(30)
+    paper = R.explore_reward(R.ExploreRewardConfig(), prev_roi=prev, roi=roi, f_dist=fd, action=FORWARD, new_area_m2=2.0)
+    cov = R.explore_reward(R.ExploreRewardConfig(coverage_per_m2=0.5), prev_roi=prev, roi=roi, f_dist=fd, action=FORWARD, new_area_m2=2.0)
+    assert paper["coverage"] == 0.0 and cov["coverage"] == pytest.approx(1.0)
+    assert cov["total"] == pytest.approx(paper["total"] + 1.0)
+    with pytest.raises(ValueError, match="coverage_per_m2"):
+        R.ExploreRewardConfig(coverage_per_m2=-1.0)
+    assert TrainConfig(policy="e", coverage_per_m2=1.0, motion="dynamic").run_name() == "train-e-cov1-dynamic"
+    with pytest.raises(ValueError, match="AION-e"):
+        TrainConfig(policy="g", coverage_per_m2=1.0)
+    with pytest.raises(ValueError, match="motion"):
+        TrainConfig(motion="teleport")
+
+
+def test_coverage_reward_sums_to_the_area_seen_after_reset():
+    from agents.wrappers import AionFeatures
+    from sim.envs import EnvConfig, ExplorationEnv
+
+    env = R.ExploreReward(AionFeatures(ExplorationEnv(EnvConfig(scene_ids=("house_2",), max_steps=20, turn_deg=15))),
+                          R.ExploreRewardConfig(coverage_per_m2=2.0))
+    _, info = env.reset(seed=1)
+    start_m2, total = info["observed_free_m2"], 0.0
+    for _ in range(20):
+        _, _, _, _, info = env.step(TURN_LEFT)
+        total += info["reward_terms"]["coverage"]
+    assert start_m2 > 0 and info["observed_free_m2"] > start_m2
+    assert total == pytest.approx(2.0 * (info["observed_free_m2"] - start_m2))
+    assert info["observed_free_m2"] == pytest.approx(info["fcr"] * env.unwrapped.coverage.free.sum() * 0.15**2)
+    env.close()
+
+
 def test_table3_from_an_ablation_checkpoint(tmp_path):
     import shutil
 
@@ -202,3 +252,44 @@ def test_evaluate_runs_table5_beside_the_others(tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "# Table 5 format" in r.stdout and (tmp_path / "table5.csv").exists()
     assert "dual_sr=" in r.stdout.strip().splitlines()[-1]
+
+
+def test_imitation_learns_a_teacher_and_hands_over_to_a3c(tmp_path):
+    from agents import imitate
+    from agents.networks import make_net, obs_keys
+    from agents.train import TrainConfig
+
+    assert np.allclose(imitate.discounted(np.array([1.0, 0.0, 2.0]), 0.5), [1.5, 1.0, 2.0])
+    cfg = TrainConfig(policy="e").net_config()
+    net, keys = make_net(cfg), obs_keys(cfg)
+    rng = np.random.default_rng(0)
+    eps = []
+    for _ in range(4):  # a teacher that turns when obstacles are near, else flies forward
+        f_dist = np.repeat(rng.uniform(0, 1, (30, 1)), 30, axis=1).astype(np.float32)
+        label = np.where(f_dist[:, 0] < 0.5, TURN_LEFT, FORWARD)
+        eps.append({"rgb": np.zeros((30, 64, 64, 3), np.uint8), "f_roi": np.zeros((30, 4), np.float32), "f_dist": f_dist,
+                    "label": label, "prev_action": np.r_[5, label[:-1]], "reward": np.zeros(30, np.float32)})
+    torch.manual_seed(0)
+    _, acc = imitate.fit(net, eps, keys, epochs=20, batch=1, lr=1e-3, gamma=0.99, value_coef=0.5, rng=rng)
+    assert acc > 0.9
+    r = subprocess.run([sys.executable, "-m", "agents.imitate", "--rounds", "2", "--episodes", "1", "--epochs", "1", "--out", str(tmp_path / "bc")],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    data = load_checkpoint(tmp_path / "bc" / "checkpoint.pt")
+    assert data["steps"] == 0 and data["imitation"]["env_steps"] == 300 and len(data["imitation"]["rounds"]) == 2
+    r = subprocess.run([sys.executable, "-m", "agents.train", "--policy", "e", "--init-from", str(tmp_path / "bc" / "checkpoint.pt"), "--motion", "dynamic",
+                        "--coverage-per-m2", "1", "--workers", "1", "--rollout", "8", "--total-steps", "8", "--out", str(tmp_path / "rl")],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "starting from the weights of" in r.stdout
+    assert load_checkpoint(tmp_path / "rl" / "checkpoint.pt")["imitation"]["env_steps"] == 300  # the warm start is not forgotten
+    from agents.evaluate import label_of, load_policy
+
+    assert label_of(load_policy(tmp_path / "rl" / "checkpoint.pt")) == "AION-e (300 imitation + 8 A3C steps)"
+    (tmp_path / "ckpts" / "ablations").mkdir(parents=True)  # an AION-e variant gets a Table 4 row of its own
+    (tmp_path / "ckpts" / "ablations" / "aion-e-imitation-only.pt").write_bytes((tmp_path / "bc" / "checkpoint.pt").read_bytes())
+    r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "3,4", "--explore-runs", "1", "--checkpoints", str(tmp_path / "ckpts"),
+                        "--out", str(tmp_path / "eval")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "| AION-e, imitation only (300 imitation + 0 A3C steps) |" in (tmp_path / "eval" / "table4.md").read_text()
+    assert "Table 3 skipped" in r.stdout  # an AION-e variant is no AION-g ablation

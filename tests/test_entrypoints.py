@@ -10,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 MODULES = ["services.sim", "services.perception", "services.policy", "services.flight_control", "services.monitor",
-           "services.run_stack", "services.sweep", "services.dual_eval", "sim.stats", "agents.demo", "agents.train", "agents.evaluate"]
+           "services.run_stack", "services.sweep", "services.dual_eval", "sim.stats", "agents.demo", "agents.train", "agents.imitate", "agents.evaluate"]
 
 
 @pytest.mark.parametrize("mod", MODULES)
@@ -74,4 +74,5 @@ def test_evaluate_table4_tiny(tmp_path):
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     md = (tmp_path / "table4.md").read_text()
     assert "scripted explorer" in md and "FCR" in md and all(h in md for h in ("Chemistry", "Beechwood", "Ihlen"))
+    assert "dynamic mode" in md and "held 0.5 s" in md  # the paper's IsaacSim protocol by default
     assert "e_fcr_min=nan" in out.stdout.strip().splitlines()[-1]

@@ -1,0 +1,175 @@
+"""Behaviour cloning of the scripted explorer into AION-e: a warm start for A3C (not in the paper).
+
+    python -m agents.imitate [--rounds 4] [--episodes 40] [--motion dynamic] [--out runs/imitate-e]
+    python -m agents.train --policy e --init-from runs/imitate-e/checkpoint.pt --coverage-per-m2 1 --motion dynamic
+
+Why: from scratch, A3C at this machine's budget settles AION-e on one fixed
+action (README, "AION-e"). The scripted explorer reads only f_ROI and f_dist,
+inputs AION-e has, and covers far more of a house, so the network can copy it
+and reinforcement learning can start from a policy that already flies.
+
+DAgger: round 0 flies the teacher; in later rounds the student flies (its
+sampled action is taken with probability 1 - beta) and the teacher labels
+every state it reaches, so the student also learns to recover from its own
+mistakes. The loss is the cross-entropy to the teacher's action plus the
+critic's error on the discounted r_e return of the flown episode, so the
+critic A3C starts from is not random. The checkpoint has the training format
+(steps 0: no A3C step yet) with what was imitated under "imitation".
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from .files import atomic_write
+from .networks import PolicyNet, make_net, obs_keys
+from .scripted import ScriptedPolicy
+from .train import TrainConfig
+
+EPISODE_STEPS = 150
+
+
+def fly(env, teacher: ScriptedPolicy, student: PolicyNet | None, beta: float, seed: int, keys: tuple[str, ...],  # noqa: ANN001
+        n_actions: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """One 150-step episode: observations, the teacher's labels, the actions taken, rewards, final FCR."""
+    obs, _ = env.reset(seed=seed)
+    teacher.reset()
+    state = student.initial_state() if student is not None else None
+    prev = n_actions
+    rec: dict[str, list] = {k: [] for k in (*keys, "label", "prev_action", "reward")}
+    info: dict = {}
+    for _ in range(EPISODE_STEPS):
+        label = min(teacher.act(obs), n_actions - 1)
+        for k in keys:
+            rec[k].append(obs[k].copy())
+        rec["label"].append(label)
+        rec["prev_action"].append(prev)
+        action = label
+        if student is not None:
+            with torch.no_grad():
+                t = {k: torch.from_numpy(np.asarray(obs[k]).copy()).unsqueeze(0) for k in keys}
+                logits, _, state = student(t, torch.tensor([prev]), state)
+            if rng.random() >= beta:
+                action = int(torch.distributions.Categorical(logits=logits).sample().item())
+        obs, r, term, trunc, info = env.step(action)
+        rec["reward"].append(float(r))
+        prev = action
+        if term or trunc:
+            break
+    out = {k: np.stack(v) for k, v in rec.items()}
+    out["fcr"] = np.array(info.get("fcr", np.nan))
+    return out
+
+
+def discounted(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    out = np.zeros_like(rewards)
+    acc = 0.0
+    for t in range(len(rewards) - 1, -1, -1):
+        acc = rewards[t] + gamma * acc
+        out[t] = acc
+    return out
+
+
+def fit(net: PolicyNet, episodes: list[dict[str, np.ndarray]], keys: tuple[str, ...], epochs: int, batch: int, lr: float,
+        gamma: float, value_coef: float, rng: np.random.Generator, chunk: int = 25) -> tuple[float, float]:
+    """Epochs over batches of episodes, truncated BPTT (an update every ``chunk`` steps, the LSTM state carried
+    on); returns the last epoch's cross-entropy and label accuracy."""
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    returns = [discounted(e["reward"], gamma) for e in episodes]
+    loss_v = acc = 0.0
+    for _ in range(epochs):
+        order = rng.permutation(len(episodes))
+        total, hits, n = 0.0, 0, 0
+        for i in range(0, len(order), batch):
+            idx = order[i : i + batch]
+            steps = min(len(episodes[j]["label"]) for j in idx)
+            state = net.initial_state(len(idx))
+            for t0 in range(0, steps, chunk):
+                state = (state[0].detach(), state[1].detach())
+                loss = torch.zeros(())
+                for t in range(t0, min(t0 + chunk, steps)):
+                    obs = {k: torch.from_numpy(np.stack([episodes[j][k][t] for j in idx])) for k in keys}
+                    prev = torch.from_numpy(np.array([episodes[j]["prev_action"][t] for j in idx]))
+                    logits, value, state = net(obs, prev, state)
+                    label = torch.from_numpy(np.array([episodes[j]["label"][t] for j in idx]))
+                    ret = torch.from_numpy(np.array([returns[j][t] for j in idx], np.float32))
+                    ce = nn.functional.cross_entropy(logits, label, reduction="sum")
+                    # returns run to +-100: Huber keeps the critic from drowning the labels
+                    loss = loss + ce + value_coef * nn.functional.smooth_l1_loss(value, ret, reduction="sum")
+                    total += float(ce.detach())
+                    hits += int((logits.argmax(1) == label).sum())
+                    n += len(idx)
+                opt.zero_grad()
+                (loss / (chunk * len(idx))).backward()
+                nn.utils.clip_grad_norm_(net.parameters(), 50.0)
+                opt.step()
+        loss_v, acc = total / max(n, 1), hits / max(n, 1)
+    return loss_v, acc
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m agents.imitate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rounds", type=int, default=4, help="data rounds: the first flown by the teacher, the rest DAgger (default %(default)s)")
+    ap.add_argument("--episodes", type=int, default=40, help="150-step episodes per round, in training houses (default %(default)s)")
+    ap.add_argument("--epochs", type=int, default=4, help="passes over all data after each round (default %(default)s)")
+    ap.add_argument("--beta", type=float, default=0.3, help="DAgger rounds: chance the teacher's action is flown (default %(default)s)")
+    ap.add_argument("--batch", type=int, default=8, help="episodes per gradient step (default %(default)s)")
+    ap.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default %(default)s)")
+    ap.add_argument("--motion", choices=("discrete", "dynamic"), default="dynamic", help="how actions fly (default %(default)s)")
+    ap.add_argument("--coverage-per-m2", type=float, default=1.0, help="R_cov weight of the r_e the critic is fitted to, as in agents.train (default %(default)s)")
+    ap.add_argument("--dist-bearing", action="store_true", help="f_dist encoder that keeps the sectors' order (see agents.networks.NetConfig)")
+    ap.add_argument("--seed", type=int, default=0, help="episode and initialisation seed (default %(default)s)")
+    ap.add_argument("--out", type=Path, default=Path("runs/imitate-e"), help="folder for checkpoint.pt (default %(default)s)")
+    args = ap.parse_args(argv)
+    for name in ("rounds", "episodes", "epochs", "batch"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name} {getattr(args, name)} must be >= 1")
+    if not 0.0 <= args.beta <= 1.0:
+        ap.error(f"--beta {args.beta} must be in [0, 1]")
+    try:
+        cfg = TrainConfig(policy="e", motion=args.motion, coverage_per_m2=args.coverage_per_m2, dist_bearing=args.dist_bearing, seed=args.seed, out=str(args.out))
+    except ValueError as e:
+        ap.error(str(e))
+    from .train import make_env
+
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    net_cfg = cfg.net_config()
+    net, keys = make_net(net_cfg), obs_keys(net_cfg)
+    env, _ = make_env(cfg, 0)
+    teacher = ScriptedPolicy(allow_done=False)
+    data: list[dict[str, np.ndarray]] = []
+    history = []
+    t0 = time.monotonic()
+    for rnd in range(args.rounds):
+        student, beta = (None, 1.0) if rnd == 0 else (net, args.beta)
+        net.eval()
+        fresh = [fly(env, teacher, student, beta, args.seed * 100_000 + rnd * 1000 + i, keys, net_cfg.n_actions, rng)
+                 for i in tqdm(range(args.episodes), desc=f"round {rnd} ({'teacher' if student is None else 'DAgger'})", unit="ep")]
+        data += fresh
+        net.train()
+        loss, acc = fit(net, data, keys, args.epochs, args.batch, args.lr, cfg.gamma, cfg.value_coef, rng)
+        fcr = float(np.mean([e["fcr"] for e in fresh])) * 100
+        history.append({"round": rnd, "fcr_flown": fcr, "cross_entropy": loss, "label_accuracy": acc, "episodes": len(data)})
+        print(f"round {rnd}: flown FCR {fcr:.1f} %, {len(data)} episodes, cross-entropy {loss:.3f}, label accuracy {100 * acc:.1f} %", flush=True)
+    env.close()
+    imitation = {"teacher": "scripted explorer", "rounds": history, "env_steps": sum(len(e["label"]) for e in data),
+                 "beta": args.beta, "motion": args.motion, "wall_s": round(time.monotonic() - t0, 1)}
+    payload = {"model": net.state_dict(), "steps": 0, "net": dataclasses.asdict(net_cfg), "train": dataclasses.asdict(cfg), "imitation": imitation}
+    path = atomic_write(args.out / "checkpoint.pt", lambda p: torch.save(payload, p))
+    print(f"wrote {path} ({imitation['env_steps']} imitation steps, {imitation['wall_s']:.0f} s); "
+          f"continue with: python -m agents.train --policy e --init-from {path} --motion {args.motion} --coverage-per-m2 {args.coverage_per_m2:g}"
+          + (" --dist-bearing" if args.dist_bearing else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
