@@ -29,10 +29,12 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from sim.envs import MOTIONS
+
 from .files import atomic_write
-from .networks import PolicyNet, make_net, obs_keys
+from .networks import PolicyNet, make_net, obs_keys, obs_to_tensors
 from .scripted import ScriptedPolicy
-from .train import TrainConfig
+from .train import TrainConfig, make_env
 
 EPISODE_STEPS = 150
 
@@ -55,8 +57,7 @@ def fly(env, teacher: ScriptedPolicy, student: PolicyNet | None, beta: float, se
         action = label
         if student is not None:
             with torch.no_grad():
-                t = {k: torch.from_numpy(np.asarray(obs[k]).copy()).unsqueeze(0) for k in keys}
-                logits, _, state = student(t, torch.tensor([prev]), state)
+                logits, _, state = student(obs_to_tensors(obs, keys), torch.tensor([prev]), state)
             if rng.random() >= beta:
                 action = int(torch.distributions.Categorical(logits=logits).sample().item())
         obs, r, term, trunc, info = env.step(action)
@@ -123,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--beta", type=float, default=0.3, help="DAgger rounds: chance the teacher's action is flown (default %(default)s)")
     ap.add_argument("--batch", type=int, default=8, help="episodes per gradient step (default %(default)s)")
     ap.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default %(default)s)")
-    ap.add_argument("--motion", choices=("discrete", "dynamic"), default="dynamic", help="how actions fly (default %(default)s)")
+    ap.add_argument("--motion", choices=MOTIONS, default="dynamic", help="how actions fly (default %(default)s)")
     ap.add_argument("--coverage-per-m2", type=float, default=1.0, help="R_cov weight of the r_e the critic is fitted to, as in agents.train (default %(default)s)")
     ap.add_argument("--dist-bearing", action="store_true", help="f_dist encoder that keeps the sectors' order (see agents.networks.NetConfig)")
     ap.add_argument("--seed", type=int, default=0, help="episode and initialisation seed (default %(default)s)")
@@ -138,8 +139,6 @@ def main(argv: list[str] | None = None) -> int:
         cfg = TrainConfig(policy="e", motion=args.motion, coverage_per_m2=args.coverage_per_m2, dist_bearing=args.dist_bearing, seed=args.seed, out=str(args.out))
     except ValueError as e:
         ap.error(str(e))
-    from .train import make_env
-
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     net_cfg = cfg.net_config()

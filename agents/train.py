@@ -100,8 +100,10 @@ class TrainConfig:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
         if not self.reward_scale > 0:
             raise ValueError(f"reward_scale={self.reward_scale} must be > 0")
-        if self.motion not in ("discrete", "dynamic"):
-            raise ValueError(f"motion {self.motion!r} unknown; valid: ['discrete', 'dynamic']")
+        from sim.envs import MOTIONS
+
+        if self.motion not in MOTIONS:
+            raise ValueError(f"motion {self.motion!r} unknown; valid: {list(MOTIONS)}")
         self.net_config()  # validates arch and inputs
         self.reward_config()
         if not self.out:

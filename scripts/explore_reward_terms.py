@@ -25,7 +25,7 @@ from agents.scripted import ScriptedPolicy
 from agents.wrappers import AionFeatures
 from aion_msgs.messages import ACTION_NAMES
 from sim.drone import FORWARD, TURN_LEFT, TURN_RIGHT
-from sim.envs import EnvConfig, ExplorationEnv
+from sim.envs import MOTIONS, EnvConfig, ExplorationEnv
 
 
 class Reflex:
@@ -82,7 +82,7 @@ def main() -> None:
     ap.add_argument("--forward-depth-m", action="store_true", help="score R_forward on the ROI depth in metres")
     ap.add_argument("--no-roi-penalty", action="store_true", help="score 'no ROI in view' with R_dir's equation (-1.68) instead of 0")
     ap.add_argument("--coverage-per-m2", type=float, default=0.0, help="score R_cov, this much per m^2 of free floor first seen (default %(default)s: the paper's r_e)")
-    ap.add_argument("--motion", choices=("discrete", "dynamic"), default="discrete", help="0.15 m steps or velocity references held 0.5 s (default %(default)s)")
+    ap.add_argument("--motion", choices=MOTIONS, default="discrete", help="0.15 m steps or velocity references held 0.5 s (default %(default)s)")
     args = ap.parse_args()
     reward = ExploreRewardConfig(forward_sign=args.forward_sign, forward_depth_m=args.forward_depth_m, no_roi_penalty=args.no_roi_penalty,
                                  coverage_per_m2=args.coverage_per_m2)

@@ -28,6 +28,8 @@ from .world import CameraConfig, World
 
 WORLD_CACHE = 8
 GRID_CACHE = 128
+MOTIONS = ("discrete", "dynamic")
+"""How actions fly: 0.15 m / turn_deg steps, or velocity references held 0.5 s."""
 """Scenes whose nav grid and geodesic fields are kept: all 80 training rooms fit, because rebuilding
 them (start nodes, success nodes, distance fields) cost ~45 ms of every ~75 ms reset."""
 TARGET_CHARSET = "".join(sorted(set("".join(catalog.CLASS_NAMES)) | set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 _-")))
@@ -94,8 +96,8 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
     n_actions = 6
 
     def __init__(self, config: EnvConfig, render_mode: str | None = None) -> None:
-        if config.motion not in ("discrete", "dynamic"):
-            raise ValueError(f"motion {config.motion!r} unknown; valid: ['discrete', 'dynamic']")
+        if config.motion not in MOTIONS:
+            raise ValueError(f"motion {config.motion!r} unknown; valid: {list(MOTIONS)}")
         if not config.scene_ids:
             raise ValueError("scene_ids is empty; give at least one scene id")
         for sid in config.scene_ids:
