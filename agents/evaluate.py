@@ -45,6 +45,7 @@ from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRe
 from .baselines import ARCHS, LABELS
 from .figures import Track, plot_tracks
 from .files import write_csv, write_text
+from .oracle import OracleExplorer
 from .scripted import ScriptedPolicy
 from .wrappers import AionFeatures
 
@@ -154,6 +155,8 @@ def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = F
         fcrs, coll, moves = [], 0, 0
         for k in tqdm(range(runs), desc=f"{name} in {house}", unit="ep", leave=False):
             obs, info = env.reset(seed=1000 + k, options={"scene_id": house, "target_class": target})
+            if getattr(policy, "privileged", False):
+                policy.attach(env)  # it reads the simulator's maps (agents/oracle.py)
             policy.reset()
             poses, done = [info["pose"]], False
             while not done:
@@ -336,8 +339,9 @@ def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
         if g.name == "aion-g":
             tracks += t
             summary["g_fcr_max"] = max(x["fcr"] for x in r)
-    r, _ = run_explore(ScriptedPolicy(allow_done=False), "scripted explorer (reference, no learning)", runs, 15.0, motion=args.explore_motion)
-    rows += r
+    for ref, label in ((ScriptedPolicy(allow_done=False), "scripted explorer (reference, no learning)"),
+                       (OracleExplorer(), "oracle explorer (privileged: true map and pose; upper reference)")):
+        rows += run_explore(ref, label, runs, 15.0, motion=args.explore_motion)[0]
     write_table4(rows, args.out, args.explore_motion)
     if tracks:
         plot_tracks(tracks, args.out / "trajectories_houses.png", cols=3, suptitle="Exploration in the held-out houses, 150 steps, target absent")

@@ -9,9 +9,10 @@ inputs AION-e has, and covers far more of a house, so the network can copy it
 and reinforcement learning can start from a policy that already flies.
 
 DAgger: round 0 flies the teacher; in later rounds the student flies (its
-sampled action is taken with probability 1 - beta) and the teacher labels
-every state it reaches, so the student also learns to recover from its own
-mistakes. The loss is the cross-entropy to the teacher's action plus the
+sampled action, or with --greedy its most likely one, is taken with
+probability 1 - beta) and the teacher labels every state it reaches, so the
+student also learns to recover from its own mistakes. --greedy visits the
+states the greedy tables see, such as the loops an argmax policy falls into. The loss is the cross-entropy to the teacher's action plus the
 critic's error on the discounted r_e return of the flown episode, so the
 critic A3C starts from is not random. The checkpoint has the training format
 (steps 0: no A3C step yet) with what was imitated under "imitation".
@@ -33,14 +34,27 @@ from sim.envs import MOTIONS
 
 from .files import atomic_write
 from .networks import PolicyNet, make_net, obs_keys, obs_to_tensors
+from .oracle import OracleExplorer
 from .scripted import ScriptedPolicy
 from .train import TrainConfig, make_env
 
 EPISODE_STEPS = 150
+TEACHERS = {"scripted": "scripted explorer", "oracle": "oracle explorer"}
 
 
-def fly(env, teacher: ScriptedPolicy, student: PolicyNet | None, beta: float, seed: int, keys: tuple[str, ...],  # noqa: ANN001
-        n_actions: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+def make_teacher(name: str, env) -> ScriptedPolicy | OracleExplorer:  # noqa: ANN001
+    """scripted: reads only f_ROI and f_dist, as the student; oracle: privileged (agents/oracle.py)."""
+    if name == "scripted":
+        return ScriptedPolicy(allow_done=False)
+    if name == "oracle":
+        oracle = OracleExplorer()
+        oracle.attach(env)
+        return oracle
+    raise ValueError(f"teacher {name!r} unknown; valid: {sorted(TEACHERS)}")
+
+
+def fly(env, teacher: ScriptedPolicy | OracleExplorer, student: PolicyNet | None, beta: float, seed: int, keys: tuple[str, ...],  # noqa: ANN001
+        n_actions: int, rng: np.random.Generator, greedy: bool = False) -> dict[str, np.ndarray]:
     """One 150-step episode: observations, the teacher's labels, the actions taken, rewards, final FCR."""
     obs, _ = env.reset(seed=seed)
     teacher.reset()
@@ -59,7 +73,7 @@ def fly(env, teacher: ScriptedPolicy, student: PolicyNet | None, beta: float, se
             with torch.no_grad():
                 logits, _, state = student(obs_to_tensors(obs, keys), torch.tensor([prev]), state)
             if rng.random() >= beta:
-                action = int(torch.distributions.Categorical(logits=logits).sample().item())
+                action = int(logits.argmax(1).item()) if greedy else int(torch.distributions.Categorical(logits=logits).sample().item())
         obs, r, term, trunc, info = env.step(action)
         rec["reward"].append(float(r))
         prev = action
@@ -118,10 +132,14 @@ def fit(net: PolicyNet, episodes: list[dict[str, np.ndarray]], keys: tuple[str, 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agents.imitate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--teacher", choices=sorted(TEACHERS), default="scripted",
+                    help="scripted (the student's own inputs) or oracle (privileged frontier explorer, agents/oracle.py) (default %(default)s)")
     ap.add_argument("--rounds", type=int, default=4, help="data rounds: the first flown by the teacher, the rest DAgger (default %(default)s)")
     ap.add_argument("--episodes", type=int, default=40, help="150-step episodes per round, in training houses (default %(default)s)")
     ap.add_argument("--epochs", type=int, default=4, help="passes over all data after each round (default %(default)s)")
     ap.add_argument("--beta", type=float, default=0.3, help="DAgger rounds: chance the teacher's action is flown (default %(default)s)")
+    ap.add_argument("--greedy", action=argparse.BooleanOptionalAction, default=False,
+                    help="DAgger rounds fly the student's most likely action (as the tables evaluate it) instead of a sampled one (default %(default)s)")
     ap.add_argument("--batch", type=int, default=8, help="episodes per gradient step (default %(default)s)")
     ap.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default %(default)s)")
     ap.add_argument("--motion", choices=MOTIONS, default="dynamic", help="how actions fly (default %(default)s)")
@@ -144,14 +162,14 @@ def main(argv: list[str] | None = None) -> int:
     net_cfg = cfg.net_config()
     net, keys = make_net(net_cfg), obs_keys(net_cfg)
     env, _ = make_env(cfg, 0)
-    teacher = ScriptedPolicy(allow_done=False)
+    teacher = make_teacher(args.teacher, env)
     data: list[dict[str, np.ndarray]] = []
     history = []
     t0 = time.monotonic()
     for rnd in range(args.rounds):
         student, beta = (None, 1.0) if rnd == 0 else (net, args.beta)
         net.eval()
-        fresh = [fly(env, teacher, student, beta, args.seed * 100_000 + rnd * 1000 + i, keys, net_cfg.n_actions, rng)
+        fresh = [fly(env, teacher, student, beta, args.seed * 100_000 + rnd * 1000 + i, keys, net_cfg.n_actions, rng, args.greedy)
                  for i in tqdm(range(args.episodes), desc=f"round {rnd} ({'teacher' if student is None else 'DAgger'})", unit="ep")]
         data += fresh
         net.train()
@@ -160,8 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         history.append({"round": rnd, "fcr_flown": fcr, "cross_entropy": loss, "label_accuracy": acc, "episodes": len(data)})
         print(f"round {rnd}: flown FCR {fcr:.1f} %, {len(data)} episodes, cross-entropy {loss:.3f}, label accuracy {100 * acc:.1f} %", flush=True)
     env.close()
-    imitation = {"teacher": "scripted explorer", "rounds": history, "env_steps": sum(len(e["label"]) for e in data),
-                 "beta": args.beta, "motion": args.motion, "wall_s": round(time.monotonic() - t0, 1)}
+    imitation = {"teacher": TEACHERS[args.teacher], "rounds": history, "env_steps": sum(len(e["label"]) for e in data),
+                 "beta": args.beta, "greedy": args.greedy, "motion": args.motion, "wall_s": round(time.monotonic() - t0, 1)}
     payload = {"model": net.state_dict(), "steps": 0, "net": dataclasses.asdict(net_cfg), "train": dataclasses.asdict(cfg), "imitation": imitation}
     path = atomic_write(args.out / "checkpoint.pt", lambda p: torch.save(payload, p))
     print(f"wrote {path} ({imitation['env_steps']} imitation steps, {imitation['wall_s']:.0f} s); "

@@ -13,7 +13,6 @@ recent SR. Unseen classes of the split never become training targets.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import math
@@ -30,6 +29,7 @@ import torch.multiprocessing as mp
 from torch import nn
 from tqdm import tqdm
 
+from .cli import parse_dataclass
 from .files import atomic_write, save_figure
 from .networks import NetConfig, PolicyNet, make_net, obs_keys, obs_to_tensors
 from .rewards import ExploreRewardConfig, GoalRewardConfig
@@ -413,19 +413,7 @@ def plot_curve(log_path: Path, png: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="python -m agents.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(TrainConfig):
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(f.default, bool):
-            ap.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
-        else:
-            ap.add_argument(flag, type=type(f.default) if f.default is not None else str, default=f.default)
-    args = ap.parse_args(argv)
-    try:
-        cfg = TrainConfig(**vars(args))
-    except ValueError as e:
-        ap.error(str(e))
-    train(cfg)
+    train(parse_dataclass(TrainConfig, "python -m agents.train", __doc__, argv))
 
 
 if __name__ == "__main__":

@@ -10,8 +10,6 @@ started as subprocesses, never forked after a session exists.
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import gc
 import heapq
 import json
@@ -22,7 +20,6 @@ import socket
 import sys
 import threading
 import time
-import typing
 from collections import Counter, deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -31,6 +28,7 @@ from typing import Any, Generic, TypeVar
 import numpy as np
 import zenoh
 
+from agents.cli import parse_dataclass
 from aion_msgs import Clock, ClockAck, Header, Health, Message, MessageError
 from aion_msgs import keys as K
 
@@ -77,49 +75,6 @@ class ServiceConfig:
     def __post_init__(self) -> None:
         if self.clock not in ("wall", "sim"):
             raise ValueError(f"clock {self.clock!r} unknown; valid: ['sim', 'wall']")
-
-
-def build_parser(cls: type[ServiceConfig], prog: str, description: str) -> argparse.ArgumentParser:
-    """A CLI generated from the config dataclass: one --flag per field, help from its docstring."""
-    ap = argparse.ArgumentParser(prog=prog, description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    docs = _field_docs(cls)
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        flag = "--" + f.name.replace("_", "-")
-        t = hints[f.name]
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[operator]
-        if t is bool:
-            ap.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=docs.get(f.name, ""))
-        else:
-            ap.add_argument(flag, type=t if t in (int, float, str) else str, default=default, help=docs.get(f.name, ""))
-    return ap
-
-
-def parse_config(cls: type[ServiceConfig], prog: str, description: str, argv: list[str] | None = None) -> Any:
-    ap = build_parser(cls, prog, description)
-    args = ap.parse_args(argv)
-    try:
-        return cls(**vars(args))
-    except ValueError as e:
-        ap.error(str(e))
-
-
-def _field_docs(cls: type) -> dict[str, str]:
-    """Docstrings written under dataclass fields (the CleanRL habit)."""
-    import ast
-    import inspect
-
-    docs: dict[str, str] = {}
-    for klass in reversed(cls.__mro__):
-        try:
-            tree = ast.parse(inspect.getsource(klass))
-        except (OSError, TypeError):
-            continue
-        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
-        for a, b in zip(body, body[1:], strict=False):
-            if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
-                docs[a.target.id] = str(b.value.value).strip()
-    return docs
 
 
 def zenoh_config(cfg: ServiceConfig) -> zenoh.Config:
@@ -461,5 +416,5 @@ class Node:
 
 
 def run_main(main: Callable[[Any], None], cls: type[ServiceConfig], prog: str, doc: str) -> None:
-    cfg = parse_config(cls, prog, doc)
+    cfg = parse_dataclass(cls, prog, doc)
     main(cfg)

@@ -293,3 +293,49 @@ def test_imitation_learns_a_teacher_and_hands_over_to_a3c(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| AION-e, imitation only (300 imitation + 0 A3C steps) |" in (tmp_path / "eval" / "table4.md").read_text()
     assert "Table 3 skipped" in r.stdout  # an AION-e variant is no AION-g ablation
+
+
+def test_oracle_explorer_needs_the_env_and_outsees_the_scripted_one():
+    from agents.oracle import OracleExplorer
+    from agents.scripted import ScriptedPolicy
+    from agents.wrappers import AionFeatures
+    from sim.envs import EnvConfig, ExplorationEnv
+
+    with pytest.raises(RuntimeError, match="attach"):
+        OracleExplorer().act({})
+    env = AionFeatures(ExplorationEnv(EnvConfig(scene_ids=("house_12",), max_steps=60, turn_deg=15.0, geodesics=False, motion="dynamic")))
+    fcr = {}
+    for policy in (OracleExplorer(), ScriptedPolicy(allow_done=False)):
+        if isinstance(policy, OracleExplorer):
+            policy.attach(env)
+        runs = []
+        for seed in (0, 1):
+            obs, _ = env.reset(seed=seed, options={"target_class": "Toaster"})
+            policy.reset()
+            for _ in range(60):
+                obs, _, _, trunc, info = env.step(min(policy.act(obs), 4))
+            runs.append(info["fcr"])
+        fcr[policy.name] = float(np.mean(runs))
+    env.close()
+    assert fcr["oracle explorer"] > fcr["scripted"] + 0.1, fcr  # the true map buys coverage: an upper reference
+
+
+def test_greedy_dagger_flies_the_students_argmax():
+    """--greedy rollouts do not depend on the sampling stream; sampled ones do."""
+    from agents import imitate
+    from agents.networks import make_net, obs_keys
+    from agents.train import TrainConfig, make_env
+
+    cfg = TrainConfig(policy="e")
+    net_cfg = cfg.net_config()
+    torch.manual_seed(0)
+    net, keys = make_net(net_cfg), obs_keys(net_cfg)
+    env, _ = make_env(cfg, 0)
+    teacher = imitate.make_teacher("scripted", env)
+    flown = {(greedy, s): imitate.fly(env, teacher, net, 0.0, 3, keys, net_cfg.n_actions, np.random.default_rng(s), greedy)["prev_action"]
+             for greedy, s in ((True, 0), (True, 1), (False, 1))}
+    env.close()
+    assert np.array_equal(flown[True, 0], flown[True, 1])
+    assert not np.array_equal(flown[True, 1], flown[False, 1])
+    with pytest.raises(ValueError, match="teacher"):
+        imitate.make_teacher("human", env)

@@ -31,6 +31,17 @@ def test_script_help(script):
     assert "usage" in out.stdout.lower() and "wrote" not in out.stdout
 
 
+def test_generated_flags_document_themselves_and_take_step_budgets_as_written():
+    from agents.cli import dataclass_parser
+    from agents.train import TrainConfig
+
+    ap = dataclass_parser(TrainConfig, "train", None)
+    assert "Environment steps over all workers" in ap.format_help()  # the field's docstring is its --help
+    assert ap.parse_args(["--total-steps", "1e7"]).total_steps == 10_000_000
+    with pytest.raises(SystemExit):
+        ap.parse_args(["--total-steps", "2.5"])
+
+
 def test_bad_flag_value_is_a_clear_error():
     out = subprocess.run([sys.executable, "-m", "services.flight_control", "--backend", "ardupilot"], capture_output=True, text=True, timeout=120)
     assert out.returncode != 0 and "backend" in out.stderr and "pymavlink" in out.stderr

@@ -1,0 +1,128 @@
+"""A privileged explorer: frontier exploration on the simulator's own maps.
+
+It reads what no drone has: the true free-space lattice (``env.grid``), the
+coverage map FCR is computed from (``env.coverage``) and the exact pose. So
+it is never a policy to deploy; it is a teacher for imitation (the student
+sees only its usual inputs, as in "learning by cheating") and an upper
+reference row in Table 4 that says how much of a house 150 steps can see.
+
+Each step it keeps a goal cell that is free at the drone's height and not yet
+seen, chosen by geodesic distance plus the turn needed to face it (a turn
+costs steps as a move does), among cells with enough unseen floor around
+them to be worth the trip. It flies the shortest path there: it turns while
+the next waypoint is off to one side, else Forward. A goal is dropped as soon
+as the camera has seen it. The constants were chosen on training-distribution
+houses (house_11-14), not on the held-out ones.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from scipy.ndimage import distance_transform_edt, uniform_filter
+from scipy.sparse.csgraph import dijkstra
+
+from sim.drone import FORWARD, TURN_LEFT, TURN_RIGHT
+from sim.navgrid import STEP_M
+
+TURN_COST_M_PER_RAD = 1.8  # dynamic mode: a step turns 12.5 deg or flies 0.4 m
+LOOKAHEAD_M = 0.45  # the waypoint on the path the drone heads for
+HEADING_TOL_RAD = math.radians(15.0)  # fly Forward once the waypoint is this close to the nose
+GAIN_WINDOW = 7  # cells (about 1 m): a goal needs unseen floor around it, not a sliver behind a chair leg
+MIN_GAIN = 0.2  # fraction of that window unseen
+CLEARANCE_CELLS = 2  # entering a cell this close to an obstacle costs more (velocity tracking drifts)
+CLEARANCE_PENALTY = 2.0  # cost factor added at the obstacle's edge, falling off to 0 at CLEARANCE_CELLS
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+class OracleExplorer:
+    """Frontier explorer with the true map; ``attach(env)`` before each run (see the module docstring)."""
+
+    name = "oracle explorer"
+    privileged = True
+
+    def __init__(self) -> None:
+        self._env: Any = None
+        self._levels: dict[tuple[int, int], Any] = {}
+        self.reset()
+
+    def attach(self, env: Any) -> None:
+        """The unwrapped ExplorationEnv whose grid, coverage and pose this explorer reads."""
+        if env.unwrapped is not self._env:
+            self._env = env.unwrapped
+            self._levels.clear()
+
+    def reset(self) -> None:
+        self.goal: int | None = None
+
+    # -- planning ----------------------------------------------------------------------
+    def _level_graph(self, iz: int) -> Any:
+        grid = self._env.grid
+        key = (id(grid), iz)
+        if key not in self._levels:
+            n = grid.nx * grid.ny
+            nodes = iz * n + np.arange(n)
+            edt = distance_transform_edt(grid.reachable[iz]).ravel()
+            factor = 1.0 + CLEARANCE_PENALTY * np.clip((CLEARANCE_CELLS + 1 - edt) / CLEARANCE_CELLS, 0.0, 1.0)
+            self._levels[key] = grid.graph[nodes][:, nodes].multiply(factor[None, :]).tocsr()  # cost of entering a cell
+        return self._levels[key]
+
+    def _cell(self, grid: Any, free2d: np.ndarray, xy: np.ndarray) -> int:
+        ix = int(np.clip(round((xy[0] - grid.origin[0]) / STEP_M), 0, grid.nx - 1))
+        iy = int(np.clip(round((xy[1] - grid.origin[1]) / STEP_M), 0, grid.ny - 1))
+        if free2d[iy, ix]:
+            return iy * grid.nx + ix
+        ys, xs = np.nonzero(free2d)
+        k = int(np.argmin((xs - ix) ** 2 + (ys - iy) ** 2))
+        return int(ys[k] * grid.nx + xs[k])
+
+    def _cell_xy(self, grid: Any, cell: int) -> np.ndarray:
+        iy, ix = divmod(cell, grid.nx)
+        return grid.origin + STEP_M * np.array([ix, iy])
+
+    def _choose_goal(self, grid: Any, dist: np.ndarray, unseen: np.ndarray, pos: np.ndarray, yaw: float) -> int | None:
+        gain = uniform_filter(unseen.astype(np.float32), size=GAIN_WINDOW, mode="constant")
+        cand = np.flatnonzero(unseen.ravel() & np.isfinite(dist) & (gain.ravel() >= MIN_GAIN))
+        if len(cand) == 0:
+            cand = np.flatnonzero(unseen.ravel() & np.isfinite(dist))
+        if len(cand) == 0:
+            return None
+        iy, ix = np.divmod(cand, grid.nx)
+        bearing = np.arctan2(grid.origin[1] + STEP_M * iy - pos[1], grid.origin[0] + STEP_M * ix - pos[0])
+        turn = np.abs((bearing - yaw + np.pi) % (2 * np.pi) - np.pi)
+        return int(cand[np.argmin(dist[cand] + TURN_COST_M_PER_RAD * turn)])
+
+    def act(self, obs: dict[str, np.ndarray]) -> int:
+        if self._env is None:
+            raise RuntimeError("OracleExplorer needs attach(env) before act(): it reads the simulator's maps")
+        env = self._env
+        grid = env.grid
+        pos, yaw = np.asarray(env.motion.position_m), float(env.motion.yaw_rad)
+        iz = int(np.clip(round((pos[2] - grid.z_levels[0]) / STEP_M), 0, len(grid.z_levels) - 1))
+        free2d = grid.reachable[iz]
+        start = self._cell(grid, free2d, pos[:2])
+        dist, pred = dijkstra(self._level_graph(iz), directed=True, indices=start, return_predecessors=True)
+        unseen = free2d & ~env.coverage.observed
+        if self.goal is None or not unseen.flat[self.goal] or not np.isfinite(dist[self.goal]):
+            self.goal = self._choose_goal(grid, dist, unseen, pos, yaw)
+        if self.goal is None:  # everything reachable at this height is seen: keep turning
+            return TURN_LEFT
+        path = [self.goal]
+        while path[-1] != start and pred[path[-1]] >= 0:
+            path.append(int(pred[path[-1]]))
+        path.reverse()  # start ... goal
+        waypoint = self._cell_xy(grid, path[-1])
+        for cell in path[1:]:
+            xy = self._cell_xy(grid, cell)
+            if np.linalg.norm(xy - pos[:2]) >= LOOKAHEAD_M:
+                waypoint = xy
+                break
+        err = _wrap(math.atan2(waypoint[1] - pos[1], waypoint[0] - pos[0]) - yaw)
+        if abs(err) > HEADING_TOL_RAD:
+            return TURN_LEFT if err > 0 else TURN_RIGHT
+        return FORWARD
