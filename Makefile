@@ -45,7 +45,7 @@ train-g: $(STAMP)  ## A3C training of AION-g in the training rooms (resumes from
 train-e: $(STAMP)  ## A3C training of AION-e in the training houses (resumes from runs/train-e)
 	$(PY) -m agents.train --policy e $(ARGS)
 
-imitate-e: $(STAMP)  ## behaviour cloning of the scripted explorer into AION-e, the warm start of the shipped AION-e (runs/imitate-e)
+imitate-e: $(STAMP)  ## the shipped AION-e: DAgger from the oracle explorer (runs/imitate-e; ARGS="--teacher scripted" for the scripted one)
 	$(PY) -m agents.imitate $(ARGS)
 
 train-baseline: $(STAMP)  ## A3C for a Table 2 baseline, ARCH=basemodel|sceneprior|mjo|ssnet (resumes from runs/train-<arch>)

@@ -9,7 +9,8 @@ type), seen and unseen classes, both splits, over the committed episode list
 --only sceneprior,aion-g-14-8 evaluates just those checkpoints and merges their rows
 into the existing table (two policies' 600 episodes each took 12 min on 2 cores, all seven ~1 h).
 Table 3: AION-g against its ablations (checkpoints/ablations/aion-g-no-*.pt, made with
-`make train-g ARGS="--no-input bbox"` and the like), same episodes, 18/4.
+`make train-g ARGS="--no-input bbox"` and the like), same episodes, 18/4; with --tables 3 alone,
+--only aion-g-no-dist evaluates just that ablation and merges its row into table3.
 Table 4: FCR/CR of AION-e against the goal policies in the held-out houses,
 150 steps, the target set to a class absent from the house (paper: 5 runs
 per house; --quick: 2), in dynamic mode as the paper's IsaacSim runs
@@ -289,9 +290,14 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
         n = "quick subset, 10" if quick else "150"
         write_split_table(rows, args.out, stem, f"Table 2 format: goal reaching on the test rooms ({n} episodes per room type)")
     ablations = sorted((args.checkpoints / "ablations").glob("aion-g-no-*.pt")) if 3 in args.tables else []
+    g_path = args.checkpoints / "aion-g.pt"
+    with_g = g_path.exists()
+    if ablations and args.only and 2 not in args.tables:  # re-evaluate some ablations, keep the other rows
+        if bad := sorted(set(args.only) - {p.stem for p in ablations} - {"aion-g"}):
+            raise SystemExit(f"--only {','.join(bad)}: no such ablation in {args.checkpoints / 'ablations'}; valid: aion-g,{','.join(p.stem for p in ablations)}")
+        ablations, with_g = [p for p in ablations if p.stem in args.only], with_g and "aion-g" in args.only
     if ablations:
-        g_path = args.checkpoints / "aion-g.pt"
-        todo: list[Path | None] = [*([g_path] if g_results is None and g_path.exists() else []), *ablations]
+        todo: list[Path | None] = [*([g_path] if g_results is None and with_g else []), *ablations]
         done = run_jobs(todo, episodes, args.jobs)
         if g_results is not None:
             ablation_rows += split_rows(label_of(load_policy(g_path)), g_results, ("18/4",))
@@ -302,7 +308,10 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
                 continue
             off = path.stem.removeprefix("aion-g-no-").split("-no-")
             ablation_rows += split_rows(" ".join(f"w/o {o.replace('-', '_')}" for o in off) + f" ({load_policy(path).steps_trained:,} steps)", res, ("18/4",))
-        write_split_table(ablation_rows, args.out, "table3_quick" if quick else "table3", "Table 3 format: ablations of AION-g's inputs and reward terms (18/4)")
+        stem3 = "table3_quick" if quick else "table3"
+        if args.only and 2 not in args.tables:
+            ablation_rows = merge_rows(read_rows(args.out / f"{stem3}.csv"), ablation_rows)
+        write_split_table(ablation_rows, args.out, stem3, "Table 3 format: ablations of AION-g's inputs and reward terms (18/4)")
     elif 3 in args.tables:
         print(f"no ablation checkpoints in {args.checkpoints / 'ablations'}: Table 3 skipped "
               "(train e.g. `make train-g ARGS=\"--no-input bbox\"`, then `python scripts/export_checkpoint.py "
@@ -373,7 +382,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--per-type", type=int, default=0, help="Table 2/3 episodes per room type (overrides --quick; default 150)")
     ap.add_argument("--tables", default="2,3,4,5", help="which tables to make (default %(default)s)")
     ap.add_argument("--only", default="", help="Table 2: evaluate only these checkpoint stems (e.g. sceneprior,aion-g-14-8; 'scripted' "
-                    "for the floor) and merge their rows into the existing table, keeping the other models' rows")
+                    "for the floor) and merge their rows into the existing table, keeping the other models' rows; with --tables 3 "
+                    "alone, the same for ablations (e.g. aion-g-no-semantic)")
     ap.add_argument("--explore-runs", type=int, default=0, help="Table 4 runs per house (default 5, quick 2)")
     ap.add_argument("--explore-motion", choices=tuple(MOTION_NOTE), default="dynamic",
                     help="Table 4 motion: dynamic (velocity references held 0.5 s, the paper's IsaacSim protocol) or discrete (default %(default)s)")

@@ -1,18 +1,22 @@
-"""Behaviour cloning of the scripted explorer into AION-e: a warm start for A3C (not in the paper).
+"""Behaviour cloning of a teacher explorer into AION-e (not in the paper): the shipped AION-e, or a warm start for A3C.
 
-    python -m agents.imitate [--rounds 4] [--episodes 40] [--motion dynamic] [--out runs/imitate-e]
-    python -m agents.train --policy e --init-from runs/imitate-e/checkpoint.pt --coverage-per-m2 1 --motion dynamic
+    python -m agents.imitate [--teacher oracle] [--rounds 5] [--episodes 40] [--out runs/imitate-e]
+    python -m agents.train --policy e --init-from runs/imitate-e/checkpoint.pt --coverage-per-m2 3 --motion dynamic
 
 Why: from scratch, A3C at this machine's budget settles AION-e on one fixed
-action (README, "AION-e"). The scripted explorer reads only f_ROI and f_dist,
-inputs AION-e has, and covers far more of a house, so the network can copy it
-and reinforcement learning can start from a policy that already flies.
+action (README, "AION-e"). A teacher that explores well can be copied. The
+defaults are the shipped AION-e's recipe: the oracle explorer
+(agents/oracle.py, privileged: it plans on the true map; the student sees
+only its usual inputs) with greedy DAgger rollouts. ``--teacher scripted``
+copies the scripted explorer, which reads only f_ROI and f_dist.
 
 DAgger: round 0 flies the teacher; in later rounds the student flies (its
-sampled action, or with --greedy its most likely one, is taken with
+most likely action, or with --no-greedy a sampled one, is taken with
 probability 1 - beta) and the teacher labels every state it reaches, so the
-student also learns to recover from its own mistakes. --greedy visits the
-states the greedy tables see, such as the loops an argmax policy falls into. The loss is the cross-entropy to the teacher's action plus the
+student also learns to recover from its own mistakes. Greedy rollouts visit
+the states the greedy tables see, such as the loops an argmax policy falls
+into (greedy validation FCR 53.4 against 29.6 after sampled rollouts;
+README, "AION-e"). The loss is the cross-entropy to the teacher's action plus the
 critic's error on the discounted r_e return of the flown episode, so the
 critic A3C starts from is not random. The checkpoint has the training format
 (steps 0: no A3C step yet) with what was imitated under "imitation".
@@ -33,10 +37,10 @@ from tqdm import tqdm
 from sim.envs import MOTIONS
 
 from .files import atomic_write
-from .networks import PolicyNet, make_net, obs_keys, obs_to_tensors
+from .networks import NetConfig, PolicyNet, make_net, obs_keys, obs_to_tensors
 from .oracle import OracleExplorer
 from .scripted import ScriptedPolicy
-from .train import TrainConfig, make_env
+from .train import TrainConfig, check_same_net, load_checkpoint, make_env
 
 EPISODE_STEPS = 150
 TEACHERS = {"scripted": "scripted explorer", "oracle": "oracle explorer"}
@@ -130,21 +134,35 @@ def fit(net: PolicyNet, episodes: list[dict[str, np.ndarray]], keys: tuple[str, 
     return loss_v, acc
 
 
+def continue_from(path: Path, net: PolicyNet, cfg: TrainConfig) -> dict:
+    """Load an imitation checkpoint's weights into ``net``; its imitation record, to extend."""
+    if not path.exists():
+        raise ValueError(f"--init-from {str(path)!r} not found")
+    data = load_checkpoint(path)
+    if "imitation" not in data or data.get("steps", 0):
+        raise ValueError(f"--init-from {str(path)!r} is no imitation checkpoint (agents.imitate writes those; A3C continues with agents.train)")
+    check_same_net(str(path), NetConfig(**data["net"]), cfg)
+    net.load_state_dict(data["model"])
+    return dict(data["imitation"])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agents.imitate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--teacher", choices=sorted(TEACHERS), default="scripted",
+    ap.add_argument("--teacher", choices=sorted(TEACHERS), default="oracle",
                     help="scripted (the student's own inputs) or oracle (privileged frontier explorer, agents/oracle.py) (default %(default)s)")
-    ap.add_argument("--rounds", type=int, default=4, help="data rounds: the first flown by the teacher, the rest DAgger (default %(default)s)")
+    ap.add_argument("--rounds", type=int, default=5, help="data rounds: the first flown by the teacher, the rest DAgger (default %(default)s)")
     ap.add_argument("--episodes", type=int, default=40, help="150-step episodes per round, in training houses (default %(default)s)")
-    ap.add_argument("--epochs", type=int, default=4, help="passes over all data after each round (default %(default)s)")
+    ap.add_argument("--epochs", type=int, default=3, help="passes over all data after each round (default %(default)s)")
     ap.add_argument("--beta", type=float, default=0.3, help="DAgger rounds: chance the teacher's action is flown (default %(default)s)")
-    ap.add_argument("--greedy", action=argparse.BooleanOptionalAction, default=False,
+    ap.add_argument("--greedy", action=argparse.BooleanOptionalAction, default=True,
                     help="DAgger rounds fly the student's most likely action (as the tables evaluate it) instead of a sampled one (default %(default)s)")
-    ap.add_argument("--batch", type=int, default=8, help="episodes per gradient step (default %(default)s)")
-    ap.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default %(default)s)")
+    ap.add_argument("--batch", type=int, default=4, help="episodes per gradient step (default %(default)s)")
+    ap.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default %(default)s)")
     ap.add_argument("--motion", choices=MOTIONS, default="dynamic", help="how actions fly (default %(default)s)")
     ap.add_argument("--coverage-per-m2", type=float, default=1.0, help="R_cov weight of the r_e the critic is fitted to, as in agents.train (default %(default)s)")
     ap.add_argument("--dist-bearing", action="store_true", help="f_dist encoder that keeps the sectors' order (see agents.networks.NetConfig)")
+    ap.add_argument("--init-from", type=Path, default=None,
+                    help="an imitation checkpoint to continue: its weights and record are kept, and every round is a DAgger round")
     ap.add_argument("--seed", type=int, default=0, help="episode and initialisation seed (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/imitate-e"), help="folder for checkpoint.pt (default %(default)s)")
     args = ap.parse_args(argv)
@@ -161,12 +179,19 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(args.seed)
     net_cfg = cfg.net_config()
     net, keys = make_net(net_cfg), obs_keys(net_cfg)
+    before: dict = {"rounds": [], "env_steps": 0, "wall_s": 0.0}
+    if args.init_from is not None:
+        try:
+            before = continue_from(args.init_from, net, cfg)
+        except ValueError as e:
+            ap.error(str(e))
     env, _ = make_env(cfg, 0)
     teacher = make_teacher(args.teacher, env)
     data: list[dict[str, np.ndarray]] = []
     history = []
     t0 = time.monotonic()
-    for rnd in range(args.rounds):
+    first = len(before["rounds"])  # rounds already imitated; new ones get new episode seeds
+    for rnd in range(first, first + args.rounds):
         student, beta = (None, 1.0) if rnd == 0 else (net, args.beta)
         net.eval()
         fresh = [fly(env, teacher, student, beta, args.seed * 100_000 + rnd * 1000 + i, keys, net_cfg.n_actions, rng, args.greedy)
@@ -178,8 +203,9 @@ def main(argv: list[str] | None = None) -> int:
         history.append({"round": rnd, "fcr_flown": fcr, "cross_entropy": loss, "label_accuracy": acc, "episodes": len(data)})
         print(f"round {rnd}: flown FCR {fcr:.1f} %, {len(data)} episodes, cross-entropy {loss:.3f}, label accuracy {100 * acc:.1f} %", flush=True)
     env.close()
-    imitation = {"teacher": TEACHERS[args.teacher], "rounds": history, "env_steps": sum(len(e["label"]) for e in data),
-                 "beta": args.beta, "greedy": args.greedy, "motion": args.motion, "wall_s": round(time.monotonic() - t0, 1)}
+    imitation = {"teacher": TEACHERS[args.teacher], "rounds": before["rounds"] + history,
+                 "env_steps": before["env_steps"] + sum(len(e["label"]) for e in data), "beta": args.beta, "greedy": args.greedy,
+                 "motion": args.motion, "wall_s": round(before["wall_s"] + time.monotonic() - t0, 1)}
     payload = {"model": net.state_dict(), "steps": 0, "net": dataclasses.asdict(net_cfg), "train": dataclasses.asdict(cfg), "imitation": imitation}
     path = atomic_write(args.out / "checkpoint.pt", lambda p: torch.save(payload, p))
     print(f"wrote {path} ({imitation['env_steps']} imitation steps, {imitation['wall_s']:.0f} s); "

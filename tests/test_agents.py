@@ -244,6 +244,13 @@ def test_table3_from_an_ablation_checkpoint(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     md = (tmp_path / "table3_quick.md").read_text()
     assert "w/o bbox (" in md and "| 18/4 |" in md and "| 14/8 |" not in md
+    shutil.copy(tmp_path / "run" / "checkpoint.pt", ckpts / "ablations" / "aion-g-no-rgb.pt")  # --only: one more row, the old ones kept
+    (tmp_path / "table3_quick.csv").write_text((tmp_path / "table3_quick.csv").read_text().replace("w/o bbox", "w/o bbox earlier run"))
+    r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--tables", "3", "--only", "aion-g-no-rgb", "--jobs", "1",
+                        "--checkpoints", str(ckpts), "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    md = (tmp_path / "table3_quick.md").read_text()
+    assert "w/o bbox earlier run (" in md and "w/o rgb (" in md and md.count("w/o bbox") == 1
 
 
 def test_evaluate_runs_table5_beside_the_others(tmp_path):
@@ -277,12 +284,20 @@ def test_imitation_learns_a_teacher_and_hands_over_to_a3c(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     data = load_checkpoint(tmp_path / "bc" / "checkpoint.pt")
     assert data["steps"] == 0 and data["imitation"]["env_steps"] == 300 and len(data["imitation"]["rounds"]) == 2
+    r = subprocess.run([sys.executable, "-m", "agents.imitate", "--init-from", str(tmp_path / "bc" / "checkpoint.pt"), "--rounds", "1", "--episodes", "1",
+                        "--epochs", "1", "--greedy", "--out", str(tmp_path / "bc2")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    more = load_checkpoint(tmp_path / "bc2" / "checkpoint.pt")["imitation"]
+    assert more["env_steps"] == 450 and [x["round"] for x in more["rounds"]] == [0, 1, 2]  # the record grows, the rounds go on
     r = subprocess.run([sys.executable, "-m", "agents.train", "--policy", "e", "--init-from", str(tmp_path / "bc" / "checkpoint.pt"), "--motion", "dynamic",
                         "--coverage-per-m2", "1", "--workers", "1", "--rollout", "8", "--total-steps", "8", "--out", str(tmp_path / "rl")],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "starting from the weights of" in r.stdout
     assert load_checkpoint(tmp_path / "rl" / "checkpoint.pt")["imitation"]["env_steps"] == 300  # the warm start is not forgotten
+    r = subprocess.run([sys.executable, "-m", "agents.imitate", "--init-from", str(tmp_path / "rl" / "checkpoint.pt"), "--out", str(tmp_path / "bc3")],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode != 0 and "no imitation checkpoint" in r.stderr
     from agents.evaluate import label_of, load_policy
 
     assert label_of(load_policy(tmp_path / "rl" / "checkpoint.pt")) == "AION-e (300 imitation + 8 A3C steps)"
