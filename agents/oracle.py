@@ -48,14 +48,13 @@ class OracleExplorer:
 
     def __init__(self) -> None:
         self._env: Any = None
-        self._levels: dict[tuple[int, int], Any] = {}
+        self._grid: Any = None  # the grid _levels was built on (held, so it is never confused with a new one)
+        self._levels: dict[int, Any] = {}
         self.reset()
 
     def attach(self, env: Any) -> None:
         """The unwrapped ExplorationEnv whose grid, coverage and pose this explorer reads."""
-        if env.unwrapped is not self._env:
-            self._env = env.unwrapped
-            self._levels.clear()
+        self._env = env.unwrapped
 
     def reset(self) -> None:
         self.goal: int | None = None
@@ -63,14 +62,15 @@ class OracleExplorer:
     # -- planning ----------------------------------------------------------------------
     def _level_graph(self, iz: int) -> Any:
         grid = self._env.grid
-        key = (id(grid), iz)
-        if key not in self._levels:
+        if grid is not self._grid:  # a new scene
+            self._grid, self._levels = grid, {}
+        if iz not in self._levels:
             n = grid.nx * grid.ny
             nodes = iz * n + np.arange(n)
             edt = distance_transform_edt(grid.reachable[iz]).ravel()
             factor = 1.0 + CLEARANCE_PENALTY * np.clip((CLEARANCE_CELLS + 1 - edt) / CLEARANCE_CELLS, 0.0, 1.0)
-            self._levels[key] = grid.graph[nodes][:, nodes].multiply(factor[None, :]).tocsr()  # cost of entering a cell
-        return self._levels[key]
+            self._levels[iz] = grid.graph[nodes][:, nodes].multiply(factor[None, :]).tocsr()  # cost of entering a cell
+        return self._levels[iz]
 
     def _cell(self, grid: Any, free2d: np.ndarray, xy: np.ndarray) -> int:
         ix = int(np.clip(round((xy[0] - grid.origin[0]) / STEP_M), 0, grid.nx - 1))
