@@ -7,7 +7,8 @@ checkpoint, the scripted pilot as a floor) on the test rooms (21-30 of each
 type), seen and unseen classes, both splits, over the committed episode list
 (data/episodes/objectnav_test.json, 150 per room type; --quick: 10).
 --only sceneprior,aion-g-14-8 evaluates just those checkpoints and merges their rows
-into the existing table (two policies' 600 episodes each took 12 min on 2 cores, all seven ~1 h).
+into the existing table (two policies' 600 episodes each took 12 min on 2 cores, all seven ~1 h);
+--goal-motion dynamic flies the same episodes as the stack does (table2_dynamic, table3_dynamic).
 Table 3: AION-g against its ablations (checkpoints/ablations/aion-g-no-*.pt, made with
 `make train-g ARGS="--no-input bbox"` and the like), same episodes, 18/4; with --tables 3 alone,
 --only aion-g-no-dist evaluates just that ablation and merges its row into table3.
@@ -92,9 +93,11 @@ def label_of(policy) -> str:  # noqa: ANN001
     return f"{model_label(policy.name)} ({steps_text(policy)})"
 
 
-def run_policy(policy, episodes: list[dict], desc: str, tracks_per_type: int = 0) -> tuple[list[tuple[dict, EpisodeRecord]], list[Track]]:  # noqa: ANN001
+def run_policy(policy, episodes: list[dict], desc: str, tracks_per_type: int = 0,  # noqa: ANN001
+               motion: str = "discrete") -> tuple[list[tuple[dict, EpisodeRecord]], list[Track]]:
     objects = getattr(policy, "cfg", None) is not None and policy.cfg.arch != "aion"
-    env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=tuple(sorted({e["scene_id"] for e in episodes})), max_steps=100)), objects=objects)
+    scenes = tuple(sorted({e["scene_id"] for e in episodes}))
+    env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=scenes, max_steps=100, motion=motion)), objects=objects)
     out, tracks, shown = [], [], dict.fromkeys(catalog.ROOM_TYPES, 0)
     for e in tqdm(episodes, desc=desc, unit="ep"):
         obs, info = env.reset(seed=e["seed"], options={"scene_id": e["scene_id"], "target_class": e["target_class"]})
@@ -127,8 +130,8 @@ def split_rows(name: str, results: list[tuple[dict, EpisodeRecord]], splits: tup
     return rows
 
 
-def write_split_table(rows: list[dict], out: Path, stem: str, title: str) -> None:
-    lines = [f"# {title}", "",
+def write_split_table(rows: list[dict], out: Path, stem: str, title: str, note: str = "") -> None:
+    lines = [f"# {title}", "", *([note, ""] if note else []),
              "| Model | Split | Seen SR | Seen SPL | Seen CR | Unseen SR | Unseen SPL | Unseen CR | n seen/unseen |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -146,16 +149,18 @@ def explore_target(house: str) -> str:
     return next(c for c in ("Sofa", *catalog.CLASS_NAMES) if c not in present)
 
 
-def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = False, motion: str = "dynamic") -> tuple[list[dict], list[Track]]:  # noqa: ANN001
-    """``runs`` seeded 150-step episodes per held-out house; FCR and CR per house."""
-    cfg = EnvConfig(scene_ids=tuple(houses.EVAL_HOUSES), max_steps=150, turn_deg=turn_deg, geodesics=False, motion=motion)
+def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = False, motion: str = "dynamic",  # noqa: ANN001
+                house_ids: tuple[str, ...] = houses.EVAL_HOUSES, seed0: int = 1000, target: str = "") -> tuple[list[dict], list[Track]]:
+    """``runs`` seeded 150-step episodes per house (seeds seed0, seed0 + 1, ...), the target a class absent from
+    the house unless given; FCR, CR and the raw counts per house."""
+    cfg = EnvConfig(scene_ids=house_ids, max_steps=150, turn_deg=turn_deg, geodesics=False, motion=motion)
     env = AionFeatures(ExplorationEnv(cfg), objects=objects)
     rows, tracks = [], []
-    for house in houses.EVAL_HOUSES:
-        target = explore_target(house)
+    for house in house_ids:
+        goal = target or explore_target(house)
         fcrs, coll, moves = [], 0, 0
         for k in tqdm(range(runs), desc=f"{name} in {house}", unit="ep", leave=False):
-            obs, info = env.reset(seed=1000 + k, options={"scene_id": house, "target_class": target})
+            obs, info = env.reset(seed=seed0 + k, options={"scene_id": house, "target_class": goal})
             if getattr(policy, "privileged", False):
                 policy.attach(env)  # it reads the simulator's maps (agents/oracle.py)
             policy.reset()
@@ -170,8 +175,8 @@ def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = F
             if k == 0:
                 spec = env.unwrapped.world.spec  # type: ignore[attr-defined]
                 tracks.append(Track(spec, np.array(poses), f"{name}\n{house}: FCR {fcrs[-1]:.0f} %, {info['collisions']} collisions"))
-        rows.append({"model": name, "house": house, "target_absent": target, "runs": runs, "fcr": float(np.mean(fcrs)),
-                     "cr": 100.0 * coll / moves if moves else 0.0})
+        rows.append({"model": name, "house": house, "target_absent": goal, "runs": runs, "fcr": float(np.mean(fcrs)),
+                     "cr": 100.0 * coll / moves if moves else 0.0, "collisions": coll, "move_steps": moves})
     env.close()
     return rows, tracks
 
@@ -200,27 +205,27 @@ def goal_checkpoints(ckpts: Path) -> list[Path]:
 Job = tuple[str, str, tuple[str, ...], list[tuple[dict, EpisodeRecord]], list[Track]]
 
 
-def goal_job(path: Path | None, episodes: list[dict], tracks_per_type: int) -> Job:
+def goal_job(path: Path | None, episodes: list[dict], tracks_per_type: int, motion: str = "discrete") -> Job:
     """One goal-reaching policy over the episodes (a checkpoint, or None for the scripted pilot):
     label, name, the splits it may be scored on, results, tracks. A trained policy is scored only on
     the split it was trained on: under another split some of its 'unseen' classes were training targets."""
     if path is None:
-        res = run_policy(ScriptedPolicy(), episodes, "scripted")[0]
+        res = run_policy(ScriptedPolicy(), episodes, "scripted", motion=motion)[0]
         return "scripted pilot (reference floor, no learning)", "scripted", tuple(catalog.SPLITS), res, []
     policy = load_policy(path)
-    res, tracks = run_policy(policy, episodes, label_of(policy), tracks_per_type if policy.name == "aion-g" else 0)
+    res, tracks = run_policy(policy, episodes, label_of(policy), tracks_per_type if policy.name == "aion-g" else 0, motion)
     return label_of(policy), policy.name, (policy.train_split,), res, tracks
 
 
-def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int) -> list[Job]:
+def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int, motion: str = "discrete") -> list[Job]:
     """Each policy's episodes in its own spawned process when jobs > 1 (results come back in order)."""
     if jobs <= 1 or len(paths) <= 1:
-        return [goal_job(p, episodes, 2) for p in paths]
+        return [goal_job(p, episodes, 2, motion) for p in paths]
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-        return list(pool.map(goal_job, paths, [episodes] * len(paths), [2] * len(paths)))
+        return list(pool.map(goal_job, paths, [episodes] * len(paths), [2] * len(paths), [motion] * len(paths)))
 
 
 def table2_paths(args: argparse.Namespace) -> list[Path | None]:
@@ -276,19 +281,20 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
     rows, ablation_rows, g_results = [], [], None
     if 2 in args.tables:
         paths = table2_paths(args)
-        stem = "table2_quick" if quick else "table2"
-        for label, name, splits, res, tracks in run_jobs(paths, episodes, args.jobs):
+        stem = ("table2_quick" if quick else "table2") + MOTION_SUFFIX[args.goal_motion]
+        for label, name, splits, res, tracks in run_jobs(paths, episodes, args.jobs, args.goal_motion):
             rows += split_rows(label, res, splits)
             if name == "aion-g" and "18/4" in splits:
                 g_results = res
-                plot_tracks(tracks, args.out / "trajectories_rooms.png", suptitle=f"{label} in the test rooms (green start, X end)")
+                plot_tracks(tracks, args.out / f"trajectories_rooms{MOTION_SUFFIX[args.goal_motion]}.png", suptitle=f"{label} in the test rooms (green start, X end)")
         if args.only:
             rows = merge_rows(read_rows(args.out / f"{stem}.csv"), rows)
-        summary |= table2_summary(rows)
+        if args.goal_motion == "discrete":  # the eval line holds the paper's protocol
+            summary |= table2_summary(rows)
         if not (args.checkpoints / "aion-g.pt").exists():
             print(f"no AION-g checkpoint in {args.checkpoints}: its rows are missing (train with `make train-g`)")
-        n = "quick subset, 10" if quick else "150"
-        write_split_table(rows, args.out, stem, f"Table 2 format: goal reaching on the test rooms ({n} episodes per room type)")
+        n = f"quick subset, {args.per_type}" if quick else "150"
+        write_split_table(rows, args.out, stem, f"Table 2 format: goal reaching on the test rooms ({n} episodes per room type)", goal_note(args))
     ablations = sorted((args.checkpoints / "ablations").glob("aion-g-no-*.pt")) if 3 in args.tables else []
     g_path = args.checkpoints / "aion-g.pt"
     with_g = g_path.exists()
@@ -298,7 +304,7 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
         ablations, with_g = [p for p in ablations if p.stem in args.only], with_g and "aion-g" in args.only
     if ablations:
         todo: list[Path | None] = [*([g_path] if g_results is None and with_g else []), *ablations]
-        done = run_jobs(todo, episodes, args.jobs)
+        done = run_jobs(todo, episodes, args.jobs, args.goal_motion)
         if g_results is not None:
             ablation_rows += split_rows(label_of(load_policy(g_path)), g_results, ("18/4",))
         for path, (label, _, _, res, _) in zip(todo, done, strict=True):
@@ -308,10 +314,10 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
                 continue
             off = path.stem.removeprefix("aion-g-no-").split("-no-")
             ablation_rows += split_rows(" ".join(f"w/o {o.replace('-', '_')}" for o in off) + f" ({load_policy(path).steps_trained:,} steps)", res, ("18/4",))
-        stem3 = "table3_quick" if quick else "table3"
+        stem3 = ("table3_quick" if quick else "table3") + MOTION_SUFFIX[args.goal_motion]
         if args.only and 2 not in args.tables:
             ablation_rows = merge_rows(read_rows(args.out / f"{stem3}.csv"), ablation_rows)
-        write_split_table(ablation_rows, args.out, stem3, "Table 3 format: ablations of AION-g's inputs and reward terms (18/4)")
+        write_split_table(ablation_rows, args.out, stem3, "Table 3 format: ablations of AION-g's inputs and reward terms (18/4)", goal_note(args))
     elif 3 in args.tables:
         print(f"no ablation checkpoints in {args.checkpoints / 'ablations'}: Table 3 skipped "
               "(train e.g. `make train-g ARGS=\"--no-input bbox\"`, then `python scripts/export_checkpoint.py "
@@ -323,6 +329,14 @@ MOTION_NOTE = {
                "Ascend/Descend 0.15 m/s, turns 25 deg/s), so a step flies up to 0.4 m and turns 12.5 deg.",
     "discrete": "Discrete mode: 0.15 m moves; each policy turns by the angle it was trained with (AION-e 15 deg, goal policies 30 deg).",
 }
+
+
+MOTION_SUFFIX = {"discrete": "", "dynamic": "_dynamic"}
+"""Tables 2/3 in dynamic mode are written beside the paper-protocol (discrete) ones, not over them."""
+
+
+def goal_note(args: argparse.Namespace) -> str:
+    return "" if args.goal_motion == "discrete" else MOTION_NOTE[args.goal_motion] + " At most 100 actions an episode."
 
 
 def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
@@ -387,6 +401,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--explore-runs", type=int, default=0, help="Table 4 runs per house (default 5, quick 2)")
     ap.add_argument("--explore-motion", choices=tuple(MOTION_NOTE), default="dynamic",
                     help="Table 4 motion: dynamic (velocity references held 0.5 s, the paper's IsaacSim protocol) or discrete (default %(default)s)")
+    ap.add_argument("--goal-motion", choices=tuple(MOTION_NOTE), default="discrete",
+                    help="Tables 2/3 motion: discrete (0.15 m moves, the paper's AI2-THOR protocol) or dynamic (as the stack flies; "
+                         "written as table2_dynamic / table3_dynamic, left out of the eval line) (default %(default)s)")
     ap.add_argument("--dual-episodes", type=int, default=0, help="Table 5 episodes per (house, target) (default 5, quick 1)")
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="Table 2 policies evaluated in parallel processes (default %(default)s)")
     ap.add_argument("--dual-max-steps", type=int, default=150, help="Table 5 actions per episode (default %(default)s)")

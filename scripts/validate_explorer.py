@@ -3,8 +3,9 @@
     python scripts/validate_explorer.py checkpoints/aion-e.pt runs/imitate-e/checkpoint.pt[:sampled]
 
 Houses house_11-14 (never the held-out Chemistry, Beechwood, Ihlen), 3 seeded
-150-step runs each, dynamic mode, target Toaster; greedy unless a path ends in
-``:sampled``.
+150-step runs each (seeds 500, 501, ...), dynamic mode, target Toaster; greedy
+unless a path ends in ``:sampled``. The episodes are agents.evaluate's Table 4
+loop (run_explore) on other houses and seeds.
 """
 
 from __future__ import annotations
@@ -26,27 +27,13 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3, help="seeded runs per house (default %(default)s)")
     args = ap.parse_args()
     from agents.aion_policy import AionPolicy
-    from agents.wrappers import AionFeatures
-    from sim.envs import EnvConfig, ExplorationEnv
+    from agents.evaluate import run_explore
 
-    env = AionFeatures(ExplorationEnv(EnvConfig(scene_ids=HOUSES, max_steps=150, turn_deg=15.0, geodesics=False, motion="dynamic")))
     for spec in args.checkpoints:
         path, _, mode = spec.partition(":")
-        policy = AionPolicy(path, greedy=mode != "sampled")
-        fcr, collisions, moves = [], 0, 0
-        for house in HOUSES:
-            for k in range(args.runs):
-                obs, info = env.reset(seed=500 + k, options={"scene_id": house, "target_class": "Toaster"})
-                policy.reset()
-                done = False
-                while not done:
-                    obs, _, term, trunc, info = env.step(policy.act(obs))
-                    done = term or trunc
-                fcr.append(100 * info["fcr"])
-                collisions += info["collisions"]
-                moves += info["move_steps"]
-        print(f"{spec}: validation FCR {np.mean(fcr):.1f} CR {100 * collisions / max(moves, 1):.1f}", flush=True)
-    env.close()
+        rows = run_explore(AionPolicy(path, greedy=mode != "sampled"), spec, args.runs, 15.0, house_ids=HOUSES, seed0=500, target="Toaster")[0]
+        cr = 100 * sum(r["collisions"] for r in rows) / max(sum(r["move_steps"] for r in rows), 1)
+        print(f"{spec}: validation FCR {np.mean([r['fcr'] for r in rows]):.1f} CR {cr:.1f}", flush=True)
 
 
 if __name__ == "__main__":

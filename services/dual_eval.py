@@ -48,29 +48,38 @@ SCRIPTED_EXPLORER = "scripted-explorer"
 """Pairing suffix: the scripted explorer (no learning) in AION-e's seat, a reference for the explorer's share."""
 
 
-def label(pairing: str) -> str:
+def label(pairing: str, g_checkpoint: str = "") -> str:
     impl, _, explorer = pairing.partition("+")
     goal = "AION-g" if impl == "aion" else LABELS.get(impl, impl)
+    if g_checkpoint and impl == "aion":
+        goal += f" ({Path(g_checkpoint).stem})"
     if explorer != SCRIPTED_EXPLORER and not E_CHECKPOINT.is_file():
         return f"scripted explorer (no {E_CHECKPOINT}) & {goal}"
     return f"{'scripted explorer' if explorer == SCRIPTED_EXPLORER else 'AION-e'} & {goal}"
 
 
-def policy_args(pairing: str) -> list[str]:
+def policy_args(pairing: str, g_checkpoint: str = "") -> list[str]:
     impl, _, explorer = pairing.partition("+")
-    return ["--impl", impl, *(["--e-checkpoint", ""] if explorer == SCRIPTED_EXPLORER else [])]
+    return ["--impl", impl, *(["--e-checkpoint", ""] if explorer == SCRIPTED_EXPLORER else []),
+            *(["--g-checkpoint", g_checkpoint] if g_checkpoint and impl == "aion" else [])]
 
 
-def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, logs: Path) -> list[dict]:
+def g_path(pairing: str, g_checkpoint: str = "") -> Path:
+    """The goal seat's checkpoint of a pairing."""
+    impl = pairing.partition("+")[0]
+    return Path(g_checkpoint) if g_checkpoint and impl == "aion" else Path(f"checkpoints/{'aion-g' if impl == 'aion' else impl}.pt")
+
+
+def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, logs: Path, g_checkpoint: str = "") -> list[dict]:
     rows = []
     with tqdm(total=len(impls) * len(episodes), desc="dual policy (stack)", unit="ep") as bar:
         for impl in impls:
-            spec = StackSpec(clock="sim", log_dir=logs / impl, extra={"policy": policy_args(impl)})
+            spec = StackSpec(clock="sim", log_dir=logs / impl, extra={"policy": policy_args(impl, g_checkpoint)})
             with Stack(spec) as st:
                 assert st.node is not None
                 results = fly_episodes(st, episodes, max_steps, LatencyMonitor(st.node), bar, impl)
             for (house, target, _), r in zip(episodes, results, strict=True):
-                rows.append({"pairing": label(impl), "impl": impl, "house": house, "target": target, "success": bool(r.success),
+                rows.append({"pairing": label(impl, g_checkpoint), "impl": impl, "house": house, "target": target, "success": bool(r.success),
                              "collisions": r.collisions, "move_steps": r.move_steps, "steps": r.steps})
     return rows
 
@@ -113,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--impls", default=f"aion,mjo,ssnet,aion+{SCRIPTED_EXPLORER}",
                     help="goal-reaching policies paired with AION-e, as policy --impl; '+scripted-explorer' seats the scripted explorer "
                          "instead (default %(default)s)")
+    ap.add_argument("--g-checkpoint", default="", help="AION-g checkpoint for the aion pairings (default checkpoints/aion-g.pt; "
+                    "another one is named in the pairing's label)")
     ap.add_argument("--episodes", type=int, default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")
     ap.add_argument("--max-steps", type=int, default=150, help="actions per episode, each held 0.5 s (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
@@ -124,7 +135,9 @@ def main(argv: list[str] | None = None) -> int:
     goal_of = {i: i.partition("+")[0] for i in impls}
     if bad := [i for i, g in goal_of.items() if g not in IMPLS or g == "scripted" or i.partition("+")[2] not in ("", SCRIPTED_EXPLORER)]:
         ap.error(f"--impls {bad} unknown; valid: {[i for i in IMPLS if i != 'scripted']}, each optionally with +{SCRIPTED_EXPLORER}")
-    if missing := [i for i, g in goal_of.items() if not Path(f"checkpoints/{'aion-g' if g == 'aion' else g}.pt").exists()]:
+    if args.g_checkpoint and not Path(args.g_checkpoint).is_file():
+        ap.error(f"--g-checkpoint {args.g_checkpoint!r}: no such file")
+    if missing := [i for i in impls if not g_path(i, args.g_checkpoint).is_file()]:
         print(f"no checkpoint for {missing}: left out (train them first)")
         impls = [i for i in impls if i not in missing]
     if not impls or args.episodes < 1 or args.max_steps < 1:
@@ -134,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--houses {bad_h} unknown; valid: {list(houses.EVAL_HOUSES)}")
     logging.basicConfig(level=logging.WARNING)
     t0 = time.monotonic()
-    rows = run(impls, episode_list(args.episodes, args.seed, house_ids), args.max_steps, args.logs)
+    rows = run(impls, episode_list(args.episodes, args.seed, house_ids), args.max_steps, args.logs, args.g_checkpoint)
     overall = write(rows, args.out, args.episodes, args.max_steps)
     print(f"dual_eval took {time.monotonic() - t0:.0f} s: " + ", ".join(f"{k} SR {v:.1f} %" for k, v in overall.items()))
     return 0

@@ -132,6 +132,13 @@ def test_evaluate_entry_point_tiny(tmp_path):
     assert last.startswith("eval: g_sr_seen=") and "dual_sr=" in last
     md = (tmp_path / "table2_quick.md").read_text()
     assert "scripted pilot" in md and "CR (collision rate)" in md
+    # the stack's motion is written beside the paper-protocol table, not over it
+    r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--tables", "2", "--goal-motion", "dynamic",
+                        "--checkpoints", str(tmp_path / "none"), "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "table2_quick.md").read_text() == md
+    dyn = (tmp_path / "table2_quick_dynamic.md").read_text()
+    assert "Dynamic mode" in dyn and "scripted pilot" in dyn
 
 
 def test_training_writes_tensorboard_and_curve(tmp_path):

@@ -87,3 +87,15 @@ def test_evaluate_table4_tiny(tmp_path):
     assert "scripted explorer" in md and "FCR" in md and all(h in md for h in ("Chemistry", "Beechwood", "Ihlen"))
     assert "dynamic mode" in md and "held 0.5 s" in md  # the paper's IsaacSim protocol by default
     assert "e_fcr_min=nan" in out.stdout.strip().splitlines()[-1]
+
+
+def test_dual_eval_seats_another_aion_g(tmp_path):
+    """--g-checkpoint puts another AION-g in the goal seat of the aion pairings only, and names it in the label."""
+    from services.dual_eval import g_path, label, policy_args
+
+    ck = "runs/x/aion-g-dynamic.pt"
+    assert policy_args("aion", ck)[-2:] == ["--g-checkpoint", ck] and "--g-checkpoint" not in policy_args("mjo", ck)
+    assert g_path("aion+scripted-explorer", ck) == Path(ck) and g_path("mjo", ck) == Path("checkpoints/mjo.pt")
+    assert label("aion", ck).endswith("& AION-g (aion-g-dynamic)") and label("aion").endswith("& AION-g")
+    out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--g-checkpoint", str(tmp_path / "nope.pt")], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "--g-checkpoint" in out.stderr and "no such file" in out.stderr
