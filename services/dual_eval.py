@@ -28,7 +28,7 @@ from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION
 
 from .monitor import LatencyMonitor
-from .policy import IMPLS
+from .policy import IMPLS, default_g_checkpoint
 from .stack import Stack, StackSpec
 from .sweep import fly_episodes
 
@@ -67,7 +67,7 @@ def policy_args(pairing: str, g_checkpoint: str = "") -> list[str]:
 def g_path(pairing: str, g_checkpoint: str = "") -> Path:
     """The goal seat's checkpoint of a pairing."""
     impl = pairing.partition("+")[0]
-    return Path(g_checkpoint) if g_checkpoint and impl == "aion" else Path(f"checkpoints/{'aion-g' if impl == 'aion' else impl}.pt")
+    return Path(g_checkpoint if g_checkpoint and impl == "aion" else default_g_checkpoint(impl))
 
 
 def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, logs: Path, g_checkpoint: str = "") -> list[dict]:
@@ -84,7 +84,7 @@ def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, 
     return rows
 
 
-def write(rows: list[dict], out: Path, per_target: int, max_steps: int) -> dict[str, float]:
+def write(rows: list[dict], out: Path, per_target: int, max_steps: int, g_checkpoint: str = "") -> dict[str, float]:
     out.mkdir(parents=True, exist_ok=True)
     pairings = list(dict.fromkeys(r["pairing"] for r in rows))
     lines = [f"# Table 5 format: dual policy through the four-service stack (dynamic mode, lockstep), unseen targets (18/4), held-out houses, "
@@ -109,7 +109,8 @@ def write(rows: list[dict], out: Path, per_target: int, max_steps: int) -> dict[
         overall[p] = 100.0 * sum(r["success"] for r in mine) / len(mine)
         lines.append(f"| {p} | **all** | SR {overall[p]:.1f} % over {len(mine)} episodes, CR "
                      f"{100.0 * sum(r['collisions'] for r in mine) / max(moves, 1):.1f} % |" + " |" * (2 * len(houses.EVAL_HOUSES) - 1))
-    lines += ["", CR_DEFINITION, ""]
+    lines += ["", CR_DEFINITION, "", f"Seats: AION-e {E_CHECKPOINT}; AION-g {g_path('aion', g_checkpoint)} in the aion pairings "
+              "(the stack's AION-g: checkpoints/aion-g.pt fine-tuned in the dynamic mode); a baseline checkpoints/<name>.pt.", ""]
     write_text(out / "table5.md", "\n".join(lines))
     write_text(out / "table5.json", json.dumps({"rows": rows, "overall_sr": overall, "per_target": per_target, "max_steps": max_steps}, indent=1))
     write_csv(out / "table5.csv", rows)
@@ -122,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--impls", default=f"aion,mjo,ssnet,aion+{SCRIPTED_EXPLORER}",
                     help="goal-reaching policies paired with AION-e, as policy --impl; '+scripted-explorer' seats the scripted explorer "
                          "instead (default %(default)s)")
-    ap.add_argument("--g-checkpoint", default="", help="AION-g checkpoint for the aion pairings (default checkpoints/aion-g.pt; "
+    ap.add_argument("--g-checkpoint", default="", help="AION-g checkpoint for the aion pairings (default checkpoints/aion-g-dynamic.pt, the stack's; "
                     "another one is named in the pairing's label)")
     ap.add_argument("--episodes", type=int, default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")
     ap.add_argument("--max-steps", type=int, default=150, help="actions per episode, each held 0.5 s (default %(default)s)")
@@ -148,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING)
     t0 = time.monotonic()
     rows = run(impls, episode_list(args.episodes, args.seed, house_ids), args.max_steps, args.logs, args.g_checkpoint)
-    overall = write(rows, args.out, args.episodes, args.max_steps)
+    overall = write(rows, args.out, args.episodes, args.max_steps, args.g_checkpoint)
     print(f"dual_eval took {time.monotonic() - t0:.0f} s: " + ", ".join(f"{k} SR {v:.1f} %" for k, v in overall.items()))
     return 0
 

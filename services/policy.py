@@ -29,6 +29,23 @@ from .common import Node, ServiceConfig, run_main
 
 log = logging.getLogger("aion.policy")
 IMPLS = ("scripted", "aion", *ARCHS)
+AION_G_STACK = "checkpoints/aion-g-dynamic.pt"
+"""The stack flies the dynamic mode, so its AION-g is the one fine-tuned there (agents.train --motion dynamic
+--init-from checkpoints/aion-g.pt); checkpoints/aion-g.pt, trained with 0.15 m moves, is Table 2's."""
+
+
+def resolve_impl(impl: str) -> str:
+    """auto: the trained AION policies when the stack's AION-g ships, else the scripted pilot."""
+    if impl != "auto":
+        return impl
+    from pathlib import Path
+
+    return "aion" if Path(AION_G_STACK).exists() else "scripted"
+
+
+def default_g_checkpoint(impl: str) -> str:
+    """The goal seat's checkpoint for an --impl: AION_G_STACK for aion, checkpoints/<impl>.pt for a baseline."""
+    return AION_G_STACK if impl == "aion" else f"checkpoints/{impl}.pt"
 
 
 @dataclass
@@ -37,7 +54,7 @@ class PolicyConfig(ServiceConfig):
     """scripted: the hand-written pilot; aion: trained AION-e then AION-g from the checkpoints below;
     basemodel, sceneprior, mjo, ssnet: that baseline (checkpoints/<impl>.pt) reaches the goal after AION-e."""
     g_checkpoint: str = ""
-    """Goal-reaching checkpoint (default checkpoints/aion-g.pt for aion, checkpoints/<impl>.pt for a baseline)."""
+    """Goal-reaching checkpoint (default checkpoints/aion-g-dynamic.pt for aion, checkpoints/<impl>.pt for a baseline)."""
     e_checkpoint: str = "checkpoints/aion-e.pt"
     """AION-e checkpoint; '' (or a missing file: the log says so) puts the scripted explorer in its seat."""
     inference_hz: float = 2.7
@@ -49,7 +66,7 @@ class PolicyConfig(ServiceConfig):
         if self.inference_hz < 0:
             raise ValueError(f"inference_hz={self.inference_hz} must be >= 0")
         if not self.g_checkpoint and self.impl != "scripted":
-            self.g_checkpoint = f"checkpoints/{'aion-g' if self.impl == 'aion' else self.impl}.pt"
+            self.g_checkpoint = default_g_checkpoint(self.impl)
 
 
 def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "") -> DualPolicy:

@@ -26,6 +26,7 @@ from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRe
 
 from .common import free_port
 from .monitor import LatencyMonitor
+from .policy import default_g_checkpoint, resolve_impl
 from .stack import Stack, StackSpec
 
 DEFAULT_ZENOH_PORT = 7447
@@ -63,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--flight-backend", default="pymavlink", choices=["pymavlink", "mavsdk"], help="MAVLink library of flight control")
     ap.add_argument("--impl", default="auto", choices=["auto", "aion", "scripted", *ARCHS],
                     help="policies: aion (shipped checkpoints), scripted, a baseline (checkpoints/<name>.pt reaches the goal after AION-e), "
-                         "or auto = aion when checkpoints/aion-g.pt exists (default %(default)s)")
+                         "or auto = aion when checkpoints/aion-g-dynamic.pt exists (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/stack"), help="logs, latency JSON/CSV and results (default %(default)s)")
     ap.add_argument("--ns", default="aion", help="Zenoh key namespace (default %(default)s)")
     args = ap.parse_args(argv)
@@ -74,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         episodes = episode_list(args.scene, args.episodes, args.seed)
     except ValueError as e:
         ap.error(str(e))
-    impl = args.impl if args.impl != "auto" else ("aion" if Path("checkpoints/aion-g.pt").exists() else "scripted")
+    impl = resolve_impl(args.impl)
     spec = StackSpec(
         ns=args.ns,
         zenoh_port=DEFAULT_ZENOH_PORT if _port_free(DEFAULT_ZENOH_PORT) else free_port(),
@@ -109,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         rate = mon.actions / ep_time if ep_time > 0 else 0.0
         js, cs = mon.write(args.out)
     s = summarize(records)
-    goal = "AION-g from checkpoints/aion-g.pt" if impl == "aion" else f"{LABELS.get(impl, impl)} from checkpoints/{impl}.pt"
+    goal = f"{'AION-g' if impl == 'aion' else LABELS.get(impl, impl)} from {default_g_checkpoint(impl)}"
     who = "scripted pilot (no learned policy)" if impl == "scripted" else f"{goal} (AION-e from checkpoints/aion-e.pt, else the scripted explorer)"
     print(f"\n{len(records)} episodes in {args.scene} (held-out), unseen targets, dual policy: {who}")
     print(f"  SR {s['sr']:.1f} %  SPL {s['spl']:.1f} %  CR {s['cr']:.1f} %  FCR {s.get('fcr', float('nan')):.1f} %")

@@ -32,7 +32,7 @@ from sim.envs import load_scene  # noqa: E402
 from sim.metrics import CR_DEFINITION, EpisodeRecord, summarize  # noqa: E402
 
 from .monitor import LatencyMonitor  # noqa: E402
-from .policy import IMPLS  # noqa: E402
+from .policy import IMPLS, resolve_impl  # noqa: E402
 from .stack import Stack, StackSpec  # noqa: E402
 
 
@@ -64,13 +64,6 @@ def fly_episodes(st: Stack, episodes: list[tuple[str, str, int]], max_steps: int
         bar.set_postfix_str(f"{label} SR={summarize([record_of(r) for r in out])['sr']:.0f}%")
     mon.poll()
     return out
-
-
-def resolve_impl(impl: str) -> str:
-    """auto: the trained AION policies when their checkpoint ships, else the scripted pilot."""
-    if impl != "auto":
-        return impl
-    return "aion" if Path("checkpoints/aion-g.pt").exists() else "scripted"
 
 
 def run_point(delay_ms: float, jitter_ms: float, hz: float, episodes: list[tuple[str, str, int]], max_steps: int, out: Path, bar: tqdm,
@@ -133,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=80, help="actions per episode, each held 0.5 s (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
     ap.add_argument("--impl", default="auto", choices=["auto", *IMPLS],
-                    help="policy service --impl; auto = aion when checkpoints/aion-g.pt exists, else scripted (default %(default)s)")
+                    help="policy service --impl; auto = aion when checkpoints/aion-g-dynamic.pt exists, else scripted (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/sweep"), help="output folder (default %(default)s)")
     args = ap.parse_args(argv)
     try:

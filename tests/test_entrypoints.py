@@ -99,3 +99,15 @@ def test_dual_eval_seats_another_aion_g(tmp_path):
     assert label("aion", ck).endswith("& AION-g (aion-g-dynamic)") and label("aion").endswith("& AION-g")
     out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--g-checkpoint", str(tmp_path / "nope.pt")], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "--g-checkpoint" in out.stderr and "no such file" in out.stderr
+
+
+def test_stack_flies_the_dynamic_mode_aion_g():
+    """The policy service's aion goal seat is the shipped AION-g fine-tuned in the dynamic mode, not the 0.15 m one."""
+    import torch
+
+    from services.policy import AION_G_STACK, PolicyConfig, resolve_impl
+
+    assert PolicyConfig(impl="aion").g_checkpoint == AION_G_STACK and PolicyConfig(impl="mjo").g_checkpoint == "checkpoints/mjo.pt"
+    assert resolve_impl("auto") == "aion" and resolve_impl("ssnet") == "ssnet"
+    data = torch.load(AION_G_STACK, weights_only=True)
+    assert data["train"]["policy"] == "g" and data["train"]["motion"] == "dynamic" and data["steps"] > 374_135
