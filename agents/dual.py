@@ -4,11 +4,13 @@ feature dict and return an action index."""
 
 from __future__ import annotations
 
+import logging
 from typing import Protocol
 
 import numpy as np
 
 SWITCH_AFTER_DETECTIONS = 2
+log = logging.getLogger("aion.dual")
 
 
 class Policy(Protocol):
@@ -29,12 +31,17 @@ class DualPolicy:
 
     def reset(self) -> None:
         self.mode = "explore"
+        self.steps = 0
+        """Decisions since reset; the hand-over step is logged, so a log tells a search that never found the target
+        from a goal seat that failed after it."""
         self.explore.reset()
         self.goal.reset()
 
     def act(self, obs: dict[str, np.ndarray], detection_count: int) -> int:
+        self.steps += 1
         if self.mode == "explore" and detection_count >= self.switch_after:
             self.mode = "goal"
+            log.info("hand-over to %s at decision %d (%d detections)", self.goal.name, self.steps, detection_count)
         if self.mode == "explore":
             return min(self.explore.act(obs), 4)  # exploration has no Done
         return self.goal.act(obs)

@@ -361,3 +361,28 @@ def test_greedy_dagger_flies_the_students_argmax():
     assert not np.array_equal(flown[True, 1], flown[False, 1])
     with pytest.raises(ValueError, match="teacher"):
         imitate.make_teacher("human", env)
+
+
+def test_dual_policy_hands_over_once_and_logs_it(caplog):
+    """Explore (no Done) until the second detection, then the goal policy for good; the hand-over step is logged."""
+    import logging
+
+    from agents.dual import DualPolicy
+
+    class Fixed:
+        def __init__(self, name: str, action: int) -> None:
+            self.name, self.action, self.resets = name, action, 0
+
+        def reset(self) -> None:
+            self.resets += 1
+
+        def act(self, obs: dict) -> int:
+            return self.action
+
+    dual = DualPolicy(Fixed("explorer", 5), Fixed("goal", 5))
+    with caplog.at_level(logging.INFO, logger="aion.dual"):
+        actions = [dual.act({}, n) for n in (0, 1, 2, 0, 0)]
+    assert actions == [4, 4, 5, 5, 5]  # the explorer's Done is masked; the goal seat keeps the drone after the count drops
+    assert [r.getMessage() for r in caplog.records] == ["hand-over to goal at decision 3 (2 detections)"]
+    dual.reset()
+    assert dual.mode == "explore" and dual.steps == 0 and dual.act({}, 0) == 4
