@@ -1,0 +1,66 @@
+"""Where the dual policy's episodes fail: in process, Table 5's episodes, the hand-over step and what the drone saw.
+
+    python scripts/dual_diagnose.py [--episodes 2] [--g-checkpoint checkpoints/aion-g-dynamic.pt]
+
+For each (house, unseen target, seed) of services.dual_eval's list: the step
+AION-e handed over (the target detected in two frames), the distance to the
+nearest target instance then and at the end, whether the target class was
+really in view at the hand-over, and the outcome. A search that never hands
+over is the explorer's failure; one that hands over and still fails is the
+goal seat's. Same envs and policies as the stack, without the processes
+(dynamic mode, 150 actions).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", type=int, default=2, help="episodes per (house, unseen target) (default %(default)s)")
+    ap.add_argument("--g-checkpoint", default="checkpoints/aion-g-dynamic.pt", help="goal seat (default %(default)s)")
+    ap.add_argument("--e-checkpoint", default="checkpoints/aion-e.pt", help="explorer seat (default %(default)s)")
+    ap.add_argument("--false-positive-rate", type=float, default=None,
+                    help="detector false detections per frame (default agents.perception.DetectorNoise's)")
+    args = ap.parse_args()
+    from agents.aion_policy import AionPolicy
+    from agents.dual import DualPolicy
+    from agents.perception import DetectorNoise
+    from agents.wrappers import AionFeatures
+    from services.dual_eval import episode_list
+    from sim import houses
+    from sim.envs import EnvConfig, ObjectNavEnv
+
+    dual = DualPolicy(AionPolicy(args.e_checkpoint), AionPolicy(args.g_checkpoint))
+    noise = DetectorNoise() if args.false_positive_rate is None else DetectorNoise(false_positive_rate=args.false_positive_rate)
+    env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=tuple(houses.EVAL_HOUSES), max_steps=150, motion="dynamic", geodesics=False)), noise)
+    rows = []
+    for house, target, seed in episode_list(args.episodes, 0):
+        obs, info = env.reset(seed=seed, options={"scene_id": house, "target_class": target})
+        dual.reset()
+        handover, done = None, False
+        while not done:
+            action = dual.act(obs, info["detection_count"])
+            if handover is None and dual.mode == "goal":
+                handover = (dual.steps, info["distance_to_target_m"], target in info.get("visible_classes", []))
+            obs, _, term, trunc, info = env.step(action)
+            done = term or trunc
+        h = f"hand-over at {handover[0]:3d}, {handover[1]:4.1f} m, in view {handover[2]!s:5s}" if handover else "no hand-over" + " " * 26
+        print(f"{house:9s} {target:11s} {h}  end {info['distance_to_target_m']:4.1f} m after {info['steps']:3d}: "
+              f"{'success' if info['success'] else 'fail'}", flush=True)
+        rows.append((handover, info["success"]))
+    env.close()
+    fails = [h for h, s in rows if not s]
+    print(f"SR {100 * np.mean([s for _, s in rows]):.1f} % over {len(rows)}; failures: {sum(h is None for h in fails)} without a hand-over, "
+          f"{sum(h is not None for h in fails)} after one")
+
+
+if __name__ == "__main__":
+    main()
