@@ -19,7 +19,9 @@ into (greedy validation FCR 53.4 against 29.6 after sampled rollouts;
 README, "AION-e"). The loss is the cross-entropy to the teacher's action plus the
 critic's error on the discounted r_e return of the flown episode, so the
 critic A3C starts from is not random. The checkpoint has the training format
-(steps 0: no A3C step yet) with what was imitated under "imitation".
+(steps 0: no A3C step yet) with what was imitated under "imitation"; it is
+rewritten after every round, so a stopped run keeps its last student
+(``--init-from`` continues it, on new data: the aggregated episodes are not kept).
 """
 
 from __future__ import annotations
@@ -134,6 +136,13 @@ def fit(net: PolicyNet, episodes: list[dict[str, np.ndarray]], keys: tuple[str, 
     return loss_v, acc
 
 
+def save(path: Path, net: PolicyNet, cfg: TrainConfig, imitation: dict) -> Path:
+    """The training-format checkpoint (steps 0: no A3C step yet), written atomically."""
+    payload = {"model": net.state_dict(), "steps": 0, "net": dataclasses.asdict(cfg.net_config()), "train": dataclasses.asdict(cfg),
+               "imitation": imitation}
+    return atomic_write(path, lambda p: torch.save(payload, p))
+
+
 def continue_from(path: Path, net: PolicyNet, cfg: TrainConfig) -> dict:
     """Load an imitation checkpoint's weights into ``net``; its imitation record, to extend."""
     if not path.exists():
@@ -202,12 +211,11 @@ def main(argv: list[str] | None = None) -> int:
         fcr = float(np.mean([e["fcr"] for e in fresh])) * 100
         history.append({"round": rnd, "fcr_flown": fcr, "cross_entropy": loss, "label_accuracy": acc, "episodes": len(data)})
         print(f"round {rnd}: flown FCR {fcr:.1f} %, {len(data)} episodes, cross-entropy {loss:.3f}, label accuracy {100 * acc:.1f} %", flush=True)
+        imitation = {"teacher": TEACHERS[args.teacher], "rounds": before["rounds"] + history,
+                     "env_steps": before["env_steps"] + sum(len(e["label"]) for e in data), "beta": args.beta, "greedy": args.greedy,
+                     "motion": args.motion, "wall_s": round(before["wall_s"] + time.monotonic() - t0, 1)}
+        path = save(args.out / "checkpoint.pt", net, cfg, imitation)  # every round: a stopped run keeps its last student
     env.close()
-    imitation = {"teacher": TEACHERS[args.teacher], "rounds": before["rounds"] + history,
-                 "env_steps": before["env_steps"] + sum(len(e["label"]) for e in data), "beta": args.beta, "greedy": args.greedy,
-                 "motion": args.motion, "wall_s": round(before["wall_s"] + time.monotonic() - t0, 1)}
-    payload = {"model": net.state_dict(), "steps": 0, "net": dataclasses.asdict(net_cfg), "train": dataclasses.asdict(cfg), "imitation": imitation}
-    path = atomic_write(args.out / "checkpoint.pt", lambda p: torch.save(payload, p))
     print(f"wrote {path} ({imitation['env_steps']} imitation steps, {imitation['wall_s']:.0f} s); "
           f"continue with: python -m agents.train --policy e --init-from {path} --motion {args.motion} --coverage-per-m2 {args.coverage_per_m2:g}"
           + (" --dist-bearing" if args.dist_bearing else ""))
