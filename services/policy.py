@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -38,8 +39,6 @@ def resolve_impl(impl: str) -> str:
     """auto: the trained AION policies when the stack's AION-g ships, else the scripted pilot."""
     if impl != "auto":
         return impl
-    from pathlib import Path
-
     return "aion" if Path(AION_G_STACK).exists() else "scripted"
 
 
@@ -72,8 +71,6 @@ class PolicyConfig(ServiceConfig):
 def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "") -> DualPolicy:
     if impl == "scripted":
         return DualPolicy(ScriptedPolicy(allow_done=False), ScriptedPolicy(allow_done=True))
-    from pathlib import Path
-
     from agents.aion_policy import AionPolicy
 
     goal = AionPolicy(g_checkpoint)
