@@ -1,6 +1,12 @@
 """The dual policy (paper Sec. III): explore until the target has been detected
 in two frames, then goal-reach. Works with any pair of policies that take a
-feature dict and return an action index."""
+feature dict and return an action index.
+
+The detections counted are those of the frames the policy decides on (the
+``detected`` feature), not of every frame a faster camera and detector see: in
+the stack perception runs at 10 Hz against 2 decisions a second, and counting
+its frames would make two detector false positives five times as likely per
+decision as in training and in process."""
 
 from __future__ import annotations
 
@@ -31,17 +37,20 @@ class DualPolicy:
 
     def reset(self) -> None:
         self.mode = "explore"
+        self.detections = 0
+        """Decisions whose frame had the target detected."""
         self.steps = 0
         """Decisions since reset; the hand-over step is logged, so a log tells a search that never found the target
         from a goal seat that failed after it."""
         self.explore.reset()
         self.goal.reset()
 
-    def act(self, obs: dict[str, np.ndarray], detection_count: int) -> int:
+    def act(self, obs: dict[str, np.ndarray]) -> int:
         self.steps += 1
-        if self.mode == "explore" and detection_count >= self.switch_after:
+        self.detections += int(float(obs["detected"][0]) > 0)
+        if self.mode == "explore" and self.detections >= self.switch_after:
             self.mode = "goal"
-            log.info("hand-over to %s at decision %d (%d detections)", self.goal.name, self.steps, detection_count)
+            log.info("hand-over to %s at decision %d (%d detections)", self.goal.name, self.steps, self.detections)
         if self.mode == "explore":
             return min(self.explore.act(obs), 4)  # exploration has no Done
         return self.goal.act(obs)

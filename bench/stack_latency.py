@@ -92,7 +92,7 @@ def in_process(poses: list[Pose], frame_hz: float) -> list[float]:
         feats = perception.handle(frame)
         assert feats is not None
         feats = Features.from_bytes(feats.to_bytes())
-        a = policy.act(obs_of(feats, EMBEDDING), feats.detection_count)
+        a = policy.act(obs_of(feats, EMBEDDING))
         act = Action.from_bytes(Action(header=node.header("a"), episode_id=1, action=int(a), policy="x", frame_seq=i, frame_stamp_ns=t0).to_bytes())
         fwd, up, yaw_rate = action_velocity(act.action)
         tx.mav.set_position_target_local_ned_send(0, 1, 1, 8, 1479, 0, 0, 0, fwd, 0, -up, 0, 0, 0, 0, -yaw_rate)
@@ -189,7 +189,7 @@ def rss_mb(pids: list[int]) -> float:
 
 def across_processes(seconds: float, frame_hz: float, log_dir: Path) -> tuple[dict, float, float, list[Pose]]:
     """Latency, action rate, RSS, and the camera poses of the frames (from the telemetry sent with each)."""
-    spec = StackSpec(log_dir=log_dir, extra={"policy": ["--inference-hz", "0"], "sim": ["--frame-hz", str(frame_hz)]})
+    spec = StackSpec(log_dir=log_dir, extra={"policy": ["--inference-hz", "0", "--action-hold-s", "0"], "sim": ["--frame-hz", str(frame_hz)]})
     with Stack(spec) as st:
         assert st.node is not None
         mon = LatencyMonitor(st.node)

@@ -47,7 +47,7 @@ def main() -> None:
         dual.reset()
         handover, done = None, False
         while not done:
-            action = dual.act(obs, info["detection_count"])
+            action = dual.act(obs)
             if handover is None and dual.mode == "goal":
                 handover = (dual.steps, info["distance_to_target_m"], target in info.get("visible_classes", []))
             obs, _, term, trunc, info = env.step(action)

@@ -1,6 +1,6 @@
 """Policy service: features in, discrete actions out, at a capped inference rate.
 
-    python -m services.policy --impl aion --inference-hz 2.7
+    python -m services.policy --impl aion --inference-hz 2.7 --action-hold-s 0.5
 
 The dual policy explores until the target has been detected in two frames,
 then goal-reaches. ``--impl aion`` flies AION-e then AION-g from their
@@ -8,7 +8,8 @@ checkpoints; ``--impl mjo`` (or basemodel, sceneprior, ssnet) puts that
 Table 2 baseline in the goal-reaching seat (checkpoints/<impl>.pt) behind
 AION-e; ``--impl scripted`` is the hand-written pilot of agents.scripted (no
 learning). Each action carries the sequence number and capture stamp of the
-frame it answers.
+frame it answers. Decisions are paced by the slower of the inference rate and
+the action hold: each action is flown for its whole 0.5 s.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from agents.scripted import ScriptedPolicy
 from agents.text import TextEncoder
 from aion_msgs import Action, EpisodeResult, Features
 from aion_msgs import keys as K
+from sim.drone import ACTION_HOLD_S
 
 from .common import Node, ServiceConfig, run_main
 
@@ -58,12 +60,18 @@ class PolicyConfig(ServiceConfig):
     """AION-e checkpoint; '' (or a missing file: the log says so) puts the scripted explorer in its seat."""
     inference_hz: float = 2.7
     """Upper bound on decisions per second (the paper's rate); 0 = unthrottled."""
+    action_hold_s: float = ACTION_HOLD_S
+    """Decisions come at least this far apart, so each action is flown for its whole hold, as in training and
+    the paper (Sec. V: 0.5 s); at 2.7 Hz a decision would otherwise cut the last one short. 0 = paced by
+    inference_hz alone."""
 
     def __post_init__(self) -> None:
         if self.impl not in IMPLS:
             raise ValueError(f"impl {self.impl!r} unknown; valid: {list(IMPLS)}")
         if self.inference_hz < 0:
             raise ValueError(f"inference_hz={self.inference_hz} must be >= 0")
+        if self.action_hold_s < 0:
+            raise ValueError(f"action_hold_s={self.action_hold_s} must be >= 0")
         if not self.g_checkpoint and self.impl != "scripted":
             self.g_checkpoint = default_g_checkpoint(self.impl)
 
@@ -106,6 +114,8 @@ class PolicyService:
         self.results = node.subscribe(K.episode_results(cfg.ns), EpisodeResult, latest=False)
         self.encoder = TextEncoder()
         self.target_embedding = np.zeros(0, np.float32)
+        rate_gap_s = 1.0 / cfg.inference_hz if cfg.inference_hz > 0 else 0.0
+        self.decision_gap_ns = int(1e9 * max(rate_gap_s, cfg.action_hold_s))
 
     def step(self) -> Action | None:
         f = self.features.latest_msg()
@@ -129,9 +139,8 @@ class PolicyService:
         if f is None or self.node.now_ns() < self.next_ok_ns:
             return None
         self._pending = None
-        a = self.policy.act(obs_of(f, self.target_embedding), f.detection_count)
-        if self.cfg.inference_hz > 0:
-            self.next_ok_ns = self.node.now_ns() + int(1e9 / self.cfg.inference_hz)
+        a = self.policy.act(obs_of(f, self.target_embedding))
+        self.next_ok_ns = self.node.now_ns() + self.decision_gap_ns
         return Action(header=self.node.header("action"), episode_id=f.episode_id, action=int(a), policy=self.policy.active_name,
                       frame_seq=f.frame_seq, frame_stamp_ns=f.frame_stamp_ns)
 
@@ -139,7 +148,7 @@ class PolicyService:
 def main(cfg: PolicyConfig) -> None:
     with Node("policy", cfg) as node:
         svc = PolicyService(cfg, node)
-        log.info("policy up: %s at <= %.1f Hz", svc.policy.name, cfg.inference_hz)
+        log.info("policy up: %s at <= %.1f Hz, decisions >= %.2f s apart", svc.policy.name, cfg.inference_hz, svc.decision_gap_ns / 1e9)
         for _ in node.run(0.002):
             act = svc.step()
             if act is not None:

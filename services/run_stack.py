@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scene", default="Beechwood", help=f"scene id (default %(default)s; held-out: {', '.join(houses.EVAL_HOUSES)})")
     ap.add_argument("--max-steps", type=int, default=80, help="actions per episode, each held 0.5 s (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
-    ap.add_argument("--inference-hz", type=float, default=2.7, help="policy rate cap (default %(default)s)")
+    ap.add_argument("--inference-hz", type=float, default=2.7, help="policy rate cap; decisions are also at least one 0.5 s action hold apart (default %(default)s)")
     ap.add_argument("--flight-backend", default="pymavlink", choices=["pymavlink", "mavsdk"], help="MAVLink library of flight control")
     ap.add_argument("--impl", default="auto", choices=["auto", "aion", "scripted", *ARCHS],
                     help="policies: aion (shipped checkpoints), scripted, a baseline (checkpoints/<name>.pt reaches the goal after AION-e), "
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     who = "scripted pilot (no learned policy)" if impl == "scripted" else f"{goal} (AION-e from checkpoints/aion-e.pt, else the scripted explorer)"
     print(f"\n{len(records)} episodes in {args.scene} (held-out), unseen targets, dual policy: {who}")
     print(f"  SR {s['sr']:.1f} %  SPL {s['spl']:.1f} %  CR {s['cr']:.1f} %  FCR {s.get('fcr', float('nan')):.1f} %")
-    print(f"  inference rate {rate:.2f} Hz (cap {args.inference_hz} Hz)")
+    print(f"  decision rate {rate:.2f} Hz (cap {args.inference_hz} Hz, and one decision per 0.5 s action hold)")
     for hop in ("frame_to_features", "frame_to_action", "frame_to_setpoint"):
         h = lat[hop]
         print(f"  latency {hop:18s} p50 {h['p50']:7.1f}  p90 {h['p90']:7.1f}  p99 {h['p99']:7.1f}  max {h['max']:7.1f} ms  (n={h['n']})")

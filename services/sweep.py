@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--latencies-ms", default="0,100,200,400,800", help="comma-separated injected delays (default %(default)s)")
     ap.add_argument("--jitter-ms", type=float, default=0.0, help="Gaussian jitter std added to each delay (default %(default)s)")
-    ap.add_argument("--inference-hz", default="2.7", help="comma-separated policy rate caps (default %(default)s)")
+    ap.add_argument("--inference-hz", default="2.7", help="comma-separated policy rate caps; above 2 Hz the 0.5 s action hold paces decisions (default %(default)s)")
     ap.add_argument("--episodes", type=int, default=20, help="episodes per point (default %(default)s)")
     ap.add_argument("--max-steps", type=int, default=80, help="actions per episode, each held 0.5 s (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")

@@ -379,10 +379,13 @@ def test_dual_policy_hands_over_once_and_logs_it(caplog):
         def act(self, obs: dict) -> int:
             return self.action
 
+    def seen(flag: int) -> dict:
+        return {"detected": np.array([float(flag)], np.float32)}
+
     dual = DualPolicy(Fixed("explorer", 5), Fixed("goal", 5))
     with caplog.at_level(logging.INFO, logger="aion.dual"):
-        actions = [dual.act({}, n) for n in (0, 1, 2, 0, 0)]
-    assert actions == [4, 4, 5, 5, 5]  # the explorer's Done is masked; the goal seat keeps the drone after the count drops
-    assert [r.getMessage() for r in caplog.records] == ["hand-over to goal at decision 3 (2 detections)"]
+        actions = [dual.act(seen(d)) for d in (0, 1, 0, 1, 0, 0)]
+    assert actions == [4, 4, 4, 5, 5, 5]  # the explorer's Done is masked; the goal seat keeps the drone after the target is lost
+    assert [r.getMessage() for r in caplog.records] == ["hand-over to goal at decision 4 (2 detections)"]
     dual.reset()
-    assert dual.mode == "explore" and dual.steps == 0 and dual.act({}, 0) == 4
+    assert dual.mode == "explore" and dual.steps == 0 and dual.detections == 0 and dual.act(seen(1)) == 4
