@@ -10,7 +10,8 @@ type), seen and unseen classes, both splits, over the committed episode list
 into the existing table (two policies' 600 episodes each took 12 min on 2 cores, all seven ~1 h);
 --goal-motion dynamic flies the same episodes as the stack does (table2_dynamic, table3_dynamic).
 Table 3: AION-g against its ablations (checkpoints/ablations/aion-g-no-*.pt, made with
-`make train-g ARGS="--no-input bbox"` and the like), same episodes, 18/4; with --tables 3 alone,
+`make train-g ARGS="--no-input bbox"` or `ARGS="--no-reward parent"`; each row is named from
+what its checkpoint was trained without: w/o f_bbox, w/o R_parent), same episodes, 18/4; with --tables 3 alone,
 --only aion-g-no-dist evaluates just that ablation and merges its row into table3.
 Table 4: FCR/CR of AION-e against the goal policies in the held-out houses,
 150 steps, the target set to a class absent from the house (paper: 5 runs
@@ -36,6 +37,7 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -50,6 +52,9 @@ from .files import write_csv, write_text
 from .oracle import OracleExplorer
 from .scripted import ScriptedPolicy
 from .wrappers import AionFeatures
+
+if TYPE_CHECKING:
+    from .aion_policy import AionPolicy
 
 EPISODES = Path(__file__).resolve().parent.parent / "data" / "episodes" / "objectnav_test.json"
 SUMMARY_KEYS = ("g_sr_seen", "g_sr_unseen", "g_spl_seen", "g_spl_unseen", "g_cr", "e_fcr_min", "e_cr_max", "g_fcr_max", "dual_sr",
@@ -252,6 +257,17 @@ def read_rows(csv_path: Path) -> list[dict]:
         return [{k: (v if k in ("model", "split") else int(v) if k.endswith("_n") else float(v)) for k, v in r.items()} for r in csv.DictReader(f)]
 
 
+REWARD_SYMBOLS = {"distance": "R_d", "parent": "R_parent", "bbox": "R_bbox", "collision": "R_c", "success": "R_success", "step": "R_step"}
+"""Reward terms (agents.rewards.GoalRewardConfig) by the paper's names, for Table 3's rows."""
+
+
+def ablation_label(policy: AionPolicy, path: Path) -> str:
+    """A Table 3 row's name from what the checkpoint was trained without, as the paper writes it (w/o f_bbox, w/o R_c)."""
+    inputs, rewards = policy.ablated
+    off = [f"f_{n}" for n in inputs] + [REWARD_SYMBOLS.get(n, f"R_{n}") for n in rewards]
+    return f"w/o {', '.join(off) if off else path.stem} ({policy.steps_trained:,} steps)"
+
+
 def merge_rows(old: list[dict], new: list[dict]) -> list[dict]:
     """Old rows with each re-evaluated model replaced in place; models new to the table go before the scripted floor."""
     fresh = {model_key(r): r for r in new}
@@ -312,8 +328,7 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
             if path == g_path:
                 ablation_rows += split_rows(label, res, ("18/4",))
                 continue
-            off = path.stem.removeprefix("aion-g-no-").split("-no-")
-            ablation_rows += split_rows(" ".join(f"w/o {o.replace('-', '_')}" for o in off) + f" ({load_policy(path).steps_trained:,} steps)", res, ("18/4",))
+            ablation_rows += split_rows(ablation_label(load_policy(path), path), res, ("18/4",))
         stem3 = ("table3_quick" if quick else "table3") + MOTION_SUFFIX[args.goal_motion]
         if args.only and 2 not in args.tables:
             ablation_rows = merge_rows(read_rows(args.out / f"{stem3}.csv"), ablation_rows)

@@ -238,26 +238,32 @@ def test_coverage_reward_sums_to_the_area_seen_after_reset():
 
 
 def test_table3_from_an_ablation_checkpoint(tmp_path):
+    """Rows are named from what the checkpoint was trained without (its training config), as the paper's Table 3."""
     import shutil
 
     ckpts = tmp_path / "checkpoints"
     (ckpts / "ablations").mkdir(parents=True)
-    r = subprocess.run([sys.executable, "-m", "agents.train", "--no-input", "bbox", "--workers", "1", "--rollout", "8", "--total-steps", "8",
-                        "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
+
+    def train(flag: str, name: str, out: str) -> None:
+        r = subprocess.run([sys.executable, "-m", "agents.train", flag, name, "--workers", "1", "--rollout", "8", "--total-steps", "8",
+                            "--out", str(tmp_path / out)], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+
+    def table3(*only: str) -> str:
+        r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--tables", "3", "--jobs", "1", *only,
+                            "--checkpoints", str(ckpts), "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        return (tmp_path / "table3_quick.md").read_text()
+
+    train("--no-input", "bbox", "run")
     shutil.copy(tmp_path / "run" / "checkpoint.pt", ckpts / "ablations" / "aion-g-no-bbox.pt")
-    r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--tables", "3", "--jobs", "1", "--checkpoints", str(ckpts),
-                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
-    md = (tmp_path / "table3_quick.md").read_text()
-    assert "w/o bbox (" in md and "| 18/4 |" in md and "| 14/8 |" not in md
-    shutil.copy(tmp_path / "run" / "checkpoint.pt", ckpts / "ablations" / "aion-g-no-rgb.pt")  # --only: one more row, the old ones kept
-    (tmp_path / "table3_quick.csv").write_text((tmp_path / "table3_quick.csv").read_text().replace("w/o bbox", "w/o bbox earlier run"))
-    r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--tables", "3", "--only", "aion-g-no-rgb", "--jobs", "1",
-                        "--checkpoints", str(ckpts), "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
-    md = (tmp_path / "table3_quick.md").read_text()
-    assert "w/o bbox earlier run (" in md and "w/o rgb (" in md and md.count("w/o bbox") == 1
+    md = table3()
+    assert "w/o f_bbox (" in md and "| 18/4 |" in md and "| 14/8 |" not in md
+    train("--no-reward", "parent", "run-r")  # --only: one more row, the old ones kept
+    shutil.copy(tmp_path / "run-r" / "checkpoint.pt", ckpts / "ablations" / "aion-g-no-parent-reward.pt")
+    (tmp_path / "table3_quick.csv").write_text((tmp_path / "table3_quick.csv").read_text().replace("w/o f_bbox", "w/o f_bbox earlier run"))
+    md = table3("--only", "aion-g-no-parent-reward")
+    assert "w/o f_bbox earlier run (" in md and "w/o R_parent (" in md and md.count("w/o f_bbox") == 1
 
 
 def test_evaluate_runs_table5_beside_the_others(tmp_path):
