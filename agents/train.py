@@ -110,12 +110,15 @@ class TrainConfig:
             self.out = f"runs/{self.run_name()}"
 
     def run_name(self) -> str:
-        """train-g, train-e, train-mjo, train-g-no-bbox, ... (also the default output folder)."""
+        """train-g, train-e, train-mjo, train-g-no-bbox, train-g-no-bbox-reward, ... (also the default output folder,
+        so an input and a reward term of one name, such as bbox, never resume each other's run)."""
         name = "train-" + (self.policy if self.arch == "aion" else self.arch)
         if self.split != "18/4":
             name += "-" + self.split.replace("/", "-")
-        for flag in (*_names(self.no_input), *_names(self.no_reward)):
+        for flag in sorted(_names(self.no_input)):
             name += f"-no-{flag}"
+        for flag in sorted(_names(self.no_reward)):
+            name += f"-no-{flag}-reward"
         if self.forward_sign == -1:
             name += "-approach"
         if self.forward_depth_m:

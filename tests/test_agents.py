@@ -152,7 +152,8 @@ def test_training_writes_tensorboard_and_curve(tmp_path):
 def test_ablation_flags_are_validated_and_named():
     from agents.train import TrainConfig
 
-    assert TrainConfig(no_input="bbox", no_reward="collision").run_name() == "train-g-no-bbox-no-collision"
+    assert TrainConfig(no_input="bbox", no_reward="collision").run_name() == "train-g-no-bbox-no-collision-reward"
+    assert TrainConfig(no_input="bbox").run_name() != TrainConfig(no_reward="bbox").run_name()
     assert not TrainConfig(no_input="bbox").net_config().bbox
     assert not TrainConfig(no_reward="collision").reward_config().collision  # type: ignore[union-attr]
     with pytest.raises(ValueError, match="no_input.*valid"):
