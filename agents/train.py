@@ -67,6 +67,12 @@ class TrainConfig:
     motion: str = "discrete"
     """discrete (0.15 m moves, as the paper's AI2-THOR training) or dynamic (velocity references held
     0.5 s, as its IsaacSim evaluation; run name gets -dynamic)."""
+    goal_scenes: str = "rooms"
+    """AION-g's training scenes: rooms (iTHOR-style, as the paper) or houses (the procedural training houses
+    AION-e explores, never the held-out ones; run name gets -houses), where the dual policy's goal seat works."""
+    start_geodesic_m: str = ""
+    """AION-g's starts: "lo,hi" draws them only where the geodesic to a success pose is lo..hi m (run name
+    gets -start<lo>-<hi>), e.g. 2,8 as the hand-overs in the houses; '' draws them uniformly (the paper)."""
     total_steps: int = 200_000
     """Environment steps over all workers (paper: 1e7 for g, 4e6 for e; sized for 2 CPU cores here)."""
     workers: int = 2
@@ -106,6 +112,11 @@ class TrainConfig:
             raise ValueError(f"motion {self.motion!r} unknown; valid: {list(MOTIONS)}")
         self.net_config()  # validates arch and inputs
         self.reward_config()
+        if self.goal_scenes not in ("rooms", "houses"):
+            raise ValueError(f"goal_scenes {self.goal_scenes!r} unknown; valid: ['houses', 'rooms']")
+        if self.policy != "g" and (self.goal_scenes != "rooms" or self.start_geodesic_m):
+            raise ValueError(f"goal_scenes={self.goal_scenes!r}, start_geodesic_m={self.start_geodesic_m!r}: AION-g (--policy g) options")
+        self.start_range_m()
         if not self.out:
             self.out = f"runs/{self.run_name()}"
 
@@ -133,7 +144,22 @@ class TrainConfig:
             name += "-bearing"
         if self.motion != "discrete":
             name += f"-{self.motion}"
+        if self.goal_scenes != "rooms":
+            name += f"-{self.goal_scenes}"
+        if (r := self.start_range_m()) is not None:
+            name += f"-start{r[0]:g}-{r[1]:g}"
         return name
+
+    def start_range_m(self) -> tuple[float, float] | None:
+        if not self.start_geodesic_m:
+            return None
+        try:
+            lo, hi = (float(x) for x in self.start_geodesic_m.split(","))
+        except ValueError:
+            raise ValueError(f"start_geodesic_m={self.start_geodesic_m!r} must be 'lo,hi' in metres, e.g. '2,8'") from None
+        if not 0 <= lo <= hi:
+            raise ValueError(f"start_geodesic_m={self.start_geodesic_m!r} needs 0 <= lo <= hi")
+        return lo, hi
 
     def net_config(self) -> NetConfig:
         off = _names(self.no_input)
@@ -175,8 +201,9 @@ def make_env(cfg: TrainConfig, worker: int):  # noqa: ANN201
 
     if cfg.policy == "g":
         seen = catalog.split_classes(cfg.split, "seen")
-        goal = ObjectNavEnv(EnvConfig(scene_ids=tuple(rooms.room_ids("train")), target_classes=seen, max_steps=cfg.max_episode_steps,
-                                      motion=cfg.motion))
+        scenes = rooms.room_ids("train") if cfg.goal_scenes == "rooms" else houses.house_ids()
+        goal = ObjectNavEnv(EnvConfig(scene_ids=tuple(scenes), target_classes=seen, max_steps=cfg.max_episode_steps,
+                                      motion=cfg.motion, start_geodesic_m=cfg.start_range_m()))
         features = AionFeatures(goal, objects=cfg.arch != "aion")
         return GoalReward(features, cfg.reward_config()), set(catalog.split_classes(cfg.split, "unseen"))  # type: ignore[arg-type]
     explore = ExplorationEnv(EnvConfig(scene_ids=tuple(houses.house_ids()), max_steps=150, turn_deg=15.0, geodesics=False, motion=cfg.motion))

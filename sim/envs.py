@@ -72,6 +72,9 @@ def judge_done(spec: SceneSpec, target: str, instances: np.ndarray, target_mask:
     return bool(lo <= cx <= hi and lo <= cy <= hi)
 
 
+START_DRAWS = 20
+
+
 @dataclass
 class EnvConfig:
     """Settings shared by both envs."""
@@ -89,6 +92,9 @@ class EnvConfig:
     start_alt_m: tuple[float, float] = (0.6, 1.8)
     geodesics: bool = True
     """Compute the start-to-success geodesic (for SPL) at each reset; off by default for exploration."""
+    start_geodesic_m: tuple[float, float] | None = None
+    """ObjectNav: draw starts only where the geodesic to a success pose lies in [lo, hi] m, such as the
+    2-8 m at which AION-e hands the target over in a house; None: uniform over the free start nodes."""
 
 
 class _DroneEnv(gym.Env[dict[str, Any], int]):
@@ -106,6 +112,8 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
             catalog.check_target(t)
         if config.max_steps < 1:
             raise ValueError(f"max_steps={config.max_steps} must be >= 1")
+        if config.start_geodesic_m is not None and not 0 <= config.start_geodesic_m[0] <= config.start_geodesic_m[1]:
+            raise ValueError(f"start_geodesic_m={config.start_geodesic_m} must be (lo, hi) metres with 0 <= lo <= hi")
         self.config = config
         self.render_mode = render_mode
         cam = config.camera
@@ -182,24 +190,41 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
     def _check_target(self, name: str) -> None:
         catalog.check_target(name)
 
-    def _draw_start(self) -> tuple[np.ndarray, float]:
+    def _draw_start(self, scene_id: str, target: str) -> tuple[np.ndarray, float] | None:
+        """A start pose; None when start_geodesic_m leaves no start node for this scene and target."""
         assert self.grid is not None
         nodes = self.grid.start_nodes(*self.config.start_alt_m)
+        if self.config.start_geodesic_m is not None:
+            lo, hi = self.config.start_geodesic_m
+            d = self.geodesic_field(scene_id, target)[nodes]
+            nodes = nodes[(d >= lo) & (d <= hi)]
+            if not len(nodes):
+                return None
         node = int(nodes[self.np_random.integers(len(nodes))])
         step = math.radians(self.config.turn_deg)
         yaw = float(self.np_random.integers(round(2 * math.pi / step))) * step
         return self.grid.node_xyz(np.array([node]))[0], yaw
 
+    def _draw_episode(self, options: dict[str, Any] | None) -> tuple[str, str, tuple[np.ndarray, float]]:
+        """Scene, target and start; redrawn (up to START_DRAWS times) while start_geodesic_m rules out every start."""
+        for _ in range(START_DRAWS):
+            scene_id, target = self._choose(options)
+            self._load(scene_id)
+            if (start := self._draw_start(scene_id, target)) is not None:
+                return scene_id, target, start
+        raise ValueError(f"start_geodesic_m={self.config.start_geodesic_m}: no start lies that far from the target "
+                         f"in {START_DRAWS} draws (last: {scene_id!r}, {target!r})")
+
     # -- gym API ------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
         super().reset(seed=seed)
-        scene_id, target = self._choose(options)
-        self._load(scene_id)
         if options and options.get("start_pose") is not None:
+            scene_id, target = self._choose(options)
+            self._load(scene_id)
             x, y, z, yaw = options["start_pose"]
             pos, yaw = np.array([x, y, z], dtype=float), float(yaw)
         else:
-            pos, yaw = self._draw_start()
+            scene_id, target, (pos, yaw) = self._draw_episode(options)
         self.motion.reset(pos, yaw)
         self.target = target
         self.steps = 0

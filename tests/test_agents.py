@@ -154,6 +154,11 @@ def test_ablation_flags_are_validated_and_named():
 
     assert TrainConfig(no_input="bbox", no_reward="collision").run_name() == "train-g-no-bbox-no-collision-reward"
     assert TrainConfig(no_input="bbox").run_name() != TrainConfig(no_reward="bbox").run_name()
+    assert TrainConfig(goal_scenes="houses", start_geodesic_m="2,8", motion="dynamic").run_name() == "train-g-dynamic-houses-start2-8"
+    assert TrainConfig(start_geodesic_m="2,8").start_range_m() == (2.0, 8.0)
+    for bad in ({"goal_scenes": "castles"}, {"start_geodesic_m": "8"}, {"start_geodesic_m": "8,2"}, {"policy": "e", "goal_scenes": "houses"}):
+        with pytest.raises(ValueError, match=next(iter(bad.keys() - {"policy"}))):
+            TrainConfig(**bad)
     assert not TrainConfig(no_input="bbox").net_config().bbox
     assert not TrainConfig(no_reward="collision").reward_config().collision  # type: ignore[union-attr]
     with pytest.raises(ValueError, match="no_input.*valid"):

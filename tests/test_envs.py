@@ -99,6 +99,22 @@ def test_exploration_never_ends_early_and_coverage_grows():
     assert info["fcr"] > fcr0 > 0
 
 
+def test_start_geodesic_range_bounds_every_start_and_replays():
+    """Goal-seat training starts: the geodesic to a success pose lies in the range, the same seed gives the same start,
+    and a range no start can meet is an error that says so."""
+    cfg = EnvConfig(scene_ids=("house_3", "house_7"), target_classes=("Laptop", "Mug", "Television", "Pillow"), max_steps=5, start_geodesic_m=(2.0, 6.0))
+    env = ObjectNavEnv(cfg)
+    starts = [env.reset(seed=s)[1] for s in range(6)]
+    assert all(2.0 <= i["shortest_path_m"] <= 6.0 for i in starts)
+    assert env.reset(seed=3)[1]["pose"] == starts[3]["pose"]
+    free = ObjectNavEnv(EnvConfig(scene_ids=cfg.scene_ids, target_classes=cfg.target_classes, max_steps=5))
+    assert min(free.reset(seed=s)[1]["shortest_path_m"] for s in range(12)) < 2.0  # without the range, nearer starts are drawn
+    with pytest.raises(ValueError, match="start_geodesic_m"):
+        ObjectNavEnv(EnvConfig(scene_ids=("house_3",), start_geodesic_m=(5.0, 1.0)))
+    with pytest.raises(ValueError, match="no start lies that far"):
+        ObjectNavEnv(EnvConfig(scene_ids=("kitchen_1",), start_geodesic_m=(40.0, 50.0))).reset(seed=0)
+
+
 def test_invalid_options_and_actions_raise():
     env = ObjectNavEnv(EnvConfig(scene_ids=("kitchen_1",)))
     with pytest.raises(ValueError, match="valid"):
