@@ -29,10 +29,13 @@ class AionPolicy:
         self.imitation_steps = int(data.get("imitation", {}).get("env_steps", 0))
         """Environment steps of behaviour cloning (agents.imitate) before the A3C steps, if any."""
         train = data.get("train", {})
-        self.ablated = tuple(sorted(n.strip() for n in str(train.get("no_input", "")).split(",") if n.strip())), \
-            tuple(sorted(n.strip() for n in str(train.get("no_reward", "")).split(",") if n.strip()))
+
+        def off(key: str) -> tuple[str, ...]:
+            return tuple(sorted(n.strip() for n in str(train.get(key, "")).split(",") if n.strip()))
+
+        self.ablated = off("no_input"), off("no_reward")
         """(inputs, reward terms) switched off in training: what a Table 3 row is without."""
-        self.train_split = str(data.get("train", {}).get("split", "18/4"))
+        self.train_split = str(train.get("split", "18/4"))
         """The seen/unseen split it was trained on: its unseen classes are unseen only under this split."""
         self.greedy = greedy
         self.no_done = no_done and self.cfg.n_actions == 6
