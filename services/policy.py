@@ -8,8 +8,9 @@ checkpoints; ``--impl mjo`` (or basemodel, sceneprior, ssnet) puts that
 Table 2 baseline in the goal-reaching seat (checkpoints/<impl>.pt) behind
 AION-e; ``--impl scripted`` is the hand-written pilot of agents.scripted (no
 learning). Each action carries the sequence number and capture stamp of the
-frame it answers. Decisions are paced by the slower of the inference rate and
-the action hold: each action is flown for its whole 0.5 s.
+frame it answers. Decisions are paced by the inference rate and by the action
+hold: the next one answers the first frame captured a hold (0.5 s) after the
+last decided frame, so each action is flown whole and judged from a fresh view.
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ from .common import Node, ServiceConfig, run_main
 
 log = logging.getLogger("aion.policy")
 IMPLS = ("scripted", "aion", *ARCHS)
+FRAME_JITTER_NS = 20_000_000
+"""A frame captured this much less than one hold after the last decided one still counts as a hold later."""
 AION_G_STACK = "checkpoints/aion-g-dynamic.pt"
 """The stack flies the dynamic mode, so its AION-g is the one fine-tuned there (agents.train --motion dynamic
 --init-from checkpoints/aion-g.pt); checkpoints/aion-g.pt, trained with 0.15 m moves, is Table 2's."""
@@ -61,9 +64,9 @@ class PolicyConfig(ServiceConfig):
     inference_hz: float = 2.7
     """Upper bound on decisions per second (the paper's rate); 0 = unthrottled."""
     action_hold_s: float = ACTION_HOLD_S
-    """Decisions come at least this far apart, so each action is flown for its whole hold, as in training and
-    the paper (Sec. V: 0.5 s); at 2.7 Hz a decision would otherwise cut the last one short. 0 = paced by
-    inference_hz alone."""
+    """A decision waits for a frame captured this long after the last decided one, so each action is flown for
+    its whole hold and answered from a fresh view, as in training and the paper (Sec. V: 0.5 s); at 2.7 Hz a
+    decision would otherwise cut the last one short. 0 = paced by inference_hz alone."""
 
     def __post_init__(self) -> None:
         if self.impl not in IMPLS:
@@ -114,8 +117,9 @@ class PolicyService:
         self.results = node.subscribe(K.episode_results(cfg.ns), EpisodeResult, latest=False)
         self.encoder = TextEncoder()
         self.target_embedding = np.zeros(0, np.float32)
-        rate_gap_s = 1.0 / cfg.inference_hz if cfg.inference_hz > 0 else 0.0
-        self.decision_gap_ns = int(1e9 * max(rate_gap_s, cfg.action_hold_s))
+        self.rate_gap_ns = int(1e9 / cfg.inference_hz) if cfg.inference_hz > 0 else 0
+        self.hold_ns = int(1e9 * cfg.action_hold_s)
+        self.last_frame_ns = -(1 << 62)
 
     def step(self) -> Action | None:
         f = self.features.latest_msg()
@@ -136,11 +140,13 @@ class PolicyService:
                 self.target_embedding = np.zeros(384, np.float32)
             self.episode_id = f.episode_id
             self.next_ok_ns = 0  # a new episode gets its first decision at once
-        if f is None or self.node.now_ns() < self.next_ok_ns:
+            self.last_frame_ns = -(1 << 62)
+        if f is None or self.node.now_ns() < self.next_ok_ns or f.frame_stamp_ns < self.last_frame_ns + self.hold_ns - FRAME_JITTER_NS:
             return None
         self._pending = None
         a = self.policy.act(obs_of(f, self.target_embedding))
-        self.next_ok_ns = self.node.now_ns() + self.decision_gap_ns
+        self.next_ok_ns = self.node.now_ns() + self.rate_gap_ns
+        self.last_frame_ns = f.frame_stamp_ns
         return Action(header=self.node.header("action"), episode_id=f.episode_id, action=int(a), policy=self.policy.active_name,
                       frame_seq=f.frame_seq, frame_stamp_ns=f.frame_stamp_ns)
 
@@ -148,7 +154,7 @@ class PolicyService:
 def main(cfg: PolicyConfig) -> None:
     with Node("policy", cfg) as node:
         svc = PolicyService(cfg, node)
-        log.info("policy up: %s at <= %.1f Hz, decisions >= %.2f s apart", svc.policy.name, cfg.inference_hz, svc.decision_gap_ns / 1e9)
+        log.info("policy up: %s at <= %.1f Hz, frames decided on >= %.2f s apart", svc.policy.name, cfg.inference_hz, cfg.action_hold_s)
         for _ in node.run(0.002):
             act = svc.step()
             if act is not None:

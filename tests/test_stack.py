@@ -147,7 +147,7 @@ def _lockstep_episode(tmp_path, run, delay_ms):
         actions = st.node.subscribe(K.actions(st.spec.ns), Action, latest=False)
         ack = st.command(EpisodeCommand(header=st.node.header("c"), command="reset", scene_id=SCENE, target_class=TARGET, seed=5, max_steps=30))
         res = waiter.wait(ack.episode_id, 120)
-        stamps_ns = [a.header.stamp_ns for a in actions.poll() if a.episode_id == ack.episode_id]
+        stamps_ns = [a.frame_stamp_ns for a in actions.poll() if a.episode_id == ack.episode_id]
     return res, time.monotonic() - t0, stamps_ns
 
 
@@ -158,6 +158,6 @@ def test_lockstep_same_seed_same_latency_same_episode_faster_than_real_time(tmp_
     assert [getattr(a, f) for f in fields] == [getattr(b, f) for f in fields]
     assert a.move_steps > 0 or a.path_length_m >= 0
     assert wall_a < 30 * 0.5  # 15 s of sim time (plus start-up) took less wall time
-    # each action is flown for its whole 0.5 s hold: the 2.7 Hz cap alone would allow 0.37 s
+    # each action answers a frame captured a whole 0.5 s hold after the last one's: the 2.7 Hz cap alone would allow 0.37 s
     gaps_s = np.diff(stamps_ns) / 1e9
     assert len(gaps_s) >= 10 and gaps_s.min() >= 0.5 - 1e-6, gaps_s
