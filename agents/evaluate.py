@@ -88,9 +88,13 @@ def model_label(name: str) -> str:
 
 
 def steps_text(policy) -> str:  # noqa: ANN001
-    """How much training a policy had: A3C steps, after behaviour-cloning steps when it was warm-started."""
+    """How much training a policy had: A3C steps, after behaviour-cloning steps when it was warm-started;
+    and the start range of its last run when that was narrowed (``--start-geodesic-m``)."""
     if getattr(policy, "imitation_steps", 0):
         return f"{policy.imitation_steps:,} imitation + {policy.steps_trained:,} A3C steps"
+    if starts := getattr(policy, "start_geodesic_m", ""):
+        lo, hi = starts.split(",")
+        return f"{policy.steps_trained:,} steps, last run from starts {lo}-{hi} m"
     return f"{policy.steps_trained:,} steps"
 
 
@@ -246,7 +250,7 @@ def table2_paths(args: argparse.Namespace) -> list[Path | None]:
 
 def model_key(row: dict) -> tuple[str, str]:
     """A Table 2 row's identity: the model without its step count, and the split."""
-    return re.sub(r" \([\d,]+ steps\)$", "", str(row["model"])), str(row["split"])
+    return re.sub(r" \([\d,]+ steps[^)]*\)$", "", str(row["model"])), str(row["split"])
 
 
 def read_rows(csv_path: Path) -> list[dict]:

@@ -84,7 +84,23 @@ def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, 
     return rows
 
 
-def write(rows: list[dict], out: Path, per_target: int, max_steps: int, g_checkpoint: str = "") -> dict[str, float]:
+def merge_earlier(rows: list[dict], earlier: Path, flown: dict) -> list[dict]:
+    """The rows of ``earlier`` (a table5.json) whose pairings were not flown now, when they flew the same episode list
+    (``flown``: per_target, max_steps, seed, houses), each pairing in its old place; else just ``rows``."""
+    if not earlier.is_file():
+        return rows
+    old = json.loads(earlier.read_text())
+    defaults = {"seed": 0, "houses": list(houses.EVAL_HOUSES)}  # tables written before these were recorded used them
+    if any(old.get(k, defaults.get(k)) != v for k, v in flown.items()):
+        return rows
+    fresh = {p: [r for r in rows if r["pairing"] == p] for p in dict.fromkeys(r["pairing"] for r in rows)}
+    out: list[dict] = []
+    for p in dict.fromkeys(r["pairing"] for r in old["rows"]):
+        out += fresh.pop(p, []) or [r for r in old["rows"] if r["pairing"] == p]
+    return out + [r for rr in fresh.values() for r in rr]
+
+
+def write(rows: list[dict], out: Path, per_target: int, max_steps: int, g_checkpoint: str = "", flown: dict | None = None) -> dict[str, float]:
     out.mkdir(parents=True, exist_ok=True)
     pairings = list(dict.fromkeys(r["pairing"] for r in rows))
     lines = [f"# Table 5 format: dual policy through the four-service stack (dynamic mode, lockstep), unseen targets (18/4), held-out houses, "
@@ -112,7 +128,8 @@ def write(rows: list[dict], out: Path, per_target: int, max_steps: int, g_checkp
     lines += ["", CR_DEFINITION, "", f"Seats: AION-e {E_CHECKPOINT}; AION-g {g_path('aion', g_checkpoint)} in the aion pairings "
               "(the stack's AION-g: checkpoints/aion-g.pt fine-tuned in the dynamic mode); a baseline checkpoints/<name>.pt.", ""]
     write_text(out / "table5.md", "\n".join(lines))
-    write_text(out / "table5.json", json.dumps({"rows": rows, "overall_sr": overall, "per_target": per_target, "max_steps": max_steps}, indent=1))
+    write_text(out / "table5.json", json.dumps({"rows": rows, "overall_sr": overall, "per_target": per_target, "max_steps": max_steps, **(flown or {})},
+                                                     indent=1))
     write_csv(out / "table5.csv", rows)
     print("\n".join(lines))
     return overall
@@ -131,6 +148,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--houses", default=",".join(houses.EVAL_HOUSES), help="held-out houses (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results"), help="table folder (default %(default)s)")
     ap.add_argument("--logs", type=Path, default=Path("runs/dual_eval"), help="service logs (default %(default)s)")
+    ap.add_argument("--keep-others", action=argparse.BooleanOptionalAction, default=True,
+                    help="keep the rows of pairings not flown now from an earlier table5.json in --out that flew the same episode list "
+                         "(so --impls mjo re-evaluates one pairing); --no-keep-others writes only this run's (default %(default)s)")
     args = ap.parse_args(argv)
     impls = [i for i in args.impls.split(",") if i]
     goal_of = {i: i.partition("+")[0] for i in impls}
@@ -149,7 +169,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING)
     t0 = time.monotonic()
     rows = run(impls, episode_list(args.episodes, args.seed, house_ids), args.max_steps, args.logs, args.g_checkpoint)
-    overall = write(rows, args.out, args.episodes, args.max_steps, args.g_checkpoint)
+    flown = {"per_target": args.episodes, "max_steps": args.max_steps, "seed": args.seed, "houses": list(house_ids)}
+    if args.keep_others:
+        rows = merge_earlier(rows, args.out / "table5.json", flown)
+    overall = write(rows, args.out, args.episodes, args.max_steps, args.g_checkpoint, flown)
     print(f"dual_eval took {time.monotonic() - t0:.0f} s: " + ", ".join(f"{k} SR {v:.1f} %" for k, v in overall.items()))
     return 0
 

@@ -401,3 +401,15 @@ def test_dual_policy_hands_over_once_and_logs_it(caplog):
     assert [r.getMessage() for r in caplog.records] == ["hand-over to goal at decision 4 (2 detections)"]
     dual.reset()
     assert dual.mode == "explore" and dual.steps == 0 and dual.detections == 0 and dual.act(seen(1)) == 4
+
+
+def test_row_label_names_a_narrowed_start_range_and_keeps_the_row_identity():
+    from types import SimpleNamespace
+
+    from agents.evaluate import label_of, model_key
+
+    p = SimpleNamespace(name="mjo", steps_trained=412_345, imitation_steps=0, start_geodesic_m="0.5,50")
+    label = label_of(p)
+    assert label == "MJO (w/ f_bbox) (412,345 steps, last run from starts 0.5-50 m)"
+    assert model_key({"model": label, "split": "18/4"}) == model_key({"model": "MJO (w/ f_bbox) (60,009 steps)", "split": "18/4"})
+    assert label_of(SimpleNamespace(name="aion-g", steps_trained=5, imitation_steps=0, start_geodesic_m="")) == "AION-g (5 steps)"

@@ -111,3 +111,19 @@ def test_stack_flies_the_dynamic_mode_aion_g():
     assert resolve_impl("auto") == "aion" and resolve_impl("ssnet") == "ssnet"
     data = torch.load(AION_G_STACK, weights_only=True)
     assert data["train"]["policy"] == "g" and data["train"]["motion"] == "dynamic" and data["steps"] > 374_135
+
+
+def test_dual_eval_keeps_the_pairings_not_flown_again(tmp_path):
+    """Re-flying one pairing replaces its rows in place and keeps the others, only when the episode list is the same."""
+    from services.dual_eval import merge_earlier
+
+    def rows(pairing: str, success: bool) -> list[dict]:
+        return [{"pairing": pairing, "house": "Ihlen", "target": "Laptop", "success": success}]
+
+    flown = {"per_target": 2, "max_steps": 150, "seed": 0, "houses": ["Chemistry", "Beechwood", "Ihlen"]}
+    earlier = tmp_path / "table5.json"
+    earlier.write_text(json.dumps({"rows": rows("A", True) + rows("B", False) + rows("C", True), "per_target": 2, "max_steps": 150}))
+    merged = merge_earlier(rows("B", True) + rows("D", False), earlier, flown)
+    assert [(r["pairing"], r["success"]) for r in merged] == [("A", True), ("B", True), ("C", True), ("D", False)]
+    assert merge_earlier(rows("B", True), earlier, flown | {"max_steps": 80}) == rows("B", True)  # another episode list: nothing kept
+    assert merge_earlier(rows("B", True), tmp_path / "none.json", flown) == rows("B", True)
