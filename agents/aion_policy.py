@@ -36,9 +36,9 @@ class AionPolicy:
         self.ablated = off("no_input"), off("no_reward")
         """(inputs, reward terms) switched off in training: what a Table 3 row is without."""
         self.train_split = str(train.get("split", "18/4"))
+        """The seen/unseen split it was trained on: its unseen classes are unseen only under this split."""
         self.start_geodesic_m = str(train.get("start_geodesic_m", ""))
         """The start range ('lo,hi' m from a success pose) of its last training run; empty: starts anywhere."""
-        """The seen/unseen split it was trained on: its unseen classes are unseen only under this split."""
         self.greedy = greedy
         self.no_done = no_done and self.cfg.n_actions == 6
         """Mask Done (exploration runs of a goal policy: 150 steps that never end early)."""
