@@ -100,11 +100,12 @@ def merge_earlier(rows: list[dict], earlier: Path, flown: dict) -> list[dict]:
     return out + [r for rr in fresh.values() for r in rr]
 
 
-def write(rows: list[dict], out: Path, per_target: int, max_steps: int, g_checkpoint: str = "", flown: dict | None = None) -> dict[str, float]:
+def write(rows: list[dict], out: Path, flown: dict, g_checkpoint: str = "") -> dict[str, float]:
+    """Table 5 from ``rows``; ``flown`` (per_target, max_steps, seed, houses) names the episode list and goes into the JSON."""
     out.mkdir(parents=True, exist_ok=True)
     pairings = list(dict.fromkeys(r["pairing"] for r in rows))
     lines = [f"# Table 5 format: dual policy through the four-service stack (dynamic mode, lockstep), unseen targets (18/4), held-out houses, "
-             f"{per_target} episode(s) per target and house, at most {max_steps} actions", "",
+             f"{flown['per_target']} episode(s) per target and house, at most {flown['max_steps']} actions", "",
              "| Pairing | Object | " + " | ".join(f"{h} SR | {h} CR" for h in houses.EVAL_HOUSES) + " |",
              "|---|---|" + "---|---|" * len(houses.EVAL_HOUSES)]
     overall: dict[str, float] = {}
@@ -128,8 +129,7 @@ def write(rows: list[dict], out: Path, per_target: int, max_steps: int, g_checkp
     lines += ["", CR_DEFINITION, "", f"Seats: AION-e {E_CHECKPOINT}; AION-g {g_path('aion', g_checkpoint)} in the aion pairings "
               "(the stack's AION-g: checkpoints/aion-g.pt fine-tuned in the dynamic mode); a baseline checkpoints/<name>.pt.", ""]
     write_text(out / "table5.md", "\n".join(lines))
-    write_text(out / "table5.json", json.dumps({"rows": rows, "overall_sr": overall, "per_target": per_target, "max_steps": max_steps, **(flown or {})},
-                                                     indent=1))
+    write_text(out / "table5.json", json.dumps({"rows": rows, "overall_sr": overall, **flown}, indent=1))
     write_csv(out / "table5.csv", rows)
     print("\n".join(lines))
     return overall
@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     flown = {"per_target": args.episodes, "max_steps": args.max_steps, "seed": args.seed, "houses": list(house_ids)}
     if args.keep_others:
         rows = merge_earlier(rows, args.out / "table5.json", flown)
-    overall = write(rows, args.out, args.episodes, args.max_steps, args.g_checkpoint, flown)
+    overall = write(rows, args.out, flown, args.g_checkpoint)
     print(f"dual_eval took {time.monotonic() - t0:.0f} s: " + ", ".join(f"{k} SR {v:.1f} %" for k, v in overall.items()))
     return 0
 
