@@ -7,8 +7,11 @@ state); each rolls out up to ``rollout`` steps, computes GAE (tau 1.0) and
 the loss = policy + 0.5 value - 0.01 entropy, clips the gradient norm and
 steps the shared optimiser (FACTS.md section 3). Checkpoints are written
 atomically and loaded with weights_only=True; a run resumes from the last
-one in ``--out``. Logs: progress.csv, and a progress bar with steps/s and
-recent SR. Unseen classes of the split never become training targets.
+one in ``--out``. Beside it, best.pt keeps the weights with the highest
+recent SR (AION-e: FCR) seen at a checkpoint, so a policy collapse late in a
+run never takes the best weights with it. Logs: progress.csv, and a progress
+bar with steps/s and recent SR. Unseen classes of the split never become
+training targets.
 """
 
 from __future__ import annotations
@@ -298,8 +301,23 @@ def worker(rank: int, cfg: TrainConfig, shared: PolicyNet, optim: SharedAdam, co
             counter.value += len(rewards)
 
 
-def save_checkpoint(path: Path, model: PolicyNet, optim: SharedAdam, steps: int, cfg: TrainConfig, imitation: dict | None = None) -> None:
-    """``imitation``: what agents.imitate recorded of the warm start, carried on so the steps are told apart."""
+RECENT_EPISODES = 100
+"""Episodes behind the recent SR / FCR of the progress bar, progress.csv and best.pt."""
+
+
+def recent_score(recent: list[tuple], policy: str) -> float | None:
+    """best.pt's criterion in percent: SR (g) or FCR (e) over the last RECENT_EPISODES episodes;
+    None until the window is full, since a few episodes are too noisy to rank weights by."""
+    if len(recent) < RECENT_EPISODES:
+        return None
+    column = 4 if policy == "e" else 3  # episode stats: (worker, return, length, success, fcr in 0..1)
+    return 100 * float(np.nanmean([r[column] for r in recent[-RECENT_EPISODES:]]))
+
+
+def save_checkpoint(path: Path, model: PolicyNet, optim: SharedAdam, steps: int, cfg: TrainConfig, imitation: dict | None = None,
+                    score: float | None = None) -> None:
+    """``imitation``: what agents.imitate recorded of the warm start, carried on so the steps are told apart;
+    ``score``: best.pt's recent_score when it was written."""
     payload = {
         "model": model.state_dict(),
         "optim": optim.state_dict(),
@@ -307,6 +325,7 @@ def save_checkpoint(path: Path, model: PolicyNet, optim: SharedAdam, steps: int,
         "net": dataclasses.asdict(cfg.net_config()),
         "train": dataclasses.asdict(cfg),
         **({"imitation": imitation} if imitation else {}),
+        **({"recent_score": score} if score is not None else {}),
     }
     atomic_write(path, lambda p: torch.save(payload, p))  # a crash never leaves half a checkpoint
 
@@ -330,7 +349,7 @@ def check_same_net(source: str, theirs: NetConfig, cfg: TrainConfig) -> None:
 def train(cfg: TrainConfig) -> Path:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    ckpt = out / "checkpoint.pt"
+    ckpt, best_ckpt = out / "checkpoint.pt", out / "best.pt"
     model = make_net(cfg.net_config())
     optim = SharedAdam(model.parameters(), cfg.lr)
     start, imitation = 0, None
@@ -349,6 +368,7 @@ def train(cfg: TrainConfig) -> Path:
         start = int(data["steps"])
         imitation = data.get("imitation")
         print(f"starting from the weights of {cfg.init_from} ({start} steps), fresh optimiser")
+    best_score = float(load_checkpoint(best_ckpt)["recent_score"]) if best_ckpt.exists() else -math.inf
     model.share_memory()
     for st in optim.state.values():
         for v in st.values():
@@ -386,7 +406,7 @@ def train(cfg: TrainConfig) -> Path:
             while not stats.empty():
                 recent.append(stats.get())
                 episodes += 1
-            recent = recent[-100:]
+            recent = recent[-RECENT_EPISODES:]
             steps = counter.value
             if steps != last:  # one row per tick with progress; episode figures once some ended
                 sr = 100 * float(np.mean([r[3] for r in recent])) if recent else math.nan
@@ -402,8 +422,12 @@ def train(cfg: TrainConfig) -> Path:
             bar.update(steps - last)
             last = steps
             if steps >= next_ckpt:
+                score = recent_score(recent, cfg.policy)
                 with lock:
                     save_checkpoint(ckpt, model, optim, counter.value, cfg, imitation)
+                    if score is not None and score > best_score:
+                        save_checkpoint(best_ckpt, model, optim, counter.value, cfg, imitation, score)
+                        best_score = score
                 next_ckpt += cfg.checkpoint_every
         for p in procs:
             p.join()
@@ -414,6 +438,8 @@ def train(cfg: TrainConfig) -> Path:
     tb.close()
     plot_curve(log_path, out / "learning_curve.png")
     print(f"{counter.value} steps in {time.monotonic() - t0:.0f} s; checkpoint {ckpt}; log {log_path}")
+    if best_ckpt.exists():
+        print(f"best weights so far: {best_ckpt} (recent {'FCR' if cfg.policy == 'e' else 'SR'} {best_score:.1f} %)")
     return ckpt
 
 

@@ -124,6 +124,29 @@ def test_training_entry_point_tiny_budget_and_resume(tmp_path, policy):
     assert r.returncode != 0 and "rgb_norm=True; pass --rgb-norm" in r.stderr  # a checkpoint continues only as the network it is
 
 
+def test_recent_score_ranks_only_a_full_window():
+    from agents.train import RECENT_EPISODES, recent_score
+
+    episodes = [(0, 1.0, 10, i % 4 == 0, 0.5) for i in range(RECENT_EPISODES)]
+    assert recent_score(episodes[:-1], "g") is None  # too few to rank weights by
+    assert recent_score(episodes, "g") == 25.0
+    assert recent_score(episodes, "e") == 50.0  # AION-e is ranked by FCR, not SR
+
+
+def test_training_keeps_the_best_weights_across_resumes(tmp_path):
+    out = tmp_path / "best-run"
+    cmd = [sys.executable, "-m", "agents.train", "--policy", "g", "--workers", "1", "--rollout", "8", "--max-episode-steps", "2",
+           "--checkpoint-every", "40", "--out", str(out)]
+    r = subprocess.run([*cmd, "--total-steps", "320"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    first = load_checkpoint(out / "best.pt")
+    assert 0 <= first["recent_score"] <= 100 and first["steps"] <= load_checkpoint(out / "checkpoint.pt")["steps"]
+    assert "best weights so far" in r.stdout
+    r = subprocess.run([*cmd, "--total-steps", "480"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert load_checkpoint(out / "best.pt")["recent_score"] >= first["recent_score"]  # a resumed run never keeps worse weights
+
+
 def test_evaluate_entry_point_tiny(tmp_path):
     r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--tables", "2,3", "--checkpoints", str(tmp_path / "none"),
                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
