@@ -12,7 +12,8 @@ into the existing table (two policies' 600 episodes each took 12 min on 2 cores,
 Table 3: AION-g against its ablations (checkpoints/ablations/aion-g-no-*.pt, made with
 `make train-g ARGS="--no-input bbox"` or `ARGS="--no-reward parent"`; each row is named from
 what its checkpoint was trained without: w/o f_bbox, w/o R_parent), same episodes, 18/4; with --tables 3 alone,
---only aion-g-no-dist evaluates just that ablation and merges its row into table3.
+--only aion-g-no-dist evaluates just that ablation and merges its row into table3;
+--tables 2,3 --only aion-g evaluates AION-g once and replaces its row in both tables.
 Table 4: FCR/CR of AION-e against the goal policies in the held-out houses,
 150 steps, the target set to a class absent from the house (paper: 5 runs
 per house; --quick: 2), in dynamic mode as the paper's IsaacSim runs
@@ -318,11 +319,13 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
     ablations = sorted((args.checkpoints / "ablations").glob("aion-g-no-*.pt")) if 3 in args.tables else []
     g_path = args.checkpoints / "aion-g.pt"
     with_g = g_path.exists()
-    if ablations and args.only and 2 not in args.tables:  # re-evaluate some ablations, keep the other rows
-        if bad := sorted(set(args.only) - {p.stem for p in ablations} - {"aion-g"}):
+    merge3 = bool(args.only) and bool(ablations)  # re-evaluate some rows of Table 3, keep the others
+    if merge3:
+        # with Table 2 beside it, --only names Table 2 stems: AION-g, once evaluated there, is replaced in both tables
+        if 2 not in args.tables and (bad := sorted(set(args.only) - {p.stem for p in ablations} - {"aion-g"})):
             raise SystemExit(f"--only {','.join(bad)}: no such ablation in {args.checkpoints / 'ablations'}; valid: aion-g,{','.join(p.stem for p in ablations)}")
         ablations, with_g = [p for p in ablations if p.stem in args.only], with_g and "aion-g" in args.only
-    if ablations:
+    if ablations or (merge3 and with_g):
         todo: list[Path | None] = [*([g_path] if g_results is None and with_g else []), *ablations]
         done = run_jobs(todo, episodes, args.jobs, args.goal_motion)
         if g_results is not None:
@@ -334,9 +337,11 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
                 continue
             ablation_rows += split_rows(ablation_label(load_policy(path), path), res, ("18/4",))
         stem3 = ("table3_quick" if quick else "table3") + MOTION_SUFFIX[args.goal_motion]
-        if args.only and 2 not in args.tables:
+        if merge3:
             ablation_rows = merge_rows(read_rows(args.out / f"{stem3}.csv"), ablation_rows)
         write_split_table(ablation_rows, args.out, stem3, "Table 3 format: ablations of AION-g's inputs and reward terms (18/4)", goal_note(args))
+    elif merge3:
+        print(f"--only {','.join(args.only)} names no ablation and not aion-g: Table 3 left as it is")
     elif 3 in args.tables:
         print(f"no ablation checkpoints in {args.checkpoints / 'ablations'}: Table 3 skipped "
               "(train e.g. `make train-g ARGS=\"--no-input bbox\"`, then `python scripts/export_checkpoint.py "

@@ -293,6 +293,11 @@ def test_table3_from_an_ablation_checkpoint(tmp_path):
     (tmp_path / "table3_quick.csv").write_text((tmp_path / "table3_quick.csv").read_text().replace("w/o f_bbox", "w/o f_bbox earlier run"))
     md = table3("--only", "aion-g-no-parent-reward")
     assert "w/o f_bbox earlier run (" in md and "w/o R_parent (" in md and md.count("w/o f_bbox") == 1
+    train("--split", "18/4", "run-g")  # --tables 2,3 --only aion-g: evaluated once, its row replaced in both tables
+    shutil.copy(tmp_path / "run-g" / "checkpoint.pt", ckpts / "aion-g.pt")
+    md = table3("--tables", "2,3", "--only", "aion-g")
+    assert "| AION-g (" in md and "w/o f_bbox earlier run (" in md and "w/o R_parent (" in md
+    assert "| AION-g (" in (tmp_path / "table2_quick.md").read_text()
 
 
 def test_evaluate_runs_table5_beside_the_others(tmp_path):
