@@ -61,9 +61,10 @@ sweep: $(STAMP)  ## episodes at 0-800 ms injected latency, lockstep on the sim c
 swap: $(STAMP)  ## start another policy instance into a running stack (NS=... ZENOH=tcp/127.0.0.1:7447)
 	$(PY) -m services.policy --instance policy-$$$$ $(if $(NS),--ns $(NS)) $(if $(ZENOH),--connect $(ZENOH))
 
-bench: $(STAMP)  ## simulator throughput and stack latency against their references
+bench: $(STAMP)  ## simulator throughput, stack latency and lockstep speed against their references
 	$(PY) bench/sim_throughput.py
 	$(PY) bench/stack_latency.py
+	$(PY) bench/lockstep_speed.py
 
 stats: $(STAMP)  ## difficulty statistics of the generated rooms and houses
 	$(PY) -m sim.stats

@@ -141,23 +141,22 @@ def test_malformed_burst_on_every_key_is_dropped(stack):
 
 def _lockstep_episode(tmp_path, run, delay_ms):
     spec = StackSpec(clock="sim", log_dir=tmp_path / f"logs{run}", extra={"policy": ["--inject-delay-ms", str(delay_ms), "--inject-jitter-ms", "20", "--inject-seed", "3"]})
-    t0 = time.monotonic()
     with Stack(spec) as st:
         waiter = st.results()
         actions = st.node.subscribe(K.actions(st.spec.ns), Action, latest=False)
         ack = st.command(EpisodeCommand(header=st.node.header("c"), command="reset", scene_id=SCENE, target_class=TARGET, seed=5, max_steps=30))
         res = waiter.wait(ack.episode_id, 120)
         stamps_ns = [a.frame_stamp_ns for a in actions.poll() if a.episode_id == ack.episode_id]
-    return res, time.monotonic() - t0, stamps_ns
+    return res, stamps_ns
 
 
-def test_lockstep_same_seed_same_latency_same_episode_faster_than_real_time(tmp_path):
-    a, wall_a, stamps_ns = _lockstep_episode(tmp_path, 0, 200)
-    b, _, _ = _lockstep_episode(tmp_path, 1, 200)
+def test_lockstep_same_seed_same_latency_same_episode(tmp_path):
+    a, stamps_ns = _lockstep_episode(tmp_path, 0, 200)
+    b, _ = _lockstep_episode(tmp_path, 1, 200)
     fields = ("success", "steps", "move_steps", "collisions", "path_length_m", "fcr", "reason")
     assert [getattr(a, f) for f in fields] == [getattr(b, f) for f in fields]
     assert a.move_steps > 0 or a.path_length_m >= 0
-    assert wall_a < 30 * 0.5  # 15 s of sim time (plus start-up) took less wall time
+    # how much faster than real time lockstep flies is a figure: bench/lockstep_speed.py
     # each action answers a frame captured a whole 0.5 s hold after the last one's: the 2.7 Hz cap alone would allow 0.37 s
     gaps_s = np.diff(stamps_ns) / 1e9
     assert len(gaps_s) >= 10 and gaps_s.min() >= 0.5 - 1e-6, gaps_s
