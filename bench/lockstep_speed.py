@@ -23,9 +23,9 @@ import numpy as np
 
 from aion_msgs import EpisodeCommand
 from services.stack import Stack, StackSpec
+from sim.drone import ACTION_HOLD_S
 
 SCENE, TARGET, SEED = "Beechwood", "Laptop", 5
-ACTION_HOLD_S = 0.5
 REF_REALTIME_FACTOR = 1.0
 
 
