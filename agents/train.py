@@ -22,6 +22,7 @@ import math
 import os
 import signal
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -305,13 +306,22 @@ RECENT_EPISODES = 100
 """Episodes behind the recent SR / FCR of the progress bar, progress.csv and best.pt."""
 
 
+def recent_means(recent: list[tuple]) -> dict[str, float]:
+    """Means over the episodes given: sr and fcr in percent, return, length; nan where none (fcr: AION-e only).
+    Episode stats are (worker, return, length, success, fcr in 0..1)."""
+    cols = np.asarray([r[1:5] for r in recent], dtype=float).reshape(-1, 4)
+    with warnings.catch_warnings():  # no episodes yet, or no FCR (AION-g): nan, not a warning
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ret, length, sr, fcr = np.nanmean(cols, axis=0)
+    return {"sr": 100 * float(sr), "return": float(ret), "length": float(length), "fcr": 100 * float(fcr)}
+
+
 def recent_score(recent: list[tuple], policy: str) -> float | None:
     """best.pt's criterion in percent: SR (g) or FCR (e) over the last RECENT_EPISODES episodes;
     None until the window is full, since a few episodes are too noisy to rank weights by."""
     if len(recent) < RECENT_EPISODES:
         return None
-    column = 4 if policy == "e" else 3  # episode stats: (worker, return, length, success, fcr in 0..1)
-    return 100 * float(np.nanmean([r[column] for r in recent[-RECENT_EPISODES:]]))
+    return recent_means(recent[-RECENT_EPISODES:])["fcr" if policy == "e" else "sr"]
 
 
 def save_checkpoint(path: Path, model: PolicyNet, optim: SharedAdam, steps: int, cfg: TrainConfig, imitation: dict | None = None,
@@ -409,10 +419,9 @@ def train(cfg: TrainConfig) -> Path:
             recent = recent[-RECENT_EPISODES:]
             steps = counter.value
             if steps != last:  # one row per tick with progress; episode figures once some ended
-                sr = 100 * float(np.mean([r[3] for r in recent])) if recent else math.nan
-                ret = float(np.mean([r[1] for r in recent])) if recent else math.nan
-                length = float(np.mean([r[2] for r in recent])) if recent else math.nan
-                fcr = float(np.nanmean([r[4] for r in recent])) if recent and cfg.policy == "e" else math.nan
+                m = recent_means(recent)
+                sr, ret, length = m["sr"], m["return"], m["length"]
+                fcr = m["fcr"] / 100 if cfg.policy == "e" else math.nan  # progress.csv keeps FCR in 0..1
                 bar.set_postfix(sr=f"{sr:.0f}%", ret=f"{ret:.2f}", eps=episodes)
                 w.writerow([steps, round(time.monotonic() - t0, 1), episodes, round(sr, 2), round(ret, 4), round(length, 1), round(fcr, 4)])
                 f.flush()

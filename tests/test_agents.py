@@ -133,6 +133,16 @@ def test_recent_score_ranks_only_a_full_window():
     assert recent_score(episodes, "e") == 50.0  # AION-e is ranked by FCR, not SR
 
 
+def test_recent_means_are_nan_without_episodes_or_fcr():
+    import math
+
+    from agents.train import recent_means
+
+    assert all(math.isnan(v) for v in recent_means([]).values())  # the first ticks, before any episode ends
+    m = recent_means([(0, 2.0, 10, True, math.nan), (1, 0.0, 30, False, math.nan)])  # AION-g reports no FCR
+    assert (m["sr"], m["return"], m["length"]) == (50.0, 1.0, 20.0) and math.isnan(m["fcr"])
+
+
 def test_training_keeps_the_best_weights_across_resumes(tmp_path):
     out = tmp_path / "best-run"
     cmd = [sys.executable, "-m", "agents.train", "--policy", "g", "--workers", "1", "--rollout", "8", "--max-episode-steps", "2",
