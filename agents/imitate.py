@@ -1,6 +1,6 @@
 """Behaviour cloning of a teacher explorer into AION-e (not in the paper): the shipped AION-e, or a warm start for A3C.
 
-    python -m agents.imitate [--teacher oracle] [--rounds 5] [--episodes 40] [--out runs/imitate-e]
+    python -m agents.imitate [--teacher oracle] [--rounds 7] [--episodes 40] [--out runs/imitate-e]
     python -m agents.train --policy e --init-from runs/imitate-e/checkpoint.pt --coverage-per-m2 3 --motion dynamic
 
 Why: from scratch, A3C at this machine's budget settles AION-e on one fixed
@@ -16,20 +16,30 @@ probability 1 - beta) and the teacher labels every state it reaches, so the
 student also learns to recover from its own mistakes. Greedy rollouts visit
 the states the greedy tables see, such as the loops an argmax policy falls
 into (greedy validation FCR 53.4 against 29.6 after sampled rollouts;
-README, "AION-e"). The loss is the cross-entropy to the teacher's action plus the
+README, "AION-e"); seven rounds beat five (55.1 against 49.6 on 32 validation
+runs). The loss is the cross-entropy to the teacher's action plus the
 critic's error on the discounted r_e return of the flown episode, so the
 critic A3C starts from is not random. The checkpoint has the training format
 (steps 0: no A3C step yet) with what was imitated under "imitation"; it is
-rewritten after every round, so a stopped run keeps its last student
-(``--init-from`` continues it, on new data: the aggregated episodes are not kept).
+rewritten after every round, so a stopped run keeps its last student. Each
+round's episodes are kept beside it (data/round<N>.npz, about 10 MB a round),
+so ``--init-from`` continues the aggregation over sessions: every earlier round
+is trained on again, as in one long run (a checkpoint without its data
+continues on new data only, which validated worse: README, "AION-e").
+
+Beside another job on few cores, run it with OMP_NUM_THREADS=1: torch's intra-op
+threads then stop fighting for the cores (a round's fit ran about 10x faster so here).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import shutil
 import time
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -143,6 +153,47 @@ def save(path: Path, net: PolicyNet, cfg: TrainConfig, imitation: dict) -> Path:
     return atomic_write(path, lambda p: torch.save(payload, p))
 
 
+def round_file(folder: Path, rnd: int) -> Path:
+    return folder / "data" / f"round{rnd:02d}.npz"
+
+
+def save_round(folder: Path, rnd: int, episodes: list[dict[str, np.ndarray]]) -> Path:
+    """One round's episodes as plain arrays (no pickle), written atomically; named <episode>.<field>."""
+    arrays = {f"{i:04d}.{k}": v for i, e in enumerate(episodes) for k, v in e.items()}
+
+    def write(p: Path) -> None:
+        with open(p, "wb") as f:  # a file object: numpy would append .npz to the temporary name
+            savez: Any = np.savez_compressed  # its typed signature reads **arrays as its allow_pickle flag
+            savez(f, allow_pickle=False, **arrays)
+
+    return atomic_write(round_file(folder, rnd), write)
+
+
+def load_round(path: Path) -> list[dict[str, np.ndarray]]:
+    with np.load(path, allow_pickle=False) as z:
+        episodes: dict[str, dict[str, np.ndarray]] = {}
+        for name in z.files:
+            i, k = name.split(".", 1)
+            episodes.setdefault(i, {})[k] = z[name]
+    return [episodes[i] for i in sorted(episodes)]
+
+
+def earlier_data(source: Path, rounds: list[int], out: Path) -> list[dict[str, np.ndarray]]:
+    """The aggregated episodes of the rounds a checkpoint was trained on, copied into ``out`` when it is another
+    folder (so that one continues in turn); empty, with a message, when some round's file is missing."""
+    missing = [r for r in rounds if not round_file(source, r).exists()]
+    if missing:
+        print(f"no episodes of rounds {missing} under {source / 'data'}: continuing on new data only", flush=True)
+        return []
+    data = []
+    for r in rounds:
+        src = round_file(source, r)
+        if source.resolve() != out.resolve():
+            atomic_write(round_file(out, r), partial(shutil.copyfile, src))
+        data += load_round(src)
+    return data
+
+
 def continue_from(path: Path, net: PolicyNet, cfg: TrainConfig) -> dict:
     """Load an imitation checkpoint's weights into ``net``; its imitation record, to extend."""
     if not path.exists():
@@ -159,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agents.imitate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--teacher", choices=sorted(TEACHERS), default="oracle",
                     help="scripted (the student's own inputs) or oracle (privileged frontier explorer, agents/oracle.py) (default %(default)s)")
-    ap.add_argument("--rounds", type=int, default=5, help="data rounds: the first flown by the teacher, the rest DAgger (default %(default)s)")
+    ap.add_argument("--rounds", type=int, default=7, help="data rounds: the first flown by the teacher, the rest DAgger (default %(default)s)")
     ap.add_argument("--episodes", type=int, default=40, help="150-step episodes per round, in training houses (default %(default)s)")
     ap.add_argument("--epochs", type=int, default=3, help="passes over all data after each round (default %(default)s)")
     ap.add_argument("--beta", type=float, default=0.3, help="DAgger rounds: chance the teacher's action is flown (default %(default)s)")
@@ -196,23 +247,26 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(str(e))
     env, _ = make_env(cfg, 0)
     teacher = make_teacher(args.teacher, env)
-    data: list[dict[str, np.ndarray]] = []
+    data = earlier_data(args.init_from.parent, [r["round"] for r in before["rounds"]], args.out) if args.init_from else []
     history = []
     t0 = time.monotonic()
+    flown = 0
     first = len(before["rounds"])  # rounds already imitated; new ones get new episode seeds
     for rnd in range(first, first + args.rounds):
         student, beta = (None, 1.0) if rnd == 0 else (net, args.beta)
         net.eval()
         fresh = [fly(env, teacher, student, beta, args.seed * 100_000 + rnd * 1000 + i, keys, net_cfg.n_actions, rng, args.greedy)
                  for i in tqdm(range(args.episodes), desc=f"round {rnd} ({'teacher' if student is None else 'DAgger'})", unit="ep")]
+        save_round(args.out, rnd, fresh)  # before the checkpoint that counts this round
         data += fresh
+        flown += sum(len(e["label"]) for e in fresh)
         net.train()
         loss, acc = fit(net, data, keys, args.epochs, args.batch, args.lr, cfg.gamma, cfg.value_coef, rng)
         fcr = float(np.mean([e["fcr"] for e in fresh])) * 100
         history.append({"round": rnd, "fcr_flown": fcr, "cross_entropy": loss, "label_accuracy": acc, "episodes": len(data)})
         print(f"round {rnd}: flown FCR {fcr:.1f} %, {len(data)} episodes, cross-entropy {loss:.3f}, label accuracy {100 * acc:.1f} %", flush=True)
         imitation = {"teacher": TEACHERS[args.teacher], "rounds": before["rounds"] + history,
-                     "env_steps": before["env_steps"] + sum(len(e["label"]) for e in data), "beta": args.beta, "greedy": args.greedy,
+                     "env_steps": before["env_steps"] + flown, "beta": args.beta, "greedy": args.greedy,
                      "motion": args.motion, "wall_s": round(before["wall_s"] + time.monotonic() - t0, 1)}
         path = save(args.out / "checkpoint.pt", net, cfg, imitation)  # every round: a stopped run keeps its last student
     env.close()

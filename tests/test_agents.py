@@ -346,6 +346,10 @@ def test_imitation_learns_a_teacher_and_hands_over_to_a3c(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     more = load_checkpoint(tmp_path / "bc2" / "checkpoint.pt")["imitation"]
     assert more["env_steps"] == 450 and [x["round"] for x in more["rounds"]] == [0, 1, 2]  # the record grows, the rounds go on
+    assert more["rounds"][-1]["episodes"] == 3  # round 2 trained on rounds 0 and 1 again: the aggregation went on
+    assert sorted(f.name for f in (tmp_path / "bc2" / "data").iterdir()) == ["round00.npz", "round01.npz", "round02.npz"]
+    first = imitate.load_round(tmp_path / "bc" / "data" / "round00.npz")[0]
+    assert first["rgb"].shape == (150, 64, 64, 3) and first["label"].shape == (150,)  # kept whole, as flown
     r = subprocess.run([sys.executable, "-m", "agents.train", "--policy", "e", "--init-from", str(tmp_path / "bc" / "checkpoint.pt"), "--motion", "dynamic",
                         "--coverage-per-m2", "1", "--workers", "1", "--rollout", "8", "--total-steps", "8", "--out", str(tmp_path / "rl")],
                        capture_output=True, text=True, timeout=600)
