@@ -50,28 +50,33 @@ from sim.envs import MOTIONS
 
 from .files import atomic_write
 from .networks import NetConfig, PolicyNet, make_net, obs_keys, obs_to_tensors
-from .oracle import OracleExplorer
+from .oracle import GoalOracle, OracleExplorer
 from .scripted import ScriptedPolicy
 from .train import TrainConfig, check_same_net, load_checkpoint, make_env
 
 EPISODE_STEPS = 150
-TEACHERS = {"scripted": "scripted explorer", "oracle": "oracle explorer"}
+TEACHERS = {"scripted": "scripted explorer", "oracle": "oracle explorer", "geodesic": "geodesic oracle"}
+POLICY_TEACHERS = {"e": ("oracle", "scripted"), "g": ("geodesic",)}
+"""Which teachers can teach which policy; the first is the default."""
+POLICY_DEFAULTS = {"e": {"motion": "dynamic", "episodes": 40}, "g": {"motion": "discrete", "episodes": 200}}
+"""AION-e flies as Table 4 evaluates it; AION-g as Table 2 does (its episodes are 2-50 steps, so more of them)."""
 
 
-def make_teacher(name: str, env) -> ScriptedPolicy | OracleExplorer:  # noqa: ANN001
-    """scripted: reads only f_ROI and f_dist, as the student; oracle: privileged (agents/oracle.py)."""
+def make_teacher(name: str, env) -> ScriptedPolicy | OracleExplorer | GoalOracle:  # noqa: ANN001
+    """scripted: reads only f_ROI and f_dist, as the student; oracle, geodesic: privileged (agents/oracle.py)."""
     if name == "scripted":
         return ScriptedPolicy(allow_done=False)
-    if name == "oracle":
-        oracle = OracleExplorer()
-        oracle.attach(env)
-        return oracle
+    if name in ("oracle", "geodesic"):
+        teacher = OracleExplorer() if name == "oracle" else GoalOracle()
+        teacher.attach(env)
+        return teacher
     raise ValueError(f"teacher {name!r} unknown; valid: {sorted(TEACHERS)}")
 
 
-def fly(env, teacher: ScriptedPolicy | OracleExplorer, student: PolicyNet | None, beta: float, seed: int, keys: tuple[str, ...],  # noqa: ANN001
+def fly(env, teacher: ScriptedPolicy | OracleExplorer | GoalOracle, student: PolicyNet | None, beta: float, seed: int, keys: tuple[str, ...],  # noqa: ANN001
         n_actions: int, rng: np.random.Generator, greedy: bool = False) -> dict[str, np.ndarray]:
-    """One 150-step episode: observations, the teacher's labels, the actions taken, rewards, final FCR."""
+    """One episode (150 steps exploring; goal-reaching until Done or 50 steps): observations, the teacher's
+    labels, the actions taken, rewards, the final FCR and success."""
     obs, _ = env.reset(seed=seed)
     teacher.reset()
     state = student.initial_state() if student is not None else None
@@ -97,6 +102,7 @@ def fly(env, teacher: ScriptedPolicy | OracleExplorer, student: PolicyNet | None
             break
     out = {k: np.stack(v) for k, v in rec.items()}
     out["fcr"] = np.array(info.get("fcr", np.nan))
+    out["success"] = np.array(bool(info.get("success", False)))
     return out
 
 
@@ -121,23 +127,29 @@ def fit(net: PolicyNet, episodes: list[dict[str, np.ndarray]], keys: tuple[str, 
         total, hits, n = 0.0, 0, 0
         for i in range(0, len(order), batch):
             idx = order[i : i + batch]
-            steps = min(len(episodes[j]["label"]) for j in idx)
+            lengths = np.array([len(episodes[j]["label"]) for j in idx])
             state = net.initial_state(len(idx))
-            for t0 in range(0, steps, chunk):
+            for t0 in range(0, int(lengths.max()), chunk):
                 state = (state[0].detach(), state[1].detach())
                 loss = torch.zeros(())
-                for t in range(t0, min(t0 + chunk, steps)):
-                    obs = {k: torch.from_numpy(np.stack([episodes[j][k][t] for j in idx])) for k in keys}
-                    prev = torch.from_numpy(np.array([episodes[j]["prev_action"][t] for j in idx]))
+                for t in range(t0, min(t0 + chunk, int(lengths.max()))):
+                    # an episode that has ended repeats its last step, masked out: goal-reaching episodes
+                    # differ in length and their last label (Done) is the one that matters most
+                    at = np.minimum(t, lengths - 1)
+                    live = torch.from_numpy((t < lengths).astype(np.float32))
+                    rows = list(zip(idx, at, strict=True))
+                    obs = {k: torch.from_numpy(np.stack([episodes[j][k][i] for j, i in rows])) for k in keys}
+                    prev = torch.from_numpy(np.array([episodes[j]["prev_action"][i] for j, i in rows]))
                     logits, value, state = net(obs, prev, state)
-                    label = torch.from_numpy(np.array([episodes[j]["label"][t] for j in idx]))
-                    ret = torch.from_numpy(np.array([returns[j][t] for j in idx], np.float32))
-                    ce = nn.functional.cross_entropy(logits, label, reduction="sum")
+                    label = torch.from_numpy(np.array([episodes[j]["label"][i] for j, i in rows]))
+                    ret = torch.from_numpy(np.array([returns[j][i] for j, i in rows], np.float32))
+                    ce = (nn.functional.cross_entropy(logits, label, reduction="none") * live).sum()
                     # returns run to +-100: Huber keeps the critic from drowning the labels
-                    loss = loss + ce + value_coef * nn.functional.smooth_l1_loss(value, ret, reduction="sum")
+                    huber = (nn.functional.smooth_l1_loss(value, ret, reduction="none") * live).sum()
+                    loss = loss + ce + value_coef * huber
                     total += float(ce.detach())
-                    hits += int((logits.argmax(1) == label).sum())
-                    n += len(idx)
+                    hits += int(((logits.argmax(1) == label).float() * live).sum())
+                    n += int(live.sum())
                 opt.zero_grad()
                 (loss / (chunk * len(idx))).backward()
                 nn.utils.clip_grad_norm_(net.parameters(), 50.0)
@@ -155,6 +167,11 @@ def save(path: Path, net: PolicyNet, cfg: TrainConfig, imitation: dict) -> Path:
 
 def round_file(folder: Path, rnd: int) -> Path:
     return folder / "data" / f"round{rnd:02d}.npz"
+
+
+def student_file(folder: Path, rnd: int) -> Path:
+    """The student after round ``rnd``: which round generalises best is found by validation, not known ahead."""
+    return folder / "students" / f"round{rnd:02d}.pt"
 
 
 def save_round(folder: Path, rnd: int, episodes: list[dict[str, np.ndarray]]) -> Path:
@@ -208,31 +225,45 @@ def continue_from(path: Path, net: PolicyNet, cfg: TrainConfig) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agents.imitate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--teacher", choices=sorted(TEACHERS), default="oracle",
-                    help="scripted (the student's own inputs) or oracle (privileged frontier explorer, agents/oracle.py) (default %(default)s)")
+    ap.add_argument("--policy", choices=sorted(POLICY_TEACHERS), default="e",
+                    help="e: AION-e in the training houses; g: AION-g in the training rooms, seen classes only (default %(default)s)")
+    ap.add_argument("--teacher", choices=sorted(TEACHERS), default=None,
+                    help="e: oracle (privileged frontier explorer, agents/oracle.py; default) or scripted (the student's own inputs); "
+                         "g: geodesic (privileged shortest path to a pose Done succeeds from; default)")
     ap.add_argument("--rounds", type=int, default=7, help="data rounds: the first flown by the teacher, the rest DAgger (default %(default)s)")
-    ap.add_argument("--episodes", type=int, default=40, help="150-step episodes per round, in training houses (default %(default)s)")
+    ap.add_argument("--episodes", type=int, default=None, help="episodes per round (default: e 40 of 150 steps, g 200 of up to 50)")
+    ap.add_argument("--split", default="18/4", help="g: seen/unseen split; only seen classes are targets (default %(default)s)")
+    ap.add_argument("--start-geodesic-m", default="", help="g: starts only this far (lo,hi m) from a success pose, as agents.train (default: uniform)")
     ap.add_argument("--epochs", type=int, default=3, help="passes over all data after each round (default %(default)s)")
     ap.add_argument("--beta", type=float, default=0.3, help="DAgger rounds: chance the teacher's action is flown (default %(default)s)")
     ap.add_argument("--greedy", action=argparse.BooleanOptionalAction, default=True,
                     help="DAgger rounds fly the student's most likely action (as the tables evaluate it) instead of a sampled one (default %(default)s)")
     ap.add_argument("--batch", type=int, default=4, help="episodes per gradient step (default %(default)s)")
     ap.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default %(default)s)")
-    ap.add_argument("--motion", choices=MOTIONS, default="dynamic", help="how actions fly (default %(default)s)")
-    ap.add_argument("--coverage-per-m2", type=float, default=1.0, help="R_cov weight of the r_e the critic is fitted to, as in agents.train (default %(default)s)")
+    ap.add_argument("--motion", choices=MOTIONS, default=None, help="how actions fly (default: e dynamic, as Table 4; g discrete, as Table 2)")
+    ap.add_argument("--coverage-per-m2", type=float, default=1.0, help="e: R_cov weight of the r_e the critic is fitted to, as in agents.train (default %(default)s)")
     ap.add_argument("--dist-bearing", action="store_true", help="f_dist encoder that keeps the sectors' order (see agents.networks.NetConfig)")
     ap.add_argument("--init-from", type=Path, default=None,
                     help="an imitation checkpoint to continue: its weights and record are kept, and every round is a DAgger round")
     ap.add_argument("--seed", type=int, default=0, help="episode and initialisation seed (default %(default)s)")
-    ap.add_argument("--out", type=Path, default=Path("runs/imitate-e"), help="folder for checkpoint.pt (default %(default)s)")
+    ap.add_argument("--out", type=Path, default=None, help="folder for checkpoint.pt (default runs/imitate-<policy>)")
     args = ap.parse_args(argv)
+    args.teacher = args.teacher or POLICY_TEACHERS[args.policy][0]
+    if args.teacher not in POLICY_TEACHERS[args.policy]:
+        ap.error(f"--teacher {args.teacher} cannot teach --policy {args.policy}; valid: {list(POLICY_TEACHERS[args.policy])}")
+    for name, value in POLICY_DEFAULTS[args.policy].items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    args.out = args.out or Path(f"runs/imitate-{args.policy}")
     for name in ("rounds", "episodes", "epochs", "batch"):
         if getattr(args, name) < 1:
             ap.error(f"--{name} {getattr(args, name)} must be >= 1")
     if not 0.0 <= args.beta <= 1.0:
         ap.error(f"--beta {args.beta} must be in [0, 1]")
     try:
-        cfg = TrainConfig(policy="e", motion=args.motion, coverage_per_m2=args.coverage_per_m2, dist_bearing=args.dist_bearing, seed=args.seed, out=str(args.out))
+        per_policy = ({"coverage_per_m2": args.coverage_per_m2} if args.policy == "e" else
+                      {"split": args.split, "start_geodesic_m": args.start_geodesic_m})
+        cfg = TrainConfig(policy=args.policy, motion=args.motion, dist_bearing=args.dist_bearing, seed=args.seed, out=str(args.out), **per_policy)
     except ValueError as e:
         ap.error(str(e))
     torch.manual_seed(args.seed)
@@ -262,17 +293,20 @@ def main(argv: list[str] | None = None) -> int:
         flown += sum(len(e["label"]) for e in fresh)
         net.train()
         loss, acc = fit(net, data, keys, args.epochs, args.batch, args.lr, cfg.gamma, cfg.value_coef, rng)
-        fcr = float(np.mean([e["fcr"] for e in fresh])) * 100
-        history.append({"round": rnd, "fcr_flown": fcr, "cross_entropy": loss, "label_accuracy": acc, "episodes": len(data)})
-        print(f"round {rnd}: flown FCR {fcr:.1f} %, {len(data)} episodes, cross-entropy {loss:.3f}, label accuracy {100 * acc:.1f} %", flush=True)
+        metric, value = ("fcr", "FCR") if args.policy == "e" else ("success", "SR")
+        flown_pct = float(np.mean([e[metric] for e in fresh])) * 100
+        history.append({"round": rnd, ("fcr_flown" if metric == "fcr" else "sr_flown"): flown_pct, "cross_entropy": loss,
+                        "label_accuracy": acc, "episodes": len(data)})
+        print(f"round {rnd}: flown {value} {flown_pct:.1f} %, {len(data)} episodes, cross-entropy {loss:.3f}, label accuracy {100 * acc:.1f} %", flush=True)
         imitation = {"teacher": TEACHERS[args.teacher], "rounds": before["rounds"] + history,
                      "env_steps": before["env_steps"] + flown, "beta": args.beta, "greedy": args.greedy,
                      "motion": args.motion, "wall_s": round(before["wall_s"] + time.monotonic() - t0, 1)}
         path = save(args.out / "checkpoint.pt", net, cfg, imitation)  # every round: a stopped run keeps its last student
+        atomic_write(student_file(args.out, rnd), partial(shutil.copyfile, path))  # rounds are picked by validation
     env.close()
+    same = (f" --coverage-per-m2 {args.coverage_per_m2:g}" if args.policy == "e" else f" --split {args.split}") + (" --dist-bearing" if args.dist_bearing else "")
     print(f"wrote {path} ({imitation['env_steps']} imitation steps, {imitation['wall_s']:.0f} s); "
-          f"continue with: python -m agents.train --policy e --init-from {path} --motion {args.motion} --coverage-per-m2 {args.coverage_per_m2:g}"
-          + (" --dist-bearing" if args.dist_bearing else ""))
+          f"continue with: python -m agents.train --policy {args.policy} --init-from {path} --motion {args.motion}{same}")
     return 0
 
 

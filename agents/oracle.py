@@ -1,4 +1,4 @@
-"""A privileged explorer: frontier exploration on the simulator's own maps.
+"""Privileged teachers on the simulator's own maps: an explorer (frontiers) and a goal-reacher (geodesics).
 
 It reads what no drone has: the true free-space lattice (``env.grid``), the
 coverage map FCR is computed from (``env.coverage``) and the exact pose. So
@@ -24,7 +24,7 @@ import numpy as np
 from scipy.ndimage import distance_transform_edt, uniform_filter
 from scipy.sparse.csgraph import dijkstra
 
-from sim.drone import FORWARD, TURN_LEFT, TURN_RIGHT
+from sim.drone import ASCEND, DESCEND, DONE, FORWARD, TURN_LEFT, TURN_RIGHT
 from sim.navgrid import STEP_M
 
 TURN_COST_M_PER_RAD = 1.8  # dynamic mode: a step turns 12.5 deg or flies 0.4 m
@@ -126,3 +126,83 @@ class OracleExplorer:
         if abs(err) > HEADING_TOL_RAD:
             return TURN_LEFT if err > 0 else TURN_RIGHT
         return FORWARD
+
+
+class GoalOracle:
+    """Goal-reaching with the true map (privileged, a teacher for AION-g like OracleExplorer for AION-e).
+
+    Done exactly when the environment would judge it a success; otherwise it
+    flies the geodesic the environment's SPL is measured on (env.geodesic_field,
+    descending to the nearest node Done can succeed from): Ascend/Descend on a
+    vertical step, else turn toward the look-ahead waypoint and Forward. At a
+    success node it turns to the target, then closes in (or levels with it)
+    until the judge agrees. ``attach(env)`` before each run.
+    """
+
+    name = "geodesic oracle"
+    privileged = True
+
+    def __init__(self) -> None:
+        self._env: Any = None
+
+    def attach(self, env: Any) -> None:
+        """The unwrapped ObjectNavEnv whose grid, target and pose this oracle reads."""
+        self._env = env.unwrapped
+
+    def reset(self) -> None:
+        pass
+
+    def _path(self, field: np.ndarray, node: int, n: int) -> list[int]:
+        """Up to ``n`` nodes down the geodesic field from ``node`` (each the neighbour it is measured through)."""
+        graph = self._env.grid.graph
+        path = [node]
+        while len(path) <= n and field[path[-1]] > 0:
+            lo, hi = graph.indptr[path[-1]], graph.indptr[path[-1] + 1]
+            nbrs, w = graph.indices[lo:hi], graph.data[lo:hi]
+            if len(nbrs) == 0:
+                break
+            path.append(int(nbrs[np.argmin(field[nbrs] + w)]))
+        return path
+
+    def _toward(self, pos: np.ndarray, yaw: float, xyz: np.ndarray, strict: bool = False) -> int:
+        err = _wrap(math.atan2(xyz[1] - pos[1], xyz[0] - pos[0]) - yaw)
+        if abs(err) > HEADING_TOL_RAD or (strict and abs(err) > 1e-3):
+            return TURN_LEFT if err > 0 else TURN_RIGHT
+        return FORWARD
+
+    def _forward_collides(self, pos: np.ndarray, yaw: float) -> bool:
+        """Would one Forward hit something? (The simulator's own check, at the discrete step.)"""
+        return bool(self._env.world.sphere_collides(pos + STEP_M * np.array([math.cos(yaw), math.sin(yaw), 0.0])))
+
+    def act(self, obs: dict[str, np.ndarray]) -> int:
+        if self._env is None:
+            raise RuntimeError("GoalOracle needs attach(env) before act(): it reads the simulator's maps")
+        env = self._env
+        if env._judge():
+            return DONE
+        grid = env.grid
+        field = env.geodesic_field(env.world.spec.scene_id, env.target)
+        pos, yaw = np.asarray(env.motion.position_m), float(env.motion.yaw_rad)
+        node = grid.nearest_node(pos)
+        if not np.isfinite(field[node]):
+            return TURN_LEFT  # no success pose reachable from here: nothing to follow
+        if field[node] > 0:
+            path = self._path(field, node, round(LOOKAHEAD_M / STEP_M) + 1)
+            xyz = grid.node_xyz(np.array(path))
+            if abs(xyz[1, 2] - xyz[0, 2]) > STEP_M / 2:  # the next step is vertical
+                return ASCEND if xyz[1, 2] > xyz[0, 2] else DESCEND
+            horizontal = []
+            for p, q in zip(xyz[1:], xyz[:-1], strict=True):
+                if abs(p[2] - q[2]) > STEP_M / 2:
+                    break
+                horizontal.append(p)
+            far = [p for p in horizontal if np.linalg.norm(p[:2] - pos[:2]) >= LOOKAHEAD_M]
+            action = self._toward(pos, yaw, far[0] if far else horizontal[-1])
+            if action == FORWARD and self._forward_collides(pos, yaw):  # cutting a corner: head for the next node
+                action = self._toward(pos, yaw, horizontal[0], strict=True)
+            return action
+        aim = min((inst.aim_point_m for inst in env.world.spec.instances_of(env.target)), key=lambda a: np.linalg.norm(a - pos))
+        action = self._toward(pos, yaw, aim)
+        if action != FORWARD or (np.linalg.norm(aim[:2] - pos[:2]) > 0.6 and not self._forward_collides(pos, yaw)):
+            return action
+        return ASCEND if aim[2] > pos[2] else DESCEND  # facing it, close, still not judged: level with it

@@ -356,6 +356,16 @@ def check_same_net(source: str, theirs: NetConfig, cfg: TrainConfig) -> None:
         raise ValueError(f"{source} has inputs {theirs}, this run wants {ours}")
 
 
+def resume_lr(optim: torch.optim.Optimizer, lr: float, source: Path) -> None:
+    """--lr wins over the learning rate saved with the optimiser, so a long run can continue more gently
+    (A3C runs here collapsed past 125-200k steps at 1e-4); Adam's moments are kept."""
+    saved = {g["lr"] for g in optim.param_groups}
+    if saved != {lr}:
+        print(f"{source}: learning rate {', '.join(f'{x:g}' for x in sorted(saved))} -> {lr:g} (--lr)")
+    for g in optim.param_groups:
+        g["lr"] = lr
+
+
 def train(cfg: TrainConfig) -> Path:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -368,6 +378,7 @@ def train(cfg: TrainConfig) -> Path:
         check_same_net(str(ckpt), NetConfig(**data["net"]), cfg)
         model.load_state_dict(data["model"])
         optim.load_state_dict(data["optim"])
+        resume_lr(optim, cfg.lr, ckpt)
         start = int(data["steps"])
         imitation = data.get("imitation")
         print(f"resuming from {ckpt} at {start} steps")

@@ -113,10 +113,12 @@ def test_training_entry_point_tiny_budget_and_resume(tmp_path, policy):
     assert r.returncode == 0, r.stderr[-2000:]
     first = load_checkpoint(out / "checkpoint.pt")
     assert first["steps"] >= 24 and first["net"]["kind"] == policy
-    r = subprocess.run([*cmd, "--total-steps", "40"], capture_output=True, text=True, timeout=300)
+    assert first["optim"]["param_groups"][0]["lr"] == 1e-4
+    r = subprocess.run([*cmd, "--total-steps", "40", "--lr", "5e-5"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and "resuming" in r.stdout
+    assert "learning rate 0.0001 -> 5e-05" in r.stdout  # a continuation may go more gently than its start
     second = load_checkpoint(out / "checkpoint.pt")
-    assert second["steps"] > first["steps"]
+    assert second["steps"] > first["steps"] and second["optim"]["param_groups"][0]["lr"] == 5e-5
     changed = any(not torch.equal(first["model"][k], second["model"][k]) for k in first["model"])
     assert changed  # it learned something (the weights moved)
     assert (out / "progress.csv").read_text().count("\n") >= 2
@@ -455,3 +457,68 @@ def test_row_label_names_a_narrowed_start_range_and_keeps_the_row_identity():
     assert label == "MJO (w/ f_bbox) (412,345 steps, last run from starts 0.5-50 m)"
     assert model_key({"model": label, "split": "18/4"}) == model_key({"model": "MJO (w/ f_bbox) (60,009 steps)", "split": "18/4"})
     assert label_of(SimpleNamespace(name="aion-g", steps_trained=5, imitation_steps=0, start_geodesic_m="")) == "AION-g (5 steps)"
+
+
+def test_goal_oracle_reaches_the_target_on_the_shortest_path_without_collisions():
+    from agents.oracle import GoalOracle
+    from agents.train import TrainConfig, make_env
+    from sim.drone import DONE
+
+    with pytest.raises(RuntimeError, match="attach"):
+        GoalOracle().act({})
+    env, _ = make_env(TrainConfig(policy="g", start_geodesic_m="1,50"), 0)
+    oracle = GoalOracle()
+    oracle.attach(env)
+    for seed in (0, 1, 2):
+        obs, _ = env.reset(seed=seed)
+        actions = []
+        for _ in range(50):
+            actions.append(oracle.act(obs))
+            obs, _, term, trunc, info = env.step(actions[-1])
+            if term or trunc:
+                break
+        assert info["success"] and actions[-1] == DONE and info["collisions"] == 0, (seed, info)
+        assert info["path_length_m"] <= 1.3 * info["shortest_path_m"] + 0.3  # the geodesic, not a search
+    env.close()
+
+
+def test_imitation_fit_trains_every_step_of_episodes_of_different_lengths():
+    from agents import imitate
+    from agents.networks import make_net, obs_keys
+    from agents.train import TrainConfig
+
+    cfg = TrainConfig(policy="e").net_config()
+    net, keys = make_net(cfg), obs_keys(cfg)
+
+    def episode(f_dist: np.ndarray) -> dict:
+        n = len(f_dist)
+        label = np.where(f_dist < 0.5, TURN_LEFT, FORWARD)
+        return {"rgb": np.zeros((n, 64, 64, 3), np.uint8), "f_roi": np.zeros((n, 4), np.float32),
+                "f_dist": np.repeat(f_dist[:, None], 30, axis=1).astype(np.float32), "label": label,
+                "prev_action": np.r_[5, label[:-1]], "reward": np.zeros(n, np.float32)}
+
+    short = episode(np.full(3, 0.2))
+    long = episode(np.r_[np.full(3, 0.2), np.full(27, 0.9)])  # its FORWARD steps lie past the short one's end
+    torch.manual_seed(0)
+    imitate.fit(net, [short, long], keys, epochs=15, batch=2, lr=1e-3, gamma=0.99, value_coef=0.5, rng=np.random.default_rng(0))
+    net.eval()
+    with torch.no_grad():
+        state, hits = net.initial_state(), 0
+        for t in range(30):
+            obs = {k: torch.from_numpy(long[k][t : t + 1]) for k in keys}
+            logits, _, state = net(obs, torch.tensor([long["prev_action"][t]]), state)
+            hits += int(logits.argmax(1).item() == long["label"][t])
+    assert hits >= 27  # a batch is not cut to its shortest episode
+
+
+def test_imitation_of_the_goal_oracle_writes_an_aion_g_checkpoint(tmp_path):
+    cmd = [sys.executable, "-m", "agents.imitate", "--policy", "g", "--rounds", "2", "--episodes", "2", "--epochs", "1", "--out", str(tmp_path / "g")]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    data = load_checkpoint(tmp_path / "g" / "checkpoint.pt")
+    assert data["net"]["kind"] == "g" and data["imitation"]["teacher"] == "geodesic oracle"
+    assert [x["round"] for x in data["imitation"]["rounds"]] == [0, 1] and "sr_flown" in data["imitation"]["rounds"][0]
+    assert sorted(f.name for f in (tmp_path / "g" / "students").iterdir()) == ["round00.pt", "round01.pt"]  # every round's student
+    assert "--policy g --init-from" in r.stdout
+    r = subprocess.run([*cmd[:-2], "--teacher", "scripted", "--out", str(tmp_path / "bad")], capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "cannot teach --policy g" in r.stderr
