@@ -28,6 +28,8 @@ class AionPolicy:
         self.steps_trained = int(data.get("steps", 0))
         self.imitation_steps = int(data.get("imitation", {}).get("env_steps", 0))
         """Environment steps of behaviour cloning (agents.imitate) before the A3C steps, if any."""
+        self.steps_before_imitation = int(data.get("imitation", {}).get("student_steps", 0))
+        """A3C steps the student had before it imitated (agents.imitate --student-from)."""
         train = data.get("train", {})
 
         def off(key: str) -> tuple[str, ...]:

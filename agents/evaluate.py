@@ -92,7 +92,8 @@ def steps_text(policy) -> str:  # noqa: ANN001
     """How much training a policy had: A3C steps, after behaviour-cloning steps when it was warm-started;
     and the start range of its last run when that was narrowed (``--start-geodesic-m``)."""
     if getattr(policy, "imitation_steps", 0):
-        return f"{policy.imitation_steps:,} imitation + {policy.steps_trained:,} A3C steps"
+        before = f"{policy.steps_before_imitation:,} A3C + " if getattr(policy, "steps_before_imitation", 0) else ""
+        return f"{before}{policy.imitation_steps:,} imitation + {policy.steps_trained:,} A3C steps"
     if starts := getattr(policy, "start_geodesic_m", ""):
         lo, hi = starts.split(",")
         return f"{policy.steps_trained:,} steps, last run from starts {lo}-{hi} m"

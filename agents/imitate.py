@@ -245,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dist-bearing", action="store_true", help="f_dist encoder that keeps the sectors' order (see agents.networks.NetConfig)")
     ap.add_argument("--init-from", type=Path, default=None,
                     help="an imitation checkpoint to continue: its weights and record are kept, and every round is a DAgger round")
+    ap.add_argument("--student-from", type=Path, default=None,
+                    help="start a new student from a trained policy's weights (e.g. checkpoints/aion-g.pt after A3C), its network as it is")
     ap.add_argument("--seed", type=int, default=0, help="episode and initialisation seed (default %(default)s)")
     ap.add_argument("--out", type=Path, default=None, help="folder for checkpoint.pt (default runs/imitate-<policy>)")
     args = ap.parse_args(argv)
@@ -255,6 +257,15 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, name) is None:
             setattr(args, name, value)
     args.out = args.out or Path(f"runs/imitate-{args.policy}")
+    if args.student_from and args.init_from:
+        ap.error("--student-from starts a new imitation record and --init-from continues one: give one of them")
+    student_from = None
+    if args.student_from:
+        if not args.student_from.exists():
+            ap.error(f"--student-from {str(args.student_from)!r} not found")
+        student_from = load_checkpoint(args.student_from)
+        theirs = NetConfig(**student_from["net"])
+        args.dist_bearing = theirs.dist_bearing  # the student keeps the network it was trained as
     for name in ("rounds", "episodes", "epochs", "batch"):
         if getattr(args, name) < 1:
             ap.error(f"--{name} {getattr(args, name)} must be >= 1")
@@ -263,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         per_policy = ({"coverage_per_m2": args.coverage_per_m2} if args.policy == "e" else
                       {"split": args.split, "start_geodesic_m": args.start_geodesic_m})
+        if student_from is not None:
+            per_policy["rgb_norm"] = theirs.rgb_norm
         cfg = TrainConfig(policy=args.policy, motion=args.motion, dist_bearing=args.dist_bearing, seed=args.seed, out=str(args.out), **per_policy)
     except ValueError as e:
         ap.error(str(e))
@@ -271,6 +284,13 @@ def main(argv: list[str] | None = None) -> int:
     net_cfg = cfg.net_config()
     net, keys = make_net(net_cfg), obs_keys(net_cfg)
     before: dict = {"rounds": [], "env_steps": 0, "wall_s": 0.0}
+    if student_from is not None:
+        try:
+            check_same_net(f"--student-from {str(args.student_from)!r}", theirs, cfg)
+        except ValueError as e:
+            ap.error(str(e))
+        net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in student_from["model"].items()})
+        before |= {"student_from": str(args.student_from), "student_steps": int(student_from.get("steps", 0))}
     if args.init_from is not None:
         try:
             before = continue_from(args.init_from, net, cfg)
@@ -298,7 +318,8 @@ def main(argv: list[str] | None = None) -> int:
         history.append({"round": rnd, ("fcr_flown" if metric == "fcr" else "sr_flown"): flown_pct, "cross_entropy": loss,
                         "label_accuracy": acc, "episodes": len(data)})
         print(f"round {rnd}: flown {value} {flown_pct:.1f} %, {len(data)} episodes, cross-entropy {loss:.3f}, label accuracy {100 * acc:.1f} %", flush=True)
-        imitation = {"teacher": TEACHERS[args.teacher], "rounds": before["rounds"] + history,
+        imitation = {**{k: before[k] for k in ("student_from", "student_steps") if k in before},
+                     "teacher": TEACHERS[args.teacher], "rounds": before["rounds"] + history,
                      "env_steps": before["env_steps"] + flown, "beta": args.beta, "greedy": args.greedy,
                      "motion": args.motion, "wall_s": round(before["wall_s"] + time.monotonic() - t0, 1)}
         path = save(args.out / "checkpoint.pt", net, cfg, imitation)  # every round: a stopped run keeps its last student

@@ -522,3 +522,18 @@ def test_imitation_of_the_goal_oracle_writes_an_aion_g_checkpoint(tmp_path):
     assert "--policy g --init-from" in r.stdout
     r = subprocess.run([*cmd[:-2], "--teacher", "scripted", "--out", str(tmp_path / "bad")], capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "cannot teach --policy g" in r.stderr
+
+
+def test_imitation_can_start_from_an_a3c_policy_and_says_so(tmp_path):
+    from agents.evaluate import label_of, load_policy
+
+    r = subprocess.run([sys.executable, "-m", "agents.imitate", "--policy", "g", "--student-from", "checkpoints/aion-g.pt", "--rounds", "1",
+                        "--episodes", "1", "--epochs", "1", "--out", str(tmp_path / "g")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    data = load_checkpoint(tmp_path / "g" / "checkpoint.pt")
+    shipped = load_checkpoint("checkpoints/aion-g.pt")
+    assert data["imitation"]["student_steps"] == shipped["steps"] and data["net"]["rgb_norm"] is False  # the network as it was trained
+    assert label_of(load_policy(tmp_path / "g" / "checkpoint.pt")).startswith(f"AION-g ({shipped['steps']:,} A3C + ")
+    r = subprocess.run([sys.executable, "-m", "agents.imitate", "--policy", "g", "--student-from", "checkpoints/aion-e.pt", "--out", str(tmp_path / "x")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "aion-e network, not aion-g" in r.stderr
