@@ -112,6 +112,8 @@ def run_policy(policy, episodes: list[dict], desc: str, tracks_per_type: int = 0
     out, tracks, shown = [], [], dict.fromkeys(catalog.ROOM_TYPES, 0)
     for e in tqdm(episodes, desc=desc, unit="ep"):
         obs, info = env.reset(seed=e["seed"], options={"scene_id": e["scene_id"], "target_class": e["target_class"]})
+        if getattr(policy, "privileged", False):
+            policy.attach(env)  # it reads the simulator's maps (agents/oracle.py)
         policy.reset()
         poses, done = [info["pose"]], False
         while not done:

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt, uniform_filter
+from scipy.sparse import diags
 from scipy.sparse.csgraph import dijkstra
 
 from sim.drone import ASCEND, DESCEND, DONE, FORWARD, TURN_LEFT, TURN_RIGHT
@@ -144,13 +145,35 @@ class GoalOracle:
 
     def __init__(self) -> None:
         self._env: Any = None
+        self.reset()
 
     def attach(self, env: Any) -> None:
         """The unwrapped ObjectNavEnv whose grid, target and pose this oracle reads."""
         self._env = env.unwrapped
 
     def reset(self) -> None:
-        pass
+        self._blocked: set[int] = set()
+        self._field: np.ndarray | None = None
+        self._key: tuple | None = None
+
+    def _geodesics(self) -> np.ndarray:
+        """The environment's field, or, once a node the lattice calls free has turned out to collide (the lattice
+        and the physics differ by a few cm near furniture), the field re-planned around the nodes found so."""
+        env = self._env
+        key = (env.world.spec.scene_id, env.target)
+        if key != self._key:
+            self._key, self._blocked, self._field = key, set(), None
+        if not self._blocked:
+            return env.geodesic_field(*key)
+        if self._field is None:
+            grid = env.grid
+            keep = np.ones(grid.graph.shape[0])
+            keep[list(self._blocked)] = 0.0
+            mask = diags(keep)
+            cam = env.config.camera
+            goals = np.setdiff1d(grid.success_nodes(env.target, cam.pitch_rad, math.radians(cam.fov_deg)), list(self._blocked))
+            self._field = dijkstra((mask @ grid.graph @ mask).tocsr(), directed=False, indices=goals, min_only=True)
+        return self._field
 
     def _path(self, field: np.ndarray, node: int, n: int) -> list[int]:
         """Up to ``n`` nodes down the geodesic field from ``node`` (each the neighbour it is measured through)."""
@@ -181,7 +204,7 @@ class GoalOracle:
         if env._judge():
             return DONE
         grid = env.grid
-        field = env.geodesic_field(env.world.spec.scene_id, env.target)
+        field = self._geodesics()
         pos, yaw = np.asarray(env.motion.position_m), float(env.motion.yaw_rad)
         node = grid.nearest_node(pos)
         if not np.isfinite(field[node]):
@@ -200,6 +223,10 @@ class GoalOracle:
             action = self._toward(pos, yaw, far[0] if far else horizontal[-1])
             if action == FORWARD and self._forward_collides(pos, yaw):  # cutting a corner: head for the next node
                 action = self._toward(pos, yaw, horizontal[0], strict=True)
+                if action == FORWARD:  # the next node itself collides: plan around it from now on
+                    self._blocked.add(path[1])
+                    self._field = None
+                    return self.act(obs) if len(self._blocked) < 50 else TURN_LEFT
             return action
         aim = min((inst.aim_point_m for inst in env.world.spec.instances_of(env.target)), key=lambda a: np.linalg.norm(a - pos))
         action = self._toward(pos, yaw, aim)

@@ -1,6 +1,7 @@
 """Validation SR / SPL / CR of goal-reaching checkpoints in the training rooms (how an AION-g round is picked).
 
     python scripts/validate_goal.py runs/imitate-g/students/round05.pt checkpoints/aion-g.pt [--per-type 15]
+    python scripts/validate_goal.py oracle     # the privileged geodesic teacher (agents/oracle.GoalOracle)
 
 The test rooms (21-30) and the unseen classes are what Table 2 reports, so
 neither picks a checkpoint: these episodes are in the training rooms, with
@@ -41,16 +42,18 @@ def validation_episodes(per_type: int, split: str) -> list[dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("checkpoints", nargs="+", type=Path, help="AION-g or baseline checkpoints")
+    ap.add_argument("checkpoints", nargs="+", help="AION-g or baseline checkpoints, or 'oracle' for the geodesic teacher")
     ap.add_argument("--per-type", type=int, default=15, help="episodes per room type (default %(default)s)")
     ap.add_argument("--split", default="18/4", help="whose seen classes are the targets (default %(default)s)")
     args = ap.parse_args()
     from agents.evaluate import load_policy, run_policy
+    from agents.oracle import GoalOracle
     from sim.metrics import summarize
 
     episodes = validation_episodes(args.per_type, args.split)
     for path in args.checkpoints:
-        results, _ = run_policy(load_policy(path), episodes, path.name)
+        policy = GoalOracle() if path == "oracle" else load_policy(Path(path))
+        results, _ = run_policy(policy, episodes, Path(path).name)
         s = summarize([r for _, r in results])
         print(f"{path}: validation SR {s['sr']:.1f} SPL {s['spl']:.1f} CR {s['cr']:.1f} ({len(results)} episodes)", flush=True)
 

@@ -480,6 +480,19 @@ def test_goal_oracle_reaches_the_target_on_the_shortest_path_without_collisions(
         assert info["success"] and actions[-1] == DONE and info["collisions"] == 0, (seed, info)
         assert info["path_length_m"] <= 1.3 * info["shortest_path_m"] + 0.3  # the geodesic, not a search
     env.close()
+    from agents.wrappers import AionFeatures
+    from sim.envs import EnvConfig, ObjectNavEnv
+
+    env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=("bedroom_3",), max_steps=100)))
+    obs, _ = env.reset(seed=791, options={"target_class": "Blinds"})  # a path through a node the lattice calls free but the drone hits
+    oracle = GoalOracle()
+    oracle.attach(env)
+    done = False
+    while not done:
+        obs, _, term, trunc, info = env.step(oracle.act(obs))
+        done = term or trunc
+    assert info["success"] and info["collisions"] == 0 and oracle._blocked  # it re-planned around that node instead of pushing
+    env.close()
 
 
 def test_imitation_fit_trains_every_step_of_episodes_of_different_lengths():
