@@ -1,7 +1,8 @@
-"""Behaviour cloning of a teacher explorer into AION-e (not in the paper): the shipped AION-e, or a warm start for A3C.
+"""Behaviour cloning of a teacher into AION-e or AION-g (not in the paper): the shipped AION-e, or a warm start for A3C.
 
     python -m agents.imitate [--teacher oracle] [--rounds 7] [--episodes 40] [--out runs/imitate-e]
     python -m agents.train --policy e --init-from runs/imitate-e/checkpoint.pt --coverage-per-m2 3 --motion dynamic
+    python -m agents.imitate --policy g --student-from checkpoints/aion-g.pt --lr 3e-4   # the geodesic teacher (README)
 
 Why: from scratch, A3C at this machine's budget settles AION-e on one fixed
 action (README, "AION-e"). A teacher that explores well can be copied. The
