@@ -211,6 +211,8 @@ class GoalOracle:
             return TURN_LEFT  # no success pose reachable from here: nothing to follow
         if field[node] > 0:
             path = self._path(field, node, round(LOOKAHEAD_M / STEP_M) + 1)
+            if len(path) < 2:
+                return TURN_LEFT  # an isolated node (only after re-planning): nowhere to step
             xyz = grid.node_xyz(np.array(path))
             if abs(xyz[1, 2] - xyz[0, 2]) > STEP_M / 2:  # the next step is vertical
                 return ASCEND if xyz[1, 2] > xyz[0, 2] else DESCEND
