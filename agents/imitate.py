@@ -61,14 +61,17 @@ POLICY_TEACHERS = {"e": ("oracle", "scripted"), "g": ("geodesic",)}
 """Which teachers can teach which policy; the first is the default."""
 POLICY_DEFAULTS = {"e": {"motion": "dynamic", "episodes": 40}, "g": {"motion": "discrete", "episodes": 200}}
 """AION-e flies as Table 4 evaluates it; AION-g as Table 2 does (its episodes are 2-50 steps, so more of them)."""
+FLOWN = {"e": ("fcr", "FCR"), "g": ("success", "SR")}
+"""What a round's flown episodes are scored by: the episode field and its name."""
 
 
 def make_teacher(name: str, env) -> ScriptedPolicy | OracleExplorer | GoalOracle:  # noqa: ANN001
     """scripted: reads only f_ROI and f_dist, as the student; oracle, geodesic: privileged (agents/oracle.py)."""
     if name == "scripted":
         return ScriptedPolicy(allow_done=False)
-    if name in ("oracle", "geodesic"):
-        teacher = OracleExplorer() if name == "oracle" else GoalOracle()
+    privileged: dict[str, type[OracleExplorer] | type[GoalOracle]] = {"oracle": OracleExplorer, "geodesic": GoalOracle}
+    if name in privileged:
+        teacher = privileged[name]()
         teacher.attach(env)
         return teacher
     raise ValueError(f"teacher {name!r} unknown; valid: {sorted(TEACHERS)}")
@@ -129,11 +132,12 @@ def fit(net: PolicyNet, episodes: list[dict[str, np.ndarray]], keys: tuple[str, 
         for i in range(0, len(order), batch):
             idx = order[i : i + batch]
             lengths = np.array([len(episodes[j]["label"]) for j in idx])
+            steps = int(lengths.max())
             state = net.initial_state(len(idx))
-            for t0 in range(0, int(lengths.max()), chunk):
+            for t0 in range(0, steps, chunk):
                 state = (state[0].detach(), state[1].detach())
                 loss = torch.zeros(())
-                for t in range(t0, min(t0 + chunk, int(lengths.max()))):
+                for t in range(t0, min(t0 + chunk, steps)):
                     # an episode that has ended repeats its last step, masked out: goal-reaching episodes
                     # differ in length and their last label (Done) is the one that matters most
                     at = np.minimum(t, lengths - 1)
@@ -314,11 +318,10 @@ def main(argv: list[str] | None = None) -> int:
         flown += sum(len(e["label"]) for e in fresh)
         net.train()
         loss, acc = fit(net, data, keys, args.epochs, args.batch, args.lr, cfg.gamma, cfg.value_coef, rng)
-        metric, value = ("fcr", "FCR") if args.policy == "e" else ("success", "SR")
-        flown_pct = float(np.mean([e[metric] for e in fresh])) * 100
-        history.append({"round": rnd, ("fcr_flown" if metric == "fcr" else "sr_flown"): flown_pct, "cross_entropy": loss,
-                        "label_accuracy": acc, "episodes": len(data)})
-        print(f"round {rnd}: flown {value} {flown_pct:.1f} %, {len(data)} episodes, cross-entropy {loss:.3f}, label accuracy {100 * acc:.1f} %", flush=True)
+        field, metric = FLOWN[args.policy]
+        flown_pct = float(np.mean([e[field] for e in fresh])) * 100
+        history.append({"round": rnd, f"{metric.lower()}_flown": flown_pct, "cross_entropy": loss, "label_accuracy": acc, "episodes": len(data)})
+        print(f"round {rnd}: flown {metric} {flown_pct:.1f} %, {len(data)} episodes, cross-entropy {loss:.3f}, label accuracy {100 * acc:.1f} %", flush=True)
         imitation = {**{k: before[k] for k in ("student_from", "student_steps") if k in before},
                      "teacher": TEACHERS[args.teacher], "rounds": before["rounds"] + history,
                      "env_steps": before["env_steps"] + flown, "beta": args.beta, "greedy": args.greedy,

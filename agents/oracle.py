@@ -41,6 +41,14 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
+def _steer(pos: np.ndarray, yaw: float, xyz: np.ndarray, tol_rad: float = HEADING_TOL_RAD) -> int:
+    """Turn toward ``xyz`` while it is more than ``tol_rad`` off the nose, else Forward."""
+    err = _wrap(math.atan2(xyz[1] - pos[1], xyz[0] - pos[0]) - yaw)
+    if abs(err) > tol_rad:
+        return TURN_LEFT if err > 0 else TURN_RIGHT
+    return FORWARD
+
+
 class OracleExplorer:
     """Frontier explorer with the true map; ``attach(env)`` before each run (see the module docstring)."""
 
@@ -123,10 +131,7 @@ class OracleExplorer:
             if np.linalg.norm(xy - pos[:2]) >= LOOKAHEAD_M:
                 waypoint = xy
                 break
-        err = _wrap(math.atan2(waypoint[1] - pos[1], waypoint[0] - pos[0]) - yaw)
-        if abs(err) > HEADING_TOL_RAD:
-            return TURN_LEFT if err > 0 else TURN_RIGHT
-        return FORWARD
+        return _steer(pos, yaw, waypoint)
 
 
 class GoalOracle:
@@ -166,13 +171,12 @@ class GoalOracle:
         if not self._blocked:
             return env.geodesic_field(*key)
         if self._field is None:
-            grid = env.grid
-            keep = np.ones(grid.graph.shape[0])
+            graph = env.grid.graph
+            keep = np.ones(graph.shape[0])
             keep[list(self._blocked)] = 0.0
             mask = diags(keep)
-            cam = env.config.camera
-            goals = np.setdiff1d(grid.success_nodes(env.target, cam.pitch_rad, math.radians(cam.fov_deg)), list(self._blocked))
-            self._field = dijkstra((mask @ grid.graph @ mask).tocsr(), directed=False, indices=goals, min_only=True)
+            goals = np.setdiff1d(np.flatnonzero(env.geodesic_field(*key) == 0), list(self._blocked))  # the success nodes
+            self._field = dijkstra((mask @ graph @ mask).tocsr(), directed=False, indices=goals, min_only=True)
         return self._field
 
     def _path(self, field: np.ndarray, node: int, n: int) -> list[int]:
@@ -186,12 +190,6 @@ class GoalOracle:
                 break
             path.append(int(nbrs[np.argmin(field[nbrs] + w)]))
         return path
-
-    def _toward(self, pos: np.ndarray, yaw: float, xyz: np.ndarray, strict: bool = False) -> int:
-        err = _wrap(math.atan2(xyz[1] - pos[1], xyz[0] - pos[0]) - yaw)
-        if abs(err) > HEADING_TOL_RAD or (strict and abs(err) > 1e-3):
-            return TURN_LEFT if err > 0 else TURN_RIGHT
-        return FORWARD
 
     def _forward_collides(self, pos: np.ndarray, yaw: float) -> bool:
         """Would one Forward hit something? (The simulator's own check, at the discrete step.)"""
@@ -222,16 +220,16 @@ class GoalOracle:
                     break
                 horizontal.append(p)
             far = [p for p in horizontal if np.linalg.norm(p[:2] - pos[:2]) >= LOOKAHEAD_M]
-            action = self._toward(pos, yaw, far[0] if far else horizontal[-1])
+            action = _steer(pos, yaw, far[0] if far else horizontal[-1])
             if action == FORWARD and self._forward_collides(pos, yaw):  # cutting a corner: head for the next node
-                action = self._toward(pos, yaw, horizontal[0], strict=True)
+                action = _steer(pos, yaw, horizontal[0], tol_rad=1e-3)
                 if action == FORWARD:  # the next node itself collides: plan around it from now on
                     self._blocked.add(path[1])
                     self._field = None
                     return self.act(obs) if len(self._blocked) < 50 else TURN_LEFT
             return action
         aim = min((inst.aim_point_m for inst in env.world.spec.instances_of(env.target)), key=lambda a: np.linalg.norm(a - pos))
-        action = self._toward(pos, yaw, aim)
+        action = _steer(pos, yaw, aim)
         if action != FORWARD or (np.linalg.norm(aim[:2] - pos[:2]) > 0.6 and not self._forward_collides(pos, yaw)):
             return action
         return ASCEND if aim[2] > pos[2] else DESCEND  # facing it, close, still not judged: level with it
