@@ -18,7 +18,9 @@ Table 4: FCR/CR of AION-e against the goal policies in the held-out houses,
 150 steps, the target set to a class absent from the house (paper: 5 runs
 per house; --quick: 2), in dynamic mode as the paper's IsaacSim runs
 (--explore-motion discrete for 0.15 m moves); other AION-e variants in
-checkpoints/ablations/aion-e-*.pt get rows of their own.
+checkpoints/ablations/aion-e-*.pt get rows of their own; --tables 4 --only mjo,ssnet
+flies just those rows again (stems as in checkpoints/, or scripted-explorer,
+oracle-explorer) and merges them into the existing table4.csv.
 Table 5: the dual policy through the four-service stack (services.dual_eval,
 run as its own process: the services sit above agents).
 Trajectory figures: trajectories_rooms.png (AION-g, per room type) and
@@ -55,6 +57,8 @@ from .scripted import ScriptedPolicy
 from .wrappers import AionFeatures
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from .aion_policy import AionPolicy
 
 EPISODES = Path(__file__).resolve().parent.parent / "data" / "episodes" / "objectnav_test.json"
@@ -366,34 +370,77 @@ def goal_note(args: argparse.Namespace) -> str:
     return "" if args.goal_motion == "discrete" else MOTION_NOTE[args.goal_motion] + " At most 100 actions an episode."
 
 
-def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
-    runs = args.explore_runs or (2 if args.quick else 5)
-    rows, tracks = [], []
+def table4_key(row: dict) -> tuple[str, str]:
+    """A Table 4 row's identity: the algorithm without its step count, and the house."""
+    return re.sub(r" \([^()]*steps[^()]*\)$", "", str(row["model"])), str(row["house"])
+
+
+def read_table4(csv_path: Path) -> list[dict]:
+    """Rows of an earlier Table 4 CSV (rates as floats, counts as ints); none when it does not exist."""
+    if not csv_path.exists():
+        return []
+    text = ("model", "house", "target_absent")
+    with open(csv_path, newline="") as f:
+        return [{k: (v if k in text else float(v) if k in ("fcr", "cr") else int(v)) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def merge_table4(old: list[dict], new: list[dict]) -> list[dict]:
+    """Old rows with each re-run algorithm's rows replaced in place; algorithms new to the table go before the references."""
+    fresh = {table4_key(r): r for r in new}
+    out = [fresh.pop(table4_key(r), r) for r in old]
+    at = next((i for i, r in enumerate(out) if str(r["model"]).startswith(("scripted", "oracle"))), len(out))
+    return out[:at] + list(fresh.values()) + out[at:]
+
+
+def table4_runs(args: argparse.Namespace) -> list[tuple[str, Callable[[], tuple[list[dict], list[Track]]]]]:
+    """Table 4's rows in order, each as (checkpoint stem or reference name, a function that flies its runs)."""
+    runs, motion = args.explore_runs or (2 if args.quick else 5), args.explore_motion
+
+    def policy_rows(path: Path, turn_deg: float, label: Callable[[AionPolicy], str] = label_of, **kw: bool):
+        def go() -> tuple[list[dict], list[Track]]:
+            pol = load_policy(path, **kw)
+            return run_explore(pol, label(pol), runs, turn_deg, objects=pol.cfg.arch != "aion", motion=motion)
+        return go
+
+    def variant(path: Path) -> Callable[[AionPolicy], str]:
+        return lambda v: f"AION-e, {path.stem.removeprefix('aion-e-').replace('-', ' ')} ({steps_text(v)})"
+
     e_path = args.checkpoints / "aion-e.pt"
-    if e_path.exists():
-        e = load_policy(e_path)
-        r, t = run_explore(e, label_of(e), runs, 15.0, motion=args.explore_motion)
-        rows += r
-        tracks += t
-        summary |= {"e_fcr_min": min(x["fcr"] for x in r), "e_cr_max": max(x["cr"] for x in r)}
-    else:
+    todo = [("aion-e", policy_rows(e_path, 15.0))] if e_path.exists() else []
+    if not todo:
         print(f"no AION-e checkpoint at {e_path}: its rows are missing (train with `make train-e`)")
-    for path in sorted((args.checkpoints / "ablations").glob("aion-e-*.pt")):
-        v = load_policy(path)
-        rows += run_explore(v, f"AION-e, {path.stem.removeprefix('aion-e-').replace('-', ' ')} ({steps_text(v)})", runs, 15.0,
-                            motion=args.explore_motion)[0]
-    for path in [p for p in goal_checkpoints(args.checkpoints) if p.stem in ("aion-g", "mjo", "ssnet")]:
-        g = load_policy(path, no_done=True)
-        r, t = run_explore(g, label_of(g), runs, 30.0, objects=g.cfg.arch != "aion", motion=args.explore_motion)
+    todo += [(p.stem, policy_rows(p, 15.0, variant(p))) for p in sorted((args.checkpoints / "ablations").glob("aion-e-*.pt"))]
+    todo += [(p.stem, policy_rows(p, 30.0, no_done=True)) for p in goal_checkpoints(args.checkpoints) if p.stem in ("aion-g", "mjo", "ssnet")]
+    for name, ref, label in (("scripted-explorer", ScriptedPolicy(allow_done=False), "scripted explorer (reference, no learning)"),
+                             ("oracle-explorer", OracleExplorer(), "oracle explorer (privileged: true map and pose; upper reference)")):
+        todo.append((name, lambda ref=ref, label=label: run_explore(ref, label, runs, 15.0, motion=motion)))
+    return todo
+
+
+def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
+    """FCR/CR in the held-out houses; with --only, just the named rows are flown again and merged into table4.csv."""
+    todo = table4_runs(args)
+    if args.only:
+        names = [n for n, _ in todo]
+        todo = [(n, go) for n, go in todo if n in args.only]
+        if not todo:
+            print(f"--only {','.join(args.only)} names no Table 4 row ({','.join(names)}): Table 4 left as it is")
+            return
+    rows, tracks = [], []
+    for name, go in todo:
+        r, t = go()
         rows += r
-        if g.name == "aion-g":
+        if name in ("aion-e", "aion-g"):
             tracks += t
-            summary["g_fcr_max"] = max(x["fcr"] for x in r)
-    for ref, label in ((ScriptedPolicy(allow_done=False), "scripted explorer (reference, no learning)"),
-                       (OracleExplorer(), "oracle explorer (privileged: true map and pose; upper reference)")):
-        rows += run_explore(ref, label, runs, 15.0, motion=args.explore_motion)[0]
+    if args.only:
+        rows = merge_table4(read_table4(args.out / "table4.csv"), rows)
+    by_algo = {"AION-e": [r for r in rows if table4_key(r)[0] == "AION-e"], "AION-g": [r for r in rows if table4_key(r)[0] == "AION-g"]}
+    if by_algo["AION-e"]:
+        summary |= {"e_fcr_min": min(x["fcr"] for x in by_algo["AION-e"]), "e_cr_max": max(x["cr"] for x in by_algo["AION-e"])}
+    if by_algo["AION-g"]:
+        summary["g_fcr_max"] = max(x["fcr"] for x in by_algo["AION-g"])
     write_table4(rows, args.out, args.explore_motion)
-    if tracks:
+    if tracks and not args.only:  # the figure shows AION-e and AION-g side by side: both or neither
         plot_tracks(tracks, args.out / "trajectories_houses.png", cols=3, suptitle="Exploration in the held-out houses, 150 steps, target absent")
 
 
@@ -424,7 +471,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tables", default="2,3,4,5", help="which tables to make (default %(default)s)")
     ap.add_argument("--only", default="", help="Table 2: evaluate only these checkpoint stems (e.g. sceneprior,aion-g-14-8; 'scripted' "
                     "for the floor) and merge their rows into the existing table, keeping the other models' rows; with --tables 3 "
-                    "alone, the same for ablations (e.g. aion-g-no-semantic)")
+                    "alone, the same for ablations (e.g. aion-g-no-semantic); Table 4: the same for its rows (aion-e, aion-g, mjo, ssnet, "
+                    "aion-e-<variant>, scripted-explorer, oracle-explorer)")
     ap.add_argument("--explore-runs", type=int, default=0, help="Table 4 runs per house (default 5, quick 2)")
     ap.add_argument("--explore-motion", choices=tuple(MOTION_NOTE), default="dynamic",
                     help="Table 4 motion: dynamic (velocity references held 0.5 s, the paper's IsaacSim protocol) or discrete (default %(default)s)")

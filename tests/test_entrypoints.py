@@ -1,5 +1,6 @@
 """The commands users type: --help everywhere, and tiny runs of run_stack and sweep."""
 
+import csv
 import json
 import subprocess
 import sys
@@ -87,6 +88,24 @@ def test_evaluate_table4_tiny(tmp_path):
     assert "scripted explorer" in md and "FCR" in md and all(h in md for h in ("Chemistry", "Beechwood", "Ihlen"))
     assert "dynamic mode" in md and "held 0.5 s" in md  # the paper's IsaacSim protocol by default
     assert "e_fcr_min=nan" in out.stdout.strip().splitlines()[-1]
+    csv_path = tmp_path / "table4.csv"
+    rows = list(csv.DictReader(csv_path.open()))
+    for r in rows:
+        if r["model"].startswith("oracle"):
+            r["fcr"] = "1.5"  # a row --only does not name must come back untouched
+    with csv_path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    out = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "4", "--only", "scripted-explorer", "--explore-runs", "1",
+                          "--checkpoints", str(tmp_path / "none"), "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    assert "oracle explorer" not in out.stderr  # not flown again
+    assert list(csv.DictReader(csv_path.open())) == rows  # the scripted rows flown again give the same numbers (seeded), in place
+    assert "| oracle explorer (privileged: true map and pose; upper reference) | 1.5 |" in (tmp_path / "table4.md").read_text()
+    out = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "4", "--only", "mjo", "--checkpoints", str(tmp_path / "none"),
+                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and "names no Table 4 row" in out.stdout and list(csv.DictReader(csv_path.open())) == rows
 
 
 def test_dual_eval_seats_another_aion_g(tmp_path):
