@@ -256,17 +256,26 @@ def table2_paths(args: argparse.Namespace) -> list[Path | None]:
     return [names[n] for n in args.only]
 
 
-def model_key(row: dict) -> tuple[str, str]:
-    """A Table 2 row's identity: the model without its step count, and the split."""
-    return re.sub(r" \([\d,]+ steps[^)]*\)$", "", str(row["model"])), str(row["split"])
+def model_key(row: dict, by: str = "split") -> tuple[str, str]:
+    """A table row's identity: the model without its step count, and the split (Table 4: the house)."""
+    return re.sub(r" \([^()]*steps[^()]*\)$", "", str(row["model"])), str(row[by])
+
+
+def _cell(text: str) -> int | float | str:
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 def read_rows(csv_path: Path) -> list[dict]:
-    """Rows of an earlier Table 2 CSV (numbers as floats, counts as ints); none when it does not exist."""
+    """Rows of an earlier table CSV (counts as ints, rates as floats, names as text); none when it does not exist."""
     if not csv_path.exists():
         return []
     with open(csv_path, newline="") as f:
-        return [{k: (v if k in ("model", "split") else int(v) if k.endswith("_n") else float(v)) for k, v in r.items()} for r in csv.DictReader(f)]
+        return [{k: _cell(v) for k, v in r.items()} for r in csv.DictReader(f)]
 
 
 REWARD_SYMBOLS = {"distance": "R_d", "parent": "R_parent", "bbox": "R_bbox", "collision": "R_c", "success": "R_success", "step": "R_step"}
@@ -280,11 +289,11 @@ def ablation_label(policy: AionPolicy, path: Path) -> str:
     return f"w/o {', '.join(off) if off else path.stem} ({policy.steps_trained:,} steps)"
 
 
-def merge_rows(old: list[dict], new: list[dict]) -> list[dict]:
-    """Old rows with each re-evaluated model replaced in place; models new to the table go before the scripted floor."""
-    fresh = {model_key(r): r for r in new}
-    out = [fresh.pop(model_key(r), r) for r in old]
-    at = next((i for i, r in enumerate(out) if str(r["model"]).startswith("scripted")), len(out))
+def merge_rows(old: list[dict], new: list[dict], by: str = "split", refs: tuple[str, ...] = ("scripted",)) -> list[dict]:
+    """Old rows with each re-evaluated model replaced in place; models new to the table go before the references (refs)."""
+    fresh = {model_key(r, by): r for r in new}
+    out = [fresh.pop(model_key(r, by), r) for r in old]
+    at = next((i for i, r in enumerate(out) if str(r["model"]).startswith(refs)), len(out))
     return out[:at] + list(fresh.values()) + out[at:]
 
 
@@ -370,28 +379,6 @@ def goal_note(args: argparse.Namespace) -> str:
     return "" if args.goal_motion == "discrete" else MOTION_NOTE[args.goal_motion] + " At most 100 actions an episode."
 
 
-def table4_key(row: dict) -> tuple[str, str]:
-    """A Table 4 row's identity: the algorithm without its step count, and the house."""
-    return re.sub(r" \([^()]*steps[^()]*\)$", "", str(row["model"])), str(row["house"])
-
-
-def read_table4(csv_path: Path) -> list[dict]:
-    """Rows of an earlier Table 4 CSV (rates as floats, counts as ints); none when it does not exist."""
-    if not csv_path.exists():
-        return []
-    text = ("model", "house", "target_absent")
-    with open(csv_path, newline="") as f:
-        return [{k: (v if k in text else float(v) if k in ("fcr", "cr") else int(v)) for k, v in r.items()} for r in csv.DictReader(f)]
-
-
-def merge_table4(old: list[dict], new: list[dict]) -> list[dict]:
-    """Old rows with each re-run algorithm's rows replaced in place; algorithms new to the table go before the references."""
-    fresh = {table4_key(r): r for r in new}
-    out = [fresh.pop(table4_key(r), r) for r in old]
-    at = next((i for i, r in enumerate(out) if str(r["model"]).startswith(("scripted", "oracle"))), len(out))
-    return out[:at] + list(fresh.values()) + out[at:]
-
-
 def table4_runs(args: argparse.Namespace) -> list[tuple[str, Callable[[], tuple[list[dict], list[Track]]]]]:
     """Table 4's rows in order, each as (checkpoint stem or reference name, a function that flies its runs)."""
     runs, motion = args.explore_runs or (2 if args.quick else 5), args.explore_motion
@@ -433,8 +420,8 @@ def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
         if name in ("aion-e", "aion-g"):
             tracks += t
     if args.only:
-        rows = merge_table4(read_table4(args.out / "table4.csv"), rows)
-    by_algo = {"AION-e": [r for r in rows if table4_key(r)[0] == "AION-e"], "AION-g": [r for r in rows if table4_key(r)[0] == "AION-g"]}
+        rows = merge_rows(read_rows(args.out / "table4.csv"), rows, by="house", refs=("scripted", "oracle"))
+    by_algo = {a: [r for r in rows if model_key(r, "house")[0] == a] for a in ("AION-e", "AION-g")}
     if by_algo["AION-e"]:
         summary |= {"e_fcr_min": min(x["fcr"] for x in by_algo["AION-e"]), "e_cr_max": max(x["cr"] for x in by_algo["AION-e"])}
     if by_algo["AION-g"]:
