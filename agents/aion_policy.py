@@ -10,11 +10,34 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sim.drone import DONE
+from sim.navgrid import CENTRAL_FRACTION
+
 from .networks import NetConfig, make_net, obs_keys, obs_to_tensors
 
 
+def box_centred(f_bbox: np.ndarray) -> bool:
+    """Whether the detected target box (f_bbox: cx, cy, w, h, area, H) is centred as success needs:
+    its centre in the central CENTRAL_FRACTION of the image in x and y (FACTS.md section 1)."""
+    lo, hi = (1 - CENTRAL_FRACTION) / 2, (1 + CENTRAL_FRACTION) / 2
+    return bool(f_bbox[4] > 0 and lo <= f_bbox[0] <= hi and lo <= f_bbox[1] <= hi)
+
+
+DONE_ONLY = torch.arange(6) == DONE
+"""The goal policy's Done among its 6 logits."""
+
+
+def gated_logits(logits: torch.Tensor, f_bbox: np.ndarray | None, gate: bool) -> torch.Tensor:
+    """With the gate on, Done's logit pushed to -1e9 unless the detected box is centred (the Done gate,
+    in acting here and in agents.train --done-gate)."""
+    if not gate or (f_bbox is not None and box_centred(f_bbox)):
+        return logits
+    return logits.masked_fill(DONE_ONLY, -1e9)
+
+
 class AionPolicy:
-    def __init__(self, checkpoint: str | Path, greedy: bool = True, seed: int = 0, no_done: bool = False) -> None:
+    def __init__(self, checkpoint: str | Path, greedy: bool = True, seed: int = 0, no_done: bool = False,
+                 done_gate: bool = False) -> None:
         path = Path(checkpoint)
         if not path.exists():
             raise ValueError(f"checkpoint {str(path)!r} not found; train one with `make train-g` / `make train-e`")
@@ -24,13 +47,20 @@ class AionPolicy:
         self.net.load_state_dict(data["model"])
         self.net.eval()
         self.keys = obs_keys(self.cfg)
+        train = data.get("train", {})
+        self.done_gate = (done_gate or bool(train.get("done_gate", False))) and self.cfg.n_actions == 6
+        """Mask Done unless the detected target box is centred (box_centred): a Done the success rule
+        would refuse, as far as the detector shows. Not in the paper; without it that Done is the policy's most common
+        failure (scripts/goal_failures.py). It reads only f_bbox, the policy's own input. Always on
+        for a checkpoint trained with it (agents.train --done-gate)."""
+        if self.done_gate and "f_bbox" not in self.keys:
+            self.keys = (*self.keys, "f_bbox")
         self.name = f"aion-{self.cfg.kind}" if self.cfg.arch == "aion" else self.cfg.arch
         self.steps_trained = int(data.get("steps", 0))
         self.imitation_steps = int(data.get("imitation", {}).get("env_steps", 0))
         """Environment steps of behaviour cloning (agents.imitate) before the A3C steps, if any."""
         self.steps_before_imitation = int(data.get("imitation", {}).get("student_steps", 0))
         """A3C steps the student had before it imitated (agents.imitate --student-from)."""
-        train = data.get("train", {})
 
         def off(key: str) -> tuple[str, ...]:
             return tuple(sorted(n.strip() for n in str(train.get(key, "")).split(",") if n.strip()))
@@ -56,8 +86,9 @@ class AionPolicy:
         if missing := [k for k in self.keys if k not in obs]:
             raise ValueError(f"{self.name} needs {missing} in its observation (rgb: perception --rgb-size 64; f_objects: perception --objects)")
         logits, _, self.state = self.net(obs_to_tensors(obs, self.keys), self.prev, self.state)
+        logits = gated_logits(logits, obs.get("f_bbox"), self.done_gate)
         if self.no_done:
-            logits[:, 5] = -torch.inf
+            logits[:, DONE] = -torch.inf
         if self.greedy:
             a = int(torch.argmax(logits, dim=1).item())
         else:

@@ -8,7 +8,8 @@ type), seen and unseen classes, both splits, over the committed episode list
 (data/episodes/objectnav_test.json, 150 per room type; --quick: 10).
 --only sceneprior,aion-g-14-8 evaluates just those checkpoints and merges their rows
 into the existing table (two policies' 600 episodes each took 12 min on 2 cores, all seven ~1 h);
---goal-motion dynamic flies the same episodes as the stack does (table2_dynamic, table3_dynamic).
+--goal-motion dynamic flies the same episodes as the stack does (table2_dynamic, table3_dynamic);
+--done-gate adds rows of the goal policies with Done masked until the detected box is centred.
 Table 3: AION-g against its ablations (checkpoints/ablations/aion-g-no-*.pt, made with
 `make train-g ARGS="--no-input bbox"` or `ARGS="--no-reward parent"`; each row is named from
 what its checkpoint was trained without: w/o f_bbox, w/o R_parent), same episodes, 18/4; with --tables 3 alone,
@@ -105,11 +106,13 @@ def steps_text(policy) -> str:  # noqa: ANN001
 
 
 def label_of(policy) -> str:  # noqa: ANN001
-    return f"{model_label(policy.name)} ({steps_text(policy)})"
+    gate = " + Done gate" if getattr(policy, "done_gate", False) else ""
+    return f"{model_label(policy.name)}{gate} ({steps_text(policy)})"
 
 
 def run_policy(policy, episodes: list[dict], desc: str, tracks_per_type: int = 0,  # noqa: ANN001
-               motion: str = "discrete") -> tuple[list[tuple[dict, EpisodeRecord]], list[Track]]:
+               motion: str = "discrete", ends: list[dict] | None = None) -> tuple[list[tuple[dict, EpisodeRecord]], list[Track]]:
+    """Fly ``episodes`` greedily; ``ends``, when given, collects each episode's last step info and whether it ended by Done."""
     objects = getattr(policy, "cfg", None) is not None and policy.cfg.arch != "aion"
     scenes = tuple(sorted({e["scene_id"] for e in episodes}))
     env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=scenes, max_steps=100, motion=motion)), objects=objects)
@@ -126,6 +129,8 @@ def run_policy(policy, episodes: list[dict], desc: str, tracks_per_type: int = 0
             done = term or trunc
         rec = EpisodeRecord(info["success"], info["shortest_path_m"], info["path_length_m"], info["collisions"], info["move_steps"])
         out.append((e, rec))
+        if ends is not None:
+            ends.append({**info, "done_called": term})
         if shown[e["room_type"]] < tracks_per_type:
             shown[e["room_type"]] += 1
             spec = env.unwrapped.world.spec  # type: ignore[attr-defined]
@@ -222,32 +227,35 @@ def goal_checkpoints(ckpts: Path) -> list[Path]:
 Job = tuple[str, str, tuple[str, ...], list[tuple[dict, EpisodeRecord]], list[Track]]
 
 
-def goal_job(path: Path | None, episodes: list[dict], tracks_per_type: int, motion: str = "discrete") -> Job:
+def goal_job(path: Path | None, episodes: list[dict], tracks_per_type: int, motion: str = "discrete", done_gate: bool = False) -> Job:
     """One goal-reaching policy over the episodes (a checkpoint, or None for the scripted pilot):
     label, name, the splits it may be scored on, results, tracks. A trained policy is scored only on
-    the split it was trained on: under another split some of its 'unseen' classes were training targets."""
+    the split it was trained on: under another split some of its 'unseen' classes were training targets.
+    done_gate: the policy's Done masked unless the detected box is centred (AionPolicy), its own rows."""
     if path is None:
         res = run_policy(ScriptedPolicy(), episodes, "scripted", motion=motion)[0]
         return "scripted pilot (reference floor, no learning)", "scripted", tuple(catalog.SPLITS), res, []
-    policy = load_policy(path)
-    res, tracks = run_policy(policy, episodes, label_of(policy), tracks_per_type if policy.name == "aion-g" else 0, motion)
+    policy = load_policy(path, done_gate=done_gate)
+    tracks_per_type = tracks_per_type if policy.name == "aion-g" and not done_gate else 0
+    res, tracks = run_policy(policy, episodes, label_of(policy), tracks_per_type, motion)
     return label_of(policy), policy.name, (policy.train_split,), res, tracks
 
 
-def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int, motion: str = "discrete") -> list[Job]:
+def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int, motion: str = "discrete", done_gate: bool = False) -> list[Job]:
     """Each policy's episodes in its own spawned process when jobs > 1 (results come back in order)."""
     if jobs <= 1 or len(paths) <= 1:
-        return [goal_job(p, episodes, 2, motion) for p in paths]
+        return [goal_job(p, episodes, 2, motion, done_gate) for p in paths]
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-        return list(pool.map(goal_job, paths, [episodes] * len(paths), [2] * len(paths), [motion] * len(paths)))
+        n = len(paths)
+        return list(pool.map(goal_job, paths, [episodes] * n, [2] * n, [motion] * n, [done_gate] * n))
 
 
 def table2_paths(args: argparse.Namespace) -> list[Path | None]:
     """The checkpoints Table 2 evaluates (None is the scripted pilot): all of them, or those --only names."""
-    paths: list[Path | None] = [*goal_checkpoints(args.checkpoints), None]
+    paths: list[Path | None] = [*goal_checkpoints(args.checkpoints), *([] if args.done_gate else [None])]
     if not args.only:
         return paths
     names = {p.stem if p else "scripted": p for p in paths}
@@ -319,12 +327,12 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
     if 2 in args.tables:
         paths = table2_paths(args)
         stem = ("table2_quick" if quick else "table2") + MOTION_SUFFIX[args.goal_motion]
-        for label, name, splits, res, tracks in run_jobs(paths, episodes, args.jobs, args.goal_motion):
+        for label, name, splits, res, tracks in run_jobs(paths, episodes, args.jobs, args.goal_motion, args.done_gate):
             rows += split_rows(label, res, splits)
-            if name == "aion-g" and "18/4" in splits:
+            if name == "aion-g" and "18/4" in splits and not args.done_gate:
                 g_results = res
                 plot_tracks(tracks, args.out / f"trajectories_rooms{MOTION_SUFFIX[args.goal_motion]}.png", suptitle=f"{label} in the test rooms (green start, X end)")
-        if args.only:
+        if args.only or args.done_gate:
             rows = merge_rows(read_rows(args.out / f"{stem}.csv"), rows)
         if args.goal_motion == "discrete":  # the eval line holds the paper's protocol
             summary |= table2_summary(rows)
@@ -460,6 +468,9 @@ def main(argv: list[str] | None = None) -> int:
                     "for the floor) and merge their rows into the existing table, keeping the other models' rows; with --tables 3 "
                     "alone, the same for ablations (e.g. aion-g-no-semantic); Table 4: the same for its rows (aion-e, aion-g, mjo, ssnet, "
                     "aion-e-<variant>, scripted-explorer, oracle-explorer)")
+    ap.add_argument("--done-gate", action="store_true", help="Table 2 only: fly the goal policies with Done masked unless the detected "
+                    "target box is centred (not in the paper; agents.aion_policy.box_centred); their rows, named '+ Done gate', "
+                    "are merged into the existing table beside the ungated ones")
     ap.add_argument("--explore-runs", type=int, default=0, help="Table 4 runs per house (default 5, quick 2)")
     ap.add_argument("--explore-motion", choices=tuple(MOTION_NOTE), default="dynamic",
                     help="Table 4 motion: dynamic (velocity references held 0.5 s, the paper's IsaacSim protocol) or discrete (default %(default)s)")
@@ -484,6 +495,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.tables or not args.tables <= {2, 3, 4, 5}:
         ap.error(f"--tables {sorted(args.tables)} must be a subset of [2, 3, 4, 5]")
     args.only = [n.strip().removesuffix(".pt") for n in args.only.split(",") if n.strip()]
+    if args.done_gate and args.tables != {2}:
+        ap.error(f"--done-gate is for Table 2 alone (--tables 2), not --tables {','.join(map(str, sorted(args.tables)))}")
     args.out.mkdir(parents=True, exist_ok=True)
     args.dual_log = args.logs / "table5.log"
     summary = dict.fromkeys(SUMMARY_KEYS, math.nan)

@@ -33,6 +33,7 @@ import torch.multiprocessing as mp
 from torch import nn
 from tqdm import tqdm
 
+from .aion_policy import gated_logits
 from .cli import parse_dataclass
 from .files import atomic_write, save_figure
 from .networks import NetConfig, PolicyNet, make_net, obs_keys, obs_to_tensors
@@ -77,6 +78,10 @@ class TrainConfig:
     start_geodesic_m: str = ""
     """AION-g's starts: "lo,hi" draws them only where the geodesic to a success pose is lo..hi m (run name
     gets -start<lo>-<hi>), e.g. 2,8 as the hand-overs in the houses; '' draws them uniformly (the paper)."""
+    done_gate: bool = False
+    """AION-g and baselines, not in the paper: Done is masked (in acting and in the loss) unless the detected
+    target box is centred (agents.aion_policy.box_centred), so learning spends no episodes on Dones the
+    success rule refuses; the checkpoint then always flies with the gate (run name gets -gate)."""
     total_steps: int = 200_000
     """Environment steps over all workers (paper: 1e7 for g, 4e6 for e; sized for 2 CPU cores here)."""
     workers: int = 2
@@ -121,6 +126,8 @@ class TrainConfig:
         if self.policy != "g" and (self.goal_scenes != "rooms" or self.start_geodesic_m):
             raise ValueError(f"goal_scenes={self.goal_scenes!r}, start_geodesic_m={self.start_geodesic_m!r}: AION-g (--policy g) options")
         self.start_range_m()
+        if self.done_gate and self.policy != "g":
+            raise ValueError("done_gate masks the goal policy's Done; AION-e (--policy e) has no Done")
         if not self.out:
             self.out = f"runs/{self.run_name()}"
 
@@ -152,6 +159,8 @@ class TrainConfig:
             name += f"-{self.goal_scenes}"
         if (r := self.start_range_m()) is not None:
             name += f"-start{r[0]:g}-{r[1]:g}"
+        if self.done_gate:
+            name += "-gate"
         return name
 
     def start_range_m(self) -> tuple[float, float] | None:
@@ -257,6 +266,7 @@ def worker(rank: int, cfg: TrainConfig, shared: PolicyNet, optim: SharedAdam, co
         done = False
         for _ in range(cfg.rollout):
             logits, value, state = local(obs_to_tensors(obs, keys), prev_a, state)
+            logits = gated_logits(logits, obs.get("f_bbox"), cfg.done_gate)  # the masked policy is the one that acts and learns
             dist = torch.distributions.Categorical(logits=logits)
             a = dist.sample()
             obs, r, term, trunc, info = env.step(int(a.item()))

@@ -46,27 +46,39 @@ def episode_list(per_target: int, seed: int, house_ids: tuple[str, ...] = houses
 E_CHECKPOINT = Path("checkpoints/aion-e.pt")
 SCRIPTED_EXPLORER = "scripted-explorer"
 """Pairing suffix: the scripted explorer (no learning) in AION-e's seat, a reference for the explorer's share."""
+DONE_GATE = "done-gate"
+"""Pairing suffix: the goal policy's Done masked until the detected box is centred (policy --done-gate)."""
+SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE)
+
+
+def parse_pairing(pairing: str) -> tuple[str, set[str]]:
+    """'aion+done-gate' -> ('aion', {'done-gate'}): the policy --impl and the pairing's suffixes."""
+    impl, *mods = pairing.split("+")
+    return impl, set(mods)
 
 
 def label(pairing: str, g_checkpoint: str = "") -> str:
-    impl, _, explorer = pairing.partition("+")
+    impl, mods = parse_pairing(pairing)
     goal = "AION-g" if impl == "aion" else LABELS.get(impl, impl)
     if g_checkpoint and impl == "aion":
         goal += f" ({Path(g_checkpoint).stem})"
-    if explorer != SCRIPTED_EXPLORER and not E_CHECKPOINT.is_file():
+    if DONE_GATE in mods:
+        goal += " + Done gate"
+    if SCRIPTED_EXPLORER not in mods and not E_CHECKPOINT.is_file():
         return f"scripted explorer (no {E_CHECKPOINT}) & {goal}"
-    return f"{'scripted explorer' if explorer == SCRIPTED_EXPLORER else 'AION-e'} & {goal}"
+    return f"{'scripted explorer' if SCRIPTED_EXPLORER in mods else 'AION-e'} & {goal}"
 
 
 def policy_args(pairing: str, g_checkpoint: str = "") -> list[str]:
-    impl, _, explorer = pairing.partition("+")
-    return ["--impl", impl, *(["--e-checkpoint", ""] if explorer == SCRIPTED_EXPLORER else []),
+    impl, mods = parse_pairing(pairing)
+    return ["--impl", impl, *(["--e-checkpoint", ""] if SCRIPTED_EXPLORER in mods else []),
+            *(["--done-gate"] if DONE_GATE in mods else []),
             *(["--g-checkpoint", g_checkpoint] if g_checkpoint and impl == "aion" else [])]
 
 
 def g_path(pairing: str, g_checkpoint: str = "") -> Path:
     """The goal seat's checkpoint of a pairing."""
-    impl = pairing.partition("+")[0]
+    impl = parse_pairing(pairing)[0]
     return Path(g_checkpoint if g_checkpoint and impl == "aion" else default_g_checkpoint(impl))
 
 
@@ -139,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.dual_eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--impls", default=f"aion,mjo,ssnet,aion+{SCRIPTED_EXPLORER}",
                     help="goal-reaching policies paired with AION-e, as policy --impl; '+scripted-explorer' seats the scripted explorer "
-                         "instead (default %(default)s)")
+                         "instead, '+done-gate' masks the goal policy's Done until the detected box is centred (default %(default)s)")
     ap.add_argument("--g-checkpoint", default="", help="AION-g checkpoint for the aion pairings (default checkpoints/aion-g-dynamic.pt, the stack's; "
                     "another one is named in the pairing's label)")
     ap.add_argument("--episodes", type=int, default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")
@@ -153,9 +165,10 @@ def main(argv: list[str] | None = None) -> int:
                          "(so --impls mjo re-evaluates one pairing); --no-keep-others writes only this run's (default %(default)s)")
     args = ap.parse_args(argv)
     impls = [i for i in args.impls.split(",") if i]
-    goal_of = {i: i.partition("+")[0] for i in impls}
-    if bad := [i for i, g in goal_of.items() if g not in IMPLS or g == "scripted" or i.partition("+")[2] not in ("", SCRIPTED_EXPLORER)]:
-        ap.error(f"--impls {bad} unknown; valid: {[i for i in IMPLS if i != 'scripted']}, each optionally with +{SCRIPTED_EXPLORER}")
+    parsed = {i: parse_pairing(i) for i in impls}
+    if bad := [i for i, (g, mods) in parsed.items() if g not in IMPLS or g == "scripted" or not mods <= set(SUFFIXES)]:
+        ap.error(f"--impls {bad} unknown; valid: {[i for i in IMPLS if i != 'scripted']}, each optionally with "
+                 f"{' and/or '.join('+' + m for m in SUFFIXES)}")
     if args.g_checkpoint and not Path(args.g_checkpoint).is_file():
         ap.error(f"--g-checkpoint {args.g_checkpoint!r}: no such file")
     if missing := [i for i in impls if not g_path(i, args.g_checkpoint).is_file()]:

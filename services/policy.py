@@ -61,6 +61,9 @@ class PolicyConfig(ServiceConfig):
     """Goal-reaching checkpoint (default checkpoints/aion-g-dynamic.pt for aion, checkpoints/<impl>.pt for a baseline)."""
     e_checkpoint: str = "checkpoints/aion-e.pt"
     """AION-e checkpoint; '' (or a missing file: the log says so) puts the scripted explorer in its seat."""
+    done_gate: bool = False
+    """Mask the goal policy's Done until the detected target box is centred (not in the paper; see
+    agents.aion_policy.box_centred and the README's Table 2 rows '+ Done gate')."""
     inference_hz: float = 2.7
     """Upper bound on decisions per second (the paper's rate); 0 = unthrottled."""
     action_hold_s: float = ACTION_HOLD_S
@@ -79,12 +82,12 @@ class PolicyConfig(ServiceConfig):
             self.g_checkpoint = default_g_checkpoint(self.impl)
 
 
-def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "") -> DualPolicy:
+def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "", done_gate: bool = False) -> DualPolicy:
     if impl == "scripted":
         return DualPolicy(ScriptedPolicy(allow_done=False), ScriptedPolicy(allow_done=True))
     from agents.aion_policy import AionPolicy
 
-    goal = AionPolicy(g_checkpoint)
+    goal = AionPolicy(g_checkpoint, done_gate=done_gate)
     if impl not in ("aion", goal.name):
         raise ValueError(f"impl {impl!r} but {g_checkpoint!r} holds {goal.name!r}")
     if e_checkpoint and Path(e_checkpoint).is_file():
@@ -107,7 +110,7 @@ class PolicyService:
     def __init__(self, cfg: PolicyConfig, node: Node) -> None:
         self.cfg = cfg
         self.node = node
-        self.policy = make_policy(cfg.impl, cfg.g_checkpoint, cfg.e_checkpoint)
+        self.policy = make_policy(cfg.impl, cfg.g_checkpoint, cfg.e_checkpoint, cfg.done_gate)
         self.features = node.subscribe(K.features(cfg.ns), Features, latest=True)
         self.episode_id = -1
         self.last_seq = -1

@@ -1,6 +1,7 @@
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -174,6 +175,28 @@ def test_evaluate_entry_point_tiny(tmp_path):
     assert (tmp_path / "table2_quick.md").read_text() == md
     dyn = (tmp_path / "table2_quick_dynamic.md").read_text()
     assert "Dynamic mode" in dyn and "scripted pilot" in dyn
+
+
+def test_evaluate_done_gate_adds_rows_beside_the_ungated_ones(tmp_path):
+    """--done-gate flies the named checkpoints gated and merges their '+ Done gate' rows into the table,
+    leaving the ungated rows as they were; it is refused beside Tables 3-5."""
+    import csv
+    import shutil
+
+    ckpts = tmp_path / "ckpts"
+    ckpts.mkdir()
+    shutil.copy(Path(__file__).resolve().parent.parent / "checkpoints" / "aion-g.pt", ckpts)
+    cmd = [sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--tables", "2", "--checkpoints", str(ckpts), "--out", str(tmp_path)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    before = list(csv.DictReader((tmp_path / "table2_quick.csv").open()))
+    r = subprocess.run([*cmd, "--done-gate"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    after = list(csv.DictReader((tmp_path / "table2_quick.csv").open()))
+    gated = [row for row in after if "+ Done gate" in row["model"]]
+    assert [row["split"] for row in gated] == ["18/4"] and [row for row in after if row not in gated] == before
+    r = subprocess.run([*cmd[:-6], "--tables", "2,3", "--done-gate"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--done-gate is for Table 2 alone" in r.stderr
 
 
 def test_training_writes_tensorboard_and_curve(tmp_path):
@@ -550,3 +573,67 @@ def test_imitation_can_start_from_an_a3c_policy_and_says_so(tmp_path):
     r = subprocess.run([sys.executable, "-m", "agents.imitate", "--policy", "g", "--student-from", "checkpoints/aion-e.pt", "--out", str(tmp_path / "x")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "aion-e network, not aion-g" in r.stderr
+
+
+def test_done_gate_masks_done_until_the_detected_box_is_centred():
+    """With the gate, a policy whose net prefers Done flies its next-best action while the detected
+    target box is absent or off-centre, and says Done once it is centred; without it, Done at once."""
+    from agents.aion_policy import AionPolicy, box_centred
+    from agents.evaluate import label_of, model_key
+    from sim.drone import DONE
+
+    def box(cx: float, cy: float, area: float = 0.01) -> np.ndarray:
+        return np.array([cx, cy, 0.1, 0.1, area, 1.5], np.float32)
+
+    assert box_centred(box(0.5, 0.5)) and box_centred(box(0.1, 0.9))
+    assert not box_centred(box(0.05, 0.5)) and not box_centred(box(0.5, 0.95)) and not box_centred(box(0.5, 0.5, area=0.0))
+
+    class PrefersDone(torch.nn.Module):
+        """Stands in for the trained net: Done first, Forward second."""
+
+        def forward(self, obs, prev, state):  # noqa: ANN001, ANN201
+            logits = torch.zeros(1, 6)
+            logits[0, DONE], logits[0, FORWARD] = 2.0, 1.0
+            return logits, torch.zeros(1, 1), state
+
+    ckpt = Path(__file__).resolve().parent.parent / "checkpoints" / "aion-g.pt"
+    gated, plain = AionPolicy(ckpt, done_gate=True), AionPolicy(ckpt)
+    for p in (gated, plain):
+        p.net = PrefersDone()
+    rest = {k: np.zeros(1, np.float32) for k in gated.keys}  # the stand-in net reads none of them
+
+    def obs(f_bbox: np.ndarray) -> dict[str, np.ndarray]:
+        return rest | {"f_bbox": f_bbox}
+
+    assert plain.act(obs(box(0.95, 0.5))) == DONE and gated.act(obs(box(0.95, 0.5))) == FORWARD
+    assert gated.act(obs(box(0.5, 0.5, area=0.0))) == FORWARD
+    assert gated.act(obs(box(0.5, 0.5))) == DONE
+    assert " + Done gate (" in label_of(gated) and model_key({"model": label_of(gated), "split": "18/4"}) != model_key({"model": label_of(plain), "split": "18/4"})
+
+
+def test_training_under_the_done_gate_masks_uncentred_dones(tmp_path):
+    """The trainer's masked logits give Done no probability while the detected box is off-centre; an
+    untrained policy, saying Done about every sixth step, then flies far longer episodes; and the
+    checkpoint flies with the gate."""
+    import csv
+
+    from agents.aion_policy import AionPolicy, gated_logits
+    from agents.train import TrainConfig
+    from sim.drone import DONE
+
+    logits = torch.zeros(1, 6)
+    off, centred = np.array([0.95, 0.5, 0.1, 0.1, 0.01, 1.5], np.float32), np.array([0.5, 0.5, 0.1, 0.1, 0.01, 1.5], np.float32)
+    assert torch.softmax(gated_logits(logits, off, True), 1)[0, DONE] < 1e-6
+    assert torch.equal(gated_logits(logits, centred, True), logits) and torch.equal(gated_logits(logits, off, False), logits)
+
+    def mean_length(*extra: str) -> float:
+        out = tmp_path / ("gate" if extra else "plain")
+        r = subprocess.run([sys.executable, "-m", "agents.train", "--policy", "g", "--workers", "1", "--rollout", "8", "--total-steps", "96",
+                            "--checkpoint-every", "8", "--out", str(out), *extra], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        return float(list(csv.DictReader((out / "progress.csv").open()))[-1]["recent_len"])
+
+    assert mean_length("--done-gate") > 2 * mean_length()  # measured: 50 against 6
+    assert AionPolicy(tmp_path / "gate" / "checkpoint.pt").done_gate and not AionPolicy(tmp_path / "plain" / "checkpoint.pt").done_gate
+    with pytest.raises(ValueError, match="done_gate"):
+        TrainConfig(policy="e", done_gate=True)

@@ -116,6 +116,8 @@ def test_dual_eval_seats_another_aion_g(tmp_path):
     assert policy_args("aion", ck)[-2:] == ["--g-checkpoint", ck] and "--g-checkpoint" not in policy_args("mjo", ck)
     assert g_path("aion+scripted-explorer", ck) == Path(ck) and g_path("mjo", ck) == Path("checkpoints/mjo.pt")
     assert label("aion", ck).endswith("& AION-g (aion-g-dynamic)") and label("aion").endswith("& AION-g")
+    assert "--done-gate" in policy_args("aion+done-gate") and "--done-gate" not in policy_args("aion+scripted-explorer")
+    assert label("mjo+done-gate").endswith("& MJO + Done gate") and label("aion+scripted-explorer+done-gate").startswith("scripted explorer &")
     out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--g-checkpoint", str(tmp_path / "nope.pt")], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "--g-checkpoint" in out.stderr and "no such file" in out.stderr
 
@@ -130,6 +132,18 @@ def test_stack_flies_the_dynamic_mode_aion_g():
     assert resolve_impl("auto") == "aion" and resolve_impl("ssnet") == "ssnet"
     data = torch.load(AION_G_STACK, weights_only=True)
     assert data["train"]["policy"] == "g" and data["train"]["motion"] == "dynamic" and data["steps"] > 374_135
+
+
+def test_policy_service_done_gate_reaches_the_goal_seat_only():
+    """--done-gate on the policy service's command line gates the goal policy's Done, not the explorer's."""
+    from agents.cli import parse_dataclass
+    from services.policy import PolicyConfig, make_policy
+
+    cfg = parse_dataclass(PolicyConfig, "policy", None, ["--impl", "mjo", "--done-gate"])
+    dual = make_policy(cfg.impl, cfg.g_checkpoint, cfg.e_checkpoint, cfg.done_gate)
+    assert cfg.done_gate and dual.goal.done_gate and not getattr(dual.explore, "done_gate", False)
+    plain = parse_dataclass(PolicyConfig, "policy", None, ["--impl", "mjo"])
+    assert not make_policy(plain.impl, plain.g_checkpoint, plain.e_checkpoint, plain.done_gate).goal.done_gate
 
 
 def test_dual_eval_keeps_the_pairings_not_flown_again(tmp_path):
