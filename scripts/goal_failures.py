@@ -60,10 +60,11 @@ def main() -> None:
     episodes = episode_list(args.per_type)
     for path in args.checkpoints:
         ends: list[dict] = []
-        run_policy(load_policy(path, done_gate=args.done_gate), episodes, path.name, ends=ends)
+        policy = load_policy(path, done_gate=args.done_gate)  # a checkpoint trained with the gate flies with it
+        run_policy(policy, episodes, path.name, ends=ends)
         groups = {"seen": [i for i in ends if i["target_class"] not in unseen], "unseen": [i for i in ends if i["target_class"] in unseen]}
         counts = {g: Counter(cause(i) for i in infos) for g, infos in groups.items()}
-        gate = ", Done gate" if args.done_gate else ""
+        gate = ", Done gate" if policy.done_gate else ""
         print(f"{path} ({args.split}{gate}; % of episodes, seen | unseen; n = {len(groups['seen'])} | {len(groups['unseen'])})")
         for c in (None, *CAUSES):
             cells = [100.0 * counts[g][c] / max(len(groups[g]), 1) for g in groups]
