@@ -48,11 +48,11 @@ class AionPolicy:
         self.net.eval()
         self.keys = obs_keys(self.cfg)
         train = data.get("train", {})
-        self.done_gate = (done_gate or bool(train.get("done_gate", False))) and self.cfg.n_actions == 6
+        self.done_gate = (done_gate or bool(train.get("done_gate", False))) and self.cfg.n_actions == 6 and not no_done
         """Mask Done unless the detected target box is centred (box_centred): a Done the success rule
         would refuse, as far as the detector shows. Not in the paper; without it that Done is the policy's most common
         failure (scripts/goal_failures.py). It reads only f_bbox, the policy's own input. Always on
-        for a checkpoint trained with it (agents.train --done-gate)."""
+        for a checkpoint trained with it (agents.train --done-gate); off with no_done, which leaves no Done to gate."""
         if self.done_gate and "f_bbox" not in self.keys:
             self.keys = (*self.keys, "f_bbox")
         self.name = f"aion-{self.cfg.kind}" if self.cfg.arch == "aion" else self.cfg.arch

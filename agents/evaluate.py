@@ -105,8 +105,12 @@ def steps_text(policy) -> str:  # noqa: ANN001
     return f"{policy.steps_trained:,} steps"
 
 
+GATE = " + Done gate"
+"""Suffix of a row flown with the Done gate (agents.aion_policy.box_centred)."""
+
+
 def label_of(policy) -> str:  # noqa: ANN001
-    gate = " + Done gate" if getattr(policy, "done_gate", False) else ""
+    gate = GATE if getattr(policy, "done_gate", False) else ""
     return f"{model_label(policy.name)}{gate} ({steps_text(policy)})"
 
 
@@ -297,22 +301,42 @@ def ablation_label(policy: AionPolicy, path: Path) -> str:
     return f"w/o {', '.join(off) if off else path.stem} ({policy.steps_trained:,} steps)"
 
 
-def merge_rows(old: list[dict], new: list[dict], by: str = "split", refs: tuple[str, ...] = ("scripted",)) -> list[dict]:
-    """Old rows with each re-evaluated model replaced in place; models new to the table go before the references (refs)."""
-    fresh = {model_key(r, by): r for r in new}
-    out = [fresh.pop(model_key(r, by), r) for r in old]
+def merge_rows(old: list[dict], new: list[dict], by: str = "split", refs: tuple[str, ...] = ("scripted",),
+               replaces: dict[tuple[str, str], tuple[str, str]] | None = None) -> list[dict]:
+    """Old rows with each re-evaluated model replaced in place (an old row keyed in ``replaces`` gives
+    its place to the new row named there); models new to the table go before the references (refs)."""
+    fresh, replaces = {model_key(r, by): r for r in new}, replaces or {}
+    gone, out = set(fresh) | set(replaces), []
+    for r in old:
+        k = model_key(r, by)
+        if (to := replaces.get(k, k)) in fresh:
+            out.append(fresh.pop(to))
+        elif k not in gone:
+            out.append(r)
     at = next((i for i, r in enumerate(out) if str(r["model"]).startswith(refs)), len(out))
     return out[:at] + list(fresh.values()) + out[at:]
 
 
+def gate_replaces(new: list[dict], gated_flag: bool) -> dict[tuple[str, str], tuple[str, str]]:
+    """The ungated rows a gate-trained checkpoint makes stale, each mapped to its new row: flown without
+    --done-gate it still reads '+ Done gate' (it always flies gated), so the ungated row under its name
+    came from an earlier checkpoint."""
+    keys = [] if gated_flag else [model_key(r) for r in new]
+    return {(m.removesuffix(GATE), split): (m, split) for m, split in keys if m.endswith(GATE)}
+
+
 def table2_summary(rows: list[dict]) -> dict[str, float]:
-    """The eval line's Table 2 figures, from the 18/4 rows of AION-g and the baselines."""
+    """The eval line's Table 2 figures, from the 18/4 rows of AION-g and the baselines: each model's
+    ungated row, or its gated one where it has none (a checkpoint trained with the gate)."""
     keys = {model_label("aion-g"): "g", **{model_label(a): a for a in ARCHS}}
-    out: dict[str, float] = {}
+    picked: dict[str, dict] = {}
     for r in rows:
         model, split = model_key(r)
-        if split != "18/4" or model not in keys:
-            continue
+        base = model.removesuffix(GATE)
+        if split == "18/4" and base in keys and (model == base or base not in picked):
+            picked[base] = r
+    out: dict[str, float] = {}
+    for model, r in picked.items():
         key = keys[model]
         out |= {f"{key}_sr_seen": r["seen_sr"], f"{key}_spl_seen": r["seen_spl"], f"{key}_cr": (r["seen_cr"] + r["unseen_cr"]) / 2}
         if key == "g":
@@ -333,7 +357,7 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
                 g_results = res
                 plot_tracks(tracks, args.out / f"trajectories_rooms{MOTION_SUFFIX[args.goal_motion]}.png", suptitle=f"{label} in the test rooms (green start, X end)")
         if args.only or args.done_gate:
-            rows = merge_rows(read_rows(args.out / f"{stem}.csv"), rows)
+            rows = merge_rows(read_rows(args.out / f"{stem}.csv"), rows, replaces=gate_replaces(rows, args.done_gate))
         if args.goal_motion == "discrete":  # the eval line holds the paper's protocol
             summary |= table2_summary(rows)
         if not (args.checkpoints / "aion-g.pt").exists():
@@ -362,7 +386,7 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
             ablation_rows += split_rows(ablation_label(load_policy(path), path), res, ("18/4",))
         stem3 = ("table3_quick" if quick else "table3") + MOTION_SUFFIX[args.goal_motion]
         if merge3:
-            ablation_rows = merge_rows(read_rows(args.out / f"{stem3}.csv"), ablation_rows)
+            ablation_rows = merge_rows(read_rows(args.out / f"{stem3}.csv"), ablation_rows, replaces=gate_replaces(ablation_rows, False))
         write_split_table(ablation_rows, args.out, stem3, "Table 3 format: ablations of AION-g's inputs and reward terms (18/4)", goal_note(args))
     elif merge3:
         print(f"--only {','.join(args.only)} names no ablation and not aion-g: Table 3 left as it is")
@@ -435,7 +459,7 @@ def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
     if by_algo["AION-g"]:
         summary["g_fcr_max"] = max(x["fcr"] for x in by_algo["AION-g"])
     write_table4(rows, args.out, args.explore_motion)
-    if tracks and not args.only:  # the figure shows AION-e and AION-g side by side: both or neither
+    if tracks and (not args.only or {"aion-e", "aion-g"} <= set(args.only)):  # the figure shows AION-e and AION-g side by side: both or neither
         plot_tracks(tracks, args.out / "trajectories_houses.png", cols=3, suptitle="Exploration in the held-out houses, 150 steps, target absent")
 
 

@@ -177,15 +177,22 @@ def test_evaluate_entry_point_tiny(tmp_path):
     assert "Dynamic mode" in dyn and "scripted pilot" in dyn
 
 
+def gate_copy(dst: Path, gate: bool) -> Path:
+    """The shipped AION-g saved as trained with (or without) the Done gate, whichever way it was trained."""
+    data = torch.load(Path(__file__).resolve().parent.parent / "checkpoints" / "aion-g.pt", map_location="cpu", weights_only=True)
+    data["train"] = {**data.get("train", {}), "done_gate": gate}
+    torch.save(data, dst)
+    return dst
+
+
 def test_evaluate_done_gate_adds_rows_beside_the_ungated_ones(tmp_path):
     """--done-gate flies the named checkpoints gated and merges their '+ Done gate' rows into the table,
     leaving the ungated rows as they were; it is refused beside Tables 3-5."""
     import csv
-    import shutil
 
     ckpts = tmp_path / "ckpts"
     ckpts.mkdir()
-    shutil.copy(Path(__file__).resolve().parent.parent / "checkpoints" / "aion-g.pt", ckpts)
+    gate_copy(ckpts / "aion-g.pt", gate=False)
     cmd = [sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--tables", "2", "--checkpoints", str(ckpts), "--out", str(tmp_path)]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -575,7 +582,7 @@ def test_imitation_can_start_from_an_a3c_policy_and_says_so(tmp_path):
     assert r.returncode != 0 and "aion-e network, not aion-g" in r.stderr
 
 
-def test_done_gate_masks_done_until_the_detected_box_is_centred():
+def test_done_gate_masks_done_until_the_detected_box_is_centred(tmp_path):
     """With the gate, a policy whose net prefers Done flies its next-best action while the detected
     target box is absent or off-centre, and says Done once it is centred; without it, Done at once."""
     from agents.aion_policy import AionPolicy, box_centred
@@ -596,8 +603,9 @@ def test_done_gate_masks_done_until_the_detected_box_is_centred():
             logits[0, DONE], logits[0, FORWARD] = 2.0, 1.0
             return logits, torch.zeros(1, 1), state
 
-    ckpt = Path(__file__).resolve().parent.parent / "checkpoints" / "aion-g.pt"
+    ckpt = gate_copy(tmp_path / "plain.pt", gate=False)
     gated, plain = AionPolicy(ckpt, done_gate=True), AionPolicy(ckpt)
+    assert AionPolicy(gate_copy(tmp_path / "gate.pt", gate=True)).done_gate and not AionPolicy(tmp_path / "gate.pt", no_done=True).done_gate
     for p in (gated, plain):
         p.net = PrefersDone()
     rest = {k: np.zeros(1, np.float32) for k in gated.keys}  # the stand-in net reads none of them
@@ -609,6 +617,27 @@ def test_done_gate_masks_done_until_the_detected_box_is_centred():
     assert gated.act(obs(box(0.5, 0.5, area=0.0))) == FORWARD
     assert gated.act(obs(box(0.5, 0.5))) == DONE
     assert " + Done gate (" in label_of(gated) and model_key({"model": label_of(gated), "split": "18/4"}) != model_key({"model": label_of(plain), "split": "18/4"})
+
+
+def test_a_gate_trained_checkpoint_takes_the_place_of_its_ungated_row():
+    """A checkpoint trained with the gate always flies gated: its '+ Done gate' row replaces the old ungated
+    row under its name (and the old gated one) in place, and the eval line then reads it; an ungated row,
+    where there is one, stays the eval line's, whatever the order."""
+    from agents.evaluate import gate_replaces, merge_rows, table2_summary
+
+    def row(model: str, split: str, sr: float) -> dict:
+        return {"model": model, "split": split, "seen_sr": sr, "seen_spl": 1.0, "seen_cr": 2.0, "unseen_sr": sr, "unseen_spl": 1.0, "unseen_cr": 4.0}
+
+    old = [row("AION-g (374,135 steps)", "18/4", 68.5), row("AION-g + Done gate (374,135 steps)", "18/4", 79.3),
+           row("AION-g (242,453 steps)", "14/8", 69.7), row("MJO (w/ f_bbox) (374,216 steps)", "18/4", 59.3), row("scripted pilot (reference)", "18/4", 8.0)]
+    assert table2_summary(old)["g_sr_seen"] == 68.5 and table2_summary(old[::-1])["g_sr_seen"] == 68.5
+    new = [row("AION-g + Done gate (500,000 steps)", "18/4", 90.0)]
+    merged = merge_rows(old, new, replaces=gate_replaces(new, gated_flag=False))
+    assert [r["model"] for r in merged] == ["AION-g + Done gate (500,000 steps)", "AION-g (242,453 steps)", "MJO (w/ f_bbox) (374,216 steps)",
+                                            "scripted pilot (reference)"]
+    assert table2_summary(merged)["g_sr_seen"] == 90.0 and table2_summary(merged)["g_cr"] == 3.0 and table2_summary(merged)["mjo_sr_seen"] == 59.3
+    kept = merge_rows(old, new, replaces=gate_replaces(new, gated_flag=True))  # --done-gate on an ungated checkpoint: its ungated row stays
+    assert [r["model"] for r in kept][:2] == ["AION-g (374,135 steps)", "AION-g + Done gate (500,000 steps)"]
 
 
 def test_training_under_the_done_gate_masks_uncentred_dones(tmp_path):
