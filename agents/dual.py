@@ -6,16 +6,26 @@ The detections counted are those of the frames the policy decides on (the
 ``detected`` feature), not of every frame a faster camera and detector see: in
 the stack perception runs at 10 Hz against 2 decisions a second, and counting
 its frames would make two detector false positives five times as likely per
-decision as in training and in process."""
+decision as in training and in process.
+
+``switch_window`` (not in the paper) asks the two detections to fall within
+that many consecutive decisions; 0 counts them over the whole episode, as the
+paper does. The reference counts ground-truth boxes, which never fire on an
+absent target; a noisy detector's false positives come one frame at a time
+while a real sighting lasts, and two of them an episode apart handed the
+drone to the goal seat with the target nowhere in view (README, Table 5)."""
 
 from __future__ import annotations
 
 import logging
+from collections import deque
 from typing import Protocol
 
 import numpy as np
 
 SWITCH_AFTER_DETECTIONS = 2
+SWITCH_WINDOW_DECISIONS = 2
+"""The detections must be in consecutive decisions (see the module docstring)."""
 log = logging.getLogger("aion.dual")
 
 
@@ -28,10 +38,14 @@ class Policy(Protocol):
 
 
 class DualPolicy:
-    def __init__(self, explore: Policy, goal: Policy, switch_after: int = SWITCH_AFTER_DETECTIONS) -> None:
+    def __init__(self, explore: Policy, goal: Policy, switch_after: int = SWITCH_AFTER_DETECTIONS,
+                 switch_window: int = SWITCH_WINDOW_DECISIONS) -> None:
+        if switch_window and switch_window < switch_after:
+            raise ValueError(f"switch_window={switch_window} must be 0 (whole episode) or >= switch_after={switch_after}")
         self.explore = explore
         self.goal = goal
         self.switch_after = switch_after
+        self.switch_window = switch_window
         self.name = f"dual({explore.name},{goal.name})"
         self.reset()
 
@@ -39,6 +53,7 @@ class DualPolicy:
         self.mode = "explore"
         self.detections = 0
         """Decisions whose frame had the target detected."""
+        self._detected_at: deque[int] = deque()
         self.steps = 0
         """Decisions since reset; the hand-over step is logged, so a log tells a search that never found the target
         from a goal seat that failed after it."""
@@ -47,8 +62,13 @@ class DualPolicy:
 
     def act(self, obs: dict[str, np.ndarray]) -> int:
         self.steps += 1
-        self.detections += int(float(obs["detected"][0]) > 0)
-        if self.mode == "explore" and self.detections >= self.switch_after:
+        if float(obs["detected"][0]) > 0:
+            self.detections += 1
+            self._detected_at.append(self.steps)
+        if self.switch_window:
+            while self._detected_at and self._detected_at[0] <= self.steps - self.switch_window:
+                self._detected_at.popleft()
+        if self.mode == "explore" and len(self._detected_at) >= self.switch_after:
             self.mode = "goal"
             log.info("hand-over to %s at decision %d (%d detections)", self.goal.name, self.steps, self.detections)
         if self.mode == "explore":

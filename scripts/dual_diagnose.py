@@ -23,12 +23,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def main() -> None:
+    from agents.dual import SWITCH_WINDOW_DECISIONS
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=2, help="episodes per (house, unseen target) (default %(default)s)")
     ap.add_argument("--g-checkpoint", default="checkpoints/aion-g-dynamic.pt", help="goal seat (default %(default)s)")
     ap.add_argument("--e-checkpoint", default="checkpoints/aion-e.pt", help="explorer seat (default %(default)s)")
     ap.add_argument("--false-positive-rate", type=float, default=None,
                     help="detector false detections per frame (default agents.perception.DetectorNoise's)")
+    ap.add_argument("--switch-window", type=int, default=SWITCH_WINDOW_DECISIONS,
+                    help="decisions the two detections must fall within; 0 = the whole episode, the paper's rule (default %(default)s)")
     args = ap.parse_args()
     from agents.aion_policy import AionPolicy
     from agents.dual import DualPolicy
@@ -38,7 +42,7 @@ def main() -> None:
     from sim import houses
     from sim.envs import EnvConfig, ObjectNavEnv
 
-    dual = DualPolicy(AionPolicy(args.e_checkpoint), AionPolicy(args.g_checkpoint))
+    dual = DualPolicy(AionPolicy(args.e_checkpoint), AionPolicy(args.g_checkpoint), switch_window=args.switch_window)
     noise = DetectorNoise() if args.false_positive_rate is None else DetectorNoise(false_positive_rate=args.false_positive_rate)
     env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=tuple(houses.EVAL_HOUSES), max_steps=150, motion="dynamic", geodesics=False)), noise)
     rows = []

@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from agents.baselines import LABELS
+from agents.dual import SWITCH_AFTER_DETECTIONS, SWITCH_WINDOW_DECISIONS
 from agents.files import write_csv, write_text
 from sim import catalog, houses
 from sim.envs import load_scene
@@ -48,7 +49,9 @@ SCRIPTED_EXPLORER = "scripted-explorer"
 """Pairing suffix: the scripted explorer (no learning) in AION-e's seat, a reference for the explorer's share."""
 DONE_GATE = "done-gate"
 """Pairing suffix: the goal policy's Done masked until the detected box is centred (policy --done-gate)."""
-SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE)
+PAPER_HANDOVER = "paper-handover"
+"""Pairing suffix: hand over on any two detections of the episode (policy --switch-window 0), not two in a row."""
+SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER)
 
 
 def parse_pairing(pairing: str) -> tuple[str, set[str]]:
@@ -64,6 +67,8 @@ def label(pairing: str, g_checkpoint: str = "") -> str:
         goal += f" ({Path(g_checkpoint).stem})"
     if DONE_GATE in mods:
         goal += " + Done gate"
+    if PAPER_HANDOVER in mods:
+        goal += ", hand-over on any 2 detections"
     if SCRIPTED_EXPLORER not in mods and not E_CHECKPOINT.is_file():
         return f"scripted explorer (no {E_CHECKPOINT}) & {goal}"
     return f"{'scripted explorer' if SCRIPTED_EXPLORER in mods else 'AION-e'} & {goal}"
@@ -73,6 +78,7 @@ def policy_args(pairing: str, g_checkpoint: str = "") -> list[str]:
     impl, mods = parse_pairing(pairing)
     return ["--impl", impl, *(["--e-checkpoint", ""] if SCRIPTED_EXPLORER in mods else []),
             *(["--done-gate"] if DONE_GATE in mods else []),
+            *(["--switch-window", "0"] if PAPER_HANDOVER in mods else []),
             *(["--g-checkpoint", g_checkpoint] if g_checkpoint and impl == "aion" else [])]
 
 
@@ -139,7 +145,9 @@ def write(rows: list[dict], out: Path, flown: dict, g_checkpoint: str = "") -> d
         lines.append(f"| {p} | **all** | SR {overall[p]:.1f} % over {len(mine)} episodes, CR "
                      f"{100.0 * sum(r['collisions'] for r in mine) / max(moves, 1):.1f} % |" + " |" * (2 * len(houses.EVAL_HOUSES) - 1))
     lines += ["", CR_DEFINITION, "", f"Seats: AION-e {E_CHECKPOINT}; AION-g {g_path('aion', g_checkpoint)} in the aion pairings "
-              "(the stack's AION-g: checkpoints/aion-g.pt fine-tuned in the dynamic mode); a baseline checkpoints/<name>.pt.", ""]
+              "(the stack's AION-g: checkpoints/aion-g.pt fine-tuned in the dynamic mode); a baseline checkpoints/<name>.pt. "
+              f"Hand-over: the target detected in {SWITCH_AFTER_DETECTIONS} of any {SWITCH_WINDOW_DECISIONS} consecutive decisions "
+              "(agents.dual; not the paper's any two), unless the pairing says otherwise.", ""]
     write_text(out / "table5.md", "\n".join(lines))
     write_text(out / "table5.json", json.dumps({"rows": rows, "overall_sr": overall, **flown}, indent=1))
     write_csv(out / "table5.csv", rows)
@@ -151,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.dual_eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--impls", default=f"aion,mjo,ssnet,aion+{SCRIPTED_EXPLORER}",
                     help="goal-reaching policies paired with AION-e, as policy --impl; '+scripted-explorer' seats the scripted explorer "
-                         "instead, '+done-gate' masks the goal policy's Done until the detected box is centred (default %(default)s)")
+                         "instead, '+done-gate' masks the goal policy's Done until the detected box is centred, '+paper-handover' hands over on "
+                         "any two detections of the episode instead of two in a row (default %(default)s)")
     ap.add_argument("--g-checkpoint", default="", help="AION-g checkpoint for the aion pairings (default checkpoints/aion-g-dynamic.pt, the stack's; "
                     "another one is named in the pairing's label)")
     ap.add_argument("--episodes", type=int, default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")

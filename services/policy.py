@@ -2,7 +2,8 @@
 
     python -m services.policy --impl aion --inference-hz 2.7 --action-hold-s 0.5
 
-The dual policy explores until the target has been detected in two frames,
+The dual policy explores until the target has been detected in two
+consecutive decisions (``--switch-window 0``: in any two, the paper's rule),
 then goal-reaches. ``--impl aion`` flies AION-e then AION-g from their
 checkpoints; ``--impl mjo`` (or basemodel, sceneprior, ssnet) puts that
 Table 2 baseline in the goal-reaching seat (checkpoints/<impl>.pt) behind
@@ -22,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.baselines import ARCHS
-from agents.dual import DualPolicy
+from agents.dual import SWITCH_WINDOW_DECISIONS, DualPolicy
 from agents.scripted import ScriptedPolicy
 from agents.text import TextEncoder
 from aion_msgs import Action, EpisodeResult, Features
@@ -61,6 +62,9 @@ class PolicyConfig(ServiceConfig):
     """Goal-reaching checkpoint (default checkpoints/aion-g-dynamic.pt for aion, checkpoints/<impl>.pt for a baseline)."""
     e_checkpoint: str = "checkpoints/aion-e.pt"
     """AION-e checkpoint; '' (or a missing file: the log says so) puts the scripted explorer in its seat."""
+    switch_window: int = SWITCH_WINDOW_DECISIONS
+    """Hand over to the goal seat when the target was detected in two of this many consecutive decisions;
+    0 = two anywhere in the episode, the paper's rule (agents.dual)."""
     done_gate: bool = False
     """Mask the goal policy's Done until the detected target box is centred (not in the paper; see
     agents.aion_policy.box_centred and the README's Table 2 rows '+ Done gate')."""
@@ -76,24 +80,27 @@ class PolicyConfig(ServiceConfig):
             raise ValueError(f"impl {self.impl!r} unknown; valid: {list(IMPLS)}")
         if self.inference_hz < 0:
             raise ValueError(f"inference_hz={self.inference_hz} must be >= 0")
+        if self.switch_window < 0:
+            raise ValueError(f"switch_window={self.switch_window} must be >= 0 (0: the whole episode)")
         if self.action_hold_s < 0:
             raise ValueError(f"action_hold_s={self.action_hold_s} must be >= 0")
         if not self.g_checkpoint and self.impl != "scripted":
             self.g_checkpoint = default_g_checkpoint(self.impl)
 
 
-def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "", done_gate: bool = False) -> DualPolicy:
+def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "", done_gate: bool = False,
+                switch_window: int = SWITCH_WINDOW_DECISIONS) -> DualPolicy:
     if impl == "scripted":
-        return DualPolicy(ScriptedPolicy(allow_done=False), ScriptedPolicy(allow_done=True))
+        return DualPolicy(ScriptedPolicy(allow_done=False), ScriptedPolicy(allow_done=True), switch_window=switch_window)
     from agents.aion_policy import AionPolicy
 
     goal = AionPolicy(g_checkpoint, done_gate=done_gate)
     if impl not in ("aion", goal.name):
         raise ValueError(f"impl {impl!r} but {g_checkpoint!r} holds {goal.name!r}")
     if e_checkpoint and Path(e_checkpoint).is_file():
-        return DualPolicy(AionPolicy(e_checkpoint), goal)
+        return DualPolicy(AionPolicy(e_checkpoint), goal, switch_window=switch_window)
     log.warning("no AION-e checkpoint at %r: the scripted explorer stands in for AION-e", e_checkpoint)
-    return DualPolicy(ScriptedPolicy(allow_done=False), goal)
+    return DualPolicy(ScriptedPolicy(allow_done=False), goal, switch_window=switch_window)
 
 
 def obs_of(f: Features, target_embedding: np.ndarray) -> dict[str, np.ndarray]:
@@ -110,7 +117,7 @@ class PolicyService:
     def __init__(self, cfg: PolicyConfig, node: Node) -> None:
         self.cfg = cfg
         self.node = node
-        self.policy = make_policy(cfg.impl, cfg.g_checkpoint, cfg.e_checkpoint, cfg.done_gate)
+        self.policy = make_policy(cfg.impl, cfg.g_checkpoint, cfg.e_checkpoint, cfg.done_gate, cfg.switch_window)
         self.features = node.subscribe(K.features(cfg.ns), Features, latest=True)
         self.episode_id = -1
         self.last_seq = -1

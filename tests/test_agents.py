@@ -450,7 +450,8 @@ def test_greedy_dagger_flies_the_students_argmax():
 
 
 def test_dual_policy_hands_over_once_and_logs_it(caplog):
-    """Explore (no Done) until the second detection, then the goal policy for good; the hand-over step is logged."""
+    """Explore (no Done) until the second detection, then the goal policy for good; the hand-over step is logged.
+    By default the two detections must be in consecutive decisions; switch_window=0 counts them over the episode."""
     import logging
 
     from agents.dual import DualPolicy
@@ -468,13 +469,21 @@ def test_dual_policy_hands_over_once_and_logs_it(caplog):
     def seen(flag: int) -> dict:
         return {"detected": np.array([float(flag)], np.float32)}
 
-    dual = DualPolicy(Fixed("explorer", 5), Fixed("goal", 5))
+    dual = DualPolicy(Fixed("explorer", 5), Fixed("goal", 5), switch_window=0)
     with caplog.at_level(logging.INFO, logger="aion.dual"):
         actions = [dual.act(seen(d)) for d in (0, 1, 0, 1, 0, 0)]
     assert actions == [4, 4, 4, 5, 5, 5]  # the explorer's Done is masked; the goal seat keeps the drone after the target is lost
     assert [r.getMessage() for r in caplog.records] == ["hand-over to goal at decision 4 (2 detections)"]
     dual.reset()
     assert dual.mode == "explore" and dual.steps == 0 and dual.detections == 0 and dual.act(seen(1)) == 4
+
+    paired = DualPolicy(Fixed("explorer", 5), Fixed("goal", 5))  # two in a row: isolated (false) detections never hand over
+    assert [paired.act(seen(d)) for d in (1, 0, 1, 0, 1, 0, 1, 1, 0)] == [4] * 7 + [5, 5]
+    assert paired.detections == 5 and paired.mode == "goal"
+    wide = DualPolicy(Fixed("explorer", 5), Fixed("goal", 5), switch_window=3)
+    assert [wide.act(seen(d)) for d in (1, 0, 0, 1, 0, 1)] == [4, 4, 4, 4, 4, 5]
+    with pytest.raises(ValueError, match="switch_window=1"):
+        DualPolicy(Fixed("explorer", 5), Fixed("goal", 5), switch_window=1)
 
 
 def test_row_label_names_a_narrowed_start_range_and_keeps_the_row_identity():

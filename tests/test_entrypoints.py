@@ -118,6 +118,8 @@ def test_dual_eval_seats_another_aion_g(tmp_path):
     assert label("aion", ck).endswith("& AION-g (aion-g-dynamic)") and label("aion").endswith("& AION-g")
     assert "--done-gate" in policy_args("aion+done-gate") and "--done-gate" not in policy_args("aion+scripted-explorer")
     assert label("mjo+done-gate").endswith("& MJO + Done gate") and label("aion+scripted-explorer+done-gate").startswith("scripted explorer &")
+    assert policy_args("aion+paper-handover")[-2:] == ["--switch-window", "0"] and "--switch-window" not in policy_args("aion")
+    assert label("aion+paper-handover").endswith("& AION-g, hand-over on any 2 detections")
     out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--g-checkpoint", str(tmp_path / "nope.pt")], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "--g-checkpoint" in out.stderr and "no such file" in out.stderr
 
@@ -162,3 +164,16 @@ def test_dual_eval_keeps_the_pairings_not_flown_again(tmp_path):
     assert [(r["pairing"], r["success"]) for r in merged] == [("A", True), ("B", True), ("C", True), ("D", False)]
     assert merge_earlier(rows("B", True), earlier, flown | {"max_steps": 80}) == rows("B", True)  # another episode list: nothing kept
     assert merge_earlier(rows("B", True), tmp_path / "none.json", flown) == rows("B", True)
+
+
+def test_policy_service_switch_window_reaches_the_dual_policy():
+    """--switch-window sets the hand-over rule (0: the paper's any two); a negative one is a usage error naming it."""
+    from agents.cli import parse_dataclass
+    from agents.dual import SWITCH_WINDOW_DECISIONS
+    from services.policy import PolicyConfig, make_policy
+
+    for argv, window in (([], SWITCH_WINDOW_DECISIONS), (["--switch-window", "0"], 0), (["--switch-window", "5"], 5)):
+        cfg = parse_dataclass(PolicyConfig, "policy", None, ["--impl", "scripted", *argv])
+        assert make_policy(cfg.impl, switch_window=cfg.switch_window).switch_window == window
+    out = subprocess.run([sys.executable, "-m", "services.policy", "--switch-window", "-1"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "switch_window=-1" in out.stderr
