@@ -53,7 +53,8 @@ class DualPolicy:
         self.mode = "explore"
         self.detections = 0
         """Decisions whose frame had the target detected."""
-        self._detected_at: deque[int] = deque()
+        self._recent: deque[int] = deque(maxlen=self.switch_after)
+        """Decision numbers of the last switch_after detections."""
         self.steps = 0
         """Decisions since reset; the hand-over step is logged, so a log tells a search that never found the target
         from a goal seat that failed after it."""
@@ -64,16 +65,17 @@ class DualPolicy:
         self.steps += 1
         if float(obs["detected"][0]) > 0:
             self.detections += 1
-            self._detected_at.append(self.steps)
-        if self.switch_window:
-            while self._detected_at and self._detected_at[0] <= self.steps - self.switch_window:
-                self._detected_at.popleft()
-        if self.mode == "explore" and len(self._detected_at) >= self.switch_after:
+            self._recent.append(self.steps)
+        if self.mode == "explore" and len(self._recent) == self.switch_after and self._within_window():
             self.mode = "goal"
             log.info("hand-over to %s at decision %d (%d detections)", self.goal.name, self.steps, self.detections)
         if self.mode == "explore":
             return min(self.explore.act(obs), 4)  # exploration has no Done
         return self.goal.act(obs)
+
+    def _within_window(self) -> bool:
+        """The oldest of the last switch_after detections is within switch_window decisions (0: any)."""
+        return not self.switch_window or self.steps - self._recent[0] < self.switch_window
 
     @property
     def active_name(self) -> str:

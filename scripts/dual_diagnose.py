@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def main() -> None:
-    from agents.dual import SWITCH_WINDOW_DECISIONS
+    from agents.dual import SWITCH_WINDOW_DECISIONS, DualPolicy
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=2, help="episodes per (house, unseen target) (default %(default)s)")
@@ -35,7 +35,6 @@ def main() -> None:
                     help="decisions the two detections must fall within; 0 = the whole episode, the paper's rule (default %(default)s)")
     args = ap.parse_args()
     from agents.aion_policy import AionPolicy
-    from agents.dual import DualPolicy
     from agents.perception import DetectorNoise
     from agents.wrappers import AionFeatures
     from services.dual_eval import episode_list

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.baselines import ARCHS
-from agents.dual import SWITCH_WINDOW_DECISIONS, DualPolicy
+from agents.dual import SWITCH_AFTER_DETECTIONS, SWITCH_WINDOW_DECISIONS, DualPolicy
 from agents.scripted import ScriptedPolicy
 from agents.text import TextEncoder
 from aion_msgs import Action, EpisodeResult, Features
@@ -80,8 +80,8 @@ class PolicyConfig(ServiceConfig):
             raise ValueError(f"impl {self.impl!r} unknown; valid: {list(IMPLS)}")
         if self.inference_hz < 0:
             raise ValueError(f"inference_hz={self.inference_hz} must be >= 0")
-        if self.switch_window < 0:
-            raise ValueError(f"switch_window={self.switch_window} must be >= 0 (0: the whole episode)")
+        if self.switch_window and self.switch_window < SWITCH_AFTER_DETECTIONS:
+            raise ValueError(f"switch_window={self.switch_window} must be 0 (the whole episode) or >= {SWITCH_AFTER_DETECTIONS}")
         if self.action_hold_s < 0:
             raise ValueError(f"action_hold_s={self.action_hold_s} must be >= 0")
         if not self.g_checkpoint and self.impl != "scripted":
