@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from sim.drone import DONE
-from sim.navgrid import CENTRAL_FRACTION
+from sim.navgrid import CENTRAL_FRACTION, SUCCESS_DIST_M
 
 from .networks import NetConfig, make_net, obs_keys, obs_to_tensors
 
@@ -21,6 +21,21 @@ def box_centred(f_bbox: np.ndarray) -> bool:
     its centre in the central CENTRAL_FRACTION of the image in x and y (FACTS.md section 1)."""
     lo, hi = (1 - CENTRAL_FRACTION) / 2, (1 + CENTRAL_FRACTION) / 2
     return bool(f_bbox[4] > 0 and lo <= f_bbox[0] <= hi and lo <= f_bbox[1] <= hi)
+
+
+RANGE_STOP_M = SUCCESS_DIST_M - 0.3
+"""Range stop threshold: Done once the centred detection is this near (target_range_m). 0.3 m under the
+success distance because the range is to the object's visible surface, the success rule's to its centre;
+picked on the training rooms (scripts/range_stop.py)."""
+
+
+def in_range(obs: dict[str, np.ndarray], range_m: float) -> bool:
+    """Whether the detected target box is centred (box_centred) and its measured range (target_range_m,
+    median depth inside the box) is within ``range_m``: what success asks, as far as the sensors show."""
+    r = obs.get("target_range_m")
+    if r is None:
+        raise ValueError("the range stop needs target_range_m in the observation (agents.perception.FeatureExtractor gives it)")
+    return box_centred(obs["f_bbox"]) and 0.0 <= float(r[0]) <= range_m
 
 
 DONE_ONLY = torch.arange(6) == DONE
@@ -37,7 +52,7 @@ def gated_logits(logits: torch.Tensor, f_bbox: np.ndarray | None, gate: bool) ->
 
 class AionPolicy:
     def __init__(self, checkpoint: str | Path, greedy: bool = True, seed: int = 0, no_done: bool = False,
-                 done_gate: bool = False) -> None:
+                 done_gate: bool = False, range_stop_m: float = 0.0) -> None:
         path = Path(checkpoint)
         if not path.exists():
             raise ValueError(f"checkpoint {str(path)!r} not found; train one with `make train-g` / `make train-e`")
@@ -53,6 +68,12 @@ class AionPolicy:
         would refuse, as far as the detector shows. Not in the paper; without it that Done is the policy's most common
         failure (scripts/goal_failures.py). It reads only f_bbox, the policy's own input. Always on
         for a checkpoint trained with it (agents.train --done-gate); off with no_done, which leaves no Done to gate."""
+        if range_stop_m < 0:
+            raise ValueError(f"range_stop_m={range_stop_m}: must be >= 0 (0 = off; {RANGE_STOP_M:.1f} m is the calibrated stop)")
+        self.range_stop_m = range_stop_m if self.cfg.n_actions == 6 and not no_done else 0.0
+        """Call Done as soon as in_range holds: the trained policy flies on towards the target after it first
+        stands where Done would succeed (Table 2 episodes: median step 15 against Done at 27), as the paper's
+        distance and box rewards pay for, which costs SPL and collisions. Not in the paper; 0 = off."""
         if self.done_gate and "f_bbox" not in self.keys:
             self.keys = (*self.keys, "f_bbox")
         self.name = f"aion-{self.cfg.kind}" if self.cfg.arch == "aion" else self.cfg.arch
@@ -89,7 +110,9 @@ class AionPolicy:
         logits = gated_logits(logits, obs.get("f_bbox"), self.done_gate)
         if self.no_done:
             logits[:, DONE] = -torch.inf
-        if self.greedy:
+        if self.range_stop_m and in_range(obs, self.range_stop_m):
+            a = DONE
+        elif self.greedy:
             a = int(torch.argmax(logits, dim=1).item())
         else:
             a = int(torch.multinomial(torch.softmax(logits, dim=1), 1, generator=self.gen).item())  # seeded: reproducible episodes

@@ -9,7 +9,9 @@ type), seen and unseen classes, both splits, over the committed episode list
 --only sceneprior,aion-g-14-8 evaluates just those checkpoints and merges their rows
 into the existing table (two policies' 600 episodes each took 12 min on 2 cores, all seven ~1 h);
 --goal-motion dynamic flies the same episodes as the stack does (table2_dynamic, table3_dynamic);
---done-gate adds rows of the goal policies with Done masked until the detected box is centred.
+--done-gate adds rows of the goal policies with Done masked until the detected box is centred;
+AION-g is also flown with the range stop (Done once the centred detection is within --range-stop-m),
+rows '+ range stop', eval-line keys gs_*.
 Table 3: AION-g against its ablations (checkpoints/ablations/aion-g-no-*.pt, made with
 `make train-g ARGS="--no-input bbox"` or `ARGS="--no-reward parent"`; each row is named from
 what its checkpoint was trained without: w/o f_bbox, w/o R_parent), same episodes, 18/4; with --tables 3 alone,
@@ -50,6 +52,7 @@ from sim import catalog, houses
 from sim.envs import EnvConfig, ExplorationEnv, ObjectNavEnv, load_scene
 from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
 
+from .aion_policy import RANGE_STOP_M, AionPolicy
 from .baselines import ARCHS, LABELS
 from .figures import Track, plot_tracks
 from .files import write_csv, write_text
@@ -60,15 +63,18 @@ from .wrappers import AionFeatures
 if TYPE_CHECKING:
     from collections.abc import Callable
 
-    from .aion_policy import AionPolicy
-
 EPISODES = Path(__file__).resolve().parent.parent / "data" / "episodes" / "objectnav_test.json"
 SUMMARY_KEYS = ("g_sr_seen", "g_sr_unseen", "g_spl_seen", "g_spl_unseen", "g_cr", "e_fcr_min", "e_cr_max", "g_fcr_max", "dual_sr",
+                "gs_sr_seen", "gs_sr_unseen", "gs_spl_seen", "gs_spl_unseen", "gs_cr",
                 *(f"{a}_{m}" for a in ARCHS for m in ("sr_seen", "spl_seen", "cr")))
 NOTES = ("A trained policy is scored only on the split it was trained on (under the other split some of its 'unseen' classes "
          "were training targets); rows for the 14/8 split need policies trained with --split 14/8. Perception: simulator masks through the detector-error model (as the reference builds f_bbox from ground truth); "
          "f_semantic from MiniLM class-name embeddings instead of CLIP. Baselines: MiniLM embeddings instead of GloVe, "
-         "a CNN trained with the policy instead of frozen ResNet-18 features (agents/baselines.py).")
+         "a CNN trained with the policy instead of frozen ResNet-18 features (agents/baselines.py). "
+         "'+ Done gate': Done masked unless the detected box is centred; '+ range stop': Done called as soon as the detected box "
+         f"is centred and the median depth range inside it is within {RANGE_STOP_M:.1f} m (--range-stop-m; picked on the training rooms, "
+         "scripts/range_stop.py); "
+         "neither is in the paper.")
 
 
 def episode_list(per_type: int) -> list[dict]:
@@ -107,11 +113,14 @@ def steps_text(policy) -> str:  # noqa: ANN001
 
 GATE = " + Done gate"
 """Suffix of a row flown with the Done gate (agents.aion_policy.box_centred)."""
+STOP = " + range stop"
+"""Suffix of a row flown with the range stop (agents.aion_policy.in_range)."""
 
 
 def label_of(policy) -> str:  # noqa: ANN001
     gate = GATE if getattr(policy, "done_gate", False) else ""
-    return f"{model_label(policy.name)}{gate} ({steps_text(policy)})"
+    stop = STOP if getattr(policy, "range_stop_m", 0.0) else ""
+    return f"{model_label(policy.name)}{gate}{stop} ({steps_text(policy)})"
 
 
 def run_policy(policy, episodes: list[dict], desc: str, tracks_per_type: int = 0,  # noqa: ANN001
@@ -231,30 +240,35 @@ def goal_checkpoints(ckpts: Path) -> list[Path]:
 Job = tuple[str, str, tuple[str, ...], list[tuple[dict, EpisodeRecord]], list[Track]]
 
 
-def goal_job(path: Path | None, episodes: list[dict], tracks_per_type: int, motion: str = "discrete", done_gate: bool = False) -> Job:
+def goal_job(path: Path | None, episodes: list[dict], tracks_per_type: int, motion: str = "discrete", done_gate: bool = False,
+             range_stop_m: float = 0.0) -> Job:
     """One goal-reaching policy over the episodes (a checkpoint, or None for the scripted pilot):
     label, name, the splits it may be scored on, results, tracks. A trained policy is scored only on
     the split it was trained on: under another split some of its 'unseen' classes were training targets.
-    done_gate: the policy's Done masked unless the detected box is centred (AionPolicy), its own rows."""
+    done_gate: the policy's Done masked unless the detected box is centred (AionPolicy), its own rows;
+    range_stop_m: Done called once the centred detection is that near (AionPolicy), its own rows, named '<name>+range-stop'."""
     if path is None:
         res = run_policy(ScriptedPolicy(), episodes, "scripted", motion=motion)[0]
         return "scripted pilot (reference floor, no learning)", "scripted", tuple(catalog.SPLITS), res, []
-    policy = load_policy(path, done_gate=done_gate)
-    tracks_per_type = tracks_per_type if policy.name == "aion-g" and not done_gate else 0
+    policy = load_policy(path, done_gate=done_gate, range_stop_m=range_stop_m)
+    tracks_per_type = tracks_per_type if policy.name == "aion-g" and not (done_gate or range_stop_m) else 0
     res, tracks = run_policy(policy, episodes, label_of(policy), tracks_per_type, motion)
-    return label_of(policy), policy.name, (policy.train_split,), res, tracks
+    return label_of(policy), policy.name + ("+range-stop" if range_stop_m else ""), (policy.train_split,), res, tracks
 
 
-def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int, motion: str = "discrete", done_gate: bool = False) -> list[Job]:
-    """Each policy's episodes in its own spawned process when jobs > 1 (results come back in order)."""
+def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int, motion: str = "discrete", done_gate: bool = False,
+             stops_m: list[float] | None = None) -> list[Job]:
+    """Each policy's episodes in its own spawned process when jobs > 1 (results come back in order);
+    stops_m: each path's range stop (none by default)."""
+    stops_m = stops_m or [0.0] * len(paths)
     if jobs <= 1 or len(paths) <= 1:
-        return [goal_job(p, episodes, 2, motion, done_gate) for p in paths]
+        return [goal_job(p, episodes, 2, motion, done_gate, r) for p, r in zip(paths, stops_m, strict=True)]
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
         n = len(paths)
-        return list(pool.map(goal_job, paths, [episodes] * n, [2] * n, [motion] * n, [done_gate] * n))
+        return list(pool.map(goal_job, paths, [episodes] * n, [2] * n, [motion] * n, [done_gate] * n, stops_m))
 
 
 def table2_paths(args: argparse.Namespace) -> list[Path | None]:
@@ -327,20 +341,22 @@ def gate_replaces(new: list[dict], gated_flag: bool) -> dict[tuple[str, str], tu
 
 def table2_summary(rows: list[dict]) -> dict[str, float]:
     """The eval line's Table 2 figures, from the 18/4 rows of AION-g and the baselines: each model's
-    ungated row, or its gated one where it has none (a checkpoint trained with the gate)."""
-    keys = {model_label("aion-g"): "g", **{model_label(a): a for a in ARCHS}}
+    ungated row, or its gated one where it has none (a checkpoint trained with the gate); AION-g's
+    range-stop row under gs_."""
+    keys = {model_label("aion-g"): "g", model_label("aion-g") + STOP: "gs", **{model_label(a): a for a in ARCHS}}
     picked: dict[str, dict] = {}
     for r in rows:
         model, split = model_key(r)
-        base = model.removesuffix(GATE)
+        stop = STOP if model.endswith(STOP) else ""
+        base = model.removesuffix(STOP).removesuffix(GATE) + stop
         if split == "18/4" and base in keys and (model == base or base not in picked):
             picked[base] = r
     out: dict[str, float] = {}
     for model, r in picked.items():
         key = keys[model]
         out |= {f"{key}_sr_seen": r["seen_sr"], f"{key}_spl_seen": r["seen_spl"], f"{key}_cr": (r["seen_cr"] + r["unseen_cr"]) / 2}
-        if key == "g":
-            out |= {"g_sr_unseen": r["unseen_sr"], "g_spl_unseen": r["unseen_spl"]}
+        if key in ("g", "gs"):
+            out |= {f"{key}_sr_unseen": r["unseen_sr"], f"{key}_spl_unseen": r["unseen_spl"]}
     return out
 
 
@@ -350,8 +366,10 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
     rows, ablation_rows, g_results = [], [], None
     if 2 in args.tables:
         paths = table2_paths(args)
+        stops = [p for p in paths if p is not None and p.stem.startswith("aion-g")] if args.range_stop_m and not args.done_gate else []
         stem = ("table2_quick" if quick else "table2") + MOTION_SUFFIX[args.goal_motion]
-        for label, name, splits, res, tracks in run_jobs(paths, episodes, args.jobs, args.goal_motion, args.done_gate):
+        for label, name, splits, res, tracks in run_jobs([*paths, *stops], episodes, args.jobs, args.goal_motion, args.done_gate,
+                                                         [0.0] * len(paths) + [args.range_stop_m] * len(stops)):
             rows += split_rows(label, res, splits)
             if name == "aion-g" and "18/4" in splits and not args.done_gate:
                 g_results = res
@@ -495,6 +513,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--done-gate", action="store_true", help="Table 2 only: fly the goal policies with Done masked unless the detected "
                     "target box is centred (not in the paper; agents.aion_policy.box_centred); their rows, named '+ Done gate', "
                     "are merged into the existing table beside the ungated ones")
+    ap.add_argument("--range-stop-m", type=float, default=RANGE_STOP_M, help="Table 2: AION-g also flown with Done called once the centred "
+                    "detection's measured range is within this (not in the paper; agents.aion_policy.in_range), rows named '+ range stop'; "
+                    "0: not flown (default %(default)s m)")
     ap.add_argument("--explore-runs", type=int, default=0, help="Table 4 runs per house (default 5, quick 2)")
     ap.add_argument("--explore-motion", choices=tuple(MOTION_NOTE), default="dynamic",
                     help="Table 4 motion: dynamic (velocity references held 0.5 s, the paper's IsaacSim protocol) or discrete (default %(default)s)")
@@ -519,6 +540,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.tables or not args.tables <= {2, 3, 4, 5}:
         ap.error(f"--tables {sorted(args.tables)} must be a subset of [2, 3, 4, 5]")
     args.only = [n.strip().removesuffix(".pt") for n in args.only.split(",") if n.strip()]
+    if args.range_stop_m < 0:
+        ap.error(f"--range-stop-m {args.range_stop_m} must be >= 0 (0: no range-stop rows)")
     if args.done_gate and args.tables != {2}:
         ap.error(f"--done-gate is for Table 2 alone (--tables 2), not --tables {','.join(map(str, sorted(args.tables)))}")
     args.out.mkdir(parents=True, exist_ok=True)

@@ -26,6 +26,8 @@ FAR_M = 20.0
 """Invalid depth (NaN, inf, <= 0) is replaced by this far value, as the reference does."""
 
 NO_ROI = (-1.0, -1.0, -1.0)
+NO_RANGE_M = -1.0
+"""target_range_m when no target box is detected."""
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,12 @@ class DepthGeometry:
         order = np.argsort(sector.ravel(), kind="stable")
         counts = np.bincount(sector.ravel(), minlength=self.n_sectors + 1)
         return {"fwd": fwd, "up": up, "rho": rho, "order": order, "counts": counts}
+
+    @cached_property
+    def ray_scale(self) -> np.ndarray:
+        """Per pixel, 3D range / depth: sqrt(1 + (x/z)^2 + (y/z)^2)."""
+        ru, rv = self.rays
+        return np.sqrt(1.0 + ru * ru + rv * rv).astype(np.float32)
 
     @staticmethod
     def valid_depth(depth_m: np.ndarray) -> np.ndarray:
@@ -130,6 +138,20 @@ def f_roi(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, z: np.ndar
     dy = min(max((v_c - geo.horizon_v_px) / geo.height_px, -1.0), 1.0)
     mean_depth = float(blurred[labels == best].mean())
     return np.array([dx, dy, min(mean_depth / ROI_DEPTH_SCALE_M, 1.0), altitude_m], dtype=np.float32)
+
+
+def target_range_m(geo: DepthGeometry, z: np.ndarray, box: np.ndarray | None) -> float:
+    """Median 3D range (m, from the camera) of the valid-depth pixels inside the detected pixel box
+    (x0, y0, x1, y1), or NO_RANGE_M: how far the detection is, which a range stop compares with the
+    success distance (agents.aion_policy). The median keeps a thin object's background from pulling it
+    nearer; ``z`` is ``geo.valid_depth(depth_m)``, so invalid depth reads far."""
+    if box is None:
+        return NO_RANGE_M
+    x0, y0 = max(int(box[0]), 0), max(int(box[1]), 0)
+    x1, y1 = min(math.ceil(box[2]), geo.width_px), min(math.ceil(box[3]), geo.height_px)
+    if x1 <= x0 or y1 <= y0:
+        return NO_RANGE_M
+    return float(np.median(z[y0:y1, x0:x1] * geo.ray_scale[y0:y1, x0:x1]))
 
 
 def bbox_from_mask(mask: np.ndarray, altitude_m: float) -> np.ndarray:

@@ -25,7 +25,7 @@ from scipy import ndimage
 
 from sim import catalog
 
-from .features import DepthGeometry, bbox_feature, bbox_from_mask, f_dist, f_roi
+from .features import DepthGeometry, bbox_feature, bbox_from_mask, f_dist, f_roi, target_range_m
 from .text import STRUCTURE_NAME, TextEncoder
 
 PATCH_GRID = 3
@@ -207,6 +207,7 @@ class FeatureExtractor:
             "f_bbox": fb,
             "f_semantic": self.backend.patch_similarity(rgb, semantic, self._target_emb),
             "detected": np.array([float(detected)], dtype=np.float32),
+            "target_range_m": np.array([target_range_m(self.geo, z, box)], dtype=np.float32),
         }
         if self.objects:
             out["f_objects"] = self.backend.detect_objects(rgb, semantic)

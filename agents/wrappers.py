@@ -10,7 +10,7 @@ from gymnasium import spaces
 
 from sim.world import CameraConfig
 
-from .features import N_SECTORS, DepthGeometry
+from .features import N_SECTORS, NO_RANGE_M, DepthGeometry
 from .perception import N_OBJECTS, DetectorNoise, FeatureExtractor, SimPerception
 from .text import EMBED_DIM, TextEncoder
 
@@ -38,6 +38,7 @@ class AionFeatures(gym.Wrapper):
             "f_bbox": spaces.Box(0.0, 10.0, (6,), f),
             "f_semantic": spaces.Box(-1.0, 1.0, (9,), f),
             "detected": spaces.Box(0.0, 1.0, (1,), f),
+            "target_range_m": spaces.Box(NO_RANGE_M, np.inf, (1,), f),
             "target_embedding": spaces.Box(-1.0, 1.0, (EMBED_DIM,), f),
             "altitude": spaces.Box(0.0, 10.0, (1,), f),
         }

@@ -135,6 +135,8 @@ class Features(Message):
     target_detected: bool = field(bool_spec(), doc="target detected in this frame")
     detection_count: int = field(int_spec(0, _U64), doc="frames with the target detected so far this episode")
     altitude_m: float = field(float_spec())
+    target_range_m: float = field(float_spec(-1.0), default=-1.0,
+                                  doc="median 3D range (m, from the camera) of the depth inside the target box; -1 when none is detected")
     rgb: np.ndarray | None = field(optional(array_spec("uint8", (None, None, 3))), default=None, doc="optional downsampled RGB for an f_rgb encoder in the policy")
     f_objects: np.ndarray | None = field(optional(array_spec("float32", (None, 4), finite=True)), default=None,
                                          doc="per catalog class: [detected, box cx, box cy, area ratio] (object-graph baselines)")

@@ -33,6 +33,8 @@ def main() -> None:
                     help="detector false detections per frame (default agents.perception.DetectorNoise's)")
     ap.add_argument("--switch-window", type=int, default=SWITCH_WINDOW_DECISIONS,
                     help="decisions the two detections must fall within; 0 = the whole episode, the paper's rule (default %(default)s)")
+    ap.add_argument("--range-stop-m", type=float, default=0.0,
+                    help="the goal seat says Done once the centred detection is within this (agents.aion_policy.in_range; 0 = off, the default)")
     args = ap.parse_args()
     from agents.aion_policy import AionPolicy
     from agents.perception import DetectorNoise
@@ -41,7 +43,7 @@ def main() -> None:
     from sim import houses
     from sim.envs import EnvConfig, ObjectNavEnv
 
-    dual = DualPolicy(AionPolicy(args.e_checkpoint), AionPolicy(args.g_checkpoint), switch_window=args.switch_window)
+    dual = DualPolicy(AionPolicy(args.e_checkpoint), AionPolicy(args.g_checkpoint, range_stop_m=args.range_stop_m), switch_window=args.switch_window)
     noise = DetectorNoise() if args.false_positive_rate is None else DetectorNoise(false_positive_rate=args.false_positive_rate)
     env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=tuple(houses.EVAL_HOUSES), max_steps=150, motion="dynamic", geodesics=False)), noise)
     rows = []

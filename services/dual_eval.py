@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from agents.aion_policy import RANGE_STOP_M
 from agents.baselines import LABELS
 from agents.dual import SWITCH_AFTER_DETECTIONS, SWITCH_WINDOW_DECISIONS
 from agents.files import write_csv, write_text
@@ -51,7 +52,9 @@ DONE_GATE = "done-gate"
 """Pairing suffix: the goal policy's Done masked until the detected box is centred (policy --done-gate)."""
 PAPER_HANDOVER = "paper-handover"
 """Pairing suffix: hand over on any two detections of the episode (policy --switch-window 0), not two in a row."""
-SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER)
+RANGE_STOP = "range-stop"
+"""Pairing suffix: the goal policy says Done once the centred detection is within RANGE_STOP_M (policy --range-stop-m)."""
+SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER, RANGE_STOP)
 
 
 def parse_pairing(pairing: str) -> tuple[str, set[str]]:
@@ -67,6 +70,8 @@ def label(pairing: str, g_checkpoint: str = "") -> str:
         goal += f" ({Path(g_checkpoint).stem})"
     if DONE_GATE in mods:
         goal += " + Done gate"
+    if RANGE_STOP in mods:
+        goal += " + range stop"
     if PAPER_HANDOVER in mods:
         goal += ", hand-over on any 2 detections"
     if SCRIPTED_EXPLORER not in mods and not E_CHECKPOINT.is_file():
@@ -79,6 +84,7 @@ def policy_args(pairing: str, g_checkpoint: str = "") -> list[str]:
     return ["--impl", impl, *(["--e-checkpoint", ""] if SCRIPTED_EXPLORER in mods else []),
             *(["--done-gate"] if DONE_GATE in mods else []),
             *(["--switch-window", "0"] if PAPER_HANDOVER in mods else []),
+            *(["--range-stop-m", str(RANGE_STOP_M)] if RANGE_STOP in mods else []),
             *(["--g-checkpoint", g_checkpoint] if g_checkpoint and impl == "aion" else [])]
 
 
@@ -160,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--impls", default=f"aion,mjo,ssnet,aion+{SCRIPTED_EXPLORER}",
                     help="goal-reaching policies paired with AION-e, as policy --impl; '+scripted-explorer' seats the scripted explorer "
                          "instead, '+done-gate' masks the goal policy's Done until the detected box is centred, '+paper-handover' hands over on "
-                         "any two detections of the episode instead of two in a row (default %(default)s)")
+                         "any two detections of the episode instead of two in a row, '+range-stop' has the goal policy say Done once the centred "
+                         "detection is within the calibrated range (default %(default)s)")
     ap.add_argument("--g-checkpoint", default="", help="AION-g checkpoint for the aion pairings (default checkpoints/aion-g-dynamic.pt, the stack's; "
                     "another one is named in the pairing's label)")
     ap.add_argument("--episodes", type=int, default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")

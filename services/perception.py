@@ -98,7 +98,8 @@ class PerceptionService:
             header=self.node.header("features"), episode_id=frame.episode_id, frame_seq=frame.header.seq,
             frame_stamp_ns=frame.header.stamp_ns, target_class=frame.target_class, f_dist=f["f_dist"], f_roi=f["f_roi"],
             f_bbox=f["f_bbox"], f_semantic=f["f_semantic"], target_detected=bool(f["detected"][0] > 0),
-            detection_count=ex.detection_count, altitude_m=frame.altitude_m, rgb=f.get("rgb"), f_objects=f["f_objects"],
+            detection_count=ex.detection_count, altitude_m=frame.altitude_m, target_range_m=float(f["target_range_m"][0]),
+            rgb=f.get("rgb"), f_objects=f["f_objects"],
         )
 
 

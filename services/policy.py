@@ -68,6 +68,9 @@ class PolicyConfig(ServiceConfig):
     done_gate: bool = False
     """Mask the goal policy's Done until the detected target box is centred (not in the paper; see
     agents.aion_policy.box_centred and the README's Table 2 rows '+ Done gate')."""
+    range_stop_m: float = 0.0
+    """The goal policy says Done as soon as the detected target box is centred and its measured range
+    (Features.target_range_m) is within this (not in the paper; agents.aion_policy.in_range, calibrated 1.2 m); 0 = off."""
     inference_hz: float = 2.7
     """Upper bound on decisions per second (the paper's rate); 0 = unthrottled."""
     action_hold_s: float = ACTION_HOLD_S
@@ -82,6 +85,8 @@ class PolicyConfig(ServiceConfig):
             raise ValueError(f"inference_hz={self.inference_hz} must be >= 0")
         if self.switch_window and self.switch_window < SWITCH_AFTER_DETECTIONS:
             raise ValueError(f"switch_window={self.switch_window} must be 0 (the whole episode) or >= {SWITCH_AFTER_DETECTIONS}")
+        if self.range_stop_m < 0:
+            raise ValueError(f"range_stop_m={self.range_stop_m} must be >= 0 (0 = off)")
         if self.action_hold_s < 0:
             raise ValueError(f"action_hold_s={self.action_hold_s} must be >= 0")
         if not self.g_checkpoint and self.impl != "scripted":
@@ -89,12 +94,12 @@ class PolicyConfig(ServiceConfig):
 
 
 def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "", done_gate: bool = False,
-                switch_window: int = SWITCH_WINDOW_DECISIONS) -> DualPolicy:
+                switch_window: int = SWITCH_WINDOW_DECISIONS, range_stop_m: float = 0.0) -> DualPolicy:
     if impl == "scripted":
         return DualPolicy(ScriptedPolicy(allow_done=False), ScriptedPolicy(allow_done=True), switch_window=switch_window)
     from agents.aion_policy import AionPolicy
 
-    goal = AionPolicy(g_checkpoint, done_gate=done_gate)
+    goal = AionPolicy(g_checkpoint, done_gate=done_gate, range_stop_m=range_stop_m)
     if impl not in ("aion", goal.name):
         raise ValueError(f"impl {impl!r} but {g_checkpoint!r} holds {goal.name!r}")
     if e_checkpoint and Path(e_checkpoint).is_file():
@@ -105,7 +110,8 @@ def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "", done_
 
 def obs_of(f: Features, target_embedding: np.ndarray) -> dict[str, np.ndarray]:
     obs = {"target_embedding": target_embedding, "f_dist": f.f_dist, "f_roi": f.f_roi, "f_bbox": f.f_bbox, "f_semantic": f.f_semantic,
-           "detected": np.array([float(f.target_detected)], np.float32), "altitude": np.array([f.altitude_m], np.float32)}
+           "detected": np.array([float(f.target_detected)], np.float32), "altitude": np.array([f.altitude_m], np.float32),
+           "target_range_m": np.array([f.target_range_m], np.float32)}
     if f.rgb is not None:
         obs["rgb"] = f.rgb
     if f.f_objects is not None:
@@ -117,7 +123,7 @@ class PolicyService:
     def __init__(self, cfg: PolicyConfig, node: Node) -> None:
         self.cfg = cfg
         self.node = node
-        self.policy = make_policy(cfg.impl, cfg.g_checkpoint, cfg.e_checkpoint, cfg.done_gate, cfg.switch_window)
+        self.policy = make_policy(cfg.impl, cfg.g_checkpoint, cfg.e_checkpoint, cfg.done_gate, cfg.switch_window, cfg.range_stop_m)
         self.features = node.subscribe(K.features(cfg.ns), Features, latest=True)
         self.episode_id = -1
         self.last_seq = -1

@@ -115,6 +115,22 @@ class Stack:
         missing = [r for r, w in watches.items() if not w.poll()]
         raise TimeoutError(f"services {missing} not alive after {timeout_s} s")
 
+    def wait_instance(self, name: str, timeout_s: float) -> None:
+        """Until the instance ``name`` (e.g. policy-2) is alive: wait_alive is satisfied by any instance
+        of a role, so a replacement started beside a running one needs this."""
+        assert self.node is not None
+        role = name.rsplit("-", 1)[0]
+        watch, t_end = self.node.watch(role), time.monotonic() + timeout_s
+        try:
+            while name not in watch.poll():
+                if (p := self.procs.get(name)) is not None and p.poll() is not None:
+                    raise RuntimeError(f"service {name} exited with code {p.returncode} during start-up (logs: {self.spec.log_dir})")
+                if time.monotonic() > t_end:
+                    raise TimeoutError(f"service {name} not alive after {timeout_s} s")
+                time.sleep(0.1)
+        finally:
+            watch.sub.undeclare()
+
     def stop_role(self, name: str, sig: int = signal.SIGTERM) -> None:
         p = self.procs.pop(name)
         if p.poll() is None:

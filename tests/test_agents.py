@@ -628,6 +628,48 @@ def test_done_gate_masks_done_until_the_detected_box_is_centred(tmp_path):
     assert " + Done gate (" in label_of(gated) and model_key({"model": label_of(gated), "split": "18/4"}) != model_key({"model": label_of(plain), "split": "18/4"})
 
 
+def test_range_stop_says_done_once_the_centred_detection_is_near(tmp_path):
+    """With the range stop, a policy whose net never says Done does so at the first frame where the
+    detected box is centred and its range within the threshold; not before, not off-centre, and never
+    when the stop is off. Its rows are named apart, and it refuses an observation without the range."""
+    from agents.aion_policy import RANGE_STOP_M, AionPolicy, in_range
+    from agents.evaluate import STOP, label_of, table2_summary
+    from sim.drone import DONE
+    from sim.navgrid import SUCCESS_DIST_M
+
+    class PrefersForward(torch.nn.Module):
+        def forward(self, obs, prev, state):  # noqa: ANN001, ANN201
+            logits = torch.zeros(1, 6)
+            logits[0, FORWARD] = 2.0
+            return logits, torch.zeros(1, 1), state
+
+    ckpt = gate_copy(tmp_path / "g.pt", gate=True)
+    stop, plain = AionPolicy(ckpt, range_stop_m=RANGE_STOP_M), AionPolicy(ckpt)
+    assert 0 < RANGE_STOP_M < SUCCESS_DIST_M and not AionPolicy(ckpt, range_stop_m=1.2, no_done=True).range_stop_m
+    for p in (stop, plain):
+        p.net = PrefersForward()
+    rest = {k: np.zeros(1, np.float32) for k in stop.keys}
+
+    def obs(cx: float, range_m: float) -> dict[str, np.ndarray]:
+        return rest | {"f_bbox": np.array([cx, 0.5, 0.1, 0.1, 0.01, 1.2], np.float32), "target_range_m": np.array([range_m], np.float32)}
+
+    assert [stop.act(obs(0.5, r)) for r in (3.0, 1.5, RANGE_STOP_M + 0.05)] == [FORWARD] * 3
+    assert stop.act(obs(0.95, 0.8)) == FORWARD and stop.act(obs(0.5, -1.0)) == FORWARD  # off-centre; no range measured
+    assert stop.act(obs(0.5, 1.0)) == DONE and plain.act(obs(0.5, 1.0)) == FORWARD
+    assert in_range(obs(0.5, RANGE_STOP_M - 0.01), RANGE_STOP_M) and not in_range(obs(0.5, 1.0) | {"f_bbox": np.zeros(6, np.float32)}, 2.0)
+    with pytest.raises(ValueError, match="target_range_m"):
+        stop.act(rest | {"f_bbox": obs(0.5, 1.0)["f_bbox"]})
+    with pytest.raises(ValueError, match="range_stop_m=-1"):
+        AionPolicy(ckpt, range_stop_m=-1.0)
+    assert label_of(stop).startswith("AION-g + Done gate + range stop (") and STOP not in label_of(plain)
+
+    def row(model: str, sr: float) -> dict:
+        return {"model": model, "split": "18/4", "seen_sr": sr, "seen_spl": 60.0, "seen_cr": 2.0, "unseen_sr": sr, "unseen_spl": 1.0, "unseen_cr": 4.0}
+
+    s = table2_summary([row("AION-g + Done gate (10 steps)", 90.0), row("AION-g + Done gate + range stop (10 steps)", 93.0)])
+    assert (s["g_sr_seen"], s["gs_sr_seen"], s["gs_spl_seen"], s["gs_cr"]) == (90.0, 93.0, 60.0, 3.0)
+
+
 def test_a_gate_trained_checkpoint_takes_the_place_of_its_ungated_row():
     """A checkpoint trained with the gate always flies gated: its '+ Done gate' row replaces the old ungated
     row under its name (and the old gated one) in place, and the eval line then reads it; an ungated row,
@@ -675,3 +717,26 @@ def test_training_under_the_done_gate_masks_uncentred_dones(tmp_path):
     assert AionPolicy(tmp_path / "gate" / "checkpoint.pt").done_gate and not AionPolicy(tmp_path / "plain" / "checkpoint.pt").done_gate
     with pytest.raises(ValueError, match="done_gate"):
         TrainConfig(policy="e", done_gate=True)
+
+
+def test_range_stop_replay_ends_each_flight_at_its_first_stop():
+    """scripts/range_stop.py scores a threshold by cutting each recorded flight at the first step
+    in range: success then is whether Done would have succeeded there, with the path and counts so far."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("range_stop", Path(__file__).resolve().parent.parent / "scripts" / "range_stop.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    def step(range_m: float, ok: bool, path_m: float) -> dict:
+        obs = {"f_bbox": np.array([0.5, 0.5, 0.1, 0.1, 0.01, 1.2], np.float32), "target_range_m": np.array([range_m], np.float32)}
+        return {"obs": obs, "ok": ok, "path_m": path_m, "collisions": 1, "moves": int(path_m / 0.15)}
+
+    flight = {"target_class": "Mug", "l": 0.3, "steps": [step(2.0, False, 0.0), step(1.3, True, 0.3), step(0.9, True, 0.6)],
+              "end": (True, 0.9, 2, 6)}
+    assert mod.replay([flight], None) == [("Mug", 0.3, True, 0.9, 2, 6)]
+    assert mod.replay([flight], 1.4) == [("Mug", 0.3, True, 0.3, 1, 2)]
+    assert mod.replay([flight], 1.0) == [("Mug", 0.3, True, 0.6, 1, 4)]
+    assert mod.replay([flight], 0.5) == [("Mug", 0.3, True, 0.9, 2, 6)]  # never in range: as flown
+    assert "100.0" in mod.figures(mod.replay([flight], 1.4))

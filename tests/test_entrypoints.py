@@ -150,6 +150,27 @@ def test_policy_service_done_gate_reaches_the_goal_seat_only():
     assert not make_policy(plain.impl, plain.g_checkpoint, plain.e_checkpoint, plain.done_gate).goal.done_gate
 
 
+def test_policy_service_range_stop_reaches_the_goal_seat_with_the_measured_range():
+    """--range-stop-m sets the goal seat's range stop (off by default, refused below 0), and the
+    policy service hands the perception's target_range_m to the policy as an observation."""
+    import numpy as np
+
+    from agents.cli import parse_dataclass
+    from aion_msgs import Features, Header
+    from services.policy import PolicyConfig, make_policy, obs_of
+
+    cfg = parse_dataclass(PolicyConfig, "policy", None, ["--impl", "aion", "--range-stop-m", "1.2"])
+    dual = make_policy(cfg.impl, cfg.g_checkpoint, cfg.e_checkpoint, cfg.done_gate, cfg.switch_window, cfg.range_stop_m)
+    assert dual.goal.range_stop_m == 1.2 and not getattr(dual.explore, "range_stop_m", 0.0)
+    assert PolicyConfig(impl="aion").range_stop_m == 0.0
+    with pytest.raises(ValueError, match="range_stop_m=-0.5"):
+        PolicyConfig(impl="aion", range_stop_m=-0.5)
+    f = Features(header=Header(seq=0, stamp_ns=0, source="t"), episode_id=1, frame_seq=0, frame_stamp_ns=0, target_class="Mug",
+                 f_dist=np.ones(30, np.float32), f_roi=np.zeros(4, np.float32), f_bbox=np.zeros(6, np.float32), f_semantic=np.zeros(9, np.float32),
+                 target_detected=True, detection_count=1, altitude_m=1.2, target_range_m=1.1)
+    assert obs_of(f, np.zeros(384, np.float32))["target_range_m"][0] == pytest.approx(1.1)
+
+
 def test_dual_eval_keeps_the_pairings_not_flown_again(tmp_path):
     """Re-flying one pairing replaces its rows in place and keeps the others, only when the episode list is the same."""
     from services.dual_eval import merge_earlier

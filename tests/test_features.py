@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from agents.features import DIST_MAX_M, f_dist, f_roi
+from agents.features import DIST_MAX_M, NO_RANGE_M, f_dist, f_roi, target_range_m
 from agents.perception import DetectorNoise, FeatureExtractor, SimPerception
 from agents.text import TextEncoder
 from agents.wrappers import geometry_of
@@ -80,8 +80,24 @@ def test_box_around_a_known_object():
     # centre 1.5 m ahead and 0.35 m below: 30 deg pitch puts it above the image centre
     assert cy < 0.5 and bw > 0.05 and area == pytest.approx(bw * bh)
     assert f["detected"][0] == 1.0 and ex.detection_count == 1
+    # the range to its visible faces: nearer than its centre (1.58 m), farther than its front face (1.35 m ahead)
+    assert 1.35 < f["target_range_m"][0] < math.dist((1.5, 2.0, 1.3), (3.0, 2.0, 0.8))
     assert np.argmax(f["f_semantic"]) in (1, 4)  # the top-middle or centre patch
     assert f["f_semantic"].max() > np.median(f["f_semantic"]) + 0.05  # the patch showing it stands out
+
+
+def test_target_range_is_the_median_3d_range_inside_the_box():
+    """Depth is along the optical axis; the range is along each pixel's ray, the median over the box,
+    invalid depth read as far; no box, or one off the image, gives NO_RANGE_M."""
+    depth = np.full((CAM.height_px, CAM.width_px), 2.0, np.float32)
+    z = GEO.valid_depth(depth)
+    cx, cy = int(CAM.cx_px), int(CAM.cy_px)
+    assert target_range_m(GEO, z, np.array([cx - 2, cy - 2, cx + 2, cy + 2])) == pytest.approx(2.0, abs=1e-3)
+    corner = target_range_m(GEO, z, np.array([0, 0, 4, 4]))
+    assert corner == pytest.approx(2.0 * math.sqrt(1 + (CAM.cx_px / CAM.fx_px) ** 2 + (CAM.cy_px / CAM.fy_px) ** 2), rel=0.03)
+    depth[:, : cx] = np.nan  # the box's left half invalid: its median moves to the far value
+    assert target_range_m(GEO, GEO.valid_depth(depth), np.array([cx - 10, cy - 2, cx + 8, cy + 2])) > 10.0
+    assert target_range_m(GEO, z, None) == NO_RANGE_M == target_range_m(GEO, z, np.array([CAM.width_px + 5, 0, CAM.width_px + 9, 4]))
 
 
 def test_nan_depth_is_far_not_a_crash():

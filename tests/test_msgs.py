@@ -59,6 +59,7 @@ def samples():
         target_detected=True,
         detection_count=2,
         altitude_m=1.2,
+        target_range_m=1.4,
         f_objects=np.tile(np.array([[1.0, 0.5, 0.4, 0.02]], np.float32), (65, 1)),
     )
     return [
@@ -133,6 +134,10 @@ def test_features_reject_nan():
     arr[0] = np.nan
     wire["f_dist"]["data"] = arr.tobytes()
     with pytest.raises(MessageError, match="f_dist.*NaN"):
+        Features.from_bytes(msgpack.packb(wire, use_bin_type=True))
+    wire = msgpack.unpackb(f.to_bytes(), raw=False, strict_map_key=False)
+    wire["target_range_m"] = -2.0  # -1 is 'none detected'; below it is nothing
+    with pytest.raises(MessageError, match=r"Features.target_range_m.*outside \[-1.0"):
         Features.from_bytes(msgpack.packb(wire, use_bin_type=True))
 
 
