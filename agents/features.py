@@ -143,8 +143,8 @@ def f_roi(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, z: np.ndar
 def target_range_m(geo: DepthGeometry, z: np.ndarray, box: np.ndarray | None) -> float:
     """Median 3D range (m, from the camera) of the valid-depth pixels inside the detected pixel box
     (x0, y0, x1, y1), or NO_RANGE_M: how far the detection is, which a range stop compares with the
-    success distance (agents.aion_policy). The median keeps a thin object's background from pulling it
-    nearer; ``z`` is ``geo.valid_depth(depth_m)``, so invalid depth reads far."""
+    success distance (agents.aion_policy). The median holds while the object fills most of its box, whatever
+    the background or an occluder at the edges reads; ``z`` is ``geo.valid_depth(depth_m)``, so invalid depth reads far."""
     if box is None:
         return NO_RANGE_M
     x0, y0 = max(int(box[0]), 0), max(int(box[1]), 0)
