@@ -101,35 +101,29 @@ class Stack:
             sub.undeclare()
         raise TimeoutError(f"the vehicle was not armed in OFFBOARD after {timeout_s} s (logs: {self.spec.log_dir})")
 
-    def wait_alive(self, roles: Sequence[str], timeout_s: float) -> None:
+    def wait_alive(self, names: Sequence[str], timeout_s: float) -> None:
+        """Until each of ``names`` is alive: a role (any instance of it) or an instance started here
+        (that one: policy-2 beside a running policy-1 needs its own wait)."""
         assert self.node is not None
-        watches = {r: self.node.watch(r) for r in roles}
-        t_end = time.monotonic() + timeout_s
-        while time.monotonic() < t_end:
-            if all(w.poll() for w in watches.values()):
-                return
-            for name, p in self.procs.items():
-                if p.poll() is not None and name.rsplit("-", 1)[0] in roles:
-                    raise RuntimeError(f"service {name} exited with code {p.returncode} during start-up (logs: {self.spec.log_dir})")
-            time.sleep(0.1)
-        missing = [r for r, w in watches.items() if not w.poll()]
-        raise TimeoutError(f"services {missing} not alive after {timeout_s} s")
+        watches = {n: self.node.watch(n.rsplit("-", 1)[0] if n in self.procs else n) for n in names}
 
-    def wait_instance(self, name: str, timeout_s: float) -> None:
-        """Until the instance ``name`` (e.g. policy-2) is alive: wait_alive is satisfied by any instance
-        of a role, so a replacement started beside a running one needs this."""
-        assert self.node is not None
-        role = name.rsplit("-", 1)[0]
-        watch, t_end = self.node.watch(role), time.monotonic() + timeout_s
+        def alive(n: str) -> bool:
+            live = watches[n].poll()
+            return n in live if n in self.procs else bool(live)
+
+        t_end = time.monotonic() + timeout_s
         try:
-            while name not in watch.poll():
-                if (p := self.procs.get(name)) is not None and p.poll() is not None:
-                    raise RuntimeError(f"service {name} exited with code {p.returncode} during start-up (logs: {self.spec.log_dir})")
-                if time.monotonic() > t_end:
-                    raise TimeoutError(f"service {name} not alive after {timeout_s} s")
+            while time.monotonic() < t_end:
+                if all(alive(n) for n in names):
+                    return
+                for name, p in self.procs.items():
+                    if p.poll() is not None and (name in names or name.rsplit("-", 1)[0] in names):
+                        raise RuntimeError(f"service {name} exited with code {p.returncode} during start-up (logs: {self.spec.log_dir})")
                 time.sleep(0.1)
+            raise TimeoutError(f"services {[n for n in names if not alive(n)]} not alive after {timeout_s} s")
         finally:
-            watch.sub.undeclare()
+            for w in watches.values():
+                w.sub.undeclare()
 
     def stop_role(self, name: str, sig: int = signal.SIGTERM) -> None:
         p = self.procs.pop(name)

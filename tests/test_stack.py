@@ -76,7 +76,7 @@ def test_policy_swap_mid_episode(stack):
     ack = _reset(stack, max_steps=200)  # long enough to outlast a slow start of policy-2 (13 s on a loaded machine)
     time.sleep(3.0)
     stack.start_role("policy", "policy-2")
-    stack.wait_instance("policy-2", 30)  # policy-1 is alive too: wait for the new one itself
+    stack.wait_alive(["policy-2"], 30)  # policy-1 is alive too: wait for the new one itself
     time.sleep(2.0)
     stack.stop_role("policy-1")  # the old one retires
     h = _health(stack, "flight_control")
@@ -98,7 +98,7 @@ def test_killed_policy_drone_hovers_then_recovers(stack):
     assert tel and max(_speed(t) for t in tel) < 0.15
     assert all(t.mode == "OFFBOARD" for t in tel)  # flight control kept streaming: no PX4 failsafe needed
     stack.start_role("policy", "policy-3")
-    stack.wait_instance("policy-3", 30)
+    stack.wait_alive(["policy-3"], 30)
     tel = _telemetry(stack, 6.0)
     moving = [t for t in tel if _speed(t) > 0.1]
     turning = len({round(t.yaw_rad, 2) for t in tel}) > 3
