@@ -18,7 +18,7 @@ what its checkpoint was trained without: w/o f_bbox, w/o R_parent), same episode
 --only aion-g-no-dist evaluates just that ablation and merges its row into table3;
 --tables 2,3 --only aion-g evaluates AION-g once and replaces its row in both tables.
 Table 4: FCR/CR of AION-e against the goal policies in the held-out houses,
-150 steps, the target set to a class absent from the house (paper: 5 runs
+150 steps (--explore-steps), the target set to a class absent from the house (paper: 5 runs
 per house; --quick: 2), in dynamic mode as the paper's IsaacSim runs
 (--explore-motion discrete for 0.15 m moves); other AION-e variants in
 checkpoints/ablations/aion-e-*.pt get rows of their own; --tables 4 --only mjo,ssnet
@@ -184,11 +184,16 @@ def explore_target(house: str) -> str:
     return next(c for c in ("Sofa", *catalog.CLASS_NAMES) if c not in present)
 
 
+EXPLORE_STEPS = 150
+"""Actions per Table 4 run: the paper's exploration budget."""
+
+
 def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = False, motion: str = "dynamic",  # noqa: ANN001
-                house_ids: tuple[str, ...] = houses.EVAL_HOUSES, seed0: int = 1000, target: str = "") -> tuple[list[dict], list[Track]]:
-    """``runs`` seeded 150-step episodes per house (seeds seed0, seed0 + 1, ...), the target a class absent from
-    the house unless given; FCR, CR and the raw counts per house."""
-    cfg = EnvConfig(scene_ids=house_ids, max_steps=150, turn_deg=turn_deg, geodesics=False, motion=motion)
+                house_ids: tuple[str, ...] = houses.EVAL_HOUSES, seed0: int = 1000, target: str = "",
+                steps: int = EXPLORE_STEPS) -> tuple[list[dict], list[Track]]:
+    """``runs`` seeded episodes of ``steps`` actions per house (seeds seed0, seed0 + 1, ...), the target a class
+    absent from the house unless given; FCR, CR and the raw counts per house."""
+    cfg = EnvConfig(scene_ids=house_ids, max_steps=steps, turn_deg=turn_deg, geodesics=False, motion=motion)
     env = AionFeatures(ExplorationEnv(cfg), objects=objects)
     rows, tracks = [], []
     for house in house_ids:
@@ -210,16 +215,16 @@ def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = F
             if k == 0:
                 spec = env.unwrapped.world.spec  # type: ignore[attr-defined]
                 tracks.append(Track(spec, np.array(poses), f"{name}\n{house}: FCR {fcrs[-1]:.0f} %, {info['collisions']} collisions"))
-        rows.append({"model": name, "house": house, "target_absent": goal, "runs": runs, "fcr": float(np.mean(fcrs)),
+        rows.append({"model": name, "house": house, "target_absent": goal, "runs": runs, "steps": steps, "fcr": float(np.mean(fcrs)),
                      "cr": 100.0 * coll / moves if moves else 0.0, "collisions": coll, "move_steps": moves})
     env.close()
     return rows, tracks
 
 
-def write_table4(rows: list[dict], out: Path, motion: str) -> None:
+def write_table4(rows: list[dict], out: Path, motion: str, steps: int) -> None:
     models = list(dict.fromkeys(r["model"] for r in rows))
     hs = houses.EVAL_HOUSES
-    lines = [f"# Table 4 format: exploration in the held-out houses, 150 steps, target absent ({rows[0]['runs']} runs per house, {motion} mode)", "",
+    lines = [f"# Table 4 format: exploration in the held-out houses, {steps} steps, target absent ({rows[0]['runs']} runs per house, {motion} mode)", "",
              "| Algorithm | " + " | ".join(f"{h} FCR | {h} CR" for h in hs) + " |", "|---|" + "---|---|" * len(hs)]
     for m in models:
         by = {r["house"]: r for r in rows if r["model"] == m}
@@ -431,12 +436,12 @@ def goal_note(args: argparse.Namespace) -> str:
 
 def table4_runs(args: argparse.Namespace) -> list[tuple[str, Callable[[], tuple[list[dict], list[Track]]]]]:
     """Table 4's rows in order, each as (checkpoint stem or reference name, a function that flies its runs)."""
-    runs, motion = args.explore_runs or (2 if args.quick else 5), args.explore_motion
+    runs, motion, steps = args.explore_runs or (2 if args.quick else 5), args.explore_motion, args.explore_steps
 
     def policy_rows(path: Path, turn_deg: float, label: Callable[[AionPolicy], str] = label_of, **kw: bool):
         def go() -> tuple[list[dict], list[Track]]:
             pol = load_policy(path, **kw)
-            return run_explore(pol, label(pol), runs, turn_deg, objects=pol.cfg.arch != "aion", motion=motion)
+            return run_explore(pol, label(pol), runs, turn_deg, objects=pol.cfg.arch != "aion", motion=motion, steps=steps)
         return go
 
     def variant(path: Path) -> Callable[[AionPolicy], str]:
@@ -450,7 +455,7 @@ def table4_runs(args: argparse.Namespace) -> list[tuple[str, Callable[[], tuple[
     todo += [(p.stem, policy_rows(p, 30.0, no_done=True)) for p in goal_checkpoints(args.checkpoints) if p.stem in ("aion-g", "mjo", "ssnet")]
     for name, ref, label in (("scripted-explorer", ScriptedPolicy(allow_done=False), "scripted explorer (reference, no learning)"),
                              ("oracle-explorer", OracleExplorer(), "oracle explorer (privileged: true map and pose; upper reference)")):
-        todo.append((name, lambda ref=ref, label=label: run_explore(ref, label, runs, 15.0, motion=motion)))
+        todo.append((name, lambda ref=ref, label=label: run_explore(ref, label, runs, 15.0, motion=motion, steps=steps)))
     return todo
 
 
@@ -463,6 +468,11 @@ def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
         if not todo:
             print(f"--only {','.join(args.only)} names no Table 4 row ({','.join(names)}): Table 4 left as it is")
             return
+    kept = [{**r, "steps": int(r.get("steps") or EXPLORE_STEPS)} for r in read_rows(args.out / "table4.csv")] if args.only else []
+    flown_with = {r["steps"] for r in kept}  # a table written before the column existed was flown with 150
+    if flown_with - {args.explore_steps}:
+        raise SystemExit(f"--explore-steps {args.explore_steps}: {args.out / 'table4.csv'} holds runs of {sorted(flown_with)} steps; "
+                         "--only merges rows flown with the same budget (fly them all again without --only)")
     rows, tracks = [], []
     for name, go in todo:
         r, t = go()
@@ -470,15 +480,16 @@ def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
         if name in ("aion-e", "aion-g"):
             tracks += t
     if args.only:
-        rows = merge_rows(read_rows(args.out / "table4.csv"), rows, by="house", refs=("scripted", "oracle"))
+        rows = merge_rows(kept, rows, by="house", refs=("scripted", "oracle"))
     by_algo = {a: [r for r in rows if model_key(r, "house")[0] == a] for a in ("AION-e", "AION-g")}
     if by_algo["AION-e"]:
         summary |= {"e_fcr_min": min(x["fcr"] for x in by_algo["AION-e"]), "e_cr_max": max(x["cr"] for x in by_algo["AION-e"])}
     if by_algo["AION-g"]:
         summary["g_fcr_max"] = max(x["fcr"] for x in by_algo["AION-g"])
-    write_table4(rows, args.out, args.explore_motion)
+    write_table4(rows, args.out, args.explore_motion, args.explore_steps)
     if tracks and (not args.only or {"aion-e", "aion-g"} <= set(args.only)):  # the figure shows AION-e and AION-g side by side: both or neither
-        plot_tracks(tracks, args.out / "trajectories_houses.png", cols=3, suptitle="Exploration in the held-out houses, 150 steps, target absent")
+        plot_tracks(tracks, args.out / "trajectories_houses.png", cols=3,
+                    suptitle=f"Exploration in the held-out houses, {args.explore_steps} steps, target absent")
 
 
 def start_table_5(args: argparse.Namespace) -> subprocess.Popen:
@@ -517,6 +528,7 @@ def main(argv: list[str] | None = None) -> int:
                     "detection's measured range is within this (not in the paper; agents.aion_policy.in_range), rows named '+ range stop'; "
                     "0: not flown (default %(default)s m)")
     ap.add_argument("--explore-runs", type=int, default=0, help="Table 4 runs per house (default 5, quick 2)")
+    ap.add_argument("--explore-steps", type=int, default=EXPLORE_STEPS, help="Table 4 actions per run (default %(default)s, the paper's)")
     ap.add_argument("--explore-motion", choices=tuple(MOTION_NOTE), default="dynamic",
                     help="Table 4 motion: dynamic (velocity references held 0.5 s, the paper's IsaacSim protocol) or discrete (default %(default)s)")
     ap.add_argument("--goal-motion", choices=tuple(MOTION_NOTE), default="discrete",
@@ -533,6 +545,8 @@ def main(argv: list[str] | None = None) -> int:
     args.per_type = args.per_type or (10 if args.quick else 150)
     if not 1 <= args.per_type <= 150:
         ap.error(f"--per-type {args.per_type} must be in 1..150")
+    if args.explore_steps < 1:
+        ap.error(f"--explore-steps {args.explore_steps} must be >= 1")
     try:
         args.tables = {int(t) for t in args.tables.split(",") if t}
     except ValueError:

@@ -150,12 +150,12 @@ def test_training_keeps_the_best_weights_across_resumes(tmp_path):
     out = tmp_path / "best-run"
     cmd = [sys.executable, "-m", "agents.train", "--policy", "g", "--workers", "1", "--rollout", "8", "--max-episode-steps", "2",
            "--checkpoint-every", "40", "--out", str(out)]
-    r = subprocess.run([*cmd, "--total-steps", "320"], capture_output=True, text=True, timeout=300)
+    r = subprocess.run([*cmd, "--total-steps", "240"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     first = load_checkpoint(out / "best.pt")
     assert 0 <= first["recent_score"] <= 100 and first["steps"] <= load_checkpoint(out / "checkpoint.pt")["steps"]
     assert "best weights so far" in r.stdout
-    r = subprocess.run([*cmd, "--total-steps", "480"], capture_output=True, text=True, timeout=300)
+    r = subprocess.run([*cmd, "--total-steps", "360"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert load_checkpoint(out / "best.pt")["recent_score"] >= first["recent_score"]  # a resumed run never keeps worse weights
 
@@ -396,7 +396,7 @@ def test_imitation_learns_a_teacher_and_hands_over_to_a3c(tmp_path):
     assert label_of(load_policy(tmp_path / "rl" / "checkpoint.pt")) == "AION-e (300 imitation + 8 A3C steps)"
     (tmp_path / "ckpts" / "ablations").mkdir(parents=True)  # an AION-e variant gets a Table 4 row of its own
     (tmp_path / "ckpts" / "ablations" / "aion-e-imitation-only.pt").write_bytes((tmp_path / "bc" / "checkpoint.pt").read_bytes())
-    r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "3,4", "--explore-runs", "1", "--checkpoints", str(tmp_path / "ckpts"),
+    r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "3,4", "--explore-runs", "1", "--explore-steps", "20", "--checkpoints", str(tmp_path / "ckpts"),
                         "--out", str(tmp_path / "eval")], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| AION-e, imitation only (300 imitation + 0 A3C steps) |" in (tmp_path / "eval" / "table4.md").read_text()

@@ -81,11 +81,12 @@ def test_dual_eval_tiny(tmp_path):
 
 def test_evaluate_table4_tiny(tmp_path):
     """Exploration table with no checkpoints: the scripted explorer row, FCR and CR per held-out house."""
-    out = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "4", "--explore-runs", "1", "--checkpoints", str(tmp_path / "none"),
+    short = ["--explore-runs", "1", "--explore-steps", "20"]  # the paper's 150 steps a run cost minutes here
+    out = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "4", *short, "--checkpoints", str(tmp_path / "none"),
                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     md = (tmp_path / "table4.md").read_text()
-    assert "scripted explorer" in md and "FCR" in md and all(h in md for h in ("Chemistry", "Beechwood", "Ihlen"))
+    assert "20 steps, target absent" in md and "scripted explorer" in md and "FCR" in md and all(h in md for h in ("Chemistry", "Beechwood", "Ihlen"))
     assert "dynamic mode" in md and "held 0.5 s" in md  # the paper's IsaacSim protocol by default
     assert "e_fcr_min=nan" in out.stdout.strip().splitlines()[-1]
     csv_path = tmp_path / "table4.csv"
@@ -98,6 +99,9 @@ def test_evaluate_table4_tiny(tmp_path):
         w.writeheader()
         w.writerows(rows)
     out = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "4", "--only", "scripted-explorer", "--explore-runs", "1",
+                          "--checkpoints", str(tmp_path / "none"), "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1 and "--explore-steps 150" in out.stderr and "runs of [20] steps" in out.stderr  # no mixed budgets in one table
+    out = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "4", "--only", "scripted-explorer", *short,
                           "--checkpoints", str(tmp_path / "none"), "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert "oracle explorer" not in out.stderr  # not flown again
