@@ -1,6 +1,6 @@
 """Where the dual policy's episodes fail: in process, Table 5's episodes, the hand-over step and what the drone saw.
 
-    python scripts/dual_diagnose.py [--episodes 2] [--g-checkpoint checkpoints/aion-g-dynamic.pt]
+    python scripts/dual_diagnose.py [--episodes 2] [--g-checkpoint checkpoints/aion-g-dynamic.pt] [--houses house_11 house_12 house_13 house_14]
 
 For each (house, unseen target, seed) of services.dual_eval's list: the step
 AION-e handed over (the target detected in two frames), the distance to the
@@ -8,7 +8,9 @@ nearest target instance then and at the end, whether the target class was
 really in view at the hand-over, and the outcome. A search that never hands
 over is the explorer's failure; one that hands over and still fails is the
 goal seat's. Same envs and policies as the stack, without the processes
-(dynamic mode, 150 actions).
+(dynamic mode, 150 actions). A change to the dual policy is judged on
+training-distribution houses (--houses house_11 ... house_14, as
+scripts/validate_explorer.py) before Table 5's held-out ones.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=2, help="episodes per (house, unseen target) (default %(default)s)")
     ap.add_argument("--g-checkpoint", default="checkpoints/aion-g-dynamic.pt", help="goal seat (default %(default)s)")
     ap.add_argument("--e-checkpoint", default="checkpoints/aion-e.pt", help="explorer seat (default %(default)s)")
+    ap.add_argument("--houses", nargs="+", default=None,
+                    help="house ids (default the held-out Chemistry Beechwood Ihlen; house_<n> for training-distribution ones)")
     ap.add_argument("--false-positive-rate", type=float, default=None,
                     help="detector false detections per frame (default agents.perception.DetectorNoise's)")
     ap.add_argument("--switch-window", type=int, default=SWITCH_WINDOW_DECISIONS,
@@ -43,11 +47,13 @@ def main() -> None:
     from sim import houses
     from sim.envs import EnvConfig, ObjectNavEnv
 
-    dual = DualPolicy(AionPolicy(args.e_checkpoint), AionPolicy(args.g_checkpoint, range_stop_m=args.range_stop_m), switch_window=args.switch_window)
+    dual = DualPolicy(AionPolicy(args.e_checkpoint), AionPolicy(args.g_checkpoint, range_stop_m=args.range_stop_m),
+                      switch_window=args.switch_window)
     noise = DetectorNoise() if args.false_positive_rate is None else DetectorNoise(false_positive_rate=args.false_positive_rate)
-    env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=tuple(houses.EVAL_HOUSES), max_steps=150, motion="dynamic", geodesics=False)), noise)
+    house_ids = tuple(args.houses or houses.EVAL_HOUSES)
+    env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=house_ids, max_steps=150, motion="dynamic", geodesics=False)), noise)
     rows = []
-    for house, target, seed in episode_list(args.episodes, 0):
+    for house, target, seed in episode_list(args.episodes, 0, house_ids):
         obs, info = env.reset(seed=seed, options={"scene_id": house, "target_class": target})
         dual.reset()
         handover, done = None, False
