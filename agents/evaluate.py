@@ -495,7 +495,8 @@ def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
 def start_table_5(args: argparse.Namespace) -> subprocess.Popen:
     """The stack-based Table 5 runs as its own process tree, started first so it overlaps Tables 2-4."""
     cmd = [sys.executable, "-m", "services.dual_eval", "--episodes", str(args.dual_episodes or (1 if args.quick else 5)),
-           "--max-steps", str(args.dual_max_steps), "--houses", args.dual_houses, "--out", str(args.out), "--logs", str(args.logs)]
+           "--max-steps", str(args.dual_max_steps), "--houses", args.dual_houses, "--out", str(args.out), "--logs", str(args.logs),
+           *(["--impls", args.dual_impls] if args.dual_impls else [])]
     args.dual_log.parent.mkdir(parents=True, exist_ok=True)
     print(f"Table 5 (dual policy through the stack) started alongside, log {args.dual_log}: " + " ".join(cmd))
     return subprocess.Popen(cmd, stdout=open(args.dual_log, "w"), stderr=subprocess.STDOUT)  # noqa: SIM115 - owned by the child
@@ -537,6 +538,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dual-episodes", type=int, default=0, help="Table 5 episodes per (house, target) (default 5, quick 1)")
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="Table 2 policies evaluated in parallel processes (default %(default)s)")
     ap.add_argument("--dual-max-steps", type=int, default=150, help="Table 5 actions per episode (default %(default)s)")
+    ap.add_argument("--dual-impls", default="", help="Table 5 pairings, as services.dual_eval --impls (default: its default, the four pairings; "
+                    "dual_sr needs 'aion')")
     ap.add_argument("--dual-houses", default=",".join(houses.EVAL_HOUSES), help="Table 5 houses (default %(default)s)")
     ap.add_argument("--checkpoints", type=Path, default=Path("checkpoints"), help="folder of aion-g.pt, aion-e.pt, <baseline>.pt, ablations/ (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results"), help="output folder (default %(default)s)")

@@ -78,8 +78,8 @@ def make_teacher(name: str, env) -> ScriptedPolicy | OracleExplorer | GoalOracle
 
 
 def fly(env, teacher: ScriptedPolicy | OracleExplorer | GoalOracle, student: PolicyNet | None, beta: float, seed: int, keys: tuple[str, ...],  # noqa: ANN001
-        n_actions: int, rng: np.random.Generator, greedy: bool = False) -> dict[str, np.ndarray]:
-    """One episode (150 steps exploring; goal-reaching until Done or 50 steps): observations, the teacher's
+        n_actions: int, rng: np.random.Generator, greedy: bool = False, max_steps: int = EPISODE_STEPS) -> dict[str, np.ndarray]:
+    """One episode (``max_steps`` exploring; goal-reaching until Done or 50 steps): observations, the teacher's
     labels, the actions taken, rewards, the final FCR and success."""
     obs, _ = env.reset(seed=seed)
     teacher.reset()
@@ -87,7 +87,7 @@ def fly(env, teacher: ScriptedPolicy | OracleExplorer | GoalOracle, student: Pol
     prev = n_actions
     rec: dict[str, list] = {k: [] for k in (*keys, "label", "prev_action", "reward")}
     info: dict = {}
-    for _ in range(EPISODE_STEPS):
+    for _ in range(max_steps):
         label = min(teacher.act(obs), n_actions - 1)
         for k in keys:
             rec[k].append(obs[k].copy())
@@ -237,6 +237,8 @@ def main(argv: list[str] | None = None) -> int:
                          "g: geodesic (privileged shortest path to a pose Done succeeds from; default)")
     ap.add_argument("--rounds", type=int, default=7, help="data rounds: the first flown by the teacher, the rest DAgger (default %(default)s)")
     ap.add_argument("--episodes", type=int, default=None, help="episodes per round (default: e 40 of 150 steps, g 200 of up to 50)")
+    ap.add_argument("--episode-steps", type=int, default=EPISODE_STEPS,
+                    help="e: actions per episode (default %(default)s, as Table 4); g episodes end at Done or 50 steps")
     ap.add_argument("--split", default="18/4", help="g: seen/unseen split; only seen classes are targets (default %(default)s)")
     ap.add_argument("--start-geodesic-m", default="", help="g: starts only this far (lo,hi m) from a success pose, as agents.train (default: uniform)")
     ap.add_argument("--epochs", type=int, default=3, help="passes over all data after each round (default %(default)s)")
@@ -271,9 +273,9 @@ def main(argv: list[str] | None = None) -> int:
         student_from = load_checkpoint(args.student_from)
         theirs = NetConfig(**student_from["net"])
         args.dist_bearing = theirs.dist_bearing  # the student keeps the network it was trained as
-    for name in ("rounds", "episodes", "epochs", "batch"):
+    for name in ("rounds", "episodes", "epochs", "batch", "episode_steps"):
         if getattr(args, name) < 1:
-            ap.error(f"--{name} {getattr(args, name)} must be >= 1")
+            ap.error(f"--{name.replace('_', '-')} {getattr(args, name)} must be >= 1")
     if not 0.0 <= args.beta <= 1.0:
         ap.error(f"--beta {args.beta} must be in [0, 1]")
     try:
@@ -311,7 +313,8 @@ def main(argv: list[str] | None = None) -> int:
     for rnd in range(first, first + args.rounds):
         student, beta = (None, 1.0) if rnd == 0 else (net, args.beta)
         net.eval()
-        fresh = [fly(env, teacher, student, beta, args.seed * 100_000 + rnd * 1000 + i, keys, net_cfg.n_actions, rng, args.greedy)
+        fresh = [fly(env, teacher, student, beta, args.seed * 100_000 + rnd * 1000 + i, keys, net_cfg.n_actions, rng, args.greedy,
+                     args.episode_steps)
                  for i in tqdm(range(args.episodes), desc=f"round {rnd} ({'teacher' if student is None else 'DAgger'})", unit="ep")]
         save_round(args.out, rnd, fresh)  # before the checkpoint that counts this round
         data += fresh

@@ -78,6 +78,9 @@ class TrainConfig:
     start_geodesic_m: str = ""
     """AION-g's starts: "lo,hi" draws them only where the geodesic to a success pose is lo..hi m (run name
     gets -start<lo>-<hi>), e.g. 2,8 as the hand-overs in the houses; '' draws them uniformly (the paper)."""
+    start_in_view: bool = False
+    """AION-g's starts: only those whose first frame shows the target, as at the dual policy's hand-over
+    (run name gets -inview); with --goal-scenes houses --start-geodesic-m 2,8 the goal seat's task."""
     done_gate: bool = False
     """AION-g and baselines, not in the paper: Done is masked (in acting and in the loss) unless the detected
     target box is centred (agents.aion_policy.box_centred), so learning spends no episodes on Dones the
@@ -123,8 +126,9 @@ class TrainConfig:
         self.reward_config()
         if self.goal_scenes not in ("rooms", "houses"):
             raise ValueError(f"goal_scenes {self.goal_scenes!r} unknown; valid: ['houses', 'rooms']")
-        if self.policy != "g" and (self.goal_scenes != "rooms" or self.start_geodesic_m):
-            raise ValueError(f"goal_scenes={self.goal_scenes!r}, start_geodesic_m={self.start_geodesic_m!r}: AION-g (--policy g) options")
+        if self.policy != "g" and (self.goal_scenes != "rooms" or self.start_geodesic_m or self.start_in_view):
+            raise ValueError(f"goal_scenes={self.goal_scenes!r}, start_geodesic_m={self.start_geodesic_m!r}, "
+                             f"start_in_view={self.start_in_view}: AION-g (--policy g) options")
         self.start_range_m()
         if self.done_gate and self.policy != "g":
             raise ValueError("done_gate masks the goal policy's Done; AION-e (--policy e) has no Done")
@@ -159,6 +163,8 @@ class TrainConfig:
             name += f"-{self.goal_scenes}"
         if (r := self.start_range_m()) is not None:
             name += f"-start{r[0]:g}-{r[1]:g}"
+        if self.start_in_view:
+            name += "-inview"
         if self.done_gate:
             name += "-gate"
         return name
@@ -216,7 +222,8 @@ def make_env(cfg: TrainConfig, worker: int):  # noqa: ANN201
         seen = catalog.split_classes(cfg.split, "seen")
         scenes = rooms.room_ids("train") if cfg.goal_scenes == "rooms" else houses.house_ids()
         goal = ObjectNavEnv(EnvConfig(scene_ids=tuple(scenes), target_classes=seen, max_steps=cfg.max_episode_steps,
-                                      motion=cfg.motion, start_geodesic_m=cfg.start_range_m()))
+                                      motion=cfg.motion, start_geodesic_m=cfg.start_range_m(),
+                                      start_in_view=cfg.start_in_view))
         features = AionFeatures(goal, objects=cfg.arch != "aion")
         return GoalReward(features, cfg.reward_config()), set(catalog.split_classes(cfg.split, "unseen"))  # type: ignore[arg-type]
     explore = ExplorationEnv(EnvConfig(scene_ids=tuple(houses.house_ids()), max_steps=150, turn_deg=15.0, geodesics=False, motion=cfg.motion))

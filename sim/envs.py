@@ -73,6 +73,8 @@ def judge_done(spec: SceneSpec, target: str, instances: np.ndarray, target_mask:
 
 
 START_DRAWS = 20
+IN_VIEW_DRAWS = 40
+"""Start poses tried per scene and target for start_in_view before another scene is drawn."""
 
 
 @dataclass
@@ -95,6 +97,9 @@ class EnvConfig:
     start_geodesic_m: tuple[float, float] | None = None
     """ObjectNav: draw starts only where the geodesic to a success pose lies in [lo, hi] m, such as the
     2-8 m at which AION-e hands the target over in a house; None: uniform over the free start nodes."""
+    start_in_view: bool = False
+    """ObjectNav: keep only starts whose first frame shows the target, as at a dual-policy hand-over (the
+    explorer has just detected it); off: the paper's starts, target mostly out of view."""
 
 
 class _DroneEnv(gym.Env[dict[str, Any], int]):
@@ -210,10 +215,21 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
         for _ in range(START_DRAWS):
             scene_id, target = self._choose(options)
             self._load(scene_id)
-            if (start := self._draw_start(scene_id, target)) is not None:
-                return scene_id, target, start
-        raise ValueError(f"start_geodesic_m={self.config.start_geodesic_m}: no start lies that far from the target "
-                         f"in {START_DRAWS} draws (last: {scene_id!r}, {target!r})")
+            for _ in range(IN_VIEW_DRAWS if self.config.start_in_view else 1):
+                start = self._draw_start(scene_id, target)
+                if start is None:
+                    break
+                if not self.config.start_in_view or self._shows(target, *start):
+                    return scene_id, target, start
+        cond = f"start_geodesic_m={self.config.start_geodesic_m}" + (", start_in_view=True" if self.config.start_in_view else "")
+        raise ValueError(f"{cond}: no start lies that far from the target (and sees it) in {START_DRAWS} scene draws "
+                         f"(last: {scene_id!r}, {target!r})")
+
+    def _shows(self, target: str, pos: np.ndarray, yaw: float) -> bool:
+        """Whether the camera at this pose sees a pixel of the target class."""
+        assert self.world is not None
+        _, _, inst = self.world.render(pos, yaw)
+        return bool((self.world.class_seg(inst) == catalog.CLASS_INDEX[target]).any())
 
     # -- gym API ------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:

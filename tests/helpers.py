@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 from sim.layout import make_parts
 from sim.rooms import room_structure
 from sim.scene import Lighting, RoomInfo, SceneObject, SceneSpec
@@ -22,3 +25,15 @@ def empty_room(w: float = 10.0, d: float = 4.0, ceiling: float = 3.0, objects: t
 
 def box_object(iid: int, cls: str, pos: tuple[float, float, float], size: tuple[float, float, float]) -> SceneObject:
     return SceneObject(iid, cls, pos, 0.0, size, (0.9, 0.1, 0.1), "", make_parts("box", size))
+
+
+def untrained_checkpoint(path: Path, steps: int = 8, **train: Any) -> Path:
+    """A checkpoint as agents.train writes it, without training (tested elsewhere): for tests of what reads it,
+    where only the training config (ablation, arch, split) and the step count matter."""
+    from agents.networks import make_net
+    from agents.train import SharedAdam, TrainConfig, save_checkpoint
+
+    cfg = TrainConfig(**train)
+    net = make_net(cfg.net_config())
+    save_checkpoint(path, net, SharedAdam(net.parameters(), cfg.lr), steps, cfg)
+    return path

@@ -221,6 +221,9 @@ def test_ablation_flags_are_validated_and_named():
     assert TrainConfig(no_input="bbox").run_name() != TrainConfig(no_reward="bbox").run_name()
     assert TrainConfig(goal_scenes="houses", start_geodesic_m="2,8", motion="dynamic").run_name() == "train-g-dynamic-houses-start2-8"
     assert TrainConfig(start_geodesic_m="2,8").start_range_m() == (2.0, 8.0)
+    assert TrainConfig(goal_scenes="houses", start_geodesic_m="2,8", start_in_view=True).run_name() == "train-g-houses-start2-8-inview"
+    with pytest.raises(ValueError, match="start_in_view"):
+        TrainConfig(policy="e", start_in_view=True)
     for bad in ({"goal_scenes": "castles"}, {"start_geodesic_m": "8"}, {"start_geodesic_m": "8,2"}, {"policy": "e", "goal_scenes": "houses"}):
         with pytest.raises(ValueError, match=next(iter(bad.keys() - {"policy"}))):
             TrainConfig(**bad)
@@ -310,15 +313,11 @@ def test_coverage_reward_sums_to_the_area_seen_after_reset():
 
 def test_table3_from_an_ablation_checkpoint(tmp_path):
     """Rows are named from what the checkpoint was trained without (its training config), as the paper's Table 3."""
-    import shutil
+
+    from tests.helpers import untrained_checkpoint as untrained
 
     ckpts = tmp_path / "checkpoints"
     (ckpts / "ablations").mkdir(parents=True)
-
-    def train(flag: str, name: str, out: str) -> None:
-        r = subprocess.run([sys.executable, "-m", "agents.train", flag, name, "--workers", "1", "--rollout", "8", "--total-steps", "8",
-                            "--out", str(tmp_path / out)], capture_output=True, text=True, timeout=300)
-        assert r.returncode == 0, r.stderr[-2000:]
 
     def table3(*only: str) -> str:
         r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--tables", "3", "--jobs", "1", *only,
@@ -326,17 +325,14 @@ def test_table3_from_an_ablation_checkpoint(tmp_path):
         assert r.returncode == 0, r.stderr[-2000:]
         return (tmp_path / "table3_quick.md").read_text()
 
-    train("--no-input", "bbox", "run")
-    shutil.copy(tmp_path / "run" / "checkpoint.pt", ckpts / "ablations" / "aion-g-no-bbox.pt")
+    untrained(ckpts / "ablations" / "aion-g-no-bbox.pt", no_input="bbox")
     md = table3()
     assert "w/o f_bbox (" in md and "| 18/4 |" in md and "| 14/8 |" not in md
-    train("--no-reward", "parent", "run-r")  # --only: one more row, the old ones kept
-    shutil.copy(tmp_path / "run-r" / "checkpoint.pt", ckpts / "ablations" / "aion-g-no-parent-reward.pt")
+    untrained(ckpts / "ablations" / "aion-g-no-parent-reward.pt", no_reward="parent")  # --only: one more row, the old ones kept
     (tmp_path / "table3_quick.csv").write_text((tmp_path / "table3_quick.csv").read_text().replace("w/o f_bbox", "w/o f_bbox earlier run"))
     md = table3("--only", "aion-g-no-parent-reward")
     assert "w/o f_bbox earlier run (" in md and "w/o R_parent (" in md and md.count("w/o f_bbox") == 1
-    train("--split", "18/4", "run-g")  # --tables 2,3 --only aion-g: evaluated once, its row replaced in both tables
-    shutil.copy(tmp_path / "run-g" / "checkpoint.pt", ckpts / "aion-g.pt")
+    untrained(ckpts / "aion-g.pt")  # --tables 2,3 --only aion-g: evaluated once, its row replaced in both tables
     md = table3("--tables", "2,3", "--only", "aion-g")
     assert "| AION-g (" in md and "w/o f_bbox earlier run (" in md and "w/o R_parent (" in md
     assert "| AION-g (" in (tmp_path / "table2_quick.md").read_text()
@@ -344,10 +340,11 @@ def test_table3_from_an_ablation_checkpoint(tmp_path):
 
 def test_evaluate_runs_table5_beside_the_others(tmp_path):
     r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "5", "--dual-episodes", "1", "--dual-max-steps", "3",
-                        "--dual-houses", "Ihlen", "--out", str(tmp_path), "--logs", str(tmp_path / "logs")], capture_output=True, text=True, timeout=600)
+                        "--dual-houses", "Ihlen", "--dual-impls", "aion", "--out", str(tmp_path), "--logs", str(tmp_path / "logs")], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "# Table 5 format" in r.stdout and (tmp_path / "table5.csv").exists()
-    assert "dual_sr=" in r.stdout.strip().splitlines()[-1]
+    assert "dual_sr=0.0 " in r.stdout.strip().splitlines()[-1]  # 3 actions never reach the target
+    assert "--impls aion" in r.stdout and "AION-e & MJO" not in (tmp_path / "table5.md").read_text()
 
 
 def test_imitation_learns_a_teacher_and_hands_over_to_a3c(tmp_path):
@@ -368,38 +365,39 @@ def test_imitation_learns_a_teacher_and_hands_over_to_a3c(tmp_path):
     torch.manual_seed(0)
     _, acc = imitate.fit(net, eps, keys, epochs=20, batch=1, lr=1e-3, gamma=0.99, value_coef=0.5, rng=rng)
     assert acc > 0.9
-    r = subprocess.run([sys.executable, "-m", "agents.imitate", "--rounds", "2", "--episodes", "1", "--epochs", "1", "--out", str(tmp_path / "bc")],
+    r = subprocess.run([sys.executable, "-m", "agents.imitate", "--rounds", "2", "--episodes", "1", "--epochs", "1", "--episode-steps", "30",
+                        "--out", str(tmp_path / "bc")],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     data = load_checkpoint(tmp_path / "bc" / "checkpoint.pt")
-    assert data["steps"] == 0 and data["imitation"]["env_steps"] == 300 and len(data["imitation"]["rounds"]) == 2
+    assert data["steps"] == 0 and data["imitation"]["env_steps"] == 60 and len(data["imitation"]["rounds"]) == 2
     r = subprocess.run([sys.executable, "-m", "agents.imitate", "--init-from", str(tmp_path / "bc" / "checkpoint.pt"), "--rounds", "1", "--episodes", "1",
-                        "--epochs", "1", "--greedy", "--out", str(tmp_path / "bc2")], capture_output=True, text=True, timeout=600)
+                        "--epochs", "1", "--episode-steps", "30", "--greedy", "--out", str(tmp_path / "bc2")], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     more = load_checkpoint(tmp_path / "bc2" / "checkpoint.pt")["imitation"]
-    assert more["env_steps"] == 450 and [x["round"] for x in more["rounds"]] == [0, 1, 2]  # the record grows, the rounds go on
+    assert more["env_steps"] == 90 and [x["round"] for x in more["rounds"]] == [0, 1, 2]  # the record grows, the rounds go on
     assert more["rounds"][-1]["episodes"] == 3  # round 2 trained on rounds 0 and 1 again: the aggregation went on
     assert sorted(f.name for f in (tmp_path / "bc2" / "data").iterdir()) == ["round00.npz", "round01.npz", "round02.npz"]
     first = imitate.load_round(tmp_path / "bc" / "data" / "round00.npz")[0]
-    assert first["rgb"].shape == (150, 64, 64, 3) and first["label"].shape == (150,)  # kept whole, as flown
+    assert first["rgb"].shape == (30, 64, 64, 3) and first["label"].shape == (30,)  # kept whole, as flown
     r = subprocess.run([sys.executable, "-m", "agents.train", "--policy", "e", "--init-from", str(tmp_path / "bc" / "checkpoint.pt"), "--motion", "dynamic",
                         "--coverage-per-m2", "1", "--workers", "1", "--rollout", "8", "--total-steps", "8", "--out", str(tmp_path / "rl")],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "starting from the weights of" in r.stdout
-    assert load_checkpoint(tmp_path / "rl" / "checkpoint.pt")["imitation"]["env_steps"] == 300  # the warm start is not forgotten
+    assert load_checkpoint(tmp_path / "rl" / "checkpoint.pt")["imitation"]["env_steps"] == 60  # the warm start is not forgotten
     r = subprocess.run([sys.executable, "-m", "agents.imitate", "--init-from", str(tmp_path / "rl" / "checkpoint.pt"), "--out", str(tmp_path / "bc3")],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode != 0 and "no imitation checkpoint" in r.stderr
     from agents.evaluate import label_of, load_policy
 
-    assert label_of(load_policy(tmp_path / "rl" / "checkpoint.pt")) == "AION-e (300 imitation + 8 A3C steps)"
+    assert label_of(load_policy(tmp_path / "rl" / "checkpoint.pt")) == "AION-e (60 imitation + 8 A3C steps)"
     (tmp_path / "ckpts" / "ablations").mkdir(parents=True)  # an AION-e variant gets a Table 4 row of its own
     (tmp_path / "ckpts" / "ablations" / "aion-e-imitation-only.pt").write_bytes((tmp_path / "bc" / "checkpoint.pt").read_bytes())
     r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "3,4", "--explore-runs", "1", "--explore-steps", "20", "--checkpoints", str(tmp_path / "ckpts"),
                         "--out", str(tmp_path / "eval")], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "| AION-e, imitation only (300 imitation + 0 A3C steps) |" in (tmp_path / "eval" / "table4.md").read_text()
+    assert "| AION-e, imitation only (60 imitation + 0 A3C steps) |" in (tmp_path / "eval" / "table4.md").read_text()
     assert "Table 3 skipped" in r.stdout  # an AION-e variant is no AION-g ablation
 
 

@@ -105,12 +105,10 @@ def test_training_smoke_and_checkpoint_round_trip(tmp_path, arch):
 
 
 def test_evaluate_gives_a_baseline_its_table2_row(tmp_path):
+    from tests.helpers import untrained_checkpoint
+
     ckpts = tmp_path / "checkpoints"
-    r = subprocess.run([sys.executable, "-m", "agents.train", "--policy", "g", "--arch", "mjo", "--workers", "1", "--rollout", "8",
-                        "--total-steps", "8", "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
-    ckpts.mkdir()
-    (tmp_path / "run" / "checkpoint.pt").rename(ckpts / "mjo.pt")
+    untrained_checkpoint(ckpts / "mjo.pt", arch="mjo")  # training is tested above
     r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--tables", "2", "--checkpoints", str(ckpts), "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]

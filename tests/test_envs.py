@@ -5,6 +5,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from agents.wrappers import AionFeatures
+from sim import catalog
 from sim.drone import ASCEND, DONE, FORWARD, TURN_LEFT, DynamicMotion
 from sim.envs import EnvConfig, ExplorationEnv, ObjectNavEnv
 from sim.world import World
@@ -113,6 +114,21 @@ def test_start_geodesic_range_bounds_every_start_and_replays():
         ObjectNavEnv(EnvConfig(scene_ids=("house_3",), start_geodesic_m=(5.0, 1.0)))
     with pytest.raises(ValueError, match="no start lies that far"):
         ObjectNavEnv(EnvConfig(scene_ids=("kitchen_1",), start_geodesic_m=(40.0, 50.0))).reset(seed=0)
+
+
+def test_start_in_view_shows_the_target_in_the_first_frame_and_replays():
+    """The goal seat's hand-over starts: 2-8 m away with the target in view (the paper's starts mostly have it out of view)."""
+    cfg = EnvConfig(scene_ids=("house_3", "house_7"), target_classes=("Laptop", "Mug", "Television", "Pillow"), max_steps=5,
+                    start_geodesic_m=(2.0, 8.0), start_in_view=True)
+    env = ObjectNavEnv(cfg)
+    firsts = [env.reset(seed=s) for s in range(5)]
+    for obs, info in firsts:
+        assert 2.0 <= info["shortest_path_m"] <= 8.0
+        assert (obs["semantic"] == catalog.CLASS_INDEX[info["target_class"]]).any(), info
+    assert env.reset(seed=2)[1]["pose"] == firsts[2][1]["pose"]
+    blind = ObjectNavEnv(EnvConfig(scene_ids=cfg.scene_ids, target_classes=cfg.target_classes, max_steps=5, start_geodesic_m=(2.0, 8.0)))
+    shown = [(o["semantic"] == catalog.CLASS_INDEX[i["target_class"]]).any() for o, i in (blind.reset(seed=s) for s in range(10))]
+    assert not all(shown)  # without it, some starts face away
 
 
 def test_invalid_options_and_actions_raise():
