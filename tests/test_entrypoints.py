@@ -2,8 +2,10 @@
 
 import csv
 import json
+import os
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -14,20 +16,30 @@ MODULES = ["services.sim", "services.perception", "services.policy", "services.f
            "services.run_stack", "services.sweep", "services.dual_eval", "sim.stats", "agents.demo", "agents.train", "agents.imitate", "agents.evaluate"]
 
 
+SCRIPTS = sorted(str(p.relative_to(ROOT)) for d in ("scripts", "bench") for p in (ROOT / d).glob("*.py"))
+
+
+@pytest.fixture(scope="module")
+def helps() -> dict[str, subprocess.CompletedProcess]:
+    """Every entry point's --help, run a few at a time: each is a fresh interpreter importing torch or
+    PyBullet, start-up that would otherwise queue one by one."""
+    cmds = {m: [sys.executable, "-m", m, "--help"] for m in MODULES} | {s: [sys.executable, s, "--help"] for s in SCRIPTS}
+    with ThreadPoolExecutor(max(2, os.cpu_count() or 2)) as pool:
+        runs = {k: pool.submit(subprocess.run, c, capture_output=True, text=True, timeout=120, cwd=ROOT) for k, c in cmds.items()}
+        return {k: f.result() for k, f in runs.items()}
+
+
 @pytest.mark.parametrize("mod", MODULES)
-def test_help(mod):
-    out = subprocess.run([sys.executable, "-m", mod, "--help"], capture_output=True, text=True, timeout=120)
+def test_help(mod, helps):
+    out = helps[mod]
     assert out.returncode == 0, out.stderr
     assert "usage" in out.stdout.lower()
 
 
-SCRIPTS = sorted(str(p.relative_to(ROOT)) for d in ("scripts", "bench") for p in (ROOT / d).glob("*.py"))
-
-
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_script_help(script):
+def test_script_help(script, helps):
     """Scripts and benchmarks print --help and do nothing else (none may run its job on --help)."""
-    out = subprocess.run([sys.executable, script, "--help"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    out = helps[script]
     assert out.returncode == 0, out.stderr
     assert "usage" in out.stdout.lower() and "wrote" not in out.stdout
 
