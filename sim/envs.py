@@ -221,9 +221,9 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
                     break
                 if not self.config.start_in_view or self._shows(target, *start):
                     return scene_id, target, start
-        cond = f"start_geodesic_m={self.config.start_geodesic_m}" + (", start_in_view=True" if self.config.start_in_view else "")
-        raise ValueError(f"{cond}: no start lies that far from the target (and sees it) in {START_DRAWS} scene draws "
-                         f"(last: {scene_id!r}, {target!r})")
+        cond = (f"start_geodesic_m={self.config.start_geodesic_m}, start_in_view=True: no start lies that far from the target and sees it"
+                if self.config.start_in_view else f"start_geodesic_m={self.config.start_geodesic_m}: no start lies that far from the target")
+        raise ValueError(f"{cond} in {START_DRAWS} scene draws (last: {scene_id!r}, {target!r})")
 
     def _shows(self, target: str, pos: np.ndarray, yaw: float) -> bool:
         """Whether the camera at this pose sees a pixel of the target class."""
