@@ -195,30 +195,34 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
     def _check_target(self, name: str) -> None:
         catalog.check_target(name)
 
-    def _draw_start(self, scene_id: str, target: str) -> tuple[np.ndarray, float] | None:
-        """A start pose; None when start_geodesic_m leaves no start node for this scene and target."""
+    def _start_nodes(self, scene_id: str, target: str) -> np.ndarray:
+        """The free start nodes, only those start_geodesic_m from a success pose when it is set (maybe none)."""
         assert self.grid is not None
         nodes = self.grid.start_nodes(*self.config.start_alt_m)
         if self.config.start_geodesic_m is not None:
             lo, hi = self.config.start_geodesic_m
             d = self.geodesic_field(scene_id, target)[nodes]
             nodes = nodes[(d >= lo) & (d <= hi)]
-            if not len(nodes):
-                return None
+        return nodes
+
+    def _draw_pose(self, nodes: np.ndarray) -> tuple[np.ndarray, float]:
+        assert self.grid is not None
         node = int(nodes[self.np_random.integers(len(nodes))])
         step = math.radians(self.config.turn_deg)
         yaw = float(self.np_random.integers(round(2 * math.pi / step))) * step
         return self.grid.node_xyz(np.array([node]))[0], yaw
 
     def _draw_episode(self, options: dict[str, Any] | None) -> tuple[str, str, tuple[np.ndarray, float]]:
-        """Scene, target and start; redrawn (up to START_DRAWS times) while start_geodesic_m rules out every start."""
+        """Scene, target and start; redrawn (up to START_DRAWS times) while start_geodesic_m rules out every start
+        or, with start_in_view, none of IN_VIEW_DRAWS poses sees the target."""
         for _ in range(START_DRAWS):
             scene_id, target = self._choose(options)
             self._load(scene_id)
+            nodes = self._start_nodes(scene_id, target)
+            if not len(nodes):
+                continue
             for _ in range(IN_VIEW_DRAWS if self.config.start_in_view else 1):
-                start = self._draw_start(scene_id, target)
-                if start is None:
-                    break
+                start = self._draw_pose(nodes)
                 if not self.config.start_in_view or self._shows(target, *start):
                     return scene_id, target, start
         cond = (f"start_geodesic_m={self.config.start_geodesic_m}, start_in_view=True: no start lies that far from the target and sees it"
