@@ -39,6 +39,8 @@ from .files import atomic_write, save_figure
 from .networks import NetConfig, PolicyNet, make_net, obs_keys, obs_to_tensors
 from .rewards import ExploreRewardConfig, GoalRewardConfig
 
+GOAL_SCENES = ("rooms", "houses", "mixed")
+
 
 @dataclass
 class TrainConfig:
@@ -74,7 +76,9 @@ class TrainConfig:
     0.5 s, as its IsaacSim evaluation; run name gets -dynamic)."""
     goal_scenes: str = "rooms"
     """AION-g's training scenes: rooms (iTHOR-style, as the paper) or houses (the procedural training houses
-    AION-e explores, never the held-out ones; run name gets -houses), where the dual policy's goal seat works."""
+    AION-e explores, never the held-out ones; run name gets -houses), where the dual policy's goal seat works;
+    mixed: even-numbered workers fly rooms with the paper's starts (so a fine-tune keeps the task it
+    generalised from), odd-numbered ones houses with the start_* options (run name gets -mixed)."""
     start_geodesic_m: str = ""
     """AION-g's starts: "lo,hi" draws them only where the geodesic to a success pose is lo..hi m (run name
     gets -start<lo>-<hi>), e.g. 2,8 as the hand-overs in the houses; '' draws them uniformly (the paper)."""
@@ -124,8 +128,10 @@ class TrainConfig:
             raise ValueError(f"motion {self.motion!r} unknown; valid: {list(MOTIONS)}")
         self.net_config()  # validates arch and inputs
         self.reward_config()
-        if self.goal_scenes not in ("rooms", "houses"):
-            raise ValueError(f"goal_scenes {self.goal_scenes!r} unknown; valid: ['houses', 'rooms']")
+        if self.goal_scenes not in GOAL_SCENES:
+            raise ValueError(f"goal_scenes {self.goal_scenes!r} unknown; valid: {list(GOAL_SCENES)}")
+        if self.goal_scenes == "mixed" and self.workers < 2:
+            raise ValueError(f"goal_scenes='mixed' with workers={self.workers}: needs >= 2 (even workers rooms, odd houses)")
         if self.policy != "g" and (self.goal_scenes != "rooms" or self.start_geodesic_m or self.start_in_view):
             raise ValueError(f"goal_scenes={self.goal_scenes!r}, start_geodesic_m={self.start_geodesic_m!r}, "
                              f"start_in_view={self.start_in_view}: AION-g (--policy g) options")
@@ -220,10 +226,12 @@ def make_env(cfg: TrainConfig, worker: int):  # noqa: ANN201
 
     if cfg.policy == "g":
         seen = catalog.split_classes(cfg.split, "seen")
-        scenes = rooms.room_ids("train") if cfg.goal_scenes == "rooms" else houses.house_ids()
+        in_rooms = cfg.goal_scenes == "rooms" or (cfg.goal_scenes == "mixed" and worker % 2 == 0)
+        paper_starts = in_rooms and cfg.goal_scenes == "mixed"
+        scenes = rooms.room_ids("train") if in_rooms else houses.house_ids()
         goal = ObjectNavEnv(EnvConfig(scene_ids=tuple(scenes), target_classes=seen, max_steps=cfg.max_episode_steps,
-                                      motion=cfg.motion, start_geodesic_m=cfg.start_range_m(),
-                                      start_in_view=cfg.start_in_view))
+                                      motion=cfg.motion, start_geodesic_m=None if paper_starts else cfg.start_range_m(),
+                                      start_in_view=cfg.start_in_view and not paper_starts))
         features = AionFeatures(goal, objects=cfg.arch != "aion")
         return GoalReward(features, cfg.reward_config()), set(catalog.split_classes(cfg.split, "unseen"))  # type: ignore[arg-type]
     explore = ExplorationEnv(EnvConfig(scene_ids=tuple(houses.house_ids()), max_steps=150, turn_deg=15.0, geodesics=False, motion=cfg.motion))

@@ -236,6 +236,26 @@ def test_ablation_flags_are_validated_and_named():
     assert TrainConfig(split="14/8").run_name() == "train-g-14-8"
 
 
+def test_mixed_goal_scenes_give_even_workers_rooms_and_odd_workers_the_house_task():
+    from agents.train import TrainConfig, make_env
+    from sim import houses, rooms
+
+    cfg = TrainConfig(goal_scenes="mixed", start_geodesic_m="2,8", start_in_view=True, motion="dynamic")
+    assert cfg.run_name() == "train-g-dynamic-mixed-start2-8-inview"
+    configs = []
+    for worker in (0, 1, 2, 3):
+        env, unseen = make_env(cfg, worker)
+        configs.append(env.unwrapped.config)
+        assert unseen and not unseen & set(env.unwrapped.config.target_classes)
+        env.close()
+    for c in configs[0::2]:  # the paper's room task, so the fine-tune keeps what it generalised from
+        assert set(c.scene_ids) == set(rooms.room_ids("train")) and c.start_geodesic_m is None and not c.start_in_view
+    for c in configs[1::2]:
+        assert set(c.scene_ids) == set(houses.house_ids()) and c.start_geodesic_m == (2.0, 8.0) and c.start_in_view
+    with pytest.raises(ValueError, match="workers=1"):
+        TrainConfig(goal_scenes="mixed", workers=1)
+
+
 def test_forward_sign_flips_only_the_forward_term():
     from agents.train import TrainConfig
 
