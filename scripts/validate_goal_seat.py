@@ -63,6 +63,8 @@ def run_split(checkpoint: str, split: str, episodes: int, verbose: bool, range_s
             print(f"  {house} {target:12s} {'success' if info['success'] else 'fail   '} after {info['steps']:3d}, "
                   f"last detection at {last_detection:3d}, end {info['distance_to_target_m']:.2f} m", flush=True)
     env.close()
+    if not wins:
+        raise SystemExit(f"{checkpoint} {split}: no episode could start (no in-view 2-8 m start for its targets); try more --episodes")
     return {"sr": 100 * float(np.mean(wins)), "n": len(wins), "lost": lost, "other": len(wins) - sum(wins) - lost}
 
 
