@@ -68,6 +68,10 @@ class ServiceConfig:
     """Probability of dropping each received message."""
     inject_seed: int = 0
     """Seed of the injection noise."""
+    inject_stall_ms: float = 0.0
+    """Wall-clock ms the service loop pauses once every --inject-stall-every-s of stack time (a GC pause, a slow disk)."""
+    inject_stall_every_s: float = 5.0
+    """Stack-time seconds between injected stalls."""
     clock: str = "wall"
     """wall: real time. sim: lockstep on the simulator's clock (faster than real time, reproducible)."""
     log_level: str = "INFO"
@@ -75,6 +79,8 @@ class ServiceConfig:
     def __post_init__(self) -> None:
         if self.clock not in ("wall", "sim"):
             raise ValueError(f"clock {self.clock!r} unknown; valid: ['sim', 'wall']")
+        if self.inject_stall_ms < 0 or self.inject_stall_every_s <= 0:
+            raise ValueError(f"inject: stall_ms={self.inject_stall_ms} must be >= 0 and stall_every_s={self.inject_stall_every_s} > 0")
 
 
 def zenoh_config(cfg: ServiceConfig) -> zenoh.Config:
@@ -214,7 +220,7 @@ class RateMeter:
 
 
 class LivelinessWatch:
-    """Live instances of one role, in the order they appeared (non-blocking)."""
+    """Live instances of one role ("*": of every role), in the order they appeared (non-blocking)."""
 
     def __init__(self, node: Node, role: str) -> None:
         self.sub = node.session.liveliness().declare_subscriber(
@@ -254,6 +260,7 @@ class Node:
         self._seq: Counter[str] = Counter()
         self._errors_logged: set[tuple[str, str]] = set()
         self.stop = False
+        self._next_stall_ns: int | None = None
         self._publishers: dict[str, Any] = {}
         self.inboxes: list[Inbox[Any]] = []
         self.wake = threading.Event()
@@ -374,6 +381,7 @@ class Node:
             self.sim_time_ns = clock.sim_time_ns
             self._await(clock.published)
             yield clock.sim_time_ns
+            self._stall()
             ack = ClockAck(header=self.header("clock_ack"), tick=clock.tick, published=dict(self.published))
             self.session.put(ack_key, ack.to_bytes())
 
@@ -388,8 +396,9 @@ class Node:
                     want.append((inbox, src, seq))
         return want
 
-    def _await(self, published: dict[str, int], timeout_s: float = 2.0) -> None:
-        """Until every inbox has received what the clock says was published to it."""
+    def _await(self, published: dict[str, int], timeout_s: float = 10.0) -> None:
+        """Until every inbox has received what the clock says was published to it (already sent, so
+        only a message lost with its dying publisher is given up on)."""
         want = self.announce(published)
         t_end = time.monotonic() + timeout_s
         while want:
@@ -399,10 +408,23 @@ class Node:
             if not want:
                 return
             if time.monotonic() > t_end:
+                log.warning("lockstep: %d announced messages not here after %.0f s; going on without them", len(want), timeout_s)
                 self.lockstep_timeouts += 1
                 self.counters["lockstep_timeouts"] += 1
                 return
             time.sleep(0.0002)
+
+    def _stall(self) -> None:
+        """Injected fault: the loop pauses in wall time (in lockstep the whole stack must wait for it)."""
+        if not self.cfg.inject_stall_ms:
+            return
+        t = self.now_ns()
+        if self._next_stall_ns is None:
+            self._next_stall_ns = t + int(self.cfg.inject_stall_every_s * 1e9)
+        elif t >= self._next_stall_ns:
+            self._next_stall_ns = t + int(self.cfg.inject_stall_every_s * 1e9)
+            self.counters["injected_stalls"] += 1
+            time.sleep(self.cfg.inject_stall_ms / 1e3)
 
     def loop(self, period_s: float) -> Iterator[int]:
         """Yields every ``period_s`` or as soon as a message arrives, until a signal; publishes health.
@@ -410,6 +432,7 @@ class Node:
         self.ready()
         while not self.stop:
             yield now_ns()
+            self._stall()
             self.health()
             self.wake.wait(period_s)  # a message arriving ends the wait early
             self.wake.clear()

@@ -50,6 +50,7 @@ class FlightConfig(ServiceConfig):
     """Setpoint stream rate (PX4 needs > 2 Hz)."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.backend not in ("pymavlink", "mavsdk"):
             raise ValueError(f"backend {self.backend!r} unknown; valid: ['mavsdk', 'pymavlink']")
         if not self.mavlink_url.startswith("udpin://"):

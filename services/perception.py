@@ -39,6 +39,7 @@ class PerceptionConfig(ServiceConfig):
     """Side of the RGB thumbnail sent on for an f_rgb encoder (0: none)."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.backend not in BACKENDS:
             raise ValueError(f"backend {self.backend!r} unknown; valid: {sorted(BACKENDS)}")
 

@@ -79,6 +79,7 @@ class PolicyConfig(ServiceConfig):
     decision would otherwise cut the last one short. 0 = paced by inference_hz alone."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.impl not in IMPLS:
             raise ValueError(f"impl {self.impl!r} unknown; valid: {list(IMPLS)}")
         if self.inference_hz < 0:

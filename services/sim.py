@@ -68,8 +68,8 @@ class SimConfig(ServiceConfig):
     """Scene loaded before the first episode."""
     tick_s: float = 0.025
     """Lockstep (--clock sim): sim time advanced per tick; every service steps once per tick."""
-    ack_timeout_s: float = 2.0
-    """Lockstep: wall seconds to wait for a service's ack before going on without it."""
+    ack_timeout_s: float = 60.0
+    """Lockstep: wall seconds to wait for a live service's ack before going on without it (one that left is not waited for)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -292,10 +292,13 @@ def run_realtime(node: Node, svc: SimService) -> None:
 def run_lockstep(node: Node, svc: SimService, cfg: SimConfig) -> None:
     """Advance sim time one tick at a time; each tick waits for every joined service's ack.
 
-    A service joins with its first ack; one that stops acking (killed) is waited for
-    ``ack_timeout_s`` once and then dropped until it acks again."""
+    A service joins with its first ack. A slow one is waited for as long as its liveliness
+    token lives (a timeout would make the episode depend on the machine's load); one that
+    left (killed) is dropped at once, one alive but silent after ``ack_timeout_s``."""
     node.ready()
     acks = node.session.declare_subscriber(f"{cfg.ns}/clock_ack/**", zenoh.handlers.FifoChannel(4096))
+    alive = node.watch("*")
+    ever_alive: set[str] = set()
     joined: dict[str, int] = {}
     published: dict[str, int] = {}
     tick = 0
@@ -314,11 +317,17 @@ def run_lockstep(node: Node, svc: SimService, cfg: SimConfig) -> None:
                 published.update(ack.published)
                 if ack.tick == tick:
                     waiting.discard(ack.header.source)
+            live = alive.poll()
+            ever_alive.update(live)
+            for name in waiting & (ever_alive - set(live)):
+                log.warning("lockstep: %s left before acking tick %d; going on without it", name, tick)
+                joined.pop(name, None)
+                waiting.discard(name)
             if not waiting:
                 break
             if time.monotonic() > t_end:
                 for name in waiting:
-                    log.warning("lockstep: no ack from %s for tick %d; going on without it", name, tick)
+                    log.warning("lockstep: %s alive but no ack for tick %d in %.0f s; going on without it", name, tick, cfg.ack_timeout_s)
                     joined.pop(name, None)
                 node.counters["lockstep_timeouts"] += 1
                 break

@@ -55,6 +55,18 @@ def test_generated_flags_document_themselves_and_take_step_budgets_as_written():
         ap.parse_args(["--total-steps", "2.5"])
 
 
+def test_stall_injection_bounds_name_the_fields():
+    from services.flight_control import FlightConfig
+    from services.perception import PerceptionConfig
+    from services.policy import PolicyConfig
+
+    for cls in (PolicyConfig, PerceptionConfig, FlightConfig):  # each service's config checks the shared fields too
+        with pytest.raises(ValueError, match="stall_ms=-1"):
+            cls(inject_stall_ms=-1)
+        with pytest.raises(ValueError, match="stall_every_s=0"):
+            cls(inject_stall_ms=100, inject_stall_every_s=0)
+
+
 def test_bad_flag_value_is_a_clear_error():
     out = subprocess.run([sys.executable, "-m", "services.flight_control", "--backend", "ardupilot"], capture_output=True, text=True, timeout=120)
     assert out.returncode != 0 and "backend" in out.stderr and "pymavlink" in out.stderr

@@ -139,8 +139,9 @@ def test_malformed_burst_on_every_key_is_dropped(stack):
     assert waiter.wait(ack.episode_id, 30).steps >= 1
 
 
-def _lockstep_episode(tmp_path, run, delay_ms):
-    spec = StackSpec(clock="sim", log_dir=tmp_path / f"logs{run}", extra={"policy": ["--inject-delay-ms", str(delay_ms), "--inject-jitter-ms", "20", "--inject-seed", "3"]})
+def _lockstep_episode(tmp_path, run, delay_ms, stall_ms=0):
+    policy = ["--inject-delay-ms", str(delay_ms), "--inject-jitter-ms", "20", "--inject-seed", "3", "--inject-stall-ms", str(stall_ms), "--inject-stall-every-s", "4"]
+    spec = StackSpec(clock="sim", log_dir=tmp_path / f"logs{run}", extra={"policy": policy})
     with Stack(spec) as st:
         waiter = st.results()
         actions = st.node.subscribe(K.actions(st.spec.ns), Action, latest=False)
@@ -150,9 +151,24 @@ def _lockstep_episode(tmp_path, run, delay_ms):
     return res, stamps_ns
 
 
+def test_lockstep_goes_on_without_a_killed_service(tmp_path):
+    """A service that leaves is not waited for (its liveliness token goes), so the episode still ends."""
+    with Stack(StackSpec(clock="sim", log_dir=tmp_path / "logs")) as st:
+        waiter = st.results()
+        ack = st.command(EpisodeCommand(header=st.node.header("c"), command="reset", scene_id=SCENE, target_class=TARGET, seed=5, max_steps=12))
+        time.sleep(1.0)
+        st.stop_role("perception-1", signal.SIGKILL)
+        t0 = time.monotonic()
+        res = waiter.wait(ack.episode_id, 60)
+        assert res.reason == "timeout" and time.monotonic() - t0 < 30
+        sim_log = (tmp_path / "logs" / "sim-1.log").read_text()
+        assert "perception-1 left before acking" in sim_log
+
+
 def test_lockstep_same_seed_same_latency_same_episode(tmp_path):
     a, stamps_ns = _lockstep_episode(tmp_path, 0, 200)
-    b, _ = _lockstep_episode(tmp_path, 1, 200)
+    # the policy freezing in wall time (a cold first inference, a loaded machine) must not change the episode
+    b, _ = _lockstep_episode(tmp_path, 1, 200, stall_ms=2500)
     fields = ("success", "steps", "move_steps", "collisions", "path_length_m", "fcr", "reason")
     assert [getattr(a, f) for f in fields] == [getattr(b, f) for f in fields]
     assert a.move_steps > 0 or a.path_length_m >= 0
