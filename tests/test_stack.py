@@ -156,8 +156,7 @@ def test_lockstep_goes_on_without_a_killed_service(tmp_path):
     with Stack(StackSpec(clock="sim", log_dir=tmp_path / "logs")) as st:
         waiter = st.results()
         ack = st.command(EpisodeCommand(header=st.node.header("c"), command="reset", scene_id=SCENE, target_class=TARGET, seed=5, max_steps=12))
-        time.sleep(1.0)
-        st.stop_role("perception-1", signal.SIGKILL)
+        st.stop_role("perception-1", signal.SIGKILL)  # at once: the 6 s episode has just begun
         t0 = time.monotonic()
         res = waiter.wait(ack.episode_id, 60)
         assert res.reason == "timeout" and time.monotonic() - t0 < 30
