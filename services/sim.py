@@ -323,6 +323,7 @@ def run_lockstep(node: Node, svc: SimService, cfg: SimConfig) -> None:
                 log.warning("lockstep: %s left before acking tick %d; going on without it", name, tick)
                 joined.pop(name, None)
                 waiting.discard(name)
+                node.counters["lockstep_left"] += 1
             if not waiting:
                 break
             if time.monotonic() > t_end:

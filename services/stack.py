@@ -64,6 +64,8 @@ class Stack:
         self.spec = spec or StackSpec()
         self.procs: dict[str, subprocess.Popen] = {}
         self.node: Node | None = None
+        self._sim_health: Any = None
+        self._sim_counters: dict[str, int] = {}
 
     def start_role(self, role: str, instance: str | None = None) -> subprocess.Popen:
         name = instance or f"{role}-1"
@@ -80,6 +82,7 @@ class Stack:
         self.start_role("sim")
         _wait_port(self.spec.zenoh_port, timeout_s, self.procs["sim-1"])
         self.node = Node("driver", ServiceConfig(instance="driver", ns=self.spec.ns, connect=self.spec.endpoint, log_level="WARNING"))
+        self._sim_health = self.node.session.declare_subscriber(K.health("sim", "*", self.spec.ns), zenoh.handlers.FifoChannel(16))
         for role in ROLES[1:]:
             self.start_role(role)
         self.wait_alive(ROLES, timeout_s)
@@ -87,19 +90,23 @@ class Stack:
 
     def wait_offboard(self, timeout_s: float) -> None:
         """Until the vehicle reports armed and OFFBOARD (flight control's handshake takes ~2 s)."""
-        assert self.node is not None
-        sub = self.node.session.declare_subscriber(K.health("sim", "*", self.spec.ns), zenoh.handlers.FifoChannel(16))
         t_end = time.monotonic() + timeout_s
-        try:
-            while time.monotonic() < t_end:
-                while (s := sub.try_recv()) is not None:
-                    h = self.node.decode(str(s.key_expr), Health, s.payload.to_bytes())
-                    if h is not None and h.counters.get("vehicle_armed") and h.counters.get("vehicle_offboard"):
-                        return
-                time.sleep(0.05)
-        finally:
-            sub.undeclare()
+        while time.monotonic() < t_end:
+            c = self.sim_counters()
+            if c.get("vehicle_armed") and c.get("vehicle_offboard"):
+                return
+            time.sleep(0.05)
         raise TimeoutError(f"the vehicle was not armed in OFFBOARD after {timeout_s} s (logs: {self.spec.log_dir})")
+
+    def sim_counters(self) -> dict[str, int]:
+        """The sim's counters in its latest Health (1 Hz): vehicle state, and in lockstep how often it went
+        on without a service (lockstep_left: killed; lockstep_timeouts: alive but silent)."""
+        assert self.node is not None and self._sim_health is not None
+        while (s := self._sim_health.try_recv()) is not None:
+            h = self.node.decode(str(s.key_expr), Health, s.payload.to_bytes())
+            if h is not None:
+                self._sim_counters = dict(h.counters)
+        return self._sim_counters
 
     def wait_alive(self, names: Sequence[str], timeout_s: float) -> None:
         """Until each of ``names`` is alive: a role (any instance of it) or an instance started here
@@ -136,6 +143,11 @@ class Stack:
                 p.wait()
 
     def close(self) -> None:
+        if self.node is not None and self.spec.clock == "sim":
+            c = self.sim_counters()
+            if lapses := c.get("lockstep_left", 0) + c.get("lockstep_timeouts", 0):
+                log.warning("lockstep: the sim went on without a service %d times (logs: %s); those episodes may not replay",
+                            lapses, self.spec.log_dir)
         for name in list(self.procs):
             self.stop_role(name)
         if self.node is not None:

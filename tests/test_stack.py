@@ -162,6 +162,8 @@ def test_lockstep_goes_on_without_a_killed_service(tmp_path):
         assert res.reason == "timeout" and time.monotonic() - t0 < 30
         sim_log = (tmp_path / "logs" / "sim-1.log").read_text()
         assert "perception-1 left before acking" in sim_log
+        time.sleep(1.2)  # the next 1 Hz Health
+        assert st.sim_counters().get("lockstep_left") == 1 and not st.sim_counters().get("lockstep_timeouts")
 
 
 def test_lockstep_same_seed_same_latency_same_episode(tmp_path):
