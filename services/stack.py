@@ -82,7 +82,7 @@ class Stack:
         self.start_role("sim")
         _wait_port(self.spec.zenoh_port, timeout_s, self.procs["sim-1"])
         self.node = Node("driver", ServiceConfig(instance="driver", ns=self.spec.ns, connect=self.spec.endpoint, log_level="WARNING"))
-        self._sim_health = self.node.session.declare_subscriber(K.health("sim", "*", self.spec.ns), zenoh.handlers.FifoChannel(16))
+        self._sim_health = self.node.session.declare_subscriber(K.health("sim", "*", self.spec.ns), zenoh.handlers.RingChannel(1))  # latest only: a full FIFO would block the session
         for role in ROLES[1:]:
             self.start_role(role)
         self.wait_alive(ROLES, timeout_s)
