@@ -381,7 +381,7 @@ class Node:
             self.sim_time_ns = clock.sim_time_ns
             self._await(clock.published)
             yield clock.sim_time_ns
-            self._stall()
+            self.stall()
             ack = ClockAck(header=self.header("clock_ack"), tick=clock.tick, published=dict(self.published))
             self.session.put(ack_key, ack.to_bytes())
 
@@ -414,7 +414,7 @@ class Node:
                 return
             time.sleep(0.0002)
 
-    def _stall(self) -> None:
+    def stall(self) -> None:
         """Injected fault: the loop pauses in wall time (in lockstep the whole stack must wait for it)."""
         if not self.cfg.inject_stall_ms:
             return
@@ -432,7 +432,7 @@ class Node:
         self.ready()
         while not self.stop:
             yield now_ns()
-            self._stall()
+            self.stall()
             self.health()
             self.wake.wait(period_s)  # a message arriving ends the wait early
             self.wake.clear()

@@ -304,6 +304,7 @@ def run_lockstep(node: Node, svc: SimService, cfg: SimConfig) -> None:
     tick = 0
     while not node.stop:
         svc.step(cfg.tick_s if tick > 0 else 0.0)
+        node.stall()
         published.update(node.published)
         node.publish(K.clock(cfg.ns), Clock(header=node.header("clock"), tick=tick, sim_time_ns=node.sim_time_ns, published=dict(published)))
         waiting = set(joined)
