@@ -329,7 +329,9 @@ class Node:
     def publish(self, key: str, msg: Message, large: bool = False) -> None:
         pub = self._publishers.get(key)
         if pub is None:
-            cc = zenoh.CongestionControl.BLOCK if large else zenoh.CongestionControl.DROP
+            # lockstep counts on every message arriving (a dropped Clock, ack or announced message
+            # stalls the tick and changes the episode), so there nothing may be dropped
+            cc = zenoh.CongestionControl.BLOCK if large or self.cfg.clock == "sim" else zenoh.CongestionControl.DROP
             # express: no batching delay; every message here is latency-relevant
             pub = self._publishers[key] = self.session.declare_publisher(key, congestion_control=cc, express=True)
         pub.put(msg.to_bytes())
@@ -383,7 +385,7 @@ class Node:
             yield clock.sim_time_ns
             self.stall()
             ack = ClockAck(header=self.header("clock_ack"), tick=clock.tick, published=dict(self.published))
-            self.session.put(ack_key, ack.to_bytes())
+            self.session.put(ack_key, ack.to_bytes(), congestion_control=zenoh.CongestionControl.BLOCK)
 
     def announce(self, published: dict[str, int]) -> list[tuple[Inbox[Any], str, int]]:
         """Lockstep: let each inbox process what ``published`` lists; returns what is still to arrive."""
