@@ -758,3 +758,36 @@ def test_range_stop_replay_ends_each_flight_at_its_first_stop():
     assert mod.replay([flight], 1.0) == [("Mug", 0.3, True, 0.6, 1, 4)]
     assert mod.replay([flight], 0.5) == [("Mug", 0.3, True, 0.9, 2, 6)]  # never in range: as flown
     assert "100.0" in mod.figures(mod.replay([flight], 1.4))
+
+
+def test_oracle_explorer_flies_the_dual_policys_objectnav_env():
+    """scripts/dual_diagnose.py --e-checkpoint oracle: the privileged explorer plans on a coverage map that
+    the ObjectNav env (six actions, Done judged) keeps too; its flight sees more of the house as it goes."""
+    import importlib.util
+
+    from agents.oracle import OracleExplorer
+    from services.dual_eval import episode_list
+    from sim.envs import EnvConfig
+
+    spec = importlib.util.spec_from_file_location("dual_diagnose", Path(__file__).resolve().parent.parent / "scripts" / "dual_diagnose.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    house, target, seed = episode_list(1, 0, ("house_11",))[0]
+    env = mod.covered_env(EnvConfig(scene_ids=(house,), max_steps=30, motion="dynamic", geodesics=False))
+    try:
+        assert env.action_space.n == 6
+        env.reset(seed=seed, options={"scene_id": house, "target_class": target})
+        oracle = OracleExplorer()
+        oracle.attach(env)
+        oracle.reset()
+        seen = [env.coverage.fcr()]
+        for _ in range(30):
+            _, _, term, trunc, _ = env.step(oracle.act({}))
+            seen.append(env.coverage.fcr())
+            if term or trunc:
+                break
+        assert seen[-1] > seen[0] + 0.2, seen  # share of the house's free floor seen (measured: 0.02 -> 0.41)
+        assert all(b >= a for a, b in zip(seen, seen[1:], strict=False))
+    finally:
+        env.close()
