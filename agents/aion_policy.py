@@ -6,6 +6,7 @@ Checkpoints come from agents.train and are loaded with weights_only=True.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -118,3 +119,15 @@ class AionPolicy:
             a = int(torch.multinomial(torch.softmax(logits, dim=1), 1, generator=self.gen).item())  # seeded: reproducible episodes
         self.prev = torch.tensor([a])
         return a
+
+
+SAMPLED_SUFFIX = ":sampled"
+
+
+def policy_from_spec(spec: str, **kw: Any) -> AionPolicy:
+    """``path`` or ``path:sampled`` (the action drawn from the policy's distribution, seeded; greedy otherwise),
+    the form the validation scripts take their checkpoints in."""
+    path, sep, mode = spec.partition(":")
+    if sep and mode != SAMPLED_SUFFIX[1:]:
+        raise ValueError(f"checkpoint {spec!r}: after ':' only 'sampled' is allowed (greedy without a suffix)")
+    return AionPolicy(path, greedy=not sep, **kw)

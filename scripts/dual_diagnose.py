@@ -42,9 +42,9 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=2, help="episodes per (house, unseen target) (default %(default)s)")
-    ap.add_argument("--g-checkpoint", default="checkpoints/aion-g-dynamic.pt", help="goal seat (default %(default)s)")
+    ap.add_argument("--g-checkpoint", default="checkpoints/aion-g-dynamic.pt", help="goal seat, optionally with :sampled (default %(default)s)")
     ap.add_argument("--e-checkpoint", default="checkpoints/aion-e.pt",
-                    help="explorer seat; 'oracle' seats the privileged oracle explorer (agents/oracle.py: the true map "
+                    help="explorer seat, optionally with :sampled; 'oracle' seats the privileged oracle explorer (agents/oracle.py: the true map "
                          "and pose), an upper reference for what a better explorer would give (default %(default)s)")
     ap.add_argument("--houses", nargs="+", default=None,
                     help="house ids (default the held-out Chemistry Beechwood Ihlen; house_<n> for training-distribution ones)")
@@ -57,7 +57,7 @@ def main() -> None:
     ap.add_argument("--range-stop-m", type=float, default=0.0,
                     help="the goal seat says Done once the centred detection is within this (agents.aion_policy.in_range; 0 = off, the default)")
     args = ap.parse_args()
-    from agents.aion_policy import AionPolicy
+    from agents.aion_policy import policy_from_spec
     from agents.oracle import OracleExplorer
     from agents.perception import DetectorNoise
     from agents.wrappers import AionFeatures
@@ -66,7 +66,7 @@ def main() -> None:
     from sim.envs import EnvConfig, ObjectNavEnv
 
     oracle = args.e_checkpoint == "oracle"
-    dual = DualPolicy(OracleExplorer() if oracle else AionPolicy(args.e_checkpoint), AionPolicy(args.g_checkpoint, range_stop_m=args.range_stop_m),
+    dual = DualPolicy(OracleExplorer() if oracle else policy_from_spec(args.e_checkpoint), policy_from_spec(args.g_checkpoint, range_stop_m=args.range_stop_m),
                       switch_window=args.switch_window)
     noise = DetectorNoise() if args.false_positive_rate is None else DetectorNoise(false_positive_rate=args.false_positive_rate)
     house_ids = tuple(args.houses or houses.EVAL_HOUSES)

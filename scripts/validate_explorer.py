@@ -26,12 +26,11 @@ def main() -> None:
     ap.add_argument("checkpoints", nargs="+", help="AION-e checkpoints, each optionally with :sampled")
     ap.add_argument("--runs", type=int, default=3, help="seeded runs per house (default %(default)s)")
     args = ap.parse_args()
-    from agents.aion_policy import AionPolicy
+    from agents.aion_policy import policy_from_spec
     from agents.evaluate import run_explore
 
     for spec in args.checkpoints:
-        path, _, mode = spec.partition(":")
-        rows = run_explore(AionPolicy(path, greedy=mode != "sampled"), spec, args.runs, 15.0, house_ids=HOUSES, seed0=500, target="Toaster")[0]
+        rows = run_explore(policy_from_spec(spec), spec, args.runs, 15.0, house_ids=HOUSES, seed0=500, target="Toaster")[0]
         cr = 100 * sum(r["collisions"] for r in rows) / max(sum(r["move_steps"] for r in rows), 1)
         print(f"{spec}: validation FCR {np.mean([r['fcr'] for r in rows]):.1f} CR {cr:.1f}", flush=True)
 

@@ -1,6 +1,6 @@
 """The dual policy's goal seat alone on its hand-over task: greedy SR from 2-8 m in-view starts in houses.
 
-    python scripts/validate_goal_seat.py checkpoints/aion-g-dynamic.pt runs/<fine-tune>/checkpoint.pt [--episodes 96]
+    python scripts/validate_goal_seat.py checkpoints/aion-g-dynamic.pt runs/<fine-tune>/checkpoint.pt[:sampled] [--episodes 96]
 
 The task AION-e hands AION-g (the target just detected, 2-8 m of geodesic
 away) without the explorer's variance: training-distribution houses
@@ -10,7 +10,8 @@ Seen and unseen classes are scored apart, since a fine-tune on seen targets
 can trade one for the other. A failure is "lost" when the target was never
 detected again after the first LOST_AFTER_STEPS steps (the seat then turns in
 place to the step limit), else "other". --range-stop-m scores the seat with
-the range stop, as dual_diagnose.py does.
+the range stop, as dual_diagnose.py does. Greedy unless a path ends in ``:sampled``
+(the action drawn from the policy's distribution, seeded).
 """
 
 from __future__ import annotations
@@ -29,13 +30,13 @@ LOST_AFTER_STEPS = 15
 
 
 def run_split(checkpoint: str, split: str, episodes: int, verbose: bool, range_stop_m: float = 0.0) -> dict[str, float]:
-    from agents.aion_policy import AionPolicy
+    from agents.aion_policy import policy_from_spec
     from agents.perception import DetectorNoise
     from agents.wrappers import AionFeatures
     from sim import catalog
     from sim.envs import EnvConfig, ObjectNavEnv, load_scene
 
-    policy = AionPolicy(checkpoint, range_stop_m=range_stop_m)
+    policy = policy_from_spec(checkpoint, range_stop_m=range_stop_m)
     classes = set(catalog.split_classes("18/4", split))
     env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=HOUSES, max_steps=100, motion="dynamic", start_geodesic_m=(2.0, 8.0),
                                               start_in_view=True, geodesics=True)), DetectorNoise())
@@ -70,7 +71,7 @@ def run_split(checkpoint: str, split: str, episodes: int, verbose: bool, range_s
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("checkpoints", nargs="+", help="goal-seat checkpoints (AION-g)")
+    ap.add_argument("checkpoints", nargs="+", help="goal-seat checkpoints (AION-g), each optionally with :sampled")
     ap.add_argument("--episodes", type=int, default=96, help="episodes tried per split (default %(default)s)")
     ap.add_argument("--splits", default="seen,unseen", help="18/4 class sets to score (default %(default)s)")
     ap.add_argument("--range-stop-m", type=float, default=0.0,

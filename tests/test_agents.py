@@ -791,3 +791,12 @@ def test_oracle_explorer_flies_the_dual_policys_objectnav_env():
         assert all(b >= a for a, b in zip(seen, seen[1:], strict=False))
     finally:
         env.close()
+
+
+def test_policy_spec_picks_greedy_or_sampled_and_names_a_bad_suffix():
+    from agents.aion_policy import policy_from_spec
+
+    assert policy_from_spec("checkpoints/aion-e.pt").greedy
+    assert not policy_from_spec("checkpoints/aion-e.pt:sampled").greedy
+    with pytest.raises(ValueError, match=r"aion-e.pt:greedy.*only 'sampled'"):
+        policy_from_spec("checkpoints/aion-e.pt:greedy")
