@@ -23,6 +23,7 @@ from .scene import SceneSpec
 
 DRONE_RADIUS_M = 0.12
 """Collision sphere of the drone (a small indoor quadrotor)."""
+PROBE_PARK_M = (0.0, 0.0, -10.0)  # where the collision probe waits between tests, below every scene
 
 
 @dataclass(frozen=True)
@@ -202,7 +203,8 @@ class World:
         self.instance_to_class = np.full(max_iid + 2, -1, dtype=np.int32)  # index iid+1
         for iid, name in self.instance_class.items():
             self.instance_to_class[iid + 1] = catalog.CLASS_INDEX[name]
-        self.probe = self.bc.createMultiBody(0, self.bc.createCollisionShape(p.GEOM_SPHERE, radius=DRONE_RADIUS_M), -1, [0, 0, -10])
+        self.solids = frozenset(body_instance)  # what a probe tests against: never the probe or a drone body
+        self.probe = self.bc.createMultiBody(0, self.bc.createCollisionShape(p.GEOM_SPHERE, radius=DRONE_RADIUS_M), -1, PROBE_PARK_M)
         self._proj = self.bc.computeProjectionMatrixFOV(
             self.camera.fov_deg, self.camera.width_px / self.camera.height_px, self.camera.near_m, self.camera.far_m
         )
@@ -286,14 +288,16 @@ class World:
 
     # -- collision ----------------------------------------------------------------
     def sphere_collides(self, position_m: np.ndarray) -> bool:
-        """True when a sphere of the drone's radius at ``position_m`` touches any solid."""
+        """True when a sphere of the drone's radius at ``position_m`` touches a solid of the scene.
+
+        The drone's own body is no solid (a probe beside it would always "hit" it), and the probe is parked
+        again afterwards: left where it tested, it is a static body the dynamic-mode drone would bump into.
+        """
         pos = np.asarray(position_m, dtype=float)
         self.bc.resetBasePositionAndOrientation(self.probe, pos.tolist(), (0, 0, 0, 1))
         r = DRONE_RADIUS_M + 1e-3
-        hits = self.bc.getOverlappingObjects((pos - r).tolist(), (pos + r).tolist()) or []
-        for uid, _link in hits:
-            if uid == self.probe:
-                continue
-            if self.bc.getClosestPoints(self.probe, uid, 0.0):
-                return True
-        return False
+        try:
+            hits = self.bc.getOverlappingObjects((pos - r).tolist(), (pos + r).tolist()) or []
+            return any(uid in self.solids and self.bc.getClosestPoints(self.probe, uid, 0.0) for uid, _link in hits)
+        finally:
+            self.bc.resetBasePositionAndOrientation(self.probe, PROBE_PARK_M, (0, 0, 0, 1))

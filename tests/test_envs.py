@@ -164,6 +164,22 @@ def test_dynamic_mode_tracks_velocity_and_stops_at_walls():
     world.close()
 
 
+def test_collision_probe_ignores_and_leaves_the_dynamic_drone_alone():
+    # A probe 0.15 m ahead overlaps the drone's own sphere: it must not count as a hit, and once tested it must
+    # not stay behind as a static body the hovering drone is pushed off (the dynamic-mode GoalOracle's failure).
+    world = World(empty_room(6.0, 4.0))
+    m = DynamicMotion(world, physics_hz=240.0)
+    start = np.array([2.0, 2.0, 1.2])
+    m.reset(start, 0.0)
+    assert not world.sphere_collides(start + [0.15, 0.0, 0.0])
+    assert world.sphere_collides(np.array([5.9, 2.0, 1.2]))  # the wall at x = 5.95 still is one
+    m.set_velocity_body(0.0, 0.0, 0.0, 0.0)
+    m.advance(0.5)
+    np.testing.assert_allclose(m.position_m, start, atol=1e-3)
+    assert m.collisions == 0
+    world.close()
+
+
 def test_dynamic_env_runs_same_interface():
     env = ObjectNavEnv(EnvConfig(scene_ids=("living_room_4",), motion="dynamic"))
     obs, info = env.reset(seed=0)
