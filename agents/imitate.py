@@ -49,17 +49,19 @@ from tqdm import tqdm
 
 from sim.envs import MOTIONS
 
+from .aion_policy import gated_logits
 from .files import atomic_write
 from .networks import NetConfig, PolicyNet, make_net, obs_keys, obs_to_tensors
 from .oracle import GoalOracle, OracleExplorer
 from .scripted import ScriptedPolicy
-from .train import TrainConfig, check_same_net, load_checkpoint, make_env
+from .train import GOAL_SCENES, TrainConfig, check_same_net, load_checkpoint, make_env
 
 EPISODE_STEPS = 150
 TEACHERS = {"scripted": "scripted explorer", "oracle": "oracle explorer", "geodesic": "geodesic oracle"}
 POLICY_TEACHERS = {"e": ("oracle", "scripted"), "g": ("geodesic",)}
 """Which teachers can teach which policy; the first is the default."""
-POLICY_DEFAULTS = {"e": {"motion": "dynamic", "episodes": 40}, "g": {"motion": "discrete", "episodes": 200}}
+POLICY_DEFAULTS = {"e": {"motion": "dynamic", "episodes": 40, "episode_steps": EPISODE_STEPS},
+                   "g": {"motion": "discrete", "episodes": 200, "episode_steps": 50}}
 """AION-e flies as Table 4 evaluates it; AION-g as Table 2 does (its episodes are 2-50 steps, so more of them)."""
 FLOWN = {"e": ("fcr", "FCR"), "g": ("success", "SR")}
 """What a round's flown episodes are scored by: the episode field and its name."""
@@ -78,9 +80,11 @@ def make_teacher(name: str, env) -> ScriptedPolicy | OracleExplorer | GoalOracle
 
 
 def fly(env, teacher: ScriptedPolicy | OracleExplorer | GoalOracle, student: PolicyNet | None, beta: float, seed: int, keys: tuple[str, ...],  # noqa: ANN001
-        n_actions: int, rng: np.random.Generator, greedy: bool = False, max_steps: int = EPISODE_STEPS) -> dict[str, np.ndarray]:
-    """One episode (``max_steps`` exploring; goal-reaching until Done or 50 steps): observations, the teacher's
-    labels, the actions taken, rewards, the final FCR and success."""
+        n_actions: int, rng: np.random.Generator, greedy: bool = False, max_steps: int = EPISODE_STEPS,
+        done_gate: bool = False) -> dict[str, np.ndarray]:
+    """One episode (``max_steps`` exploring; goal-reaching until Done or ``max_steps``): observations, the teacher's
+    labels, the actions taken, rewards, the final FCR and success. ``done_gate``: the student acts under the Done
+    gate, as a gate-trained AION-g always flies (the labels and the loss are not gated)."""
     obs, _ = env.reset(seed=seed)
     teacher.reset()
     state = student.initial_state() if student is not None else None
@@ -97,6 +101,7 @@ def fly(env, teacher: ScriptedPolicy | OracleExplorer | GoalOracle, student: Pol
         if student is not None:
             with torch.no_grad():
                 logits, _, state = student(obs_to_tensors(obs, keys), torch.tensor([prev]), state)
+            logits = gated_logits(logits, obs.get("f_bbox"), done_gate)
             if rng.random() >= beta:
                 action = int(logits.argmax(1).item()) if greedy else int(torch.distributions.Categorical(logits=logits).sample().item())
         obs, r, term, trunc, info = env.step(action)
@@ -231,16 +236,25 @@ def continue_from(path: Path, net: PolicyNet, cfg: TrainConfig) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agents.imitate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--policy", choices=sorted(POLICY_TEACHERS), default="e",
-                    help="e: AION-e in the training houses; g: AION-g in the training rooms, seen classes only (default %(default)s)")
+                    help="e: AION-e in the training houses; g: AION-g in the training rooms (or --goal-scenes), seen classes only "
+                         "(default %(default)s)")
     ap.add_argument("--teacher", choices=sorted(TEACHERS), default=None,
                     help="e: oracle (privileged frontier explorer, agents/oracle.py; default) or scripted (the student's own inputs); "
                          "g: geodesic (privileged shortest path to a pose Done succeeds from; default)")
     ap.add_argument("--rounds", type=int, default=7, help="data rounds: the first flown by the teacher, the rest DAgger (default %(default)s)")
     ap.add_argument("--episodes", type=int, default=None, help="episodes per round (default: e 40 of 150 steps, g 200 of up to 50)")
-    ap.add_argument("--episode-steps", type=int, default=EPISODE_STEPS,
-                    help="e: actions per episode (default %(default)s, as Table 4); g episodes end at Done or 50 steps")
+    ap.add_argument("--episode-steps", type=int, default=None,
+                    help=f"actions per episode (default: e {EPISODE_STEPS}, as Table 4; g 50, ending sooner at Done, as agents.train)")
     ap.add_argument("--split", default="18/4", help="g: seen/unseen split; only seen classes are targets (default %(default)s)")
+    ap.add_argument("--goal-scenes", choices=GOAL_SCENES, default="rooms",
+                    help="g: where episodes are flown, as agents.train; mixed alternates rooms (the paper's starts) "
+                         "and houses episode by episode (default %(default)s)")
     ap.add_argument("--start-geodesic-m", default="", help="g: starts only this far (lo,hi m) from a success pose, as agents.train (default: uniform)")
+    ap.add_argument("--start-in-view", action="store_true",
+                    help="g: only starts whose first frame shows the target, as at the dual policy's hand-over (agents.train)")
+    ap.add_argument("--done-gate", action="store_true",
+                    help="g: the student acts under the Done gate and is saved as gate-trained (agents.train --done-gate); "
+                         "on by itself when --student-from was trained so")
     ap.add_argument("--epochs", type=int, default=3, help="passes over all data after each round (default %(default)s)")
     ap.add_argument("--beta", type=float, default=0.3, help="DAgger rounds: chance the teacher's action is flown (default %(default)s)")
     ap.add_argument("--greedy", action=argparse.BooleanOptionalAction, default=True,
@@ -273,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
         student_from = load_checkpoint(args.student_from)
         theirs = NetConfig(**student_from["net"])
         args.dist_bearing = theirs.dist_bearing  # the student keeps the network it was trained as
+        args.done_gate = args.done_gate or bool(student_from.get("train", {}).get("done_gate", False))  # and its gate
     for name in ("rounds", "episodes", "epochs", "batch", "episode_steps"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')} {getattr(args, name)} must be >= 1")
@@ -280,7 +295,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--beta {args.beta} must be in [0, 1]")
     try:
         per_policy = ({"coverage_per_m2": args.coverage_per_m2} if args.policy == "e" else
-                      {"split": args.split, "start_geodesic_m": args.start_geodesic_m})
+                      {"split": args.split, "start_geodesic_m": args.start_geodesic_m, "goal_scenes": args.goal_scenes,
+                       "start_in_view": args.start_in_view, "done_gate": args.done_gate, "max_episode_steps": args.episode_steps,
+                       "workers": 2 if args.goal_scenes == "mixed" else 1})
         if student_from is not None:
             per_policy["rgb_norm"] = theirs.rgb_norm
         cfg = TrainConfig(policy=args.policy, motion=args.motion, dist_bearing=args.dist_bearing, seed=args.seed, out=str(args.out), **per_policy)
@@ -303,8 +320,9 @@ def main(argv: list[str] | None = None) -> int:
             before = continue_from(args.init_from, net, cfg)
         except ValueError as e:
             ap.error(str(e))
-    env, _ = make_env(cfg, 0)
-    teacher = make_teacher(args.teacher, env)
+    # mixed: episode i is flown where A3C worker i % 2 would fly it (rooms, then houses)
+    envs = [make_env(cfg, worker)[0] for worker in range(cfg.workers if args.policy == "g" else 1)]
+    teachers = [make_teacher(args.teacher, env) for env in envs]
     data = earlier_data(args.init_from.parent, [r["round"] for r in before["rounds"]], args.out) if args.init_from else []
     history = []
     t0 = time.monotonic()
@@ -313,8 +331,8 @@ def main(argv: list[str] | None = None) -> int:
     for rnd in range(first, first + args.rounds):
         student, beta = (None, 1.0) if rnd == 0 else (net, args.beta)
         net.eval()
-        fresh = [fly(env, teacher, student, beta, args.seed * 100_000 + rnd * 1000 + i, keys, net_cfg.n_actions, rng, args.greedy,
-                     args.episode_steps)
+        fresh = [fly(envs[i % len(envs)], teachers[i % len(envs)], student, beta, args.seed * 100_000 + rnd * 1000 + i, keys,
+                     net_cfg.n_actions, rng, args.greedy, args.episode_steps, cfg.done_gate)
                  for i in tqdm(range(args.episodes), desc=f"round {rnd} ({'teacher' if student is None else 'DAgger'})", unit="ep")]
         save_round(args.out, rnd, fresh)  # before the checkpoint that counts this round
         data += fresh
@@ -331,8 +349,11 @@ def main(argv: list[str] | None = None) -> int:
                      "motion": args.motion, "wall_s": round(before["wall_s"] + time.monotonic() - t0, 1)}
         path = save(args.out / "checkpoint.pt", net, cfg, imitation)  # every round: a stopped run keeps its last student
         atomic_write(student_file(args.out, rnd), partial(shutil.copyfile, path))  # rounds are picked by validation
-    env.close()
-    same = (f" --coverage-per-m2 {args.coverage_per_m2:g}" if args.policy == "e" else f" --split {args.split}") + (" --dist-bearing" if args.dist_bearing else "")
+    for env in envs:
+        env.close()
+    same = (f" --coverage-per-m2 {args.coverage_per_m2:g}" if args.policy == "e" else
+            f" --split {args.split} --goal-scenes {args.goal_scenes}" + (" --done-gate" if args.done_gate else "")
+            ) + (" --dist-bearing" if args.dist_bearing else "")
     print(f"wrote {path} ({imitation['env_steps']} imitation steps, {imitation['wall_s']:.0f} s); "
           f"continue with: python -m agents.train --policy {args.policy} --init-from {path} --motion {args.motion}{same}")
     return 0

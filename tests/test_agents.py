@@ -446,6 +446,26 @@ def test_oracle_explorer_needs_the_env_and_outsees_the_scripted_one():
     assert fcr["oracle explorer"] > fcr["scripted"] + 0.1, fcr  # the true map buys coverage: an upper reference
 
 
+def test_goal_oracle_reaches_an_in_view_target_in_the_dynamic_mode():
+    # the goal seat's task (a house, 2-8 m, target in view, 0.5 s velocity holds): the teacher agents.imitate
+    # --goal-scenes houses copies must succeed there, not only with the discrete moves it was written for
+    from agents.oracle import GoalOracle
+    from agents.wrappers import AionFeatures
+    from sim.envs import EnvConfig, ObjectNavEnv
+
+    env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=("house_11",), max_steps=40, motion="dynamic", start_geodesic_m=(2.0, 8.0),
+                                              start_in_view=True, geodesics=True)))
+    oracle = GoalOracle()
+    oracle.attach(env)
+    obs, info = env.reset(seed=900, options={"target_class": "AlarmClock"})
+    start_m, done = info["distance_to_target_m"], False
+    while not done:
+        obs, _, term, trunc, info = env.step(oracle.act(obs))
+        done = term or trunc
+    env.close()
+    assert info["success"] and info["steps"] < 40 and info["collisions"] == 0, (start_m, info)
+
+
 def test_greedy_dagger_flies_the_students_argmax():
     """--greedy rollouts do not depend on the sampling stream; sampled ones do."""
     from agents import imitate
@@ -595,15 +615,23 @@ def test_imitation_of_the_goal_oracle_writes_an_aion_g_checkpoint(tmp_path):
 
 
 def test_imitation_can_start_from_an_a3c_policy_and_says_so(tmp_path):
+    from agents import imitate
     from agents.evaluate import label_of, load_policy
 
-    r = subprocess.run([sys.executable, "-m", "agents.imitate", "--policy", "g", "--student-from", "checkpoints/aion-g.pt", "--rounds", "1",
-                        "--episodes", "1", "--epochs", "1", "--out", str(tmp_path / "g")], capture_output=True, text=True, timeout=600)
+    # the goal seat's own task beside the rooms: episode 0 in a room, episode 1 in a house (2-8 m, in view)
+    r = subprocess.run([sys.executable, "-m", "agents.imitate", "--policy", "g", "--student-from", "checkpoints/aion-g-dynamic.pt", "--rounds", "1",
+                        "--episodes", "2", "--epochs", "1", "--goal-scenes", "mixed", "--start-geodesic-m", "2,8", "--start-in-view",
+                        "--motion", "dynamic", "--episode-steps", "10", "--out", str(tmp_path / "g")], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     data = load_checkpoint(tmp_path / "g" / "checkpoint.pt")
-    shipped = load_checkpoint("checkpoints/aion-g.pt")
+    shipped = load_checkpoint("checkpoints/aion-g-dynamic.pt")
     assert data["imitation"]["student_steps"] == shipped["steps"] and data["net"]["rgb_norm"] is False  # the network as it was trained
-    assert label_of(load_policy(tmp_path / "g" / "checkpoint.pt")).startswith(f"AION-g ({shipped['steps']:,} A3C + ")
+    assert label_of(load_policy(tmp_path / "g" / "checkpoint.pt")).startswith(f"AION-g + Done gate ({shipped['steps']:,} A3C + ")
+    train = data["train"]  # the gate the student was trained under is kept, so it flies gated as before
+    assert train["done_gate"] and train["goal_scenes"] == "mixed" and train["start_in_view"] and train["max_episode_steps"] == 10
+    flown = imitate.load_round(tmp_path / "g" / "data" / "round00.npz")
+    assert len(flown) == 2 and all(1 <= len(e["label"]) <= 10 for e in flown)
+    assert "--goal-scenes mixed --done-gate" in r.stdout
     r = subprocess.run([sys.executable, "-m", "agents.imitate", "--policy", "g", "--student-from", "checkpoints/aion-e.pt", "--out", str(tmp_path / "x")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "aion-e network, not aion-g" in r.stderr
