@@ -121,13 +121,10 @@ class AionPolicy:
         return a
 
 
-SAMPLED_SUFFIX = ":sampled"
-
-
 def policy_from_spec(spec: str, **kw: Any) -> AionPolicy:
     """``path`` or ``path:sampled`` (the action drawn from the policy's distribution, seeded; greedy otherwise),
     the form the validation scripts take their checkpoints in."""
     path, sep, mode = spec.partition(":")
-    if sep and mode != SAMPLED_SUFFIX[1:]:
+    if sep and mode != "sampled":
         raise ValueError(f"checkpoint {spec!r}: after ':' only 'sampled' is allowed (greedy without a suffix)")
     return AionPolicy(path, greedy=not sep, **kw)

@@ -2,6 +2,7 @@
 
     python scripts/dual_diagnose.py [--episodes 2] [--g-checkpoint checkpoints/aion-g-dynamic.pt] [--houses house_11 house_12 house_13 house_14]
     python scripts/dual_diagnose.py --e-checkpoint oracle [--max-steps 250]   # the explorer's share: a privileged one in its seat
+    python scripts/dual_diagnose.py --g-checkpoint oracle                     # the goal seat's share: the geodesic oracle in its seat
 
 For each (house, unseen target, seed) of services.dual_eval's list: the step
 AION-e handed over (the target detected in two frames), the distance to the
@@ -42,7 +43,9 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=2, help="episodes per (house, unseen target) (default %(default)s)")
-    ap.add_argument("--g-checkpoint", default="checkpoints/aion-g-dynamic.pt", help="goal seat, optionally with :sampled (default %(default)s)")
+    ap.add_argument("--g-checkpoint", default="checkpoints/aion-g-dynamic.pt",
+                    help="goal seat, optionally with :sampled; 'oracle' seats the privileged geodesic oracle (agents/oracle.GoalOracle: the "
+                         "true map, pose and target), an upper reference for what a better goal seat would give (default %(default)s)")
     ap.add_argument("--e-checkpoint", default="checkpoints/aion-e.pt",
                     help="explorer seat, optionally with :sampled; 'oracle' seats the privileged oracle explorer (agents/oracle.py: the true map "
                          "and pose), an upper reference for what a better explorer would give (default %(default)s)")
@@ -58,24 +61,27 @@ def main() -> None:
                     help="the goal seat says Done once the centred detection is within this (agents.aion_policy.in_range; 0 = off, the default)")
     args = ap.parse_args()
     from agents.aion_policy import policy_from_spec
-    from agents.oracle import OracleExplorer
+    from agents.oracle import GoalOracle, OracleExplorer
     from agents.perception import DetectorNoise
     from agents.wrappers import AionFeatures
     from services.dual_eval import episode_list
     from sim import houses
     from sim.envs import EnvConfig, ObjectNavEnv
 
-    oracle = args.e_checkpoint == "oracle"
-    dual = DualPolicy(OracleExplorer() if oracle else policy_from_spec(args.e_checkpoint), policy_from_spec(args.g_checkpoint, range_stop_m=args.range_stop_m),
+    oracle, g_oracle = args.e_checkpoint == "oracle", args.g_checkpoint == "oracle"
+    dual = DualPolicy(OracleExplorer() if oracle else policy_from_spec(args.e_checkpoint),
+                      GoalOracle() if g_oracle else policy_from_spec(args.g_checkpoint, range_stop_m=args.range_stop_m),
                       switch_window=args.switch_window)
     noise = DetectorNoise() if args.false_positive_rate is None else DetectorNoise(false_positive_rate=args.false_positive_rate)
     house_ids = tuple(args.houses or houses.EVAL_HOUSES)
-    env = AionFeatures((covered_env if oracle else ObjectNavEnv)(EnvConfig(scene_ids=house_ids, max_steps=args.max_steps, motion="dynamic", geodesics=False)), noise)
+    env = AionFeatures((covered_env if oracle else ObjectNavEnv)(EnvConfig(scene_ids=house_ids, max_steps=args.max_steps, motion="dynamic",
+                                                                            geodesics=g_oracle)), noise)
     rows = []
     for house, target, seed in episode_list(args.episodes, 0, house_ids):
         obs, info = env.reset(seed=seed, options={"scene_id": house, "target_class": target})
-        if oracle:
-            dual.explore.attach(env)
+        for seat, privileged in ((dual.explore, oracle), (dual.goal, g_oracle)):
+            if privileged:
+                seat.attach(env)
         dual.reset()
         handover, done, in_view = None, False, 0
         while not done:

@@ -11,7 +11,8 @@ can trade one for the other. A failure is "lost" when the target was never
 detected again after the first LOST_AFTER_STEPS steps (the seat then turns in
 place to the step limit), else "other". --range-stop-m scores the seat with
 the range stop, as dual_diagnose.py does. Greedy unless a path ends in ``:sampled``
-(the action drawn from the policy's distribution, seeded).
+(the action drawn from the policy's distribution, seeded). ``oracle`` scores the
+privileged geodesic oracle (agents/oracle.GoalOracle), the upper reference.
 """
 
 from __future__ import annotations
@@ -31,12 +32,13 @@ LOST_AFTER_STEPS = 15
 
 def run_split(checkpoint: str, split: str, episodes: int, verbose: bool, range_stop_m: float = 0.0) -> dict[str, float]:
     from agents.aion_policy import policy_from_spec
+    from agents.oracle import GoalOracle
     from agents.perception import DetectorNoise
     from agents.wrappers import AionFeatures
     from sim import catalog
     from sim.envs import EnvConfig, ObjectNavEnv, load_scene
 
-    policy = policy_from_spec(checkpoint, range_stop_m=range_stop_m)
+    policy = GoalOracle() if checkpoint == "oracle" else policy_from_spec(checkpoint, range_stop_m=range_stop_m)
     classes = set(catalog.split_classes("18/4", split))
     env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=HOUSES, max_steps=100, motion="dynamic", start_geodesic_m=(2.0, 8.0),
                                               start_in_view=True, geodesics=True)), DetectorNoise())
@@ -51,6 +53,8 @@ def run_split(checkpoint: str, split: str, episodes: int, verbose: bool, range_s
             obs, info = env.reset(seed=SEED0 + i, options={"scene_id": house, "target_class": target})
         except ValueError:  # no in-view start that far from this target in this house
             continue
+        if isinstance(policy, GoalOracle):
+            policy.attach(env)
         policy.reset()
         done, detections, last_detection = False, 0, 0
         while not done:
@@ -71,7 +75,7 @@ def run_split(checkpoint: str, split: str, episodes: int, verbose: bool, range_s
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("checkpoints", nargs="+", help="goal-seat checkpoints (AION-g), each optionally with :sampled")
+    ap.add_argument("checkpoints", nargs="+", help="goal-seat checkpoints (AION-g), each optionally with :sampled, or oracle")
     ap.add_argument("--episodes", type=int, default=96, help="episodes tried per split (default %(default)s)")
     ap.add_argument("--splits", default="seen,unseen", help="18/4 class sets to score (default %(default)s)")
     ap.add_argument("--range-stop-m", type=float, default=0.0,
