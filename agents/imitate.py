@@ -280,14 +280,16 @@ def main(argv: list[str] | None = None) -> int:
     args.out = args.out or Path(f"runs/imitate-{args.policy}")
     if args.student_from and args.init_from:
         ap.error("--student-from starts a new imitation record and --init-from continues one: give one of them")
-    student_from = None
-    if args.student_from:
-        if not args.student_from.exists():
-            ap.error(f"--student-from {str(args.student_from)!r} not found")
-        student_from = load_checkpoint(args.student_from)
-        theirs = NetConfig(**student_from["net"])
-        args.dist_bearing = theirs.dist_bearing  # the student keeps the network it was trained as
-        args.done_gate = args.done_gate or bool(student_from.get("train", {}).get("done_gate", False))  # and its gate
+    student_from, theirs = None, None
+    ancestor_flag, ancestor = ("--student-from", args.student_from) if args.student_from else ("--init-from", args.init_from)
+    if ancestor is not None:  # a student keeps the network it was trained as, and its gate, when started or continued
+        if not ancestor.exists():
+            ap.error(f"{ancestor_flag} {str(ancestor)!r} not found")
+        ancestor_ckpt = load_checkpoint(ancestor)
+        theirs = NetConfig(**ancestor_ckpt["net"])
+        args.dist_bearing = theirs.dist_bearing
+        args.done_gate = args.done_gate or bool(ancestor_ckpt.get("train", {}).get("done_gate", False))
+        student_from = ancestor_ckpt if args.student_from else None
     for name in ("rounds", "episodes", "epochs", "batch", "episode_steps"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')} {getattr(args, name)} must be >= 1")
@@ -298,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
                       {"split": args.split, "start_geodesic_m": args.start_geodesic_m, "goal_scenes": args.goal_scenes,
                        "start_in_view": args.start_in_view, "done_gate": args.done_gate, "max_episode_steps": args.episode_steps,
                        "workers": 2 if args.goal_scenes == "mixed" else 1})
-        if student_from is not None:
+        if theirs is not None:
             per_policy["rgb_norm"] = theirs.rgb_norm
         cfg = TrainConfig(policy=args.policy, motion=args.motion, dist_bearing=args.dist_bearing, seed=args.seed, out=str(args.out), **per_policy)
     except ValueError as e:
@@ -308,7 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     net_cfg = cfg.net_config()
     net, keys = make_net(net_cfg), obs_keys(net_cfg)
     before: dict = {"rounds": [], "env_steps": 0, "wall_s": 0.0}
-    if student_from is not None:
+    if student_from is not None and theirs is not None:
         try:
             check_same_net(f"--student-from {str(args.student_from)!r}", theirs, cfg)
         except ValueError as e:

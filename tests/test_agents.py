@@ -632,6 +632,12 @@ def test_imitation_can_start_from_an_a3c_policy_and_says_so(tmp_path):
     flown = imitate.load_round(tmp_path / "g" / "data" / "round00.npz")
     assert len(flown) == 2 and all(1 <= len(e["label"]) <= 10 for e in flown)
     assert "--goal-scenes mixed --done-gate" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "agents.imitate", "--policy", "g", "--init-from", str(tmp_path / "g" / "checkpoint.pt"), "--rounds", "1",
+                        "--episodes", "1", "--epochs", "1", "--goal-scenes", "houses", "--start-geodesic-m", "2,8", "--start-in-view",
+                        "--motion", "dynamic", "--episode-steps", "5", "--out", str(tmp_path / "g")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]  # continued without restating the ancestor's network or gate
+    more = load_checkpoint(tmp_path / "g" / "checkpoint.pt")
+    assert more["train"]["done_gate"] and more["net"]["rgb_norm"] is False and [x["round"] for x in more["imitation"]["rounds"]] == [0, 1]
     r = subprocess.run([sys.executable, "-m", "agents.imitate", "--policy", "g", "--student-from", "checkpoints/aion-e.pt", "--out", str(tmp_path / "x")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "aion-e network, not aion-g" in r.stderr
