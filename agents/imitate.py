@@ -67,13 +67,13 @@ FLOWN = {"e": ("fcr", "FCR"), "g": ("success", "SR")}
 """What a round's flown episodes are scored by: the episode field and its name."""
 
 
-def make_teacher(name: str, env) -> ScriptedPolicy | OracleExplorer | GoalOracle:  # noqa: ANN001
-    """scripted: reads only f_ROI and f_dist, as the student; oracle, geodesic: privileged (agents/oracle.py)."""
+def make_teacher(name: str, env, done_within_m: float | None = None) -> ScriptedPolicy | OracleExplorer | GoalOracle:  # noqa: ANN001
+    """scripted: reads only f_ROI and f_dist, as the student; oracle, geodesic: privileged (agents/oracle.py);
+    ``done_within_m``: the geodesic teacher's Done margin (GoalOracle)."""
     if name == "scripted":
         return ScriptedPolicy(allow_done=False)
-    privileged: dict[str, type[OracleExplorer] | type[GoalOracle]] = {"oracle": OracleExplorer, "geodesic": GoalOracle}
-    if name in privileged:
-        teacher = privileged[name]()
+    if name in ("oracle", "geodesic"):
+        teacher = OracleExplorer() if name == "oracle" else GoalOracle(done_within_m)
         teacher.attach(env)
         return teacher
     raise ValueError(f"teacher {name!r} unknown; valid: {sorted(TEACHERS)}")
@@ -241,6 +241,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--teacher", choices=sorted(TEACHERS), default=None,
                     help="e: oracle (privileged frontier explorer, agents/oracle.py; default) or scripted (the student's own inputs); "
                          "g: geodesic (privileged shortest path to a pose Done succeeds from; default)")
+    ap.add_argument("--teacher-done-within-m", type=float, default=None,
+                    help="geodesic teacher: say Done only once this near the target while it can close in (agents/oracle.GoalOracle; "
+                         "default: as soon as the judge agrees, 1.5 m)")
     ap.add_argument("--rounds", type=int, default=7, help="data rounds: the first flown by the teacher, the rest DAgger (default %(default)s)")
     ap.add_argument("--episodes", type=int, default=None, help="episodes per round (default: e 40 of 150 steps, g 200 of up to 50)")
     ap.add_argument("--episode-steps", type=int, default=None,
@@ -274,6 +277,13 @@ def main(argv: list[str] | None = None) -> int:
     args.teacher = args.teacher or POLICY_TEACHERS[args.policy][0]
     if args.teacher not in POLICY_TEACHERS[args.policy]:
         ap.error(f"--teacher {args.teacher} cannot teach --policy {args.policy}; valid: {list(POLICY_TEACHERS[args.policy])}")
+    if args.teacher_done_within_m is not None:
+        if args.teacher != "geodesic":
+            ap.error(f"--teacher-done-within-m is the geodesic teacher's (AION-g); --teacher is {args.teacher}")
+        try:
+            GoalOracle(args.teacher_done_within_m)
+        except ValueError as e:
+            ap.error(f"--teacher-done-within-m: {e}")
     for name, value in POLICY_DEFAULTS[args.policy].items():
         if getattr(args, name) is None:
             setattr(args, name, value)
@@ -324,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(str(e))
     # mixed: episode i is flown where A3C worker i % 2 would fly it (rooms, then houses)
     envs = [make_env(cfg, worker)[0] for worker in range(cfg.workers if args.policy == "g" else 1)]
-    teachers = [make_teacher(args.teacher, env) for env in envs]
+    teachers = [make_teacher(args.teacher, env, args.teacher_done_within_m) for env in envs]
     data = earlier_data(args.init_from.parent, [r["round"] for r in before["rounds"]], args.out) if args.init_from else []
     history = []
     t0 = time.monotonic()
@@ -346,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
         history.append({"round": rnd, f"{metric.lower()}_flown": flown_pct, "cross_entropy": loss, "label_accuracy": acc, "episodes": len(data)})
         print(f"round {rnd}: flown {metric} {flown_pct:.1f} %, {len(data)} episodes, cross-entropy {loss:.3f}, label accuracy {100 * acc:.1f} %", flush=True)
         imitation = {**{k: before[k] for k in ("student_from", "student_steps") if k in before},
-                     "teacher": TEACHERS[args.teacher], "rounds": before["rounds"] + history,
+                     "teacher": TEACHERS[args.teacher], "teacher_done_within_m": args.teacher_done_within_m, "rounds": before["rounds"] + history,
                      "env_steps": before["env_steps"] + flown, "beta": args.beta, "greedy": args.greedy,
                      "motion": args.motion, "wall_s": round(before["wall_s"] + time.monotonic() - t0, 1)}
         path = save(args.out / "checkpoint.pt", net, cfg, imitation)  # every round: a stopped run keeps its last student

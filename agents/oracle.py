@@ -26,7 +26,7 @@ from scipy.sparse import diags
 from scipy.sparse.csgraph import dijkstra
 
 from sim.drone import ASCEND, DESCEND, DONE, FORWARD, TURN_LEFT, TURN_RIGHT
-from sim.navgrid import STEP_M
+from sim.navgrid import STEP_M, SUCCESS_DIST_M
 
 TURN_COST_M_PER_RAD = 1.8  # dynamic mode: a step turns 12.5 deg or flies 0.4 m
 LOOKAHEAD_M = 0.45  # the waypoint on the path the drone heads for
@@ -143,12 +143,20 @@ class GoalOracle:
     vertical step, else turn toward the look-ahead waypoint and Forward. At a
     success node it turns to the target, then closes in (or levels with it)
     until the judge agrees. ``attach(env)`` before each run.
+
+    ``done_within_m``: a teacher's Done waits, while it can still close in, until
+    the nearest target instance is this near (the judge allows 1.5 m). A student
+    copies a Done on the judge's edge as a Done a little beyond it, which fails
+    (README, "AION-g in the dynamic mode").
     """
 
     name = "geodesic oracle"
     privileged = True
 
-    def __init__(self) -> None:
+    def __init__(self, done_within_m: float | None = None) -> None:
+        if done_within_m is not None and not 0.0 < done_within_m <= SUCCESS_DIST_M:
+            raise ValueError(f"done_within_m={done_within_m}: must be in (0, {SUCCESS_DIST_M}] m, the judge's range")
+        self.done_within_m = done_within_m
         self._env: Any = None
         self.reset()
 
@@ -195,12 +203,22 @@ class GoalOracle:
         """Would one Forward hit something? (The simulator's own check, at the discrete step.)"""
         return bool(self._env.world.sphere_collides(pos + STEP_M * np.array([math.cos(yaw), math.sin(yaw), 0.0])))
 
+    def _done_or_closer(self) -> int:
+        """Done, unless ``done_within_m`` asks to be nearer and a turn or a free Forward towards the target gets there."""
+        env = self._env
+        pos, yaw = np.asarray(env.motion.position_m), float(env.motion.yaw_rad)
+        nearest = min(env.world.spec.instances_of(env.target), key=lambda o: math.dist(o.center_m, pos))
+        if self.done_within_m is None or math.dist(nearest.center_m, pos) <= self.done_within_m:
+            return DONE
+        closer = _steer(pos, yaw, nearest.aim_point_m)
+        return DONE if closer == FORWARD and self._forward_collides(pos, yaw) else closer
+
     def act(self, obs: dict[str, np.ndarray]) -> int:
         if self._env is None:
             raise RuntimeError("GoalOracle needs attach(env) before act(): it reads the simulator's maps")
         env = self._env
         if env._judge():
-            return DONE
+            return self._done_or_closer()
         grid = env.grid
         field = self._geodesics()
         pos, yaw = np.asarray(env.motion.position_m), float(env.motion.yaw_rad)

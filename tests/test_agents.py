@@ -455,15 +455,21 @@ def test_goal_oracle_reaches_an_in_view_target_in_the_dynamic_mode():
 
     env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=("house_11",), max_steps=40, motion="dynamic", start_geodesic_m=(2.0, 8.0),
                                               start_in_view=True, geodesics=True)))
-    oracle = GoalOracle()
-    oracle.attach(env)
-    obs, info = env.reset(seed=900, options={"target_class": "AlarmClock"})
-    start_m, done = info["distance_to_target_m"], False
-    while not done:
-        obs, _, term, trunc, info = env.step(oracle.act(obs))
-        done = term or trunc
+    ends = {}
+    for within_m in (None, 0.9):  # a Done margin: the teacher closes in past the judge's 1.5 m before it says Done
+        oracle = GoalOracle(within_m)
+        oracle.attach(env)
+        obs, info = env.reset(seed=900, options={"target_class": "AlarmClock"})
+        start_m, done = info["distance_to_target_m"], False
+        while not done:
+            obs, _, term, trunc, info = env.step(oracle.act(obs))
+            done = term or trunc
+        assert info["success"] and info["steps"] < 40 and info["collisions"] == 0, (within_m, start_m, info)
+        ends[within_m] = info["distance_to_target_m"]
     env.close()
-    assert info["success"] and info["steps"] < 40 and info["collisions"] == 0, (start_m, info)
+    assert ends[0.9] <= 0.9 < ends[None], ends
+    with pytest.raises(ValueError, match="done_within_m"):
+        GoalOracle(2.0)
 
 
 def test_greedy_dagger_flies_the_students_argmax():
