@@ -259,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="g: only starts whose first frame shows the target, as at the dual policy's hand-over (agents.train)")
     ap.add_argument("--done-gate", action="store_true",
                     help="g: the student acts under the Done gate and is saved as gate-trained (agents.train --done-gate); "
-                         "on by itself when --student-from was trained so")
+                         "on by itself when the --student-from or --init-from checkpoint was trained so")
     ap.add_argument("--epochs", type=int, default=3, help="passes over all data after each round (default %(default)s)")
     ap.add_argument("--beta", type=float, default=0.3, help="DAgger rounds: chance the teacher's action is flown (default %(default)s)")
     ap.add_argument("--greedy", action=argparse.BooleanOptionalAction, default=True,
