@@ -76,12 +76,12 @@ def main() -> None:
     house_ids = tuple(args.houses or houses.EVAL_HOUSES)
     env = AionFeatures((covered_env if oracle else ObjectNavEnv)(EnvConfig(scene_ids=house_ids, max_steps=args.max_steps, motion="dynamic",
                                                                             geodesics=g_oracle)), noise)
+    for seat, privileged in ((dual.explore, oracle), (dual.goal, g_oracle)):
+        if privileged:
+            seat.attach(env)  # an oracle reads the env it is attached to on every act: once is enough
     rows = []
     for house, target, seed in episode_list(args.episodes, 0, house_ids):
         obs, info = env.reset(seed=seed, options={"scene_id": house, "target_class": target})
-        for seat, privileged in ((dual.explore, oracle), (dual.goal, g_oracle)):
-            if privileged:
-                seat.attach(env)
         dual.reset()
         handover, done, in_view = None, False, 0
         while not done:

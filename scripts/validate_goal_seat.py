@@ -42,6 +42,8 @@ def run_split(checkpoint: str, split: str, episodes: int, verbose: bool, range_s
     classes = set(catalog.split_classes("18/4", split))
     env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=HOUSES, max_steps=100, motion="dynamic", start_geodesic_m=(2.0, 8.0),
                                               start_in_view=True, geodesics=True)), DetectorNoise())
+    if isinstance(policy, GoalOracle):
+        policy.attach(env)  # reads the env it is attached to on every act: once is enough
     wins, lost = [], 0
     for i in range(episodes):
         house = HOUSES[i % len(HOUSES)]
@@ -53,8 +55,6 @@ def run_split(checkpoint: str, split: str, episodes: int, verbose: bool, range_s
             obs, info = env.reset(seed=SEED0 + i, options={"scene_id": house, "target_class": target})
         except ValueError:  # no in-view start that far from this target in this house
             continue
-        if isinstance(policy, GoalOracle):
-            policy.attach(env)
         policy.reset()
         done, detections, last_detection = False, 0, 0
         while not done:
