@@ -4,7 +4,7 @@
     python -m agents.train --policy e --init-from runs/imitate-e/checkpoint.pt --coverage-per-m2 3 --motion dynamic
     python -m agents.imitate --policy g --student-from checkpoints/aion-g.pt --lr 3e-4   # the geodesic teacher (README)
     python -m agents.imitate --policy g --student-from checkpoints/aion-g-dynamic.pt --goal-scenes mixed --start-geodesic-m 2,8 \
-        --start-in-view --motion dynamic --episode-steps 100 --episodes 60 --rounds 6 --lr 1e-4 --teacher-done-within-m 1.0   # the goal seat
+        --start-in-view --motion dynamic --episode-steps 100 --episodes 60 --rounds 7 --lr 1e-4 --teacher-done-within-m 1.0   # the goal seat
 
 Why: from scratch, A3C at this machine's budget settles AION-e on one fixed
 action (README, "AION-e"). A teacher that explores well can be copied. The

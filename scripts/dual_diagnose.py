@@ -1,6 +1,6 @@
 """Where the dual policy's episodes fail: in process, Table 5's episodes, the hand-over step and what the drone saw.
 
-    python scripts/dual_diagnose.py [--episodes 2] [--g-checkpoint checkpoints/aion-g-dynamic.pt] [--houses house_11 house_12 house_13 house_14]
+    python scripts/dual_diagnose.py [--episodes 2] [--g-checkpoint checkpoints/aion-g-seat.pt] [--houses house_11 house_12 house_13 house_14]
     python scripts/dual_diagnose.py --e-checkpoint oracle [--max-steps 250]   # the explorer's share: a privileged one in its seat
     python scripts/dual_diagnose.py --g-checkpoint oracle                     # the goal seat's share: the geodesic oracle in its seat
 
@@ -40,10 +40,11 @@ def covered_env(config):  # noqa: ANN001, ANN201
 
 def main() -> None:
     from agents.dual import SWITCH_WINDOW_DECISIONS, DualPolicy
+    from services.policy import AION_G_STACK
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=2, help="episodes per (house, unseen target) (default %(default)s)")
-    ap.add_argument("--g-checkpoint", default="checkpoints/aion-g-dynamic.pt",
+    ap.add_argument("--g-checkpoint", default=AION_G_STACK,
                     help="goal seat, optionally with :sampled; 'oracle' seats the privileged geodesic oracle (agents/oracle.GoalOracle: the "
                          "true map, pose and target), an upper reference for what a better goal seat would give (default %(default)s)")
     ap.add_argument("--e-checkpoint", default="checkpoints/aion-e.pt",

@@ -151,7 +151,7 @@ def write(rows: list[dict], out: Path, flown: dict, g_checkpoint: str = "") -> d
         lines.append(f"| {p} | **all** | SR {overall[p]:.1f} % over {len(mine)} episodes, CR "
                      f"{100.0 * sum(r['collisions'] for r in mine) / max(moves, 1):.1f} % |" + " |" * (2 * len(houses.EVAL_HOUSES) - 1))
     lines += ["", CR_DEFINITION, "", f"Seats: AION-e {E_CHECKPOINT}; AION-g {g_path('aion', g_checkpoint)} in the aion pairings "
-              "(the stack's AION-g: checkpoints/aion-g.pt fine-tuned in the dynamic mode); a baseline checkpoints/<name>.pt. "
+              "(the stack's AION-g: checkpoints/aion-g-dynamic.pt taught the goal seat's task by imitation); a baseline checkpoints/<name>.pt. "
               f"Hand-over: the target detected in {SWITCH_AFTER_DETECTIONS} of any {SWITCH_WINDOW_DECISIONS} consecutive decisions "
               "(agents.dual; not the paper's any two), unless the pairing says otherwise.", ""]
     write_text(out / "table5.md", "\n".join(lines))
@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
                          "instead, '+done-gate' masks the goal policy's Done until the detected box is centred, '+paper-handover' hands over on "
                          "any two detections of the episode instead of two in a row, '+range-stop' has the goal policy say Done once the centred "
                          "detection is within the calibrated range (default %(default)s)")
-    ap.add_argument("--g-checkpoint", default="", help="AION-g checkpoint for the aion pairings (default checkpoints/aion-g-dynamic.pt, the stack's; "
+    ap.add_argument("--g-checkpoint", default="", help="AION-g checkpoint for the aion pairings (default checkpoints/aion-g-seat.pt, the stack's; "
                     "another one is named in the pairing's label)")
     ap.add_argument("--episodes", type=int, default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")
     ap.add_argument("--max-steps", type=int, default=150, help="actions per episode, each held 0.5 s (default %(default)s)")

@@ -36,9 +36,10 @@ log = logging.getLogger("aion.policy")
 IMPLS = ("scripted", "aion", *ARCHS)
 FRAME_JITTER_NS = 20_000_000
 """A frame captured this much less than one hold after the last decided one still counts as a hold later."""
-AION_G_STACK = "checkpoints/aion-g-dynamic.pt"
-"""The stack flies the dynamic mode, so its AION-g is the one fine-tuned there (agents.train --motion dynamic
---init-from checkpoints/aion-g.pt); checkpoints/aion-g.pt, trained with 0.15 m moves, is Table 2's."""
+AION_G_STACK = "checkpoints/aion-g-seat.pt"
+"""The stack flies the dynamic mode and hands the goal seat a target first seen 2-8 m away, so its AION-g is
+checkpoints/aion-g-dynamic.pt (A3C in the dynamic mode from checkpoints/aion-g.pt, Table 2's) taught that task by
+DAgger of the geodesic oracle (agents.imitate --policy g; README, "AION-g in the dynamic mode")."""
 
 
 def resolve_impl(impl: str) -> str:
@@ -59,7 +60,7 @@ class PolicyConfig(ServiceConfig):
     """scripted: the hand-written pilot; aion: trained AION-e then AION-g from the checkpoints below;
     basemodel, sceneprior, mjo, ssnet: that baseline (checkpoints/<impl>.pt) reaches the goal after AION-e."""
     g_checkpoint: str = ""
-    """Goal-reaching checkpoint (default checkpoints/aion-g-dynamic.pt for aion, checkpoints/<impl>.pt for a baseline)."""
+    """Goal-reaching checkpoint (default checkpoints/aion-g-seat.pt for aion, checkpoints/<impl>.pt for a baseline)."""
     e_checkpoint: str = "checkpoints/aion-e.pt"
     """AION-e checkpoint; '' (or a missing file: the log says so) puts the scripted explorer in its seat."""
     switch_window: int = SWITCH_WINDOW_DECISIONS

@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--flight-backend", default="pymavlink", choices=["pymavlink", "mavsdk"], help="MAVLink library of flight control")
     ap.add_argument("--impl", default="auto", choices=["auto", "aion", "scripted", *ARCHS],
                     help="policies: aion (shipped checkpoints), scripted, a baseline (checkpoints/<name>.pt reaches the goal after AION-e), "
-                         "or auto = aion when checkpoints/aion-g-dynamic.pt exists (default %(default)s)")
+                         "or auto = aion when checkpoints/aion-g-seat.pt exists (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/stack"), help="logs, latency JSON/CSV and results (default %(default)s)")
     ap.add_argument("--ns", default="aion", help="Zenoh key namespace (default %(default)s)")
     args = ap.parse_args(argv)

@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=80, help="actions per episode, each held 0.5 s (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
     ap.add_argument("--impl", default="auto", choices=["auto", *IMPLS],
-                    help="policy service --impl; auto = aion when checkpoints/aion-g-dynamic.pt exists, else scripted (default %(default)s)")
+                    help="policy service --impl; auto = aion when checkpoints/aion-g-seat.pt exists, else scripted (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/sweep"), help="output folder (default %(default)s)")
     args = ap.parse_args(argv)
     try:

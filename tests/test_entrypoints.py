@@ -153,7 +153,7 @@ def test_dual_eval_seats_another_aion_g(tmp_path):
 
 
 def test_stack_flies_the_dynamic_mode_aion_g():
-    """The policy service's aion goal seat is the shipped (gate-trained) AION-g fine-tuned in the dynamic mode, not the 0.15 m one."""
+    """The policy service's aion goal seat is the shipped (gate-trained) AION-g fine-tuned in the dynamic mode and taught the seat's task, not the 0.15 m one."""
     import torch
 
     from agents.aion_policy import AionPolicy
@@ -162,7 +162,8 @@ def test_stack_flies_the_dynamic_mode_aion_g():
     assert PolicyConfig(impl="aion").g_checkpoint == AION_G_STACK and PolicyConfig(impl="mjo").g_checkpoint == "checkpoints/mjo.pt"
     assert resolve_impl("auto") == "aion" and resolve_impl("ssnet") == "ssnet"
     data = torch.load(AION_G_STACK, weights_only=True)
-    assert data["train"]["policy"] == "g" and data["train"]["motion"] == "dynamic" and data["steps"] > 585_764
+    assert data["train"]["policy"] == "g" and data["train"]["motion"] == "dynamic" and data["imitation"]["motion"] == "dynamic"
+    assert data["imitation"]["student_from"] == "checkpoints/aion-g-dynamic.pt" and data["imitation"]["student_steps"] > 585_764
     assert data["train"]["done_gate"] and AionPolicy(AION_G_STACK).done_gate, "trained under the Done gate, so flown with it"
 
 
