@@ -30,7 +30,7 @@ from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION
 
 from .monitor import LatencyMonitor
-from .policy import IMPLS, default_g_checkpoint
+from .policy import AION_G_STACK, IMPLS, default_g_checkpoint
 from .stack import Stack, StackSpec
 from .sweep import fly_episodes
 
@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
                          "instead, '+done-gate' masks the goal policy's Done until the detected box is centred, '+paper-handover' hands over on "
                          "any two detections of the episode instead of two in a row, '+range-stop' has the goal policy say Done once the centred "
                          "detection is within the calibrated range (default %(default)s)")
-    ap.add_argument("--g-checkpoint", default="", help="AION-g checkpoint for the aion pairings (default checkpoints/aion-g-seat.pt, the stack's; "
+    ap.add_argument("--g-checkpoint", default="", help=f"AION-g checkpoint for the aion pairings (default {AION_G_STACK}, the stack's; "
                     "another one is named in the pairing's label)")
     ap.add_argument("--episodes", type=int, default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")
     ap.add_argument("--max-steps", type=int, default=150, help="actions per episode, each held 0.5 s (default %(default)s)")

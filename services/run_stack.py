@@ -26,7 +26,7 @@ from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRe
 
 from .common import free_port
 from .monitor import LatencyMonitor
-from .policy import default_g_checkpoint, resolve_impl
+from .policy import AION_G_STACK, default_g_checkpoint, resolve_impl
 from .stack import Stack, StackSpec
 
 DEFAULT_ZENOH_PORT = 7447
@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--flight-backend", default="pymavlink", choices=["pymavlink", "mavsdk"], help="MAVLink library of flight control")
     ap.add_argument("--impl", default="auto", choices=["auto", "aion", "scripted", *ARCHS],
                     help="policies: aion (shipped checkpoints), scripted, a baseline (checkpoints/<name>.pt reaches the goal after AION-e), "
-                         "or auto = aion when checkpoints/aion-g-seat.pt exists (default %(default)s)")
+                         f"or auto = aion when {AION_G_STACK} exists (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/stack"), help="logs, latency JSON/CSV and results (default %(default)s)")
     ap.add_argument("--ns", default="aion", help="Zenoh key namespace (default %(default)s)")
     args = ap.parse_args(argv)

@@ -32,7 +32,7 @@ from sim.envs import load_scene  # noqa: E402
 from sim.metrics import CR_DEFINITION, EpisodeRecord, summarize  # noqa: E402
 
 from .monitor import LatencyMonitor  # noqa: E402
-from .policy import IMPLS, resolve_impl  # noqa: E402
+from .policy import AION_G_STACK, IMPLS, resolve_impl  # noqa: E402
 from .stack import Stack, StackSpec  # noqa: E402
 
 
@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=80, help="actions per episode, each held 0.5 s (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
     ap.add_argument("--impl", default="auto", choices=["auto", *IMPLS],
-                    help="policy service --impl; auto = aion when checkpoints/aion-g-seat.pt exists, else scripted (default %(default)s)")
+                    help=f"policy service --impl; auto = aion when {AION_G_STACK} exists, else scripted (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/sweep"), help="output folder (default %(default)s)")
     args = ap.parse_args(argv)
     try:
