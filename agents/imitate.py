@@ -265,6 +265,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--greedy", action=argparse.BooleanOptionalAction, default=True,
                     help="DAgger rounds fly the student's most likely action (as the tables evaluate it) instead of a sampled one (default %(default)s)")
     ap.add_argument("--batch", type=int, default=4, help="episodes per gradient step (default %(default)s)")
+    ap.add_argument("--chunk", type=int, default=25,
+                    help="truncated BPTT: steps per update, the LSTM state carried on; 150 backpropagates through a whole "
+                         "exploring episode (default %(default)s)")
     ap.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default %(default)s)")
     ap.add_argument("--motion", choices=MOTIONS, default=None, help="how actions fly (default: e dynamic, as Table 4; g discrete, as Table 2)")
     ap.add_argument("--coverage-per-m2", type=float, default=1.0, help="e: R_cov weight of the r_e the critic is fitted to, as in agents.train (default %(default)s)")
@@ -302,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
         args.dist_bearing = theirs.dist_bearing
         args.done_gate = args.done_gate or bool(ancestor_ckpt.get("train", {}).get("done_gate", False))
         student_from = ancestor_ckpt if args.student_from else None
-    for name in ("rounds", "episodes", "epochs", "batch", "episode_steps"):
+    for name in ("rounds", "episodes", "epochs", "batch", "episode_steps", "chunk"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')} {getattr(args, name)} must be >= 1")
     if not 0.0 <= args.beta <= 1.0:
@@ -352,14 +355,14 @@ def main(argv: list[str] | None = None) -> int:
         data += fresh
         flown += sum(len(e["label"]) for e in fresh)
         net.train()
-        loss, acc = fit(net, data, keys, args.epochs, args.batch, args.lr, cfg.gamma, cfg.value_coef, rng)
+        loss, acc = fit(net, data, keys, args.epochs, args.batch, args.lr, cfg.gamma, cfg.value_coef, rng, args.chunk)
         field, metric = FLOWN[args.policy]
         flown_pct = float(np.mean([e[field] for e in fresh])) * 100
         history.append({"round": rnd, f"{metric.lower()}_flown": flown_pct, "cross_entropy": loss, "label_accuracy": acc, "episodes": len(data)})
         print(f"round {rnd}: flown {metric} {flown_pct:.1f} %, {len(data)} episodes, cross-entropy {loss:.3f}, label accuracy {100 * acc:.1f} %", flush=True)
         imitation = {**{k: before[k] for k in ("student_from", "student_steps") if k in before},
                      "teacher": TEACHERS[args.teacher], "teacher_done_within_m": args.teacher_done_within_m, "rounds": before["rounds"] + history,
-                     "env_steps": before["env_steps"] + flown, "beta": args.beta, "greedy": args.greedy,
+                     "env_steps": before["env_steps"] + flown, "beta": args.beta, "greedy": args.greedy, "chunk": args.chunk,
                      "motion": args.motion, "wall_s": round(before["wall_s"] + time.monotonic() - t0, 1)}
         path = save(args.out / "checkpoint.pt", net, cfg, imitation)  # every round: a stopped run keeps its last student
         atomic_write(student_file(args.out, rnd), partial(shutil.copyfile, path))  # rounds are picked by validation

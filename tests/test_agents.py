@@ -1,3 +1,4 @@
+import importlib.util
 import math
 import subprocess
 import sys
@@ -11,6 +12,15 @@ from agents import rewards as R
 from agents.networks import AionNet, NetConfig, obs_to_tensors
 from agents.train import load_checkpoint
 from sim.drone import FORWARD, TURN_LEFT
+
+
+def script(name: str):  # noqa: ANN201
+    """A module of scripts/ (not a package), loaded by path."""
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parent.parent / "scripts" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def test_goal_reward_terms_match_the_formula():
@@ -386,11 +396,16 @@ def test_imitation_learns_a_teacher_and_hands_over_to_a3c(tmp_path):
     _, acc = imitate.fit(net, eps, keys, epochs=20, batch=1, lr=1e-3, gamma=0.99, value_coef=0.5, rng=rng)
     assert acc > 0.9
     r = subprocess.run([sys.executable, "-m", "agents.imitate", "--rounds", "2", "--episodes", "1", "--epochs", "1", "--episode-steps", "30",
-                        "--out", str(tmp_path / "bc")],
+                        "--chunk", "10", "--out", str(tmp_path / "bc")],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     data = load_checkpoint(tmp_path / "bc" / "checkpoint.pt")
     assert data["steps"] == 0 and data["imitation"]["env_steps"] == 60 and len(data["imitation"]["rounds"]) == 2
+    assert data["imitation"]["chunk"] == 10
+    confusion = script("label_confusion")
+    counts = confusion.confusion(confusion.AionPolicy(tmp_path / "bc" / "checkpoint.pt"), imitate.load_round(tmp_path / "bc" / "data" / "round01.npz"))
+    assert counts.shape == (5, 5) and counts.sum() == 30  # every step of the round's one episode, once
+    assert counts.sum(axis=1).tolist() == np.bincount(imitate.load_round(tmp_path / "bc" / "data" / "round01.npz")[0]["label"], minlength=5).tolist()
     r = subprocess.run([sys.executable, "-m", "agents.imitate", "--init-from", str(tmp_path / "bc" / "checkpoint.pt"), "--rounds", "1", "--episodes", "1",
                         "--epochs", "1", "--episode-steps", "30", "--greedy", "--out", str(tmp_path / "bc2")], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -780,12 +795,7 @@ def test_training_under_the_done_gate_masks_uncentred_dones(tmp_path):
 def test_range_stop_replay_ends_each_flight_at_its_first_stop():
     """scripts/range_stop.py scores a threshold by cutting each recorded flight at the first step
     in range: success then is whether Done would have succeeded there, with the path and counts so far."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("range_stop", Path(__file__).resolve().parent.parent / "scripts" / "range_stop.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = script("range_stop")
 
     def step(range_m: float, ok: bool, path_m: float) -> dict:
         obs = {"f_bbox": np.array([0.5, 0.5, 0.1, 0.1, 0.01, 1.2], np.float32), "target_range_m": np.array([range_m], np.float32)}
@@ -803,16 +813,11 @@ def test_range_stop_replay_ends_each_flight_at_its_first_stop():
 def test_oracle_explorer_flies_the_dual_policys_objectnav_env():
     """scripts/dual_diagnose.py --e-checkpoint oracle: the privileged explorer plans on a coverage map that
     the ObjectNav env (six actions, Done judged) keeps too; its flight sees more of the house as it goes."""
-    import importlib.util
-
     from agents.oracle import OracleExplorer
     from services.dual_eval import episode_list
     from sim.envs import EnvConfig
 
-    spec = importlib.util.spec_from_file_location("dual_diagnose", Path(__file__).resolve().parent.parent / "scripts" / "dual_diagnose.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = script("dual_diagnose")
     house, target, seed = episode_list(1, 0, ("house_11",))[0]
     env = mod.covered_env(EnvConfig(scene_ids=(house,), max_steps=30, motion="dynamic", geodesics=False))
     try:
