@@ -20,9 +20,7 @@ import torch
 from agents.aion_policy import AionPolicy
 from agents.imitate import load_round
 from agents.networks import obs_to_tensors
-from sim.drone import ASCEND, DESCEND, FORWARD, TURN_LEFT, TURN_RIGHT
-
-NAMES = {FORWARD: "Forward", TURN_LEFT: "TurnLeft", TURN_RIGHT: "TurnRight", ASCEND: "Ascend", DESCEND: "Descend"}
+from aion_msgs.messages import ACTION_NAMES
 
 
 @torch.no_grad()
@@ -40,13 +38,13 @@ def confusion(policy: AionPolicy, episodes: list[dict[str, np.ndarray]]) -> np.n
 
 
 def table(counts: np.ndarray) -> str:
-    names = [NAMES.get(a, str(a)) for a in range(len(counts))]
+    names = ACTION_NAMES[: len(counts)]
     rows = ["| teacher \\ student | " + " | ".join(names) + " | share of labels | recall |", "|---" * (len(names) + 3) + "|"]
     total = counts.sum()
     for a, name in enumerate(names):
         n = counts[a].sum()
-        rows.append(f"| {name} | " + " | ".join(str(int(c)) for c in counts[a]) +
-                    f" | {100 * n / max(total, 1):.1f} % | {100 * counts[a, a] / max(n, 1):.1f} % |")
+        recall = f"{100 * counts[a, a] / n:.1f} %" if n else "-"  # the teacher never chose it
+        rows.append(f"| {name} | " + " | ".join(str(int(c)) for c in counts[a]) + f" | {100 * n / max(total, 1):.1f} % | {recall} |")
     return "\n".join(rows)
 
 
