@@ -194,7 +194,7 @@ def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = F
     """``runs`` seeded episodes of ``steps`` actions per house (seeds seed0, seed0 + 1, ...), the target a class
     absent from the house unless given; FCR, CR and the raw counts per house."""
     cfg = EnvConfig(scene_ids=house_ids, max_steps=steps, turn_deg=turn_deg, geodesics=False, motion=motion)
-    env = AionFeatures(ExplorationEnv(cfg), objects=objects)
+    env = AionFeatures(ExplorationEnv(cfg), objects=objects, memory="f_map" in getattr(policy, "keys", ()))
     rows, tracks = [], []
     for house in house_ids:
         goal = target or explore_target(house)

@@ -272,6 +272,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--motion", choices=MOTIONS, default=None, help="how actions fly (default: e dynamic, as Table 4; g discrete, as Table 2)")
     ap.add_argument("--coverage-per-m2", type=float, default=1.0, help="e: R_cov weight of the r_e the critic is fitted to, as in agents.train (default %(default)s)")
     ap.add_argument("--dist-bearing", action="store_true", help="f_dist encoder that keeps the sectors' order (see agents.networks.NetConfig)")
+    ap.add_argument("--memory", action="store_true",
+                    help="e: the student also sees f_map, an egocentric map of what it has seen, from depth and odometry (agents.memory; "
+                         "not in the paper)")
     ap.add_argument("--init-from", type=Path, default=None,
                     help="an imitation checkpoint to continue: its weights and record are kept, and every round is a DAgger round")
     ap.add_argument("--student-from", type=Path, default=None,
@@ -302,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{ancestor_flag} {str(ancestor)!r} not found")
         ancestor_ckpt = load_checkpoint(ancestor)
         theirs = NetConfig(**ancestor_ckpt["net"])
-        args.dist_bearing = theirs.dist_bearing
+        args.dist_bearing, args.memory = theirs.dist_bearing, theirs.memory
         args.done_gate = args.done_gate or bool(ancestor_ckpt.get("train", {}).get("done_gate", False))
         student_from = ancestor_ckpt if args.student_from else None
     for name in ("rounds", "episodes", "epochs", "batch", "episode_steps", "chunk"):
@@ -317,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
                        "workers": 2 if args.goal_scenes == "mixed" else 1})
         if theirs is not None:
             per_policy["rgb_norm"] = theirs.rgb_norm
-        cfg = TrainConfig(policy=args.policy, motion=args.motion, dist_bearing=args.dist_bearing, seed=args.seed, out=str(args.out), **per_policy)
+        cfg = TrainConfig(policy=args.policy, motion=args.motion, dist_bearing=args.dist_bearing, memory=args.memory, seed=args.seed, out=str(args.out), **per_policy)
     except ValueError as e:
         ap.error(str(e))
     torch.manual_seed(args.seed)
@@ -370,7 +373,7 @@ def main(argv: list[str] | None = None) -> int:
         env.close()
     same = (f" --coverage-per-m2 {args.coverage_per_m2:g}" if args.policy == "e" else
             f" --split {args.split} --goal-scenes {args.goal_scenes}" + (" --done-gate" if args.done_gate else "")
-            ) + (" --dist-bearing" if args.dist_bearing else "")
+            ) + (" --dist-bearing" if args.dist_bearing else "") + (" --memory" if args.memory else "")
     print(f"wrote {path} ({imitation['env_steps']} imitation steps, {imitation['wall_s']:.0f} s); "
           f"continue with: python -m agents.train --policy {args.policy} --init-from {path} --motion {args.motion}{same}")
     return 0

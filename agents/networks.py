@@ -9,7 +9,8 @@ previous action 32 -> LSTMCell(512) -> actor (5), critic.
 f_rgb is a small CNN trained with the policy by default; ``rgb_encoder`` can
 name a frozen TorchScript encoder file instead (the seam for DINOv2-small,
 384-d, projected to 128). Any input can be switched off for ablations; the
-concatenation then shrinks.
+concatenation then shrinks. ``memory`` (not in the paper) adds f_map, the
+egocentric map of agents.memory, through a small CNN -> 64.
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ class NetConfig:
     """Not the reference: the f_dist encoder flattens its 32 x 30 conv features and projects them to 32
     instead of averaging over the sectors. The average is blind to where an obstacle is (left, ahead,
     right), which an explorer must know to turn away from it. False: the reference encoder."""
+    memory: bool = False
+    """Not in the paper: f_map (agents.memory), an egocentric map of what the drone has seen, built from depth
+    and odometry, enters through MapEncoder (exploration only). False: the paper's inputs."""
     hidden: int = 512
 
     def __post_init__(self) -> None:
@@ -54,6 +58,8 @@ class NetConfig:
             raise ValueError(f"arch {self.arch!r} unknown; valid: {list(ARCHS)}")
         if self.arch != "aion" and self.kind != "g":
             raise ValueError(f"arch {self.arch!r} is a goal-reaching baseline: kind must be 'g', not {self.kind!r}")
+        if self.memory and (self.kind != "e" or self.arch != "aion"):
+            raise ValueError(f"memory (f_map) is an input of AION-e: kind must be 'e' and arch 'aion', not {self.kind!r}, {self.arch!r}")
 
     @property
     def n_actions(self) -> int:
@@ -110,6 +116,23 @@ class DistEncoder(nn.Module):
         return x.mean(dim=2) if self.proj is None else torch.relu(self.proj(x.flatten(1)))
 
 
+class MapEncoder(nn.Module):
+    """f_map (layers x 48 x 48, uint8 0/1) -> 64. Three strided convolutions, then a linear map of the 6 x 6
+    cells that keeps where each thing lies around the drone (left, ahead, behind), which an average would lose."""
+
+    def __init__(self, layers: int = 3, cells: int = 48, out: int = 64) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(layers, 16, 5, stride=2, padding=2), nn.ReLU(),
+            nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(32, 32, 3, stride=2, padding=1), nn.ReLU(), nn.Flatten(),
+            nn.Linear(32 * ((cells + 7) // 8) ** 2, out), nn.ReLU(),
+        )
+
+    def forward(self, f_map: torch.Tensor) -> torch.Tensor:
+        return self.net(f_map.float())
+
+
 def mlp(i: int, h: int, o: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(i, h), nn.ReLU(), nn.Linear(h, o), nn.ReLU())
 
@@ -146,6 +169,9 @@ class AionNet(PolicyNet):
         if cfg.dist:
             self.dist_enc = DistEncoder(cfg.dist_bearing)
             self.blocks.append(("f_dist", 32))
+        if cfg.memory:
+            self.map_enc = MapEncoder()
+            self.blocks.append(("f_map", 64))
         if cfg.prev_action:
             self.act_emb = nn.Embedding(cfg.n_actions + 1, 32)  # index n_actions = "no action yet"
             self.blocks.append(("prev_action", 32))
@@ -172,6 +198,8 @@ class AionNet(PolicyNet):
             parts.append(self.roi_enc(obs["f_roi"]))
         if cfg.dist:
             parts.append(self.dist_enc(obs["f_dist"]))
+        if cfg.memory:
+            parts.append(self.map_enc(obs["f_map"]))
         if cfg.prev_action:
             parts.append(self.act_emb(prev_action))
         h, c = self.lstm(torch.cat(parts, dim=1), state)
@@ -192,7 +220,7 @@ def obs_keys(cfg: NetConfig) -> tuple[str, ...]:
     if cfg.arch != "aion":
         return ("rgb", "f_bbox", "f_objects", "target_embedding") if cfg.arch in ("basemodel", "sceneprior") else ("f_bbox", "f_objects", "target_embedding")
     g = cfg.kind == "g"
-    used = {"rgb": cfg.rgb, "f_semantic": g and cfg.semantic, "f_bbox": g and cfg.bbox, "f_roi": not g and cfg.roi, "f_dist": cfg.dist}
+    used = {"rgb": cfg.rgb, "f_semantic": g and cfg.semantic, "f_bbox": g and cfg.bbox, "f_roi": not g and cfg.roi, "f_dist": cfg.dist, "f_map": cfg.memory}
     return tuple(k for k, on in used.items() if on)
 
 

@@ -63,6 +63,9 @@ class TrainConfig:
     dist_bearing: bool = False
     """f_dist's encoder keeps the sectors' order instead of averaging them (agents.networks.NetConfig.dist_bearing;
     not the reference; run name gets -bearing)."""
+    memory: bool = False
+    """AION-e only, not in the paper: f_map, an egocentric map of what the drone has seen, from depth and odometry
+    (agents.memory; run name gets -map)."""
     reward_scale: float = 1.0
     """Rewards are multiplied by this in the loss (logged returns are not). The optimum is unchanged; below
     1 it shrinks AION-e's value targets (returns of -30..-100 an episode) against the entropy bonus."""
@@ -163,6 +166,8 @@ class TrainConfig:
             name += f"-cov{self.coverage_per_m2:g}"
         if self.dist_bearing:
             name += "-bearing"
+        if self.memory:
+            name += "-map"
         if self.motion != "discrete":
             name += f"-{self.motion}"
         if self.goal_scenes != "rooms":
@@ -196,7 +201,7 @@ class TrainConfig:
         if off and self.arch != "aion":
             raise ValueError(f"no_input ablates AION's inputs; arch {self.arch!r} has its own")
         return NetConfig(kind=self.policy, arch=self.arch, rgb_norm=self.rgb_norm and self.arch == "aion",
-                         dist_bearing=self.dist_bearing, **{k: False for k in off})  # type: ignore[arg-type]
+                         dist_bearing=self.dist_bearing, memory=self.memory, **{k: False for k in off})  # type: ignore[arg-type]
 
     def reward_config(self) -> GoalRewardConfig | ExploreRewardConfig:
         cls = GoalRewardConfig if self.policy == "g" else ExploreRewardConfig
@@ -235,7 +240,7 @@ def make_env(cfg: TrainConfig, worker: int):  # noqa: ANN201
         features = AionFeatures(goal, objects=cfg.arch != "aion")
         return GoalReward(features, cfg.reward_config()), set(catalog.split_classes(cfg.split, "unseen"))  # type: ignore[arg-type]
     explore = ExplorationEnv(EnvConfig(scene_ids=tuple(houses.house_ids()), max_steps=150, turn_deg=15.0, geodesics=False, motion=cfg.motion))
-    return ExploreReward(AionFeatures(explore), cfg.reward_config()), set()  # type: ignore[arg-type]
+    return ExploreReward(AionFeatures(explore, memory=cfg.memory), cfg.reward_config()), set()  # type: ignore[arg-type]
 
 
 class SharedAdam(torch.optim.Adam):

@@ -8,9 +8,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sim.metrics import RayCaster
 from sim.world import CameraConfig
 
 from .features import N_SECTORS, NO_RANGE_M, DepthGeometry
+from .memory import LAYERS, MAP_CELLS, EgoMap
 from .perception import N_OBJECTS, DetectorNoise, FeatureExtractor, SimPerception
 from .text import EMBED_DIM, TextEncoder
 
@@ -23,10 +25,13 @@ class AionFeatures(gym.Wrapper):
     """Adds nothing the drone could not sense: features from RGB-D, the class map and altitude.
 
     The detector's noise is seeded from the episode seed (``noise_seed`` in
-    reset options overrides it), so episodes stay reproducible.
+    reset options overrides it), so episodes stay reproducible. ``memory`` adds
+    f_map (agents.memory), which also reads the drone's odometry: its pose
+    relative to the episode's start.
     """
 
-    def __init__(self, env: gym.Env, noise: DetectorNoise | None = None, rgb_size: int = 64, objects: bool = False) -> None:
+    def __init__(self, env: gym.Env, noise: DetectorNoise | None = None, rgb_size: int = 64, objects: bool = False,
+                 memory: bool = False) -> None:
         super().__init__(env)
         camera: CameraConfig = env.unwrapped.config.camera  # type: ignore[attr-defined]
         encoder = TextEncoder()
@@ -44,16 +49,23 @@ class AionFeatures(gym.Wrapper):
         }
         if objects:
             obs["f_objects"] = spaces.Box(0.0, 1.0, (N_OBJECTS, 4), f)
+        self.memory = EgoMap(RayCaster(camera)) if memory else None
+        if memory:
+            obs["f_map"] = spaces.Box(0, 1, (len(LAYERS), MAP_CELLS, MAP_CELLS), np.uint8)
         if rgb_size:
             obs["rgb"] = spaces.Box(0, 255, (rgb_size, rgb_size, 3), np.uint8)
         self.observation_space = spaces.Dict(obs)
         self._seed_counter = 0
 
-    def _features(self, raw: dict[str, Any]) -> dict[str, np.ndarray]:
+    def _features(self, raw: dict[str, Any], info: dict[str, Any]) -> dict[str, np.ndarray]:
         alt = float(raw["altitude"][0])
         out = self.extractor(raw["rgb"], raw["depth"], raw["semantic"], alt)
         out["target_embedding"] = self.extractor.target_embedding
         out["altitude"] = raw["altitude"]
+        if self.memory is not None:
+            *position_m, yaw_rad = info["pose"]
+            self.memory.update(np.array(position_m), yaw_rad, raw["depth"])
+            out["f_map"] = self.memory.egocentric(np.array(position_m), yaw_rad)
         return out
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -63,12 +75,14 @@ class AionFeatures(gym.Wrapper):
         if noise_seed is None:
             noise_seed = int(self.env.unwrapped.np_random.integers(2**31))
         self.extractor.reset(raw["target"], noise_seed)
-        obs = self._features(raw)
+        if self.memory is not None:
+            self.memory.reset(np.array(info["pose"][:2]))
+        obs = self._features(raw, info)
         info["detection_count"] = self.extractor.detection_count
         return obs, info
 
     def step(self, action: int) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
         raw, reward, terminated, truncated, info = self.env.step(action)
-        obs = self._features(raw)
+        obs = self._features(raw, info)
         info["detection_count"] = self.extractor.detection_count
         return obs, float(reward), terminated, truncated, info

@@ -76,7 +76,8 @@ def main() -> None:
     noise = DetectorNoise() if args.false_positive_rate is None else DetectorNoise(false_positive_rate=args.false_positive_rate)
     house_ids = tuple(args.houses or houses.EVAL_HOUSES)
     env = AionFeatures((covered_env if oracle else ObjectNavEnv)(EnvConfig(scene_ids=house_ids, max_steps=args.max_steps, motion="dynamic",
-                                                                            geodesics=g_oracle)), noise)
+                                                                            geodesics=g_oracle)), noise,
+                       memory="f_map" in getattr(dual.explore, "keys", ()))  # an explorer trained with f_map (agents.memory)
     for seat, privileged in ((dual.explore, oracle), (dual.goal, g_oracle)):
         if privileged:
             seat.attach(env)  # an oracle reads the env it is attached to on every act: once is enough

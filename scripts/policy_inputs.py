@@ -5,7 +5,7 @@
 Flies each AION checkpoint with random actions (seeded) in training scenes
 (houses for AION-e, rooms for AION-g), captures the LSTM input at every step,
 splits it into its feature blocks (f_rgb, f_semantic, f_bbox, f_ROI, f_dist,
-previous action) and prints, per block, the mean |x| of the block and how much
+f_map when it has a memory, previous action) and prints, per block, the mean |x| of the block and how much
 its contribution W_block x to the gate pre-activations varies over the steps.
 A block whose spread is ~0 next to another's cannot steer the policy: this is
 how AION-e's CNN was found drowning f_ROI and f_dist (4.3 against 0.006).
@@ -28,7 +28,8 @@ def lstm_inputs(policy: AionPolicy, steps: int, seed: int) -> torch.Tensor:
     g = policy.cfg.kind == "g"
     scenes = tuple(rooms.room_ids("train"))[:10] if g else tuple(houses.house_ids(10))
     env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=scenes, max_steps=100)) if g else
-                       ExplorationEnv(EnvConfig(scene_ids=scenes, max_steps=150, turn_deg=15.0, geodesics=False)))
+                       ExplorationEnv(EnvConfig(scene_ids=scenes, max_steps=150, turn_deg=15.0, geodesics=False)),
+                       memory="f_map" in policy.keys)
     captured: list[torch.Tensor] = []
     hook = policy.net.lstm.register_forward_hook(lambda _m, args, _out: captured.append(args[0].detach().clone()))
     rng = np.random.default_rng(seed)

@@ -68,13 +68,11 @@ def summarize(records: Sequence[EpisodeRecord]) -> dict[str, float]:
     return out
 
 
-class CoverageMap:
-    """Top-down coverage for FCR, updated from each depth image by ray marching."""
+class RayCaster:
+    """Camera rays of a subsampled pixel grid, cast from a pose over the floor plan: what the camera saw
+    from above, for the coverage map FCR counts and for a drone's own memory map (agents.memory)."""
 
-    def __init__(self, grid: NavGrid, camera: CameraConfig, stride_u: int = 4, stride_v: int = 8, step_m: float = STEP_M / 2) -> None:
-        self.grid = grid
-        self.free = grid.horizontal_free()
-        self.observed = np.zeros_like(self.free)
+    def __init__(self, camera: CameraConfig, stride_u: int = 4, stride_v: int = 8, step_m: float = STEP_M / 2) -> None:
         us = np.arange(stride_u // 2, camera.width_px, stride_u)
         vs = np.arange(stride_v // 2, camera.height_px, stride_v)
         self._uv = np.stack(np.meshgrid(us, vs), axis=-1).reshape(-1, 2)
@@ -85,12 +83,12 @@ class CoverageMap:
         self._fracs = np.arange(step_m, COVERAGE_RANGE_M + 1e-9, step_m)
         self._pitch = camera.pitch_rad
 
-    def reset(self) -> None:
-        self.observed[:] = False
-
-    def update(self, position_m: np.ndarray, yaw_rad: float, depth_m: np.ndarray) -> None:
+    def cast(self, position_m: np.ndarray, yaw_rad: float, depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(x, y) world points every ``step_m`` along each ray's horizontal track, up to its hit and
+        COVERAGE_RANGE_M (line of sight); the (x, y) and height above the camera (m) of each hit within range."""
         d = depth_m[self._uv[:, 1], self._uv[:, 0]].astype(np.float64)
-        d = np.where(np.isfinite(d), d, COVERAGE_RANGE_M)
+        hit = np.isfinite(d)
+        d = np.where(hit, d, COVERAGE_RANGE_M)
         pts_c = self._rays * d[:, None]  # hit points, camera frame
         # camera (x right, y down, z fwd) -> body FLU with pitch down, then world by yaw
         cp, sp = math.cos(self._pitch), math.sin(self._pitch)
@@ -100,14 +98,32 @@ class CoverageMap:
         horiz = np.hypot(fwd, left)
         rng3 = np.sqrt(horiz**2 + up**2)
         cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
-        dir_xy = np.stack([cy * fwd - sy * left, sy * fwd + cy * left], axis=1) / np.maximum(rng3, 1e-9)[:, None]
-        # samples along each ray up to the hit (line of sight) and the coverage range
+        dx, dy = cy * fwd - sy * left, sy * fwd + cy * left
+        dir_xy = np.stack([dx, dy], axis=1) / np.maximum(rng3, 1e-9)[:, None]
         t = self._fracs[None, :]
         valid = t <= np.minimum(rng3, COVERAGE_RANGE_M)[:, None]
-        xs = position_m[0] + dir_xy[:, 0:1] * t
-        ys = position_m[1] + dir_xy[:, 1:2] * t
-        ix = np.round((xs[valid] - self.grid.origin[0]) / STEP_M).astype(int)
-        iy = np.round((ys[valid] - self.grid.origin[1]) / STEP_M).astype(int)
+        track = np.stack([(position_m[0] + dir_xy[:, 0:1] * t)[valid], (position_m[1] + dir_xy[:, 1:2] * t)[valid]], axis=1)
+        near = hit & (rng3 <= COVERAGE_RANGE_M)
+        hits = np.stack([position_m[0] + dx[near], position_m[1] + dy[near]], axis=1)
+        return track, hits, up[near]
+
+
+class CoverageMap:
+    """Top-down coverage for FCR, updated from each depth image by ray marching (RayCaster)."""
+
+    def __init__(self, grid: NavGrid, camera: CameraConfig, stride_u: int = 4, stride_v: int = 8, step_m: float = STEP_M / 2) -> None:
+        self.grid = grid
+        self.free = grid.horizontal_free()
+        self.observed = np.zeros_like(self.free)
+        self.caster = RayCaster(camera, stride_u, stride_v, step_m)
+
+    def reset(self) -> None:
+        self.observed[:] = False
+
+    def update(self, position_m: np.ndarray, yaw_rad: float, depth_m: np.ndarray) -> None:
+        track = self.caster.cast(position_m, yaw_rad, depth_m)[0]
+        ix = np.round((track[:, 0] - self.grid.origin[0]) / STEP_M).astype(int)
+        iy = np.round((track[:, 1] - self.grid.origin[1]) / STEP_M).astype(int)
         ok = (ix >= 0) & (ix < self.grid.nx) & (iy >= 0) & (iy < self.grid.ny)
         self.observed[iy[ok], ix[ok]] = True
         # the cell under the drone is observed too

@@ -1,0 +1,106 @@
+"""f_map (agents.memory): the drone's own egocentric map, and the AION-e network that reads it."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from agents.memory import LAYERS, MAP_CELL_M, MAP_CELLS, EgoMap
+from agents.networks import AionNet, NetConfig, obs_keys
+from agents.train import TrainConfig
+from sim.metrics import RayCaster
+from sim.world import CameraConfig
+
+OBSTACLE = LAYERS.index("obstacle")
+
+
+def mark_obstacle(ego: EgoMap, xy_m: tuple[float, float]) -> None:
+    ix, iy = (int(v) for v in np.floor((np.array(xy_m) - ego.origin_m) / ego.cell_m))
+    ego.grid[iy, ix, OBSTACLE] = 1
+
+
+@pytest.mark.parametrize(("yaw_rad", "where"), [(0.0, "ahead"), (math.pi / 2, "right"), (math.pi, "behind"), (-math.pi / 2, "left")])
+def test_window_turns_with_the_drone(yaw_rad, where):
+    ego = EgoMap(RayCaster(CameraConfig()))
+    start = np.array([1.0, 2.0, 1.0])
+    ego.reset(start)
+    mark_obstacle(ego, (start[0] + 2.0, start[1]))  # 2 m along world +x
+    rows, cols = np.nonzero(ego.egocentric(start, yaw_rad)[OBSTACLE])
+    assert len(rows) == 1
+    c, n = (MAP_CELLS - 1) / 2, 2.0 / MAP_CELL_M  # window centre, 8 cells
+    fwd, left = c - rows[0], c - cols[0]
+    expect = {"ahead": (n, 0), "behind": (-n, 0), "left": (0, n), "right": (0, -n)}[where]
+    assert abs(fwd - expect[0]) <= 1 and abs(left - expect[1]) <= 1, (fwd, left)
+
+
+def test_map_records_what_the_camera_saw_and_where_the_drone_flew():
+    cam = CameraConfig()
+    ego = EgoMap(RayCaster(cam))
+    pose = np.array([0.0, 0.0, 1.0])
+    ego.reset(pose)
+    depth = np.full((cam.height_px, cam.width_px), 1.5, dtype=np.float32)  # a wall 1.5 m ahead
+    ego.update(pose, 0.0, depth)
+    win = ego.egocentric(pose, 0.0)
+    assert win.shape == (len(LAYERS), MAP_CELLS, MAP_CELLS) and win.dtype == np.uint8
+    c = MAP_CELLS // 2
+    seen, obstacle, visited = win
+    assert seen[: c - 1].any() and not seen[c + 2 :].any()  # in front, never behind
+    wall_rows = np.nonzero(obstacle.any(axis=1))[0]
+    assert wall_rows.min() >= c - 1.5 / MAP_CELL_M - 2 and wall_rows.max() <= c  # hits only at the wall's range
+    assert visited.sum() == 1
+    ego.reset(pose)
+    assert not ego.egocentric(pose, 0.0).any()  # a new episode forgets
+
+
+def test_memory_net_reads_f_map_and_only_aion_e_takes_it():
+    cfg = NetConfig(kind="e", memory=True)
+    net = AionNet(cfg)
+    assert net.input_size == AionNet(NetConfig(kind="e")).input_size + 64
+    assert "f_map" in obs_keys(cfg) and "f_map" not in obs_keys(NetConfig(kind="e"))
+    obs = {"rgb": torch.zeros(2, 64, 64, 3, dtype=torch.uint8), "f_roi": torch.zeros(2, 4), "f_dist": torch.ones(2, 30),
+           "f_map": torch.zeros(2, len(LAYERS), MAP_CELLS, MAP_CELLS, dtype=torch.uint8)}
+    other = dict(obs, f_map=obs["f_map"].clone())
+    other["f_map"][:, OBSTACLE, 10, 30] = 1
+    prev = torch.tensor([5, 5])
+    a = net(obs, prev, net.initial_state(2))[0]
+    b = net(other, prev, net.initial_state(2))[0]
+    assert not torch.allclose(a, b)  # the map changes the action
+    assert TrainConfig(policy="e", memory=True).run_name() == "train-e-map"
+    with pytest.raises(ValueError, match="memory"):
+        TrainConfig(policy="g", memory=True)
+
+
+def test_features_wrapper_adds_a_reproducible_map(tmp_path):
+    from agents.wrappers import AionFeatures
+    from sim.drone import FORWARD, TURN_LEFT
+    from sim.envs import EnvConfig, ExplorationEnv
+
+    env = AionFeatures(ExplorationEnv(EnvConfig(scene_ids=("house_11",), max_steps=20, geodesics=False)), memory=True)
+    maps = []
+    for _ in range(2):
+        obs, _ = env.reset(seed=3, options={"target_class": "Toaster"})
+        first = obs["f_map"].sum(axis=(1, 2))
+        for a in [TURN_LEFT] * 6 + [FORWARD] * 2:
+            obs, *_ = env.step(a)
+        maps.append(obs["f_map"])
+        assert obs["f_map"].sum(axis=(1, 2))[0] > first[0]  # turning shows more floor
+    env.close()
+    assert np.array_equal(maps[0], maps[1])
+    assert env.observation_space["f_map"].contains(maps[0])
+
+
+def test_exploration_runs_give_a_memory_policy_its_map(tmp_path):
+    import dataclasses
+
+    from agents.aion_policy import AionPolicy
+    from agents.evaluate import run_explore
+
+    cfg = NetConfig(kind="e", memory=True)
+    torch.save({"model": AionNet(cfg).state_dict(), "net": dataclasses.asdict(cfg), "steps": 0}, tmp_path / "e.pt")
+    policy = AionPolicy(tmp_path / "e.pt")
+    assert "f_map" in policy.keys
+    rows = run_explore(policy, "aion-e-map", 1, 15.0, house_ids=("house_11",), steps=3)[0]
+    assert rows[0]["steps"] == 3 and 0 < rows[0]["fcr"] <= 100
+    with pytest.raises(ValueError, match="f_map"):
+        policy.act({"rgb": np.zeros((64, 64, 3), np.uint8), "f_roi": np.zeros(4, np.float32), "f_dist": np.ones(30, np.float32)})
