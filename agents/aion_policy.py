@@ -106,7 +106,8 @@ class AionPolicy:
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray]) -> int:
         if missing := [k for k in self.keys if k not in obs]:
-            raise ValueError(f"{self.name} needs {missing} in its observation (rgb: perception --rgb-size 64; f_objects: perception --objects)")
+            raise ValueError(f"{self.name} needs {missing} in its observation (rgb: perception --rgb-size 64; f_objects: perception --objects; "
+                             "f_map: in-process envs only, AionFeatures(memory=True))")
         logits, _, self.state = self.net(obs_to_tensors(obs, self.keys), self.prev, self.state)
         logits = gated_logits(logits, obs.get("f_bbox"), self.done_gate)
         if self.no_done:

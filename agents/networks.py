@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from .memory import LAYERS, MAP_CELLS
+
 N_SECTORS = 30
 ARCHS = ("aion", "basemodel", "sceneprior", "mjo", "ssnet")
 
@@ -117,10 +119,10 @@ class DistEncoder(nn.Module):
 
 
 class MapEncoder(nn.Module):
-    """f_map (layers x 48 x 48, uint8 0/1) -> 64. Three strided convolutions, then a linear map of the 6 x 6
+    """f_map (layers x MAP_CELLS x MAP_CELLS, uint8 0/1) -> 64. Three strided convolutions, then a linear map of the 6 x 6
     cells that keeps where each thing lies around the drone (left, ahead, behind), which an average would lose."""
 
-    def __init__(self, layers: int = 3, cells: int = 48, out: int = 64) -> None:
+    def __init__(self, layers: int = len(LAYERS), cells: int = MAP_CELLS, out: int = 64) -> None:
         super().__init__()
         self.net = nn.Sequential(
             nn.Conv2d(layers, 16, 5, stride=2, padding=2), nn.ReLU(),
