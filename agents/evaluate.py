@@ -190,11 +190,13 @@ EXPLORE_STEPS = 150
 
 def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = False, motion: str = "dynamic",  # noqa: ANN001
                 house_ids: tuple[str, ...] = houses.EVAL_HOUSES, seed0: int = 1000, target: str = "",
-                steps: int = EXPLORE_STEPS) -> tuple[list[dict], list[Track]]:
+                steps: int = EXPLORE_STEPS, odometry_drift: float = 0.0) -> tuple[list[dict], list[Track]]:
     """``runs`` seeded episodes of ``steps`` actions per house (seeds seed0, seed0 + 1, ...), the target a class
-    absent from the house unless given; FCR, CR and the raw counts per house."""
+    absent from the house unless given; FCR, CR and the raw counts per house. ``odometry_drift``: how far off
+    the pose a memory policy's f_map is placed by is (agents.memory.Odometry)."""
     cfg = EnvConfig(scene_ids=house_ids, max_steps=steps, turn_deg=turn_deg, geodesics=False, motion=motion)
-    env = AionFeatures(ExplorationEnv(cfg), objects=objects, memory="f_map" in getattr(policy, "keys", ()))
+    env = AionFeatures(ExplorationEnv(cfg), objects=objects, memory="f_map" in getattr(policy, "keys", ()),
+                       odometry_drift=odometry_drift)
     rows, tracks = [], []
     for house in house_ids:
         goal = target or explore_target(house)

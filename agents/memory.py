@@ -7,7 +7,7 @@ not show which side is unexplored. This map rebuilds that from the drone's own
 sensing: each depth image is cast over the floor plan (sim.metrics.RayCaster,
 the rays FCR is counted on), placed by the drone's odometry (the pose relative
 to where the episode started, as a PX4 EKF's local position gives it; never the
-simulator's free-space map). The policy sees a window around the drone, its
+simulator's free-space map; ``Odometry`` can make it drift). The policy sees a window around the drone, its
 nose up, of three layers:
 
 - seen: floor a camera ray passed over within 3 m (what FCR counts, as far as the drone knows);
@@ -71,3 +71,44 @@ class EgoMap:
         out = cv2.warpAffine(self.grid, m, (self.window, self.window), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                              borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
         return np.ascontiguousarray(out.transpose(2, 0, 1))
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+class Odometry:
+    """The pose the map is placed by: the true motion between two frames, each step's move and turn off by
+    a seeded random fraction ``drift`` (1 sigma) of the step, so the error grows along the path as dead
+    reckoning's does; the heading also wanders by ``drift`` rad per metre flown. Altitude is kept (a range
+    finder). drift 0: the true pose relative to the start."""
+
+    def __init__(self, drift: float = 0.0) -> None:
+        if not drift >= 0.0:
+            raise ValueError(f"odometry drift {drift}: must be >= 0 (a fraction of each step, 0 = exact)")
+        self.drift = drift
+        self.rng = np.random.default_rng(0)
+        self.true_m, self.true_yaw = np.zeros(3), 0.0
+        self.est_m, self.est_yaw = np.zeros(3), 0.0
+
+    def reset(self, position_m: np.ndarray, yaw_rad: float, seed: int) -> None:
+        self.rng = np.random.default_rng([seed, 7])  # its own stream beside the detector's noise
+        self.true_m, self.true_yaw = np.array(position_m, dtype=np.float64), float(yaw_rad)
+        self.est_m, self.est_yaw = self.true_m.copy(), self.true_yaw
+
+    def update(self, position_m: np.ndarray, yaw_rad: float) -> tuple[np.ndarray, float]:
+        """The estimated (position, yaw) after the drone moved to this true pose."""
+        if not self.drift:
+            return np.array(position_m, dtype=np.float64), float(yaw_rad)
+        step = np.array(position_m, dtype=np.float64) - self.true_m
+        c, s = math.cos(self.true_yaw), math.sin(self.true_yaw)
+        fwd, left = c * step[0] + s * step[1], -s * step[0] + c * step[1]  # the move in the body frame
+        turn = _wrap(float(yaw_rad) - self.true_yaw)
+        dist = math.hypot(fwd, left)
+        fwd, left = fwd + self.rng.normal(0.0, self.drift * dist), left + self.rng.normal(0.0, self.drift * dist)
+        turn += self.rng.normal(0.0, self.drift * (abs(turn) + dist))
+        c, s = math.cos(self.est_yaw), math.sin(self.est_yaw)
+        self.est_m = self.est_m + np.array([c * fwd - s * left, s * fwd + c * left, step[2]])
+        self.est_yaw = _wrap(self.est_yaw + turn)
+        self.true_m, self.true_yaw = np.array(position_m, dtype=np.float64), float(yaw_rad)
+        return self.est_m.copy(), self.est_yaw

@@ -12,7 +12,7 @@ from sim.metrics import RayCaster
 from sim.world import CameraConfig
 
 from .features import N_SECTORS, NO_RANGE_M, DepthGeometry
-from .memory import LAYERS, MAP_CELLS, EgoMap
+from .memory import LAYERS, MAP_CELLS, EgoMap, Odometry
 from .perception import N_OBJECTS, DetectorNoise, FeatureExtractor, SimPerception
 from .text import EMBED_DIM, TextEncoder
 
@@ -27,11 +27,11 @@ class AionFeatures(gym.Wrapper):
     The detector's noise is seeded from the episode seed (``noise_seed`` in
     reset options overrides it), so episodes stay reproducible. ``memory`` adds
     f_map (agents.memory), which also reads the drone's odometry: its pose
-    relative to the episode's start.
+    relative to the episode's start, drifting by ``odometry_drift`` (agents.memory.Odometry).
     """
 
     def __init__(self, env: gym.Env, noise: DetectorNoise | None = None, rgb_size: int = 64, objects: bool = False,
-                 memory: bool = False) -> None:
+                 memory: bool = False, odometry_drift: float = 0.0) -> None:
         super().__init__(env)
         camera: CameraConfig = env.unwrapped.config.camera  # type: ignore[attr-defined]
         encoder = TextEncoder()
@@ -50,6 +50,7 @@ class AionFeatures(gym.Wrapper):
         if objects:
             obs["f_objects"] = spaces.Box(0.0, 1.0, (N_OBJECTS, 4), f)
         self.memory = EgoMap(RayCaster(camera)) if memory else None
+        self.odometry = Odometry(odometry_drift)
         if memory:
             obs["f_map"] = spaces.Box(0, 1, (len(LAYERS), MAP_CELLS, MAP_CELLS), np.uint8)
         if rgb_size:
@@ -64,8 +65,9 @@ class AionFeatures(gym.Wrapper):
         out["altitude"] = raw["altitude"]
         if self.memory is not None:
             *position_m, yaw_rad = info["pose"]
-            self.memory.update(np.array(position_m), yaw_rad, raw["depth"])
-            out["f_map"] = self.memory.egocentric(np.array(position_m), yaw_rad)
+            est_m, est_yaw = self.odometry.update(np.array(position_m), yaw_rad)
+            self.memory.update(est_m, est_yaw, raw["depth"])
+            out["f_map"] = self.memory.egocentric(est_m, est_yaw)
         return out
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -77,6 +79,7 @@ class AionFeatures(gym.Wrapper):
         self.extractor.reset(raw["target"], noise_seed)
         if self.memory is not None:
             self.memory.reset(np.array(info["pose"][:2]))
+            self.odometry.reset(np.array(info["pose"][:3]), info["pose"][3], noise_seed)
         obs = self._features(raw, info)
         info["detection_count"] = self.extractor.detection_count
         return obs, info

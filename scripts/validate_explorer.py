@@ -25,12 +25,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoints", nargs="+", help="AION-e checkpoints, each optionally with :sampled")
     ap.add_argument("--runs", type=int, default=3, help="seeded runs per house (default %(default)s)")
+    ap.add_argument("--odometry-drift", type=float, default=0.0,
+                    help="an f_map explorer's odometry: each step off by this fraction, 1 sigma (agents.memory.Odometry; default exact)")
     args = ap.parse_args()
     from agents.aion_policy import policy_from_spec
     from agents.evaluate import run_explore
 
     for spec in args.checkpoints:
-        rows = run_explore(policy_from_spec(spec), spec, args.runs, 15.0, house_ids=HOUSES, seed0=500, target="Toaster")[0]
+        rows = run_explore(policy_from_spec(spec), spec, args.runs, 15.0, house_ids=HOUSES, seed0=500, target="Toaster",
+                           odometry_drift=args.odometry_drift)[0]
         cr = 100 * sum(r["collisions"] for r in rows) / max(sum(r["move_steps"] for r in rows), 1)
         print(f"{spec}: validation FCR {np.mean([r['fcr'] for r in rows]):.1f} CR {cr:.1f}", flush=True)
 

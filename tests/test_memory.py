@@ -104,3 +104,26 @@ def test_exploration_runs_give_a_memory_policy_its_map(tmp_path):
     assert rows[0]["steps"] == 3 and 0 < rows[0]["fcr"] <= 100
     with pytest.raises(ValueError, match="f_map"):
         policy.act({"rgb": np.zeros((64, 64, 3), np.uint8), "f_roi": np.zeros(4, np.float32), "f_dist": np.ones(30, np.float32)})
+
+
+def test_odometry_drifts_with_the_path_reproducibly():
+    from agents.memory import Odometry
+
+    def fly(drift: float, seed: int) -> list[float]:
+        odo = Odometry(drift)
+        odo.reset(np.array([1.0, 1.0, 1.0]), 0.3, seed)
+        errors, pose, yaw = [], np.array([1.0, 1.0, 1.0]), 0.3
+        for k in range(200):  # a square-ish loop: forward, turn every 10 steps
+            yaw += 0.2 if k % 10 == 9 else 0.0
+            pose = pose + 0.3 * np.array([math.cos(yaw), math.sin(yaw), 0.0])
+            est, est_yaw = odo.update(pose, yaw)
+            assert est[2] == pytest.approx(pose[2])  # altitude is measured, not integrated
+            errors.append(float(np.hypot(*(est - pose)[:2])))
+        return errors
+
+    assert max(fly(0.0, 1)) < 1e-9  # exact: the true pose
+    drifted = fly(0.05, 1)
+    assert drifted == fly(0.05, 1) and drifted != fly(0.05, 2)  # seeded
+    assert np.mean(drifted[150:]) > np.mean(drifted[:50]) > 0  # dead reckoning: the error grows along the path
+    with pytest.raises(ValueError, match="drift"):
+        Odometry(-0.1)
