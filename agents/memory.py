@@ -22,6 +22,7 @@ import math
 import cv2
 import numpy as np
 
+from sim.drone import wrap_rad
 from sim.metrics import RayCaster
 
 from .features import GROUND_EPS_M, SLICE_HALF_M
@@ -32,6 +33,7 @@ MAP_CELLS = 48
 WORLD_CELLS = 200
 """The scratch map around the start: 50 m across, larger than any house; what falls outside is dropped."""
 LAYERS = ("seen", "obstacle", "visited")
+SEEN, OBSTACLE, VISITED = range(len(LAYERS))
 
 
 class EgoMap:
@@ -56,10 +58,10 @@ class EgoMap:
     def update(self, position_m: np.ndarray, yaw_rad: float, depth_m: np.ndarray) -> None:
         """Add one depth image taken at this pose (position x, y, altitude in m; yaw in rad)."""
         track, hits, up_m = self.caster.cast(position_m, yaw_rad, depth_m)
-        self._mark(track, 0)
+        self._mark(track, SEEN)
         in_slice = (np.abs(up_m) <= SLICE_HALF_M) & (position_m[2] + up_m > GROUND_EPS_M)
-        self._mark(hits[in_slice], 1)
-        self._mark(np.asarray(position_m[:2], dtype=np.float64)[None], 2)
+        self._mark(hits[in_slice], OBSTACLE)
+        self._mark(np.asarray(position_m[:2], dtype=np.float64)[None], VISITED)
 
     def egocentric(self, position_m: np.ndarray, yaw_rad: float) -> np.ndarray:
         """(layer, row, col) uint8 window: the drone at the centre, its nose towards row 0, its left towards col 0."""
@@ -71,10 +73,6 @@ class EgoMap:
         out = cv2.warpAffine(self.grid, m, (self.window, self.window), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                              borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
         return np.ascontiguousarray(out.transpose(2, 0, 1))
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 class Odometry:
@@ -103,12 +101,12 @@ class Odometry:
         step = np.array(position_m, dtype=np.float64) - self.true_m
         c, s = math.cos(self.true_yaw), math.sin(self.true_yaw)
         fwd, left = c * step[0] + s * step[1], -s * step[0] + c * step[1]  # the move in the body frame
-        turn = _wrap(float(yaw_rad) - self.true_yaw)
+        turn = wrap_rad(float(yaw_rad) - self.true_yaw)
         dist = math.hypot(fwd, left)
         fwd, left = fwd + self.rng.normal(0.0, self.drift * dist), left + self.rng.normal(0.0, self.drift * dist)
         turn += self.rng.normal(0.0, self.drift * (abs(turn) + dist))
         c, s = math.cos(self.est_yaw), math.sin(self.est_yaw)
         self.est_m = self.est_m + np.array([c * fwd - s * left, s * fwd + c * left, step[2]])
-        self.est_yaw = _wrap(self.est_yaw + turn)
+        self.est_yaw = wrap_rad(self.est_yaw + turn)
         self.true_m, self.true_yaw = np.array(position_m, dtype=np.float64), float(yaw_rad)
         return self.est_m.copy(), self.est_yaw

@@ -25,7 +25,7 @@ from scipy.ndimage import distance_transform_edt, uniform_filter
 from scipy.sparse import diags
 from scipy.sparse.csgraph import dijkstra
 
-from sim.drone import ASCEND, DESCEND, DONE, FORWARD, TURN_LEFT, TURN_RIGHT
+from sim.drone import ASCEND, DESCEND, DONE, FORWARD, TURN_LEFT, TURN_RIGHT, wrap_rad
 from sim.navgrid import STEP_M, SUCCESS_DIST_M
 
 TURN_COST_M_PER_RAD = 1.8  # dynamic mode: a step turns 12.5 deg or flies 0.4 m
@@ -37,13 +37,9 @@ CLEARANCE_CELLS = 2  # entering a cell this close to an obstacle costs more (vel
 CLEARANCE_PENALTY = 2.0  # cost factor added at the obstacle's edge, falling off to 0 at CLEARANCE_CELLS
 
 
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
 def _steer(pos: np.ndarray, yaw: float, xyz: np.ndarray, tol_rad: float = HEADING_TOL_RAD) -> int:
     """Turn toward ``xyz`` while it is more than ``tol_rad`` off the nose, else Forward."""
-    err = _wrap(math.atan2(xyz[1] - pos[1], xyz[0] - pos[0]) - yaw)
+    err = wrap_rad(math.atan2(xyz[1] - pos[1], xyz[0] - pos[0]) - yaw)
     if abs(err) > tol_rad:
         return TURN_LEFT if err > 0 else TURN_RIGHT
     return FORWARD

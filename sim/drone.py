@@ -62,7 +62,7 @@ class DiscreteMotion:
 
     def act(self, action: int) -> MoveResult:
         if action in (TURN_LEFT, TURN_RIGHT):
-            self.yaw_rad = _wrap(self.yaw_rad + (self.turn_rad if action == TURN_LEFT else -self.turn_rad))
+            self.yaw_rad = wrap_rad(self.yaw_rad + (self.turn_rad if action == TURN_LEFT else -self.turn_rad))
             return MoveResult(0.0, False, False)
         if action not in MOVE_ACTIONS:
             return MoveResult(0.0, False, False)
@@ -180,5 +180,6 @@ class DynamicMotion:
         return MoveResult(float(np.linalg.norm(self.position_m - start)), hits > 0, action in MOVE_ACTIONS)
 
 
-def _wrap(a: float) -> float:
+def wrap_rad(a: float) -> float:
+    """An angle in [-pi, pi)."""
     return (a + math.pi) % (2 * math.pi) - math.pi

@@ -6,13 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from agents.memory import LAYERS, MAP_CELL_M, MAP_CELLS, EgoMap
+from agents.memory import LAYERS, MAP_CELL_M, MAP_CELLS, OBSTACLE, EgoMap
 from agents.networks import AionNet, NetConfig, obs_keys
 from agents.train import TrainConfig
 from sim.metrics import RayCaster
 from sim.world import CameraConfig
-
-OBSTACLE = LAYERS.index("obstacle")
 
 
 def mark_obstacle(ego: EgoMap, xy_m: tuple[float, float]) -> None:
