@@ -28,6 +28,8 @@ def main() -> None:
     ap.add_argument("--odometry-drift", type=float, default=0.0,
                     help="an f_map explorer's odometry: each step off by this fraction, 1 sigma (agents.memory.Odometry; default exact)")
     args = ap.parse_args()
+    if not args.odometry_drift >= 0:
+        ap.error(f"--odometry-drift {args.odometry_drift}: must be >= 0 (a fraction of each step; 0 = exact)")
     from agents.aion_policy import policy_from_spec
     from agents.evaluate import run_explore
 
