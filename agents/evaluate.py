@@ -56,6 +56,7 @@ from .aion_policy import RANGE_STOP_M, AionPolicy
 from .baselines import ARCHS, LABELS
 from .figures import Track, plot_tracks
 from .files import write_csv, write_text
+from .memory import reads_map
 from .oracle import OracleExplorer
 from .scripted import ScriptedPolicy
 from .wrappers import AionFeatures
@@ -195,7 +196,7 @@ def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = F
     absent from the house unless given; FCR, CR and the raw counts per house. ``odometry_drift``: how far off
     the pose a memory policy's f_map is placed by is (agents.memory.Odometry)."""
     cfg = EnvConfig(scene_ids=house_ids, max_steps=steps, turn_deg=turn_deg, geodesics=False, motion=motion)
-    env = AionFeatures(ExplorationEnv(cfg), objects=objects, memory="f_map" in getattr(policy, "keys", ()),
+    env = AionFeatures(ExplorationEnv(cfg), objects=objects, memory=reads_map(policy),
                        odometry_drift=odometry_drift)
     rows, tracks = [], []
     for house in house_ids:

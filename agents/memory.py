@@ -36,6 +36,11 @@ LAYERS = ("seen", "obstacle", "visited")
 SEEN, OBSTACLE, VISITED = range(len(LAYERS))
 
 
+def reads_map(policy: object) -> bool:
+    """Whether a policy's network takes f_map, so its env must be AionFeatures(memory=True)."""
+    return "f_map" in getattr(policy, "keys", ())
+
+
 class EgoMap:
     """The world-frame scratch map of one episode and its egocentric window (see the module docstring)."""
 

@@ -62,6 +62,7 @@ def main() -> None:
                     help="the goal seat says Done once the centred detection is within this (agents.aion_policy.in_range; 0 = off, the default)")
     args = ap.parse_args()
     from agents.aion_policy import policy_from_spec
+    from agents.memory import reads_map
     from agents.oracle import GoalOracle, OracleExplorer
     from agents.perception import DetectorNoise
     from agents.wrappers import AionFeatures
@@ -77,7 +78,7 @@ def main() -> None:
     house_ids = tuple(args.houses or houses.EVAL_HOUSES)
     env = AionFeatures((covered_env if oracle else ObjectNavEnv)(EnvConfig(scene_ids=house_ids, max_steps=args.max_steps, motion="dynamic",
                                                                             geodesics=g_oracle)), noise,
-                       memory="f_map" in getattr(dual.explore, "keys", ()))  # an explorer trained with f_map (agents.memory)
+                       memory=reads_map(dual.explore))
     for seat, privileged in ((dual.explore, oracle), (dual.goal, g_oracle)):
         if privileged:
             seat.attach(env)  # an oracle reads the env it is attached to on every act: once is enough

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from agents.aion_policy import AionPolicy
+from agents.memory import reads_map
 from agents.wrappers import AionFeatures
 from sim import houses, rooms
 from sim.envs import EnvConfig, ExplorationEnv, ObjectNavEnv
@@ -29,7 +30,7 @@ def lstm_inputs(policy: AionPolicy, steps: int, seed: int) -> torch.Tensor:
     scenes = tuple(rooms.room_ids("train"))[:10] if g else tuple(houses.house_ids(10))
     env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=scenes, max_steps=100)) if g else
                        ExplorationEnv(EnvConfig(scene_ids=scenes, max_steps=150, turn_deg=15.0, geodesics=False)),
-                       memory="f_map" in policy.keys)
+                       memory=reads_map(policy))
     captured: list[torch.Tensor] = []
     hook = policy.net.lstm.register_forward_hook(lambda _m, args, _out: captured.append(args[0].detach().clone()))
     rng = np.random.default_rng(seed)

@@ -69,7 +69,7 @@ def test_memory_net_reads_f_map_and_only_aion_e_takes_it():
         TrainConfig(policy="g", memory=True)
 
 
-def test_features_wrapper_adds_a_reproducible_map(tmp_path):
+def test_features_wrapper_adds_a_reproducible_map():
     from agents.wrappers import AionFeatures
     from sim.drone import FORWARD, TURN_LEFT
     from sim.envs import EnvConfig, ExplorationEnv
