@@ -29,6 +29,11 @@ def setpoints(ns: str = DEFAULT_NS) -> str:
     return f"{ns}/flight/setpoint"
 
 
+def odometry(ns: str = DEFAULT_NS) -> str:
+    """Odometry, published by flight control from the vehicle's MAVLink local position."""
+    return f"{ns}/flight/odometry"
+
+
 def telemetry(ns: str = DEFAULT_NS) -> str:
     """Telemetry, published by the simulator's vehicle."""
     return f"{ns}/sim/telemetry"
@@ -64,4 +69,4 @@ def liveliness(role: str, instance: str, ns: str = DEFAULT_NS) -> str:
     return f"{ns}/alive/{role}/{instance}"
 
 
-ALL_TOPICS = (frames, features, actions, setpoints, telemetry, episode_results)
+ALL_TOPICS = (frames, features, actions, setpoints, odometry, telemetry, episode_results)

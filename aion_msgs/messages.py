@@ -140,6 +140,9 @@ class Features(Message):
     rgb: np.ndarray | None = field(optional(array_spec("uint8", (None, None, 3))), default=None, doc="optional downsampled RGB for an f_rgb encoder in the policy")
     f_objects: np.ndarray | None = field(optional(array_spec("float32", (None, 4), finite=True)), default=None,
                                          doc="per catalog class: [detected, box cx, box cy, area ratio] (object-graph baselines)")
+    f_map: np.ndarray | None = field(optional(array_spec("uint8", (3, None, None))), default=None,
+                                     doc="egocentric map (layer seen/obstacle/visited, row, col), 0/1, nose towards row 0 "
+                                         "(agents.memory; perception --memory only)")
 
 
 @dataclass(frozen=True)
@@ -190,6 +193,20 @@ class Telemetry(Message):
     armed: bool = field(bool_spec())
     mode: str = field(str_spec(32), doc="PX4 flight mode name, e.g. OFFBOARD, HOLD")
     collisions: int = field(int_spec(0, _U64), doc="contacts counted since the episode began")
+
+
+@dataclass(frozen=True)
+class Odometry(Message):
+    """The vehicle's own pose estimate as its autopilot reports it over MAVLink (LOCAL_POSITION_NED, ATTITUDE's
+    yaw), relayed by flight control: what the drone may place its own observations by (f_map), unlike
+    RgbdFrame.gt_pose. ``header.stamp_ns`` is when flight control received it."""
+
+    TYPE = "Odometry"
+    header: Header = field(header_spec())
+    north_m: float = field(float_spec())
+    east_m: float = field(float_spec())
+    down_m: float = field(float_spec())
+    yaw_rad: float = field(float_spec(), doc="clockwise from north")
 
 
 EPISODE_COMMANDS = ("reset", "stop", "done")
@@ -276,6 +293,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     Action,
     VelocitySetpoint,
     Telemetry,
+    Odometry,
     EpisodeCommand,
     EpisodeResult,
     Health,

@@ -54,7 +54,11 @@ PAPER_HANDOVER = "paper-handover"
 """Pairing suffix: hand over on any two detections of the episode (policy --switch-window 0), not two in a row."""
 RANGE_STOP = "range-stop"
 """Pairing suffix: the goal policy says Done once the centred detection is within RANGE_STOP_M (policy --range-stop-m)."""
-SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER, RANGE_STOP)
+MAP_EXPLORER = "map-explorer"
+"""Pairing suffix: the explorer that reads f_map (E_MAP_CHECKPOINT) in AION-e's seat, perception --memory placing the map
+by the vehicle's odometry."""
+E_MAP_CHECKPOINT = Path("checkpoints/ablations/aion-e-egocentric-map.pt")
+SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER, RANGE_STOP, MAP_EXPLORER)
 
 
 def parse_pairing(pairing: str) -> tuple[str, set[str]]:
@@ -74,6 +78,8 @@ def label(pairing: str, g_checkpoint: str = "") -> str:
         goal += " + range stop"
     if PAPER_HANDOVER in mods:
         goal += ", hand-over on any 2 detections"
+    if MAP_EXPLORER in mods:
+        return f"AION-e with f_map & {goal}"
     if SCRIPTED_EXPLORER not in mods and not E_CHECKPOINT.is_file():
         return f"scripted explorer (no {E_CHECKPOINT}) & {goal}"
     return f"{'scripted explorer' if SCRIPTED_EXPLORER in mods else 'AION-e'} & {goal}"
@@ -82,6 +88,7 @@ def label(pairing: str, g_checkpoint: str = "") -> str:
 def policy_args(pairing: str, g_checkpoint: str = "") -> list[str]:
     impl, mods = parse_pairing(pairing)
     return ["--impl", impl, *(["--e-checkpoint", ""] if SCRIPTED_EXPLORER in mods else []),
+            *(["--e-checkpoint", str(E_MAP_CHECKPOINT)] if MAP_EXPLORER in mods else []),
             *(["--done-gate"] if DONE_GATE in mods else []),
             *(["--switch-window", "0"] if PAPER_HANDOVER in mods else []),
             *(["--range-stop-m", str(RANGE_STOP_M)] if RANGE_STOP in mods else []),
@@ -98,7 +105,8 @@ def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, 
     rows = []
     with tqdm(total=len(impls) * len(episodes), desc="dual policy (stack)", unit="ep") as bar:
         for impl in impls:
-            spec = StackSpec(clock="sim", log_dir=logs / impl, extra={"policy": policy_args(impl, g_checkpoint)})
+            spec = StackSpec(clock="sim", log_dir=logs / impl, extra={"policy": policy_args(impl, g_checkpoint),
+                                                                      "perception": ["--memory"] if MAP_EXPLORER in parse_pairing(impl)[1] else []})
             with Stack(spec) as st:
                 assert st.node is not None
                 results = fly_episodes(st, episodes, max_steps, LatencyMonitor(st.node), bar, impl)
@@ -150,7 +158,9 @@ def write(rows: list[dict], out: Path, flown: dict, g_checkpoint: str = "") -> d
         overall[p] = 100.0 * sum(r["success"] for r in mine) / len(mine)
         lines.append(f"| {p} | **all** | SR {overall[p]:.1f} % over {len(mine)} episodes, CR "
                      f"{100.0 * sum(r['collisions'] for r in mine) / max(moves, 1):.1f} % |" + " |" * (2 * len(houses.EVAL_HOUSES) - 1))
-    lines += ["", CR_DEFINITION, "", f"Seats: AION-e {E_CHECKPOINT}; AION-g {g_path('aion', g_checkpoint)} in the aion pairings "
+    map_seat = f", AION-e with f_map {E_MAP_CHECKPOINT} (perception --memory, placed by the vehicle's odometry)" if any(
+        MAP_EXPLORER in parse_pairing(r["impl"])[1] for r in rows) else ""
+    lines += ["", CR_DEFINITION, "", f"Seats: AION-e {E_CHECKPOINT}{map_seat}; AION-g {g_path('aion', g_checkpoint)} in the aion pairings "
               "(the stack's AION-g: checkpoints/aion-g-dynamic.pt taught the goal seat's task by imitation); a baseline checkpoints/<name>.pt. "
               f"Hand-over: the target detected in {SWITCH_AFTER_DETECTIONS} of any {SWITCH_WINDOW_DECISIONS} consecutive decisions "
               "(agents.dual; not the paper's any two), unless the pairing says otherwise.", ""]
@@ -167,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="goal-reaching policies paired with AION-e, as policy --impl; '+scripted-explorer' seats the scripted explorer "
                          "instead, '+done-gate' masks the goal policy's Done until the detected box is centred, '+paper-handover' hands over on "
                          "any two detections of the episode instead of two in a row, '+range-stop' has the goal policy say Done once the centred "
-                         "detection is within the calibrated range (default %(default)s)")
+                         "detection is within the calibrated range, '+map-explorer' seats the explorer that reads f_map "
+                         f"({E_MAP_CHECKPOINT}, perception --memory) (default %(default)s)")
     ap.add_argument("--g-checkpoint", default="", help=f"AION-g checkpoint for the aion pairings (default {AION_G_STACK}, the stack's; "
                     "another one is named in the pairing's label)")
     ap.add_argument("--episodes", type=int, default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")
@@ -182,9 +193,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     impls = [i for i in args.impls.split(",") if i]
     parsed = {i: parse_pairing(i) for i in impls}
-    if bad := [i for i, (g, mods) in parsed.items() if g not in IMPLS or g == "scripted" or not mods <= set(SUFFIXES)]:
+    if bad := [i for i, (g, mods) in parsed.items() if g not in IMPLS or g == "scripted" or not mods <= set(SUFFIXES)
+               or {SCRIPTED_EXPLORER, MAP_EXPLORER} <= mods]:
         ap.error(f"--impls {bad} unknown; valid: {[i for i in IMPLS if i != 'scripted']}, each optionally with "
-                 f"{' and/or '.join('+' + m for m in SUFFIXES)}")
+                 f"{' and/or '.join('+' + m for m in SUFFIXES)} (one explorer at most)")
     if args.g_checkpoint and not Path(args.g_checkpoint).is_file():
         ap.error(f"--g-checkpoint {args.g_checkpoint!r}: no such file")
     if missing := [i for i in impls if not g_path(i, args.g_checkpoint).is_file()]:

@@ -6,7 +6,8 @@ Forward is 0.8 m/s, Ascend/Descend +-0.15 m/s, turns +-25 deg/s (paper Sec. V);
 each action is held for ``--action-hold-s`` and setpoints stream at 20 Hz.
 It arms and switches to OFFBOARD itself once the stream has run; it hovers
 when the action is stale or missing, and on Done it hovers and reports to the
-simulator's judge. Only actions of the newest live policy instance are
+simulator's judge. It relays the vehicle's local position (LOCAL_POSITION_NED
+with ATTITUDE's yaw) as Odometry. Only actions of the newest live policy instance are
 followed; while a new one takes over the drone hovers.
 
 The same command flies a real PX4 SITL (which sends to udp 14540):
@@ -22,7 +23,7 @@ from typing import Any
 
 import zenoh
 
-from aion_msgs import Action, EpisodeCommand, EpisodeResult, VelocitySetpoint
+from aion_msgs import Action, EpisodeCommand, EpisodeResult, Odometry, VelocitySetpoint
 from aion_msgs import keys as K
 from sim.drone import DONE, action_velocity
 
@@ -70,20 +71,33 @@ class PymavlinkLink:
         self.armed = False
         self.offboard = False
         self.t0_ns = now_ns()
+        self.pose_ned: tuple[float, float, float, float] | None = None
+        """North, east, down (m) of the latest LOCAL_POSITION_NED and the latest ATTITUDE yaw (rad, clockwise from north)."""
+        self.pose_count = 0
+        self._yaw_rad: float | None = None
 
     def poll(self) -> None:
+        position = None
         while True:
             try:
                 msg = self.conn.recv_match(blocking=False)
             except (OSError, ValueError, mavlink.MAVError):
                 msg = None
             if msg is None:
-                return
-            if msg.get_type() == "HEARTBEAT" and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+                break
+            kind = msg.get_type()
+            if kind == "HEARTBEAT" and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
                 self.target = (msg.get_srcSystem(), msg.get_srcComponent())
                 self.heartbeat_ns = now_ns()
                 self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
                 self.offboard = (msg.custom_mode >> 16) & 0xFF == PX4_OFFBOARD
+            elif kind == "LOCAL_POSITION_NED":
+                position = (float(msg.x), float(msg.y), float(msg.z))
+            elif kind == "ATTITUDE":
+                self._yaw_rad = float(msg.yaw)
+        if position is not None and self._yaw_rad is not None:  # PX4 sends both each cycle: pair the newest of each
+            self.pose_ned = (*position, self._yaw_rad)
+            self.pose_count += 1
 
     @property
     def connected(self) -> bool:
@@ -124,6 +138,7 @@ class FlightControl:
         self._last_sp_ns = -(1 << 62)
         self._last_mode_req = -(1 << 62)
         self.episode_control = K.episode_control(cfg.ns)
+        self._pose_count = 0
 
     def _refresh_leader(self) -> None:
         """Follow the newest live policy instance; hover until its first action arrives."""
@@ -166,7 +181,7 @@ class FlightControl:
                 self.done_episodes.add(a.episode_id)
                 self._report_done(a)
         if not fresh and t_ns - self._last_sp_ns < 0.999e9 / self.cfg.setpoint_hz:
-            self.link.poll()  # telemetry is read between setpoints, never ahead of a new action
+            self._read_vehicle()  # telemetry is read between setpoints, never ahead of a new action
             return  # between stream setpoints; a new action goes out at once
         self._last_sp_ns = t_ns
         if self.episode_id in self.finished:
@@ -179,8 +194,17 @@ class FlightControl:
                 header=self.node.header("setpoint"), forward_m_s=ref[0], left_m_s=ref[1], up_m_s=ref[2], yaw_rate_rad_s=ref[3],
                 frame_seq=held.frame_seq, frame_stamp_ns=held.frame_stamp_ns,
             ))
-        self.link.poll()
+        self._read_vehicle()
         self._manage_mode(t_ns)
+
+    def _read_vehicle(self) -> None:
+        """Read the vehicle's messages; relay each new local position as Odometry (perception --memory places f_map by it)."""
+        self.link.poll()
+        if self.link.pose_count == self._pose_count or self.link.pose_ned is None:
+            return
+        self._pose_count = self.link.pose_count
+        n, e, d, yaw = self.link.pose_ned
+        self.node.publish(K.odometry(self.cfg.ns), Odometry(self.node.header("odometry"), n, e, d, yaw))
 
     def _manage_mode(self, t_ns: int) -> None:
         """Arm, then ask for OFFBOARD once the stream has run 1.2 s; again after any failsafe."""

@@ -28,6 +28,10 @@ class MavsdkLink:
         self.offboard = False
         self.connected = False
         self._have_setpoint = False
+        self.pose_ned: tuple[float, float, float, float] | None = None
+        """As PymavlinkLink.pose_ned: north, east, down (m), yaw (rad, clockwise from north)."""
+        self.pose_count = 0
+        self._yaw_rad: float | None = None
         self._busy: set[str] = set()
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, name="mavsdk", daemon=True)
@@ -61,7 +65,7 @@ class MavsdkLink:
         self.telemetry = TelemetryAsync(system)
         self.connected = True
         log.info("MAVSDK found an autopilot on %s", self.url)
-        self._tasks = [asyncio.ensure_future(self._watch_armed()), asyncio.ensure_future(self._watch_mode())]
+        self._tasks = [asyncio.ensure_future(w()) for w in (self._watch_armed, self._watch_mode, self._watch_yaw, self._watch_position)]
 
     async def _watch_armed(self) -> None:
         async for armed in self.telemetry.subscribe_armed():
@@ -70,6 +74,17 @@ class MavsdkLink:
     async def _watch_mode(self) -> None:
         async for mode in self.telemetry.subscribe_flight_mode():
             self.offboard = mode == FlightMode.OFFBOARD
+
+    async def _watch_yaw(self) -> None:
+        async for att in self.telemetry.subscribe_attitude_euler():
+            self._yaw_rad = math.radians(att.yaw_deg)
+
+    async def _watch_position(self) -> None:
+        async for pv in self.telemetry.subscribe_position_velocity_ned():
+            if self._yaw_rad is not None:
+                p = pv.position
+                self.pose_ned = (p.north_m, p.east_m, p.down_m, self._yaw_rad)
+                self.pose_count += 1
 
     def poll(self) -> None:
         """State arrives through MAVSDK's subscriptions; nothing to read here."""

@@ -3,22 +3,29 @@
     python -m services.perception --backend sim
 
 Frames are taken from a latest-value channel, so a slow backend skips frames
-instead of queueing them.
+instead of queueing them. ``--memory`` adds f_map (agents.memory, not in the
+paper) for an explorer that reads it, placed by flight control's Odometry (the
+vehicle's MAVLink local position): each frame waits for the first odometry
+received at or after its capture.
 """
 
 from __future__ import annotations
 
 import logging
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from agents.features import DepthGeometry
+from agents.memory import LAYERS, MAP_CELLS, EgoMap
 from agents.perception import BACKENDS, DetectorNoise, FeatureExtractor, make_backend
 from agents.text import TextEncoder
-from aion_msgs import Features, RgbdFrame
+from aion_msgs import Features, Odometry, RgbdFrame
 from aion_msgs import keys as K
 from sim import catalog
+from sim.drone import ACTION_HOLD_S
+from sim.metrics import RayCaster
 
 from .common import Node, ServiceConfig, run_main
 
@@ -37,11 +44,20 @@ class PerceptionConfig(ServiceConfig):
     """False detections per frame (sim backend)."""
     rgb_size: int = 64
     """Side of the RGB thumbnail sent on for an f_rgb encoder (0: none)."""
+    memory: bool = False
+    """Add f_map (agents.memory, not in the paper), placed by flight control's Odometry, for an explorer that reads it
+    (checkpoints/ablations/aion-e-egocentric-map.pt)."""
+    map_every_s: float = ACTION_HOLD_S
+    """f_map takes in a frame captured at least this long after the last one it took, one view per decision as in training."""
+    odometry_wait_s: float = 0.25
+    """How long a frame waits for odometry received after its capture before the newest older one places it."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.backend not in BACKENDS:
             raise ValueError(f"backend {self.backend!r} unknown; valid: {sorted(BACKENDS)}")
+        if self.map_every_s < 0 or self.odometry_wait_s < 0:
+            raise ValueError(f"map_every_s={self.map_every_s} and odometry_wait_s={self.odometry_wait_s} must be >= 0")
 
 
 def class_lut(instance_classes: dict[int, str]) -> np.ndarray:
@@ -59,6 +75,35 @@ def class_map(frame: RgbdFrame, lut: np.ndarray | None = None) -> np.ndarray:
     return lut[np.clip(frame.instance_seg + 1, 0, len(lut) - 1)]
 
 
+def odometry_pose(o: Odometry, altitude_m: float) -> tuple[np.ndarray, float]:
+    """LOCAL_NED (north, east, yaw clockwise) -> the z-up frame f_map is drawn in (x north, y west, yaw
+    counter-clockwise), with the frame's altitude as height: the simulator's world frame up to a shift."""
+    return np.array([o.north_m, -o.east_m, altitude_m]), -o.yaw_rad
+
+
+MAP_JITTER_NS = 20_000_000
+"""A frame captured this much less than map_every_s after the map's last one still counts (as the policy's hold)."""
+
+
+class OdometryMap:
+    """f_map in the stack: agents.memory.EgoMap placed by the vehicle's odometry, one view per map_every_s."""
+
+    def __init__(self, geo: DepthGeometry, every_s: float) -> None:
+        self.map = EgoMap(RayCaster(geo))
+        self.every_ns = int(every_s * 1e9)
+        self.last_ns = -(1 << 62)
+
+    def reset(self, position_m: np.ndarray) -> None:
+        self.map.reset(position_m)
+        self.last_ns = -(1 << 62)
+
+    def __call__(self, stamp_ns: int, position_m: np.ndarray, yaw_rad: float, depth_m: np.ndarray) -> np.ndarray:
+        if stamp_ns >= self.last_ns + self.every_ns - MAP_JITTER_NS:
+            self.map.update(position_m, yaw_rad, depth_m)
+            self.last_ns = stamp_ns
+        return self.map.egocentric(position_m, yaw_rad)
+
+
 class PerceptionService:
     def __init__(self, cfg: PerceptionConfig, node: Node) -> None:
         self.cfg = cfg
@@ -69,6 +114,12 @@ class PerceptionService:
         self._geo_key: tuple | None = None
         self.episode_id = -1
         self._lut: np.ndarray | None = None
+        self.odometry = node.subscribe(K.odometry(cfg.ns), Odometry, latest=False) if cfg.memory else None
+        self._poses: deque[Odometry] = deque(maxlen=256)
+        self._map: OdometryMap | None = None
+        self._waiting: RgbdFrame | None = None
+        self._waiting_since_ns = 0
+        self._map_episode = -1
 
     def _extractor_for(self, frame: RgbdFrame) -> FeatureExtractor:
         i = frame.intrinsics
@@ -79,11 +130,50 @@ class PerceptionService:
             if self.cfg.backend == "sim":
                 kwargs["noise"] = DetectorNoise(self.cfg.miss_rate, self.cfg.box_jitter, self.cfg.false_positive_rate)
             self.extractor = FeatureExtractor(geo, make_backend(self.cfg.backend, **kwargs), self.encoder, self.cfg.rgb_size, objects=True)
+            self._map = OdometryMap(geo, self.cfg.map_every_s) if self.cfg.memory else None
             self._geo_key = key
-            self.episode_id = -1
+            self.episode_id = self._map_episode = -1
         return self.extractor
 
-    def handle(self, frame: RgbdFrame) -> Features | None:
+    def step(self) -> Features | None:
+        """The features of the newest frame; with --memory, once the odometry that places it has come."""
+        frame = self.frames.latest_msg()
+        if frame is not None:
+            self.node.tick("frames_in")
+            if self._waiting is not None:
+                self.node.counters["frames_unplaced"] += 1  # a newer frame came before odometry for this one
+            self._waiting, self._waiting_since_ns = frame, self.node.now_ns()
+        if self._waiting is None:
+            return None
+        odom = None
+        if self.odometry is not None:
+            self._poses.extend(self.odometry.poll())
+            odom = self._odometry_for(self._waiting.header.stamp_ns)
+            if odom is None and self.node.now_ns() - self._waiting_since_ns < self.cfg.odometry_wait_s * 1e9:
+                return None
+        frame, self._waiting = self._waiting, None
+        return self.handle(frame, odom)
+
+    def _odometry_for(self, stamp_ns: int) -> Odometry | None:
+        """The first odometry received at or after the capture: never one from before an episode's start teleport."""
+        return next((o for o in self._poses if o.header.stamp_ns >= stamp_ns), None)
+
+    def _f_map(self, frame: RgbdFrame, odom: Odometry | None) -> np.ndarray:
+        assert self._map is not None
+        if odom is None:
+            odom = self._poses[-1] if self._poses else None
+            self.node.counters["frames_odometry_late" if odom else "frames_without_odometry"] += 1
+            if odom is None:
+                if self.node.counters["frames_without_odometry"] == 1:
+                    log.warning("no Odometry on %s yet: f_map stays empty (is flight control up?)", K.odometry(self.cfg.ns))
+                return np.zeros((len(LAYERS), MAP_CELLS, MAP_CELLS), np.uint8)
+        position_m, yaw_rad = odometry_pose(odom, frame.altitude_m)
+        if frame.episode_id != self._map_episode:
+            self._map.reset(position_m)
+            self._map_episode = frame.episode_id
+        return self._map(frame.header.stamp_ns, position_m, yaw_rad, frame.depth_m)
+
+    def handle(self, frame: RgbdFrame, odom: Odometry | None = None) -> Features | None:
         ex = self._extractor_for(frame)
         if frame.episode_id != self.episode_id:
             try:
@@ -100,20 +190,16 @@ class PerceptionService:
             frame_stamp_ns=frame.header.stamp_ns, target_class=frame.target_class, f_dist=f["f_dist"], f_roi=f["f_roi"],
             f_bbox=f["f_bbox"], f_semantic=f["f_semantic"], target_detected=bool(f["detected"][0] > 0),
             detection_count=ex.detection_count, altitude_m=frame.altitude_m, target_range_m=float(f["target_range_m"][0]),
-            rgb=f.get("rgb"), f_objects=f["f_objects"],
+            rgb=f.get("rgb"), f_objects=f["f_objects"], f_map=self._f_map(frame, odom) if self._map is not None else None,
         )
 
 
 def main(cfg: PerceptionConfig) -> None:
     with Node("perception", cfg) as node:
         svc = PerceptionService(cfg, node)
-        log.info("perception up: backend %s", cfg.backend)
+        log.info("perception up: backend %s%s", cfg.backend, ", f_map from odometry" if cfg.memory else "")
         for _ in node.run(0.002):
-            frame = svc.frames.latest_msg()
-            if frame is None:
-                continue
-            node.tick("frames_in")
-            out = svc.handle(frame)
+            out = svc.step()
             if out is not None:
                 node.publish(K.features(cfg.ns), out)
 

@@ -24,6 +24,7 @@ import numpy as np
 
 from agents.baselines import ARCHS
 from agents.dual import SWITCH_AFTER_DETECTIONS, SWITCH_WINDOW_DECISIONS, DualPolicy
+from agents.memory import reads_map
 from agents.scripted import ScriptedPolicy
 from agents.text import TextEncoder
 from aion_msgs import Action, EpisodeResult, Features
@@ -62,7 +63,8 @@ class PolicyConfig(ServiceConfig):
     g_checkpoint: str = ""
     """Goal-reaching checkpoint (default checkpoints/aion-g-seat.pt for aion, checkpoints/<impl>.pt for a baseline)."""
     e_checkpoint: str = "checkpoints/aion-e.pt"
-    """AION-e checkpoint; '' (or a missing file: the log says so) puts the scripted explorer in its seat."""
+    """AION-e checkpoint; '' (or a missing file: the log says so) puts the scripted explorer in its seat. One that reads
+    f_map (checkpoints/ablations/aion-e-egocentric-map.pt) needs perception --memory."""
     switch_window: int = SWITCH_WINDOW_DECISIONS
     """Hand over to the goal seat when the target was detected in two of this many consecutive decisions;
     0 = two anywhere in the episode, the paper's rule (agents.dual)."""
@@ -118,6 +120,8 @@ def obs_of(f: Features, target_embedding: np.ndarray) -> dict[str, np.ndarray]:
         obs["rgb"] = f.rgb
     if f.f_objects is not None:
         obs["f_objects"] = f.f_objects
+    if f.f_map is not None:
+        obs["f_map"] = f.f_map
     return obs
 
 
@@ -138,9 +142,17 @@ class PolicyService:
         self.rate_gap_ns = int(1e9 / cfg.inference_hz) if cfg.inference_hz > 0 else 0
         self.hold_ns = int(1e9 * cfg.action_hold_s)
         self.last_frame_ns = -(1 << 62)
+        self.needs_map = reads_map(self.policy.explore)
+        if self.needs_map:
+            log.info("the explorer reads f_map: perception must run with --memory")
 
     def step(self) -> Action | None:
         f = self.features.latest_msg()
+        if f is not None and self.needs_map and f.f_map is None:
+            self.node.counters["features_without_map"] += 1
+            if self.node.counters["features_without_map"] == 1:
+                log.warning("dropping Features without f_map: the explorer reads it (start perception with --memory)")
+            f = None
         if f is not None:
             self._pending = f
         for r in self.results.poll():

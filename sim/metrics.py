@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -68,11 +69,30 @@ def summarize(records: Sequence[EpisodeRecord]) -> dict[str, float]:
     return out
 
 
+class Pinhole(Protocol):
+    """What a ray caster needs of a camera: sim.world.CameraConfig, or agents.features.DepthGeometry from a frame's intrinsics."""
+
+    @property
+    def width_px(self) -> int: ...
+    @property
+    def height_px(self) -> int: ...
+    @property
+    def fx_px(self) -> float: ...
+    @property
+    def fy_px(self) -> float: ...
+    @property
+    def cx_px(self) -> float: ...
+    @property
+    def cy_px(self) -> float: ...
+    @property
+    def pitch_rad(self) -> float: ...
+
+
 class RayCaster:
     """Camera rays of a subsampled pixel grid, cast from a pose over the floor plan: what the camera saw
     from above, for the coverage map FCR counts and for a drone's own memory map (agents.memory)."""
 
-    def __init__(self, camera: CameraConfig, stride_u: int = 4, stride_v: int = 8, step_m: float = STEP_M / 2) -> None:
+    def __init__(self, camera: Pinhole, stride_u: int = 4, stride_v: int = 8, step_m: float = STEP_M / 2) -> None:
         us = np.arange(stride_u // 2, camera.width_px, stride_u)
         vs = np.arange(stride_v // 2, camera.height_px, stride_v)
         self._uv = np.stack(np.meshgrid(us, vs), axis=-1).reshape(-1, 2)

@@ -125,3 +125,36 @@ def test_odometry_drifts_with_the_path_reproducibly():
     assert np.mean(drifted[150:]) > np.mean(drifted[:50]) > 0  # dead reckoning: the error grows along the path
     with pytest.raises(ValueError, match="drift"):
         Odometry(-0.1)
+
+
+def test_the_stacks_map_from_odometry_is_the_in_process_map():
+    """perception --memory places f_map by LOCAL_NED odometry; for the same views it must draw the wrapper's map."""
+    from agents.features import DepthGeometry
+    from agents.wrappers import AionFeatures
+    from aion_msgs import Header, Odometry
+    from services.perception import OdometryMap, odometry_pose
+    from sim.drone import FORWARD, TURN_LEFT, TURN_RIGHT
+    from sim.envs import EnvConfig, ExplorationEnv
+
+    env = AionFeatures(ExplorationEnv(EnvConfig(scene_ids=("house_11",), max_steps=30, geodesics=False)), memory=True)
+    cam = env.unwrapped.config.camera
+    stack_map = OdometryMap(DepthGeometry(cam.width_px, cam.height_px, cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px, cam.pitch_rad), 0.5)
+    obs, info = env.reset(seed=5, options={"target_class": "Toaster"})
+    actions = [TURN_LEFT] * 3 + [FORWARD] * 3 + [TURN_RIGHT] * 5 + [FORWARD] * 4
+    for k in range(len(actions) + 1):
+        x, y, z, yaw = info["pose"]
+        odom = Odometry(Header(seq=k, stamp_ns=k, source="flight_control-1"), x, -y, -z, -yaw)  # as Px4Vehicle.ned_state sends it
+        position_m, yaw_rad = odometry_pose(odom, z)
+        if k == 0:
+            stack_map.reset(position_m)
+        depth = env.unwrapped.world.render(np.array([x, y, z]), yaw)[1]
+        ours = stack_map(k * 500_000_000, position_m, yaw_rad, depth)  # one view per 0.5 s hold
+        assert np.array_equal(ours, obs["f_map"]), f"step {k}"
+        if k < len(actions):
+            obs, _, _, _, info = env.step(actions[k])
+    assert obs["f_map"][0].sum() > 100
+    # frames 0.1 s apart: only those a hold after the last one taken are drawn in; the window still follows the pose
+    before = stack_map.map.grid.copy()
+    stack_map(len(actions) * 500_000_000 + 100_000_000, position_m, yaw_rad, np.full_like(depth, 0.5))
+    assert np.array_equal(stack_map.map.grid, before)
+    env.close()

@@ -18,6 +18,7 @@ from aion_msgs import (
     Header,
     Health,
     MessageError,
+    Odometry,
     Pose,
     RgbdFrame,
     Telemetry,
@@ -61,6 +62,7 @@ def samples():
         altitude_m=1.2,
         target_range_m=1.4,
         f_objects=np.tile(np.array([[1.0, 0.5, 0.4, 0.02]], np.float32), (65, 1)),
+        f_map=np.eye(48, dtype=np.uint8)[None].repeat(3, axis=0),
     )
     return [
         hdr(),
@@ -71,6 +73,7 @@ def samples():
         Action(header=hdr(), episode_id=1, action=2, policy="scripted", frame_seq=3, frame_stamp_ns=5),
         VelocitySetpoint(header=hdr(), forward_m_s=0.8, left_m_s=0.0, up_m_s=0.0, yaw_rate_rad_s=0.1, frame_seq=3, frame_stamp_ns=5),
         Telemetry(hdr(), 1.0, 2.0, -1.2, 0.1, 0.0, 0.0, 0.3, 1.2, True, "OFFBOARD", 0),
+        Odometry(hdr(), 1.0, -2.0, -1.2, 0.3),
         EpisodeCommand(header=hdr(), command="reset", scene_id="Beechwood", target_class="Laptop", seed=4),
         EpisodeResult(hdr(), 1, "Beechwood", "Laptop", 4, True, 10, 8, 1, 3.2, 2.9, 0.5, "done"),
         Health(hdr(), "policy", "policy-1", {"actions_out": 2.7}, {"decode_errors/aion/perception/features": 3}),
@@ -196,3 +199,13 @@ def test_object_states_must_be_rows_of_four_finite_values():
         dataclasses.replace(good, f_objects=np.zeros((65, 3), np.float32))
     with pytest.raises(MessageError, match="f_objects"):
         dataclasses.replace(good, f_objects=np.full((65, 4), np.nan, np.float32))
+
+
+def test_map_must_be_three_uint8_layers_and_odometry_finite():
+    good = next(m for m in samples() if isinstance(m, Features))
+    with pytest.raises(MessageError, match="f_map.*shape"):
+        dataclasses.replace(good, f_map=np.zeros((2, 48, 48), np.uint8))
+    with pytest.raises(MessageError, match="f_map.*dtype float32"):
+        dataclasses.replace(good, f_map=np.zeros((3, 48, 48), np.float32))
+    with pytest.raises(MessageError, match="Odometry.yaw_rad.*not finite"):
+        Odometry(hdr(), 1.0, 2.0, -1.0, float("inf"))

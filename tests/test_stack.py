@@ -177,3 +177,37 @@ def test_lockstep_same_seed_same_latency_same_episode(tmp_path):
     # each action answers a frame captured a whole 0.5 s hold after the last one's: the 2.7 Hz cap alone would allow 0.37 s
     gaps_s = np.diff(stamps_ns) / 1e9
     assert len(gaps_s) >= 10 and gaps_s.min() >= 0.5 - 1e-6, gaps_s
+
+
+def test_map_explorer_flies_on_the_vehicles_odometry(tmp_path):
+    """perception --memory places f_map by flight control's Odometry (the vehicle's MAVLink local position), and the
+    explorer that reads it flies; malformed odometry is dropped."""
+    from aion_msgs import Features, Odometry
+    from services.dual_eval import E_MAP_CHECKPOINT
+
+    spec = StackSpec(clock="sim", log_dir=tmp_path / "logs", extra={
+        "perception": ["--memory"], "policy": ["--impl", "aion", "--e-checkpoint", str(E_MAP_CHECKPOINT)]})
+    with Stack(spec) as st:
+        ns = st.spec.ns
+        waiter = st.results()
+        inboxes = {k: st.node.subscribe(key, cls, latest=False) for k, key, cls in (
+            ("features", K.features(ns), Features), ("odometry", K.odometry(ns), Odometry),
+            ("telemetry", K.telemetry(ns), Telemetry), ("actions", K.actions(ns), Action))}
+        for _ in range(20):
+            raw_put(st.node, K.odometry(ns), b"\x81\xa5_type\xa8Odometry")  # a map without its fields
+        ack = st.command(EpisodeCommand(header=st.node.header("c"), command="reset", scene_id=SCENE, target_class="Toaster", seed=2, max_steps=16))
+        res = waiter.wait(ack.episode_id, 120)
+        got = {k: [m for m in box.poll() if getattr(m, "episode_id", ack.episode_id) == ack.episode_id] for k, box in inboxes.items()}
+        h = _health(st, "perception", 1.5)
+    assert res.reason == "timeout"
+    maps = [f.f_map for f in got["features"]]
+    assert maps and all(m is not None and m.shape == (3, 48, 48) for m in maps)
+    assert maps[-1][0].sum() > maps[0][0].sum() > 0  # seen floor grows as the explorer flies
+    assert len(got["actions"]) >= 12 and {a.policy for a in got["actions"]} == {"aion-e"}  # no Toaster here: it explores throughout
+    assert h is not None and h.counters.get(f"decode_errors/{K.odometry(ns)}", 0) > 0
+    assert not h.counters.get("frames_without_odometry") and not h.counters.get("frames_odometry_late")
+    # the odometry that places each frame is the pose the sim sent with it: at most a tick or two of flight apart
+    odo = sorted(got["odometry"], key=lambda o: o.header.stamp_ns)
+    for t in got["telemetry"][1:]:
+        o = next(o for o in odo if o.header.stamp_ns >= t.header.stamp_ns)
+        assert np.hypot(o.north_m - t.north_m, o.east_m - t.east_m) < 0.1 and abs(o.yaw_rad - t.yaw_rad) < 0.06

@@ -10,6 +10,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
+from aion_msgs import Header, Odometry  # noqa: E402
 from services.vehicle import PX4_MAIN_OFFBOARD, Px4Vehicle, decode_custom_mode  # noqa: E402
 from sim.drone import DynamicMotion  # noqa: E402
 from sim.world import World  # noqa: E402
@@ -166,3 +167,35 @@ def test_mavsdk_arms_starts_offboard_and_moves_forward(rig):
     assert vehicle.armed and vehicle.mode_name == "OFFBOARD"
     assert moved > 0.8, moved
     assert vehicle.stats.setpoints > 20
+
+
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+def test_flight_control_links_read_the_vehicles_local_position(rig, backend):
+    """The odometry flight control relays (perception --memory places f_map by it) is the vehicle's pose, in our frame again."""
+    from services.flight_control import PymavlinkLink
+    from services.perception import odometry_pose
+
+    world, motion, vehicle, gcs = rig
+    gcs.close()  # the link listens on the offboard port instead
+    port = vehicle.conn.destination_addr[1]
+    motion.reset(np.array([2.5, 3.5, 1.1]), 2.2)  # yaw past 90 degrees: a sign or axis slip shows
+    if backend == "mavsdk":
+        from services.mavsdk_link import MavsdkLink
+
+        link = MavsdkLink(f"udpin://127.0.0.1:{port}")
+    else:
+        link = PymavlinkLink(f"udpin://127.0.0.1:{port}")
+    t, t_end = 0.0, time.monotonic() + 20.0
+    try:
+        while link.pose_count < 3 and time.monotonic() < t_end:
+            vehicle.tick(t)
+            t += 0.02
+            time.sleep(0.01)
+            link.poll()
+        assert link.pose_count >= 3 and link.pose_ned is not None
+        n, e, d, yaw_ned = link.pose_ned
+        assert (n, e, d, yaw_ned) == pytest.approx(vehicle.ned_state()[:3] + vehicle.ned_state()[6:], abs=1e-4)
+        position_m, yaw_rad = odometry_pose(Odometry(Header(seq=0, stamp_ns=0, source="t"), n, e, d, yaw_ned), 1.1)
+        assert position_m == pytest.approx(motion.position_m, abs=1e-4) and yaw_rad == pytest.approx(2.2, abs=1e-4)
+    finally:
+        link.close()
