@@ -30,7 +30,7 @@ from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION
 
 from .monitor import LatencyMonitor
-from .policy import AION_G_STACK, IMPLS, default_g_checkpoint
+from .policy import AION_G_STACK, E_MAP_CHECKPOINT, IMPLS, default_g_checkpoint
 from .stack import Stack, StackSpec
 from .sweep import fly_episodes
 
@@ -57,7 +57,6 @@ RANGE_STOP = "range-stop"
 MAP_EXPLORER = "map-explorer"
 """Pairing suffix: the explorer that reads f_map (E_MAP_CHECKPOINT) in AION-e's seat, perception --memory placing the map
 by the vehicle's odometry."""
-E_MAP_CHECKPOINT = Path("checkpoints/ablations/aion-e-egocentric-map.pt")
 SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER, RANGE_STOP, MAP_EXPLORER)
 
 
@@ -88,7 +87,7 @@ def label(pairing: str, g_checkpoint: str = "") -> str:
 def policy_args(pairing: str, g_checkpoint: str = "") -> list[str]:
     impl, mods = parse_pairing(pairing)
     return ["--impl", impl, *(["--e-checkpoint", ""] if SCRIPTED_EXPLORER in mods else []),
-            *(["--e-checkpoint", str(E_MAP_CHECKPOINT)] if MAP_EXPLORER in mods else []),
+            *(["--e-checkpoint", E_MAP_CHECKPOINT] if MAP_EXPLORER in mods else []),
             *(["--done-gate"] if DONE_GATE in mods else []),
             *(["--switch-window", "0"] if PAPER_HANDOVER in mods else []),
             *(["--range-stop-m", str(RANGE_STOP_M)] if RANGE_STOP in mods else []),

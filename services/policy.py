@@ -42,6 +42,9 @@ AION_G_STACK = "checkpoints/aion-g-seat.pt"
 checkpoints/aion-g-dynamic.pt (A3C in the dynamic mode from checkpoints/aion-g.pt, Table 2's) taught that task by
 DAgger of the geodesic oracle (agents.imitate --policy g; README, "AION-g in the dynamic mode")."""
 
+E_MAP_CHECKPOINT = "checkpoints/ablations/aion-e-egocentric-map.pt"
+"""The explorer that reads f_map (agents.memory; README, AION-e): it needs perception --memory."""
+
 
 def resolve_impl(impl: str) -> str:
     """auto: the trained AION policies when the stack's AION-g ships, else the scripted pilot."""
@@ -64,7 +67,7 @@ class PolicyConfig(ServiceConfig):
     """Goal-reaching checkpoint (default checkpoints/aion-g-seat.pt for aion, checkpoints/<impl>.pt for a baseline)."""
     e_checkpoint: str = "checkpoints/aion-e.pt"
     """AION-e checkpoint; '' (or a missing file: the log says so) puts the scripted explorer in its seat. One that reads
-    f_map (checkpoints/ablations/aion-e-egocentric-map.pt) needs perception --memory."""
+    f_map (E_MAP_CHECKPOINT) needs perception --memory."""
     switch_window: int = SWITCH_WINDOW_DECISIONS
     """Hand over to the goal seat when the target was detected in two of this many consecutive decisions;
     0 = two anywhere in the episode, the paper's rule (agents.dual)."""

@@ -1,6 +1,6 @@
 """Start the four services, fly a few dual-policy episodes, print the metrics, stop everything.
 
-    python -m services.run_stack [--episodes 3] [--scene Beechwood] [--max-steps 80]
+    python -m services.run_stack [--episodes 3] [--scene Beechwood] [--max-steps 80] [--map-explorer]
 
 Episodes run in a held-out house with unseen targets (18/4 split) in the
 dynamic mode, through real Zenoh sessions between real processes and real
@@ -20,13 +20,14 @@ import numpy as np
 from tqdm import tqdm
 
 from agents.baselines import ARCHS, LABELS
+from agents.files import write_text
 from sim import catalog, houses
 from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
 
 from .common import free_port
 from .monitor import LatencyMonitor
-from .policy import AION_G_STACK, default_g_checkpoint, resolve_impl
+from .policy import AION_G_STACK, E_MAP_CHECKPOINT, default_g_checkpoint, resolve_impl
 from .stack import Stack, StackSpec
 
 DEFAULT_ZENOH_PORT = 7447
@@ -65,6 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--impl", default="auto", choices=["auto", "aion", "scripted", *ARCHS],
                     help="policies: aion (shipped checkpoints), scripted, a baseline (checkpoints/<name>.pt reaches the goal after AION-e), "
                          f"or auto = aion when {AION_G_STACK} exists (default %(default)s)")
+    ap.add_argument("--map-explorer", action="store_true",
+                    help=f"seat the explorer that reads f_map ({E_MAP_CHECKPOINT}, not in the paper); perception builds the map "
+                         "from flight control's odometry (perception --memory); with --impl aion or a baseline")
     ap.add_argument("--out", type=Path, default=Path("runs/stack"), help="logs, latency JSON/CSV and results (default %(default)s)")
     ap.add_argument("--ns", default="aion", help="Zenoh key namespace (default %(default)s)")
     args = ap.parse_args(argv)
@@ -76,10 +80,14 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         ap.error(str(e))
     impl = resolve_impl(args.impl)
+    if args.map_explorer and impl == "scripted":
+        ap.error("--map-explorer seats a trained explorer: use it with --impl aion or a baseline")
+    explorer = ["--e-checkpoint", E_MAP_CHECKPOINT] if args.map_explorer else []
     spec = StackSpec(
         ns=args.ns,
         zenoh_port=DEFAULT_ZENOH_PORT if _port_free(DEFAULT_ZENOH_PORT) else free_port(),
-        extra={"policy": ["--inference-hz", str(args.inference_hz), "--impl", impl], "flight_control": ["--backend", args.flight_backend]},
+        extra={"policy": ["--inference-hz", str(args.inference_hz), "--impl", impl, *explorer], "flight_control": ["--backend", args.flight_backend],
+               "perception": ["--memory"] if args.map_explorer else []},
         log_dir=args.out / "logs",
     )
     print(f"starting sim, perception, policy, flight_control (logs in {spec.log_dir}) ...", flush=True)
@@ -111,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
         js, cs = mon.write(args.out)
     s = summarize(records)
     goal = f"{'AION-g' if impl == 'aion' else LABELS.get(impl, impl)} from {default_g_checkpoint(impl)}"
-    who = "scripted pilot (no learned policy)" if impl == "scripted" else f"{goal} (AION-e from checkpoints/aion-e.pt, else the scripted explorer)"
+    seat = f"AION-e with f_map from {E_MAP_CHECKPOINT}" if args.map_explorer else "AION-e from checkpoints/aion-e.pt, else the scripted explorer"
+    who = "scripted pilot (no learned policy)" if impl == "scripted" else f"{goal} ({seat})"
     print(f"\n{len(records)} episodes in {args.scene} (held-out), unseen targets, dual policy: {who}")
     print(f"  SR {s['sr']:.1f} %  SPL {s['spl']:.1f} %  CR {s['cr']:.1f} %  FCR {s.get('fcr', float('nan')):.1f} %")
     print(f"  decision rate {rate:.2f} Hz (cap {args.inference_hz} Hz, and one decision per 0.5 s action hold)")
@@ -119,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         h = lat[hop]
         print(f"  latency {hop:18s} p50 {h['p50']:7.1f}  p90 {h['p90']:7.1f}  p99 {h['p99']:7.1f}  max {h['max']:7.1f} ms  (n={h['n']})")
     print(f"  {CR_DEFINITION}\n  {SPL_DEFINITION}\n  {FCR_DEFINITION}")
-    (args.out / "episodes.json").write_text(json.dumps({"summary": s, "episodes": rows, "latency": lat, "inference_hz": rate}, indent=2))
+    write_text(args.out / "episodes.json", json.dumps({"summary": s, "episodes": rows, "latency": lat, "inference_hz": rate}, indent=2))
     print(f"  wrote {js}, {cs}, {args.out / 'episodes.json'}")
     return 0
 

@@ -150,6 +150,11 @@ def test_dual_eval_seats_another_aion_g(tmp_path):
     assert label("aion+paper-handover").endswith("& AION-g, hand-over on any 2 detections")
     out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--g-checkpoint", str(tmp_path / "nope.pt")], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "--g-checkpoint" in out.stderr and "no such file" in out.stderr
+    assert policy_args("aion+map-explorer")[:4] == ["--impl", "aion", "--e-checkpoint", "checkpoints/ablations/aion-e-egocentric-map.pt"]
+    assert label("aion+map-explorer").startswith("AION-e with f_map &")
+    out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--impls", "aion+map-explorer+scripted-explorer"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "one explorer at most" in out.stderr
 
 
 def test_stack_flies_the_dynamic_mode_aion_g():

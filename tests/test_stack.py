@@ -183,7 +183,7 @@ def test_map_explorer_flies_on_the_vehicles_odometry(tmp_path):
     """perception --memory places f_map by flight control's Odometry (the vehicle's MAVLink local position), and the
     explorer that reads it flies; malformed odometry is dropped."""
     from aion_msgs import Features, Odometry
-    from services.dual_eval import E_MAP_CHECKPOINT
+    from services.policy import E_MAP_CHECKPOINT
 
     spec = StackSpec(clock="sim", log_dir=tmp_path / "logs", extra={
         "perception": ["--memory"], "policy": ["--impl", "aion", "--e-checkpoint", str(E_MAP_CHECKPOINT)]})
