@@ -158,3 +158,47 @@ def test_the_stacks_map_from_odometry_is_the_in_process_map():
     stack_map(len(actions) * 500_000_000 + 100_000_000, position_m, yaw_rad, np.full_like(depth, 0.5))
     assert np.array_equal(stack_map.map.grid, before)
     env.close()
+
+
+def test_perception_places_each_frame_by_odometry_received_after_its_capture():
+    """perception --memory: a frame waits for odometry newer than its capture; only past odometry_wait_s does an older
+    one place it (counted), and with none at all the map stays empty (counted); it never dies for want of odometry."""
+    import time
+
+    from aion_msgs import CameraIntrinsics, Header, Odometry, RgbdFrame
+    from aion_msgs import keys as K
+    from services.common import Node, free_port
+    from services.perception import PerceptionConfig, PerceptionService
+    from sim.world import World
+    from tests.helpers import empty_room
+
+    wait_s = 1.5
+    cfg = PerceptionConfig(memory=True, connect="", listen=f"tcp/127.0.0.1:{free_port()}", ns="maptest", odometry_wait_s=wait_s)
+    world = World(empty_room(5.0, 4.0))
+    cam = world.camera
+    with Node("perception", cfg) as node:
+        svc = PerceptionService(cfg, node)
+
+        def features_of_a_frame(seq: int, odometry_after: bool = False):
+            rgb, depth, inst = world.render(np.array([2.0, 2.0, 1.0]), 0.0)
+            node.publish(K.frames(cfg.ns), RgbdFrame(
+                header=Header(seq=seq, stamp_ns=node.now_ns(), source="sim-1"), episode_id=1, rgb=rgb, depth_m=depth, instance_seg=inst,
+                instance_classes=world.instance_class, intrinsics=CameraIntrinsics(cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px, cam.width_px, cam.height_px),
+                camera_pitch_rad=cam.pitch_rad, altitude_m=1.0, target_class="Laptop"), large=True)
+            if odometry_after:
+                node.publish(K.odometry(cfg.ns), Odometry(node.header("odometry"), 2.0, -2.0, -1.0, 0.0))
+            t0 = time.monotonic()
+            while (out := svc.step()) is None and time.monotonic() - t0 < 10:
+                time.sleep(0.005)
+            assert out is not None and out.f_map is not None
+            return out.f_map, time.monotonic() - t0
+
+        f_map, waited_s = features_of_a_frame(0)
+        assert not f_map.any() and waited_s >= wait_s and node.counters["frames_without_odometry"] == 1
+        node.publish(K.odometry(cfg.ns), Odometry(node.header("odometry"), 2.0, -2.0, -1.0, 0.0))
+        time.sleep(0.1)
+        f_map, waited_s = features_of_a_frame(1)  # the only odometry predates the capture
+        assert f_map[0].any() and waited_s >= wait_s and node.counters["frames_odometry_late"] == 1
+        f_map, _ = features_of_a_frame(2, odometry_after=True)
+        assert f_map[0].any() and node.counters["frames_odometry_late"] == 1 and node.counters["frames_without_odometry"] == 1
+    world.close()
