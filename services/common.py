@@ -41,6 +41,11 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 find each other through it (gossip) with multicast scouting off. Loopback only."""
 
 
+FRAME_JITTER_NS = 20_000_000
+"""A frame captured this much less than one hold after the last one taken still counts as a hold later: the policy's
+decisions and perception's f_map views pick the same frames."""
+
+
 def now_ns() -> int:
     """The stack clock: wall time in ns, comparable across processes on one host."""
     return time.time_ns()

@@ -27,7 +27,7 @@ from sim import catalog
 from sim.drone import ACTION_HOLD_S
 from sim.metrics import RayCaster
 
-from .common import Node, ServiceConfig, run_main
+from .common import FRAME_JITTER_NS, Node, ServiceConfig, run_main
 
 log = logging.getLogger("aion.perception")
 
@@ -81,10 +81,6 @@ def odometry_pose(o: Odometry, altitude_m: float) -> tuple[np.ndarray, float]:
     return np.array([o.north_m, -o.east_m, altitude_m]), -o.yaw_rad
 
 
-MAP_JITTER_NS = 20_000_000
-"""A frame captured this much less than map_every_s after the map's last one still counts (as the policy's hold)."""
-
-
 class OdometryMap:
     """f_map in the stack: agents.memory.EgoMap placed by the vehicle's odometry, one view per map_every_s."""
 
@@ -98,7 +94,7 @@ class OdometryMap:
         self.last_ns = -(1 << 62)
 
     def __call__(self, stamp_ns: int, position_m: np.ndarray, yaw_rad: float, depth_m: np.ndarray) -> np.ndarray:
-        if stamp_ns >= self.last_ns + self.every_ns - MAP_JITTER_NS:
+        if stamp_ns >= self.last_ns + self.every_ns - FRAME_JITTER_NS:
             self.map.update(position_m, yaw_rad, depth_m)
             self.last_ns = stamp_ns
         return self.map.egocentric(position_m, yaw_rad)

@@ -31,12 +31,10 @@ from aion_msgs import Action, EpisodeResult, Features
 from aion_msgs import keys as K
 from sim.drone import ACTION_HOLD_S
 
-from .common import Node, ServiceConfig, run_main
+from .common import FRAME_JITTER_NS, Node, ServiceConfig, run_main
 
 log = logging.getLogger("aion.policy")
 IMPLS = ("scripted", "aion", *ARCHS)
-FRAME_JITTER_NS = 20_000_000
-"""A frame captured this much less than one hold after the last decided one still counts as a hold later."""
 AION_G_STACK = "checkpoints/aion-g-seat.pt"
 """The stack flies the dynamic mode and hands the goal seat a target first seen 2-8 m away, so its AION-g is
 checkpoints/aion-g-dynamic.pt (A3C in the dynamic mode from checkpoints/aion-g.pt, Table 2's) taught that task by
