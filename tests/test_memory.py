@@ -202,3 +202,34 @@ def test_perception_places_each_frame_by_odometry_received_after_its_capture():
         f_map, _ = features_of_a_frame(2, odometry_after=True)
         assert f_map[0].any() and node.counters["frames_odometry_late"] == 1 and node.counters["frames_without_odometry"] == 1
     world.close()
+
+
+def test_policy_service_drops_features_without_the_map_its_explorer_reads():
+    """The map explorer behind perception without --memory: the policy logs, counts and drops, never dies; with f_map it acts."""
+    import dataclasses
+    import time
+
+    from aion_msgs import Features, Header
+    from aion_msgs import keys as K
+    from services.common import Node, free_port
+    from services.policy import E_MAP_CHECKPOINT, PolicyConfig, PolicyService
+
+    cfg = PolicyConfig(impl="aion", e_checkpoint=E_MAP_CHECKPOINT, connect="", listen=f"tcp/127.0.0.1:{free_port()}", ns="policymaptest")
+    bare = Features(header=Header(seq=0, stamp_ns=0, source="perception-1"), episode_id=1, frame_seq=0, frame_stamp_ns=0, target_class="Laptop",
+                    f_dist=np.ones(30, np.float32), f_roi=np.zeros(4, np.float32), f_bbox=np.zeros(6, np.float32), f_semantic=np.zeros(9, np.float32),
+                    target_detected=False, detection_count=0, altitude_m=1.2, rgb=np.zeros((64, 64, 3), np.uint8))
+    with Node("policy", cfg) as node:
+        svc = PolicyService(cfg, node)
+        assert svc.needs_map
+
+        def answer(f: Features):
+            node.publish(K.features(cfg.ns), f)
+            t0 = time.monotonic()
+            while (a := svc.step()) is None and time.monotonic() - t0 < 1.0:
+                time.sleep(0.005)
+            return a
+
+        assert answer(bare) is None and node.counters["features_without_map"] == 1
+        mapped = dataclasses.replace(bare, header=Header(seq=1, stamp_ns=0, source="perception-1"), f_map=np.zeros((3, 48, 48), np.uint8))
+        a = answer(mapped)
+        assert a is not None and a.policy == "aion-e" and node.counters["features_without_map"] == 1
