@@ -11,9 +11,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from sim.drone import DONE
+from sim.drone import ACTION_HOLD_S, DONE, FORWARD, FORWARD_M_S, TAU_XY_S
 from sim.navgrid import CENTRAL_FRACTION, SUCCESS_DIST_M
+from sim.world import DRONE_RADIUS_M
 
+from .features import forward_blocked
 from .networks import NetConfig, make_net, obs_keys, obs_to_tensors
 
 
@@ -39,6 +41,13 @@ def in_range(obs: dict[str, np.ndarray], range_m: float) -> bool:
     return box_centred(obs["f_bbox"]) and 0.0 <= float(r[0]) <= range_m
 
 
+GUARD_HALF_WIDTH_M = 0.15
+"""Forward guard corridor, either side of the path: the body's 0.12 m radius (sim.world.DRONE_RADIUS_M) and 3 cm."""
+GUARD_AHEAD_M = FORWARD_M_S * (ACTION_HOLD_S + TAU_XY_S) + DRONE_RADIUS_M
+"""Forward guard reach, 1.06 m: a Forward from full speed flies 0.4 m in its hold, velocity tracking
+(tau 0.67 s, sim.drone) coasts 0.54 m more once the next action stops it, and the body's front is a radius
+ahead of the camera. In training houses no shorter reach kept every contact away (scripts/forward_guard.py)."""
+
 DONE_ONLY = torch.arange(6) == DONE
 """The goal policy's Done among its 6 logits."""
 
@@ -53,7 +62,8 @@ def gated_logits(logits: torch.Tensor, f_bbox: np.ndarray | None, gate: bool) ->
 
 class AionPolicy:
     def __init__(self, checkpoint: str | Path, greedy: bool = True, seed: int = 0, no_done: bool = False,
-                 done_gate: bool = False, range_stop_m: float = 0.0) -> None:
+                 done_gate: bool = False, range_stop_m: float = 0.0, guard_m: float = 0.0,
+                 guard_half_width_m: float = GUARD_HALF_WIDTH_M) -> None:
         path = Path(checkpoint)
         if not path.exists():
             raise ValueError(f"checkpoint {str(path)!r} not found; train one with `make train-g` / `make train-e`")
@@ -75,6 +85,17 @@ class AionPolicy:
         """Call Done as soon as in_range holds: the trained policy flies on towards the target after it first
         stands where Done would succeed (Table 2 episodes: median step 15 against Done at 27), as the paper's
         distance and box rewards pay for, which costs SPL and collisions. Not in the paper; 0 = off."""
+        if guard_m < 0 or guard_half_width_m <= 0:
+            raise ValueError(f"guard_m={guard_m}, guard_half_width_m={guard_half_width_m}: need guard_m >= 0 (0 = off; "
+                             f"{GUARD_AHEAD_M:.2f} m is the stopping reach) and guard_half_width_m > 0")
+        self.guard_m, self.guard_half_width_m = guard_m, guard_half_width_m
+        """Forward guard: Forward masked while f_dist shows a return in the corridor guard_half_width_m either
+        side of the path within guard_m (agents.features.forward_blocked), so the policy's next choice flies
+        instead. The policy's own depth input, as PX4's collision prevention (CP_DIST) uses a range sensor. Not in the paper; 0 = off."""
+        self.guard_vetoes = 0
+        """Decisions since construction whose unguarded greedy choice was a Forward the guard masked."""
+        if self.guard_m and "f_dist" not in self.keys:
+            self.keys = (*self.keys, "f_dist")
         if self.done_gate and "f_bbox" not in self.keys:
             self.keys = (*self.keys, "f_bbox")
         self.name = f"aion-{self.cfg.kind}" if self.cfg.arch == "aion" else self.cfg.arch
@@ -107,11 +128,14 @@ class AionPolicy:
     def act(self, obs: dict[str, np.ndarray]) -> int:
         if missing := [k for k in self.keys if k not in obs]:
             raise ValueError(f"{self.name} needs {missing} in its observation (rgb: perception --rgb-size 64; f_objects: perception --objects; "
-                             "f_map: in-process envs only, AionFeatures(memory=True))")
+                             "f_map: perception --memory, or AionFeatures(memory=True) in process)")
         logits, _, self.state = self.net(obs_to_tensors(obs, self.keys), self.prev, self.state)
         logits = gated_logits(logits, obs.get("f_bbox"), self.done_gate)
         if self.no_done:
             logits[:, DONE] = -torch.inf
+        if self.guard_m and forward_blocked(obs["f_dist"], self.guard_half_width_m, self.guard_m):
+            self.guard_vetoes += int(bool(torch.argmax(logits, dim=1).item() == FORWARD))
+            logits[:, FORWARD] = -torch.inf
         if self.range_stop_m and in_range(obs, self.range_stop_m):
             a = DONE
         elif self.greedy:

@@ -21,7 +21,9 @@ Table 4: FCR/CR of AION-e against the goal policies in the held-out houses,
 150 steps (--explore-steps), the target set to a class absent from the house (paper: 5 runs
 per house; --quick: 2), in dynamic mode as the paper's IsaacSim runs
 (--explore-motion discrete for 0.15 m moves); other AION-e variants in
-checkpoints/ablations/aion-e-*.pt get rows of their own; --tables 4 --only mjo,ssnet
+checkpoints/ablations/aion-e-*.pt get rows of their own; AION-e and the egocentric-map
+variant are also flown with the forward guard (rows '+ forward guard', names aion-e+guard and
+aion-e-egocentric-map+guard; AION-e's under eval-line keys eg_*); --tables 4 --only mjo,ssnet
 flies just those rows again (stems as in checkpoints/, or scripted-explorer,
 oracle-explorer) and merges them into the existing table4.csv.
 Table 5: the dual policy through the four-service stack (services.dual_eval,
@@ -52,7 +54,7 @@ from sim import catalog, houses
 from sim.envs import EnvConfig, ExplorationEnv, ObjectNavEnv, load_scene
 from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
 
-from .aion_policy import RANGE_STOP_M, AionPolicy
+from .aion_policy import GUARD_AHEAD_M, GUARD_HALF_WIDTH_M, RANGE_STOP_M, AionPolicy
 from .baselines import ARCHS, LABELS
 from .figures import Track, plot_tracks
 from .files import write_csv, write_text
@@ -66,7 +68,7 @@ if TYPE_CHECKING:
 
 EPISODES = Path(__file__).resolve().parent.parent / "data" / "episodes" / "objectnav_test.json"
 SUMMARY_KEYS = ("g_sr_seen", "g_sr_unseen", "g_spl_seen", "g_spl_unseen", "g_cr", "e_fcr_min", "e_cr_max", "g_fcr_max", "dual_sr",
-                "gs_sr_seen", "gs_sr_unseen", "gs_spl_seen", "gs_spl_unseen", "gs_cr",
+                "gs_sr_seen", "gs_sr_unseen", "gs_spl_seen", "gs_spl_unseen", "gs_cr", "eg_fcr_min", "eg_cr_max",
                 *(f"{a}_{m}" for a in ARCHS for m in ("sr_seen", "spl_seen", "cr")))
 NOTES = ("A trained policy is scored only on the split it was trained on (under the other split some of its 'unseen' classes "
          "were training targets); rows for the 14/8 split need policies trained with --split 14/8. Perception: simulator masks through the detector-error model (as the reference builds f_bbox from ground truth); "
@@ -116,12 +118,20 @@ GATE = " + Done gate"
 """Suffix of a row flown with the Done gate (agents.aion_policy.box_centred)."""
 STOP = " + range stop"
 """Suffix of a row flown with the range stop (agents.aion_policy.in_range)."""
+GUARD = " + forward guard"
+"""Suffix of a row flown with the forward guard (agents.aion_policy.GUARD_AHEAD_M)."""
+
+
+GUARD_NOTE = (f"'{GUARD.strip()}': Forward masked while f_dist shows a return within {GUARD_HALF_WIDTH_M:.2f} m either side of the "
+              f"path and {GUARD_AHEAD_M:.2f} m ahead (a Forward's stopping distance from full speed), the policy's next choice flown "
+              "instead (agents.aion_policy; checked in training houses, scripts/forward_guard.py); not in the paper.")
 
 
 def label_of(policy) -> str:  # noqa: ANN001
     gate = GATE if getattr(policy, "done_gate", False) else ""
     stop = STOP if getattr(policy, "range_stop_m", 0.0) else ""
-    return f"{model_label(policy.name)}{gate}{stop} ({steps_text(policy)})"
+    guard = GUARD if getattr(policy, "guard_m", 0.0) else ""
+    return f"{model_label(policy.name)}{gate}{stop}{guard} ({steps_text(policy)})"
 
 
 def run_policy(policy, episodes: list[dict], desc: str, tracks_per_type: int = 0,  # noqa: ANN001
@@ -234,6 +244,8 @@ def write_table4(rows: list[dict], out: Path, motion: str, steps: int) -> None:
         lines.append(f"| {m} | " + " | ".join(f"{by[h]['fcr']:.1f} | {by[h]['cr']:.1f}" for h in hs) + " |")
     lines += ["", FCR_DEFINITION, "", CR_DEFINITION, "",
               MOTION_NOTE[motion] + " A goal policy's Done is masked (exploration runs never end early).", ""]
+    if any(GUARD in str(r["model"]) for r in rows):
+        lines += [GUARD_NOTE, ""]
     write_text(out / "table4.md", "\n".join(lines))
     write_csv(out / "table4.csv", rows)
     print("\n".join(lines))
@@ -441,25 +453,46 @@ def table4_runs(args: argparse.Namespace) -> list[tuple[str, Callable[[], tuple[
     """Table 4's rows in order, each as (checkpoint stem or reference name, a function that flies its runs)."""
     runs, motion, steps = args.explore_runs or (2 if args.quick else 5), args.explore_motion, args.explore_steps
 
-    def policy_rows(path: Path, turn_deg: float, label: Callable[[AionPolicy], str] = label_of, **kw: bool):
+    def policy_rows(path: Path, turn_deg: float, label: Callable[[AionPolicy], str] = label_of, **kw: float):
         def go() -> tuple[list[dict], list[Track]]:
             pol = load_policy(path, **kw)
             return run_explore(pol, label(pol), runs, turn_deg, objects=pol.cfg.arch != "aion", motion=motion, steps=steps)
         return go
 
     def variant(path: Path) -> Callable[[AionPolicy], str]:
-        return lambda v: f"AION-e, {path.stem.removeprefix('aion-e-').replace('-', ' ')} ({steps_text(v)})"
+        return lambda v: (f"AION-e, {path.stem.removeprefix('aion-e-').replace('-', ' ')}{GUARD if v.guard_m else ''} "
+                          f"({steps_text(v)})")
 
     e_path = args.checkpoints / "aion-e.pt"
-    todo = [("aion-e", policy_rows(e_path, 15.0))] if e_path.exists() else []
+    todo = [("aion-e", policy_rows(e_path, 15.0)), ("aion-e+guard", policy_rows(e_path, 15.0, guard_m=GUARD_AHEAD_M))] if e_path.exists() else []
     if not todo:
         print(f"no AION-e checkpoint at {e_path}: its rows are missing (train with `make train-e`)")
-    todo += [(p.stem, policy_rows(p, 15.0, variant(p))) for p in sorted((args.checkpoints / "ablations").glob("aion-e-*.pt"))]
+    for p in sorted((args.checkpoints / "ablations").glob("aion-e-*.pt")):
+        todo.append((p.stem, policy_rows(p, 15.0, variant(p))))
+        if p.stem in GUARDED_VARIANTS:
+            todo.append((p.stem + "+guard", policy_rows(p, 15.0, variant(p), guard_m=GUARD_AHEAD_M)))
     todo += [(p.stem, policy_rows(p, 30.0, no_done=True)) for p in goal_checkpoints(args.checkpoints) if p.stem in ("aion-g", "mjo", "ssnet")]
     for name, ref, label in (("scripted-explorer", ScriptedPolicy(allow_done=False), "scripted explorer (reference, no learning)"),
                              ("oracle-explorer", OracleExplorer(), "oracle explorer (privileged: true map and pose; upper reference)")):
         todo.append((name, lambda ref=ref, label=label: run_explore(ref, label, runs, 15.0, motion=motion, steps=steps)))
     return todo
+
+
+def table4_summary(rows: list[dict]) -> dict[str, float]:
+    """The eval line's Table 4 figures: AION-e's lowest FCR and highest CR over the houses (e_*), the same
+    with the forward guard (eg_*), and AION-g's highest FCR."""
+    by_algo = {a: [r for r in rows if model_key(r, "house")[0] == a] for a in ("AION-e", "AION-e" + GUARD, "AION-g")}
+    out: dict[str, float] = {}
+    for algo, key in (("AION-e", "e"), ("AION-e" + GUARD, "eg")):
+        if by_algo[algo]:
+            out |= {f"{key}_fcr_min": min(x["fcr"] for x in by_algo[algo]), f"{key}_cr_max": max(x["cr"] for x in by_algo[algo])}
+    if by_algo["AION-g"]:
+        out["g_fcr_max"] = max(x["fcr"] for x in by_algo["AION-g"])
+    return out
+
+
+GUARDED_VARIANTS = ("aion-e-egocentric-map",)
+"""Table 4 variants also flown with the forward guard, rows '<stem>+guard' (AION-e's own is 'aion-e+guard')."""
 
 
 def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
@@ -484,11 +517,7 @@ def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
             tracks += t
     if args.only:
         rows = merge_rows(kept, rows, by="house", refs=("scripted", "oracle"))
-    by_algo = {a: [r for r in rows if model_key(r, "house")[0] == a] for a in ("AION-e", "AION-g")}
-    if by_algo["AION-e"]:
-        summary |= {"e_fcr_min": min(x["fcr"] for x in by_algo["AION-e"]), "e_cr_max": max(x["cr"] for x in by_algo["AION-e"])}
-    if by_algo["AION-g"]:
-        summary["g_fcr_max"] = max(x["fcr"] for x in by_algo["AION-g"])
+    summary |= table4_summary(rows)
     write_table4(rows, args.out, args.explore_motion, args.explore_steps)
     if tracks and (not args.only or {"aion-e", "aion-g"} <= set(args.only)):  # the figure shows AION-e and AION-g side by side: both or neither
         plot_tracks(tracks, args.out / "trajectories_houses.png", cols=3,

@@ -106,6 +106,19 @@ def f_dist(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, z: np.nda
     return np.minimum(out, DIST_MAX_M) / np.float32(DIST_MAX_M)  # ranges are >= 0 already
 
 
+def forward_blocked(f_dist_scaled: np.ndarray, half_width_m: float, ahead_m: float, hfov_rad: float = math.pi / 2) -> bool:
+    """Whether the scan (f_dist as the policy sees it, ranges / DIST_MAX_M) has a return inside the corridor
+    ``half_width_m`` either side of the body's path over the next ``ahead_m`` straight on. Each sector is
+    placed at its edge nearest dead ahead, the conservative reading of its minimum range."""
+    n = len(f_dist_scaled)
+    edges = np.linspace(-hfov_rad / 2, hfov_rad / 2, n + 1)
+    lo, hi = edges[:-1], edges[1:]
+    inner = np.where(lo * hi < 0, 0.0, np.minimum(np.abs(lo), np.abs(hi)))
+    rho = np.asarray(f_dist_scaled, dtype=np.float64) * DIST_MAX_M
+    hit = rho < DIST_MAX_M * (1 - 1e-6)  # a sector at the clip saw nothing
+    return bool(np.any(hit & (rho * np.sin(inner) < half_width_m) & (rho * np.cos(inner) < ahead_m)))
+
+
 def f_roi(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, z: np.ndarray | None = None) -> np.ndarray:
     """Farthest open region: [dx, dy, mean depth / 10, H], or [-1, -1, -1, H] when none.
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from agents.aion_policy import RANGE_STOP_M
+from agents.aion_policy import GUARD_AHEAD_M, RANGE_STOP_M
 from agents.baselines import LABELS
 from agents.dual import SWITCH_AFTER_DETECTIONS, SWITCH_WINDOW_DECISIONS
 from agents.files import write_csv, write_text
@@ -57,7 +57,9 @@ RANGE_STOP = "range-stop"
 MAP_EXPLORER = "map-explorer"
 """Pairing suffix: the explorer that reads f_map (E_MAP_CHECKPOINT) in AION-e's seat, perception --memory placing the map
 by the vehicle's odometry."""
-SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER, RANGE_STOP, MAP_EXPLORER)
+GUARD = "guard"
+"""Pairing suffix: both trained seats with the forward guard at GUARD_AHEAD_M (policy --guard-m)."""
+SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER, RANGE_STOP, MAP_EXPLORER, GUARD)
 
 
 def parse_pairing(pairing: str) -> tuple[str, set[str]]:
@@ -78,10 +80,12 @@ def label(pairing: str, g_checkpoint: str = "") -> str:
     if PAPER_HANDOVER in mods:
         goal += ", hand-over on any 2 detections"
     if MAP_EXPLORER in mods:
-        return f"AION-e with f_map & {goal}"
-    if SCRIPTED_EXPLORER not in mods and not E_CHECKPOINT.is_file():
-        return f"scripted explorer (no {E_CHECKPOINT}) & {goal}"
-    return f"{'scripted explorer' if SCRIPTED_EXPLORER in mods else 'AION-e'} & {goal}"
+        explorer = "AION-e with f_map"
+    elif SCRIPTED_EXPLORER not in mods and not E_CHECKPOINT.is_file():
+        explorer = f"scripted explorer (no {E_CHECKPOINT})"
+    else:
+        explorer = "scripted explorer" if SCRIPTED_EXPLORER in mods else "AION-e"
+    return f"{explorer} & {goal}" + (", trained seats with the forward guard" if GUARD in mods else "")
 
 
 def policy_args(pairing: str, g_checkpoint: str = "") -> list[str]:
@@ -91,6 +95,7 @@ def policy_args(pairing: str, g_checkpoint: str = "") -> list[str]:
             *(["--done-gate"] if DONE_GATE in mods else []),
             *(["--switch-window", "0"] if PAPER_HANDOVER in mods else []),
             *(["--range-stop-m", str(RANGE_STOP_M)] if RANGE_STOP in mods else []),
+            *(["--guard-m", str(GUARD_AHEAD_M)] if GUARD in mods else []),
             *(["--g-checkpoint", g_checkpoint] if g_checkpoint and impl == "aion" else [])]
 
 
@@ -177,7 +182,8 @@ def main(argv: list[str] | None = None) -> int:
                          "instead, '+done-gate' masks the goal policy's Done until the detected box is centred, '+paper-handover' hands over on "
                          "any two detections of the episode instead of two in a row, '+range-stop' has the goal policy say Done once the centred "
                          "detection is within the calibrated range, '+map-explorer' seats the explorer that reads f_map "
-                         f"({E_MAP_CHECKPOINT}, perception --memory) (default %(default)s)")
+                         f"({E_MAP_CHECKPOINT}, perception --memory), '+guard' masks both trained seats' Forward while f_dist shows "
+                         f"a return in the body's corridor within {GUARD_AHEAD_M:.2f} m (default %(default)s)")
     ap.add_argument("--g-checkpoint", default="", help=f"AION-g checkpoint for the aion pairings (default {AION_G_STACK}, the stack's; "
                     "another one is named in the pairing's label)")
     ap.add_argument("--episodes", type=int, default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")

@@ -75,6 +75,10 @@ class PolicyConfig(ServiceConfig):
     range_stop_m: float = 0.0
     """The goal policy says Done as soon as the detected target box is centred and its measured range
     (Features.target_range_m) is within this (not in the paper; agents.aion_policy.in_range, calibrated 1.2 m); 0 = off."""
+    guard_m: float = 0.0
+    """Forward guard reach for both trained seats: Forward masked while f_dist shows a return in the body's corridor
+    within this (not in the paper; agents.aion_policy.GUARD_AHEAD_M, a Forward's stopping distance, is 1.06 m); 0 = off.
+    The scripted explorer is not guarded."""
     inference_hz: float = 2.7
     """Upper bound on decisions per second (the paper's rate); 0 = unthrottled."""
     action_hold_s: float = ACTION_HOLD_S
@@ -92,6 +96,8 @@ class PolicyConfig(ServiceConfig):
             raise ValueError(f"switch_window={self.switch_window} must be 0 (the whole episode) or >= {SWITCH_AFTER_DETECTIONS}")
         if self.range_stop_m < 0:
             raise ValueError(f"range_stop_m={self.range_stop_m} must be >= 0 (0 = off)")
+        if self.guard_m < 0:
+            raise ValueError(f"guard_m={self.guard_m} must be >= 0 (0 = off)")
         if self.action_hold_s < 0:
             raise ValueError(f"action_hold_s={self.action_hold_s} must be >= 0")
         if not self.g_checkpoint and self.impl != "scripted":
@@ -99,16 +105,16 @@ class PolicyConfig(ServiceConfig):
 
 
 def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "", done_gate: bool = False,
-                switch_window: int = SWITCH_WINDOW_DECISIONS, range_stop_m: float = 0.0) -> DualPolicy:
+                switch_window: int = SWITCH_WINDOW_DECISIONS, range_stop_m: float = 0.0, guard_m: float = 0.0) -> DualPolicy:
     if impl == "scripted":
         return DualPolicy(ScriptedPolicy(allow_done=False), ScriptedPolicy(allow_done=True), switch_window=switch_window)
     from agents.aion_policy import AionPolicy
 
-    goal = AionPolicy(g_checkpoint, done_gate=done_gate, range_stop_m=range_stop_m)
+    goal = AionPolicy(g_checkpoint, done_gate=done_gate, range_stop_m=range_stop_m, guard_m=guard_m)
     if impl not in ("aion", goal.name):
         raise ValueError(f"impl {impl!r} but {g_checkpoint!r} holds {goal.name!r}")
     if e_checkpoint and Path(e_checkpoint).is_file():
-        return DualPolicy(AionPolicy(e_checkpoint), goal, switch_window=switch_window)
+        return DualPolicy(AionPolicy(e_checkpoint, guard_m=guard_m), goal, switch_window=switch_window)
     log.warning("no AION-e checkpoint at %r: the scripted explorer stands in for AION-e", e_checkpoint)
     return DualPolicy(ScriptedPolicy(allow_done=False), goal, switch_window=switch_window)
 
@@ -130,7 +136,8 @@ class PolicyService:
     def __init__(self, cfg: PolicyConfig, node: Node) -> None:
         self.cfg = cfg
         self.node = node
-        self.policy = make_policy(cfg.impl, cfg.g_checkpoint, cfg.e_checkpoint, cfg.done_gate, cfg.switch_window, cfg.range_stop_m)
+        self.policy = make_policy(cfg.impl, cfg.g_checkpoint, cfg.e_checkpoint, cfg.done_gate, cfg.switch_window, cfg.range_stop_m,
+                                  cfg.guard_m)
         self.features = node.subscribe(K.features(cfg.ns), Features, latest=True)
         self.episode_id = -1
         self.last_seq = -1
@@ -176,6 +183,8 @@ class PolicyService:
             return None
         self._pending = None
         a = self.policy.act(obs_of(f, self.target_embedding))
+        if self.cfg.guard_m:
+            self.node.counters["forward_guard_vetoes"] = sum(getattr(p, "guard_vetoes", 0) for p in (self.policy.explore, self.policy.goal))
         self.next_ok_ns = self.node.now_ns() + self.rate_gap_ns
         self.last_frame_ns = f.frame_stamp_ns
         return Action(header=self.node.header("action"), episode_id=f.episode_id, action=int(a), policy=self.policy.active_name,

@@ -1,6 +1,6 @@
 """Start the four services, fly a few dual-policy episodes, print the metrics, stop everything.
 
-    python -m services.run_stack [--episodes 3] [--scene Beechwood] [--max-steps 80] [--map-explorer]
+    python -m services.run_stack [--episodes 3] [--scene Beechwood] [--max-steps 80] [--map-explorer] [--guard]
 
 Episodes run in a held-out house with unseen targets (18/4 split) in the
 dynamic mode, through real Zenoh sessions between real processes and real
@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from agents.aion_policy import GUARD_AHEAD_M
 from agents.baselines import ARCHS, LABELS
 from agents.files import write_text
 from sim import catalog, houses
@@ -69,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--map-explorer", action="store_true",
                     help=f"seat the explorer that reads f_map ({E_MAP_CHECKPOINT}, not in the paper); perception builds the map "
                          "from flight control's odometry (perception --memory); with --impl aion or a baseline")
+    ap.add_argument("--guard", action="store_true",
+                    help=f"forward guard on both trained seats: Forward masked while f_dist shows a return in the body's corridor "
+                         f"within {GUARD_AHEAD_M:.2f} m, a Forward's stopping distance (policy --guard-m; not in the paper)")
     ap.add_argument("--out", type=Path, default=Path("runs/stack"), help="logs, latency JSON/CSV and results (default %(default)s)")
     ap.add_argument("--ns", default="aion", help="Zenoh key namespace (default %(default)s)")
     args = ap.parse_args(argv)
@@ -80,9 +84,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         ap.error(str(e))
     impl = resolve_impl(args.impl)
-    if args.map_explorer and impl == "scripted":
-        ap.error("--map-explorer seats a trained explorer: use it with --impl aion or a baseline")
+    if (args.map_explorer or args.guard) and impl == "scripted":
+        ap.error("--map-explorer and --guard act on trained seats: use them with --impl aion or a baseline")
     explorer = ["--e-checkpoint", E_MAP_CHECKPOINT] if args.map_explorer else []
+    explorer += ["--guard-m", str(GUARD_AHEAD_M)] if args.guard else []
     spec = StackSpec(
         ns=args.ns,
         zenoh_port=DEFAULT_ZENOH_PORT if _port_free(DEFAULT_ZENOH_PORT) else free_port(),
@@ -120,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     s = summarize(records)
     goal = f"{'AION-g' if impl == 'aion' else LABELS.get(impl, impl)} from {default_g_checkpoint(impl)}"
     seat = f"AION-e with f_map from {E_MAP_CHECKPOINT}" if args.map_explorer else "AION-e from checkpoints/aion-e.pt, else the scripted explorer"
-    who = "scripted pilot (no learned policy)" if impl == "scripted" else f"{goal} ({seat})"
+    who = "scripted pilot (no learned policy)" if impl == "scripted" else f"{goal} ({seat}){', forward guard' if args.guard else ''}"
     print(f"\n{len(records)} episodes in {args.scene} (held-out), unseen targets, dual policy: {who}")
     print(f"  SR {s['sr']:.1f} %  SPL {s['spl']:.1f} %  CR {s['cr']:.1f} %  FCR {s.get('fcr', float('nan')):.1f} %")
     print(f"  decision rate {rate:.2f} Hz (cap {args.inference_hz} Hz, and one decision per 0.5 s action hold)")

@@ -845,3 +845,97 @@ def test_policy_spec_picks_greedy_or_sampled_and_names_a_bad_suffix():
     assert not policy_from_spec("checkpoints/aion-e.pt:sampled").greedy
     with pytest.raises(ValueError, match=r"aion-e.pt:greedy.*only 'sampled'"):
         policy_from_spec("checkpoints/aion-e.pt:greedy")
+
+
+def test_forward_blocked_reads_the_body_corridor_from_the_scan():
+    """A return dead ahead inside the reach blocks, one beyond it does not; a return at the scan's edge
+    blocks only when it is within the corridor's half width of the path; an empty scan never blocks."""
+    from agents.features import DIST_MAX_M, N_SECTORS, forward_blocked
+
+    def scan(sector: int, range_m: float) -> np.ndarray:
+        s = np.ones(N_SECTORS, np.float32)
+        s[sector] = range_m / DIST_MAX_M
+        return s
+
+    assert not forward_blocked(np.ones(N_SECTORS, np.float32), 0.15, 0.8)
+    assert forward_blocked(scan(15, 0.5), 0.15, 0.8) and not forward_blocked(scan(15, 1.0), 0.15, 0.8)
+    assert forward_blocked(scan(0, 0.18), 0.15, 0.8) and forward_blocked(scan(N_SECTORS - 1, 0.18), 0.15, 0.8)  # 42 deg: 0.12 m aside
+    assert not forward_blocked(scan(0, 0.5), 0.15, 0.8)  # 0.33 m aside: clear of the body
+    assert not forward_blocked(scan(15, 0.5), 0.15, 0.0)  # reach 0: nothing is ahead within it
+
+
+def test_forward_guard_flies_the_next_choice_when_forward_is_blocked(tmp_path):
+    """With the guard a policy preferring Forward turns instead when the corridor is blocked, and flies on
+    when it is clear; without it, it flies into the wall. The veto is counted and fed back as the previous
+    action; rows are named apart and the eval line's eg_* keys come from the guarded row."""
+    from agents.aion_policy import GUARD_AHEAD_M, AionPolicy
+    from agents.evaluate import GUARD, label_of, table4_summary
+    from tests.helpers import untrained_checkpoint as untrained
+
+    class PrefersForwardThenLeft(torch.nn.Module):
+        def forward(self, obs, prev, state):  # noqa: ANN001, ANN201
+            logits = torch.zeros(1, 6)
+            logits[0, FORWARD], logits[0, TURN_LEFT] = 2.0, 1.0
+            return logits, torch.zeros(1, 1), state
+
+    ckpt = untrained(tmp_path / "e.pt", policy="e")
+    guarded, plain = AionPolicy(ckpt, guard_m=GUARD_AHEAD_M), AionPolicy(ckpt)
+    for p in (guarded, plain):
+        p.net = PrefersForwardThenLeft()
+    rest = {k: np.zeros(1, np.float32) for k in guarded.keys}
+    wall, clear = np.full(30, 0.4 / 3.0, np.float32), np.ones(30, np.float32)
+    assert guarded.act(rest | {"f_dist": wall}) == TURN_LEFT and int(guarded.prev.item()) == TURN_LEFT and guarded.guard_vetoes == 1
+    assert guarded.act(rest | {"f_dist": clear}) == FORWARD and guarded.guard_vetoes == 1
+    assert plain.act(rest | {"f_dist": wall}) == FORWARD
+    with pytest.raises(ValueError, match="f_dist"):
+        guarded.act({k: v for k, v in rest.items() if k != "f_dist"})
+    with pytest.raises(ValueError, match="guard_m=-1"):
+        AionPolicy(ckpt, guard_m=-1.0)
+    assert GUARD in label_of(guarded) and GUARD not in label_of(plain)
+
+    def row(model: str, house: str, fcr: float, cr: float) -> dict:
+        return {"model": model, "house": house, "fcr": fcr, "cr": cr}
+
+    s = table4_summary([row("AION-e (5 steps)", "A", 60.0, 2.0), row("AION-e (5 steps)", "B", 70.0, 1.0),
+                        row(f"AION-e{GUARD} (5 steps)", "A", 55.0, 0.5), row(f"AION-e{GUARD} (5 steps)", "B", 65.0, 0.0)])
+    assert s == {"e_fcr_min": 60.0, "e_cr_max": 2.0, "eg_fcr_min": 55.0, "eg_cr_max": 0.5}
+
+
+def test_forward_guard_keeps_a_forward_flying_drone_off_the_walls_in_the_dynamic_mode(tmp_path):
+    """In a real house in the dynamic mode (0.8 m/s references, velocity tracking that coasts), a policy that
+    always prefers Forward hits walls; guarded by its own rendered f_dist it hits none and still flies forward."""
+    from agents.aion_policy import GUARD_AHEAD_M, AionPolicy
+    from agents.wrappers import AionFeatures
+    from sim.envs import EnvConfig, ExplorationEnv
+    from tests.helpers import untrained_checkpoint as untrained
+
+    class PrefersForwardThenLeft(torch.nn.Module):
+        def forward(self, obs, prev, state):  # noqa: ANN001, ANN201
+            logits = torch.zeros(1, 6)
+            logits[0, FORWARD], logits[0, TURN_LEFT] = 2.0, 1.0
+            return logits, torch.zeros(1, 1), state
+
+        def initial_state(self) -> None:
+            return None
+
+    ckpt = untrained(tmp_path / "e.pt", policy="e")
+    env = AionFeatures(ExplorationEnv(EnvConfig(scene_ids=("house_1",), max_steps=60, turn_deg=15.0, geodesics=False, motion="dynamic")))
+    flown = {}
+    for guard_m in (0.0, GUARD_AHEAD_M):
+        pol = AionPolicy(ckpt, guard_m=guard_m)
+        pol.net = PrefersForwardThenLeft()
+        hits = forwards = 0
+        for seed in (3, 4):
+            obs, info = env.reset(seed=seed)
+            pol.reset()
+            done = False
+            while not done:
+                a = pol.act(obs)
+                forwards += a == FORWARD
+                obs, _, term, trunc, info = env.step(a)
+                done = term or trunc
+            hits += info["collisions"]
+        flown[guard_m] = (hits, forwards, pol.guard_vetoes)
+    env.close()
+    (hits, _, _), (guarded_hits, guarded_forwards, vetoes) = flown[0.0], flown[GUARD_AHEAD_M]
+    assert hits >= 3 and guarded_hits == 0 and vetoes > 0 and guarded_forwards >= 40, flown

@@ -232,3 +232,72 @@ def test_policy_service_switch_window_reaches_the_dual_policy():
         assert make_policy(cfg.impl, switch_window=cfg.switch_window).switch_window == window
     out = subprocess.run([sys.executable, "-m", "services.policy", "--switch-window", "-1"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "switch_window=-1" in out.stderr
+
+
+def test_guard_reaches_both_trained_seats_of_the_policy_service():
+    """--guard-m guards the explorer and the goal seat (off by default, refused below 0); the dual_eval
+    pairing '+guard' passes the calibrated reach and is labelled apart."""
+    from agents.aion_policy import GUARD_AHEAD_M
+    from agents.cli import parse_dataclass
+    from services.dual_eval import label, policy_args
+    from services.policy import PolicyConfig, make_policy
+
+    cfg = parse_dataclass(PolicyConfig, "policy", None, ["--impl", "aion", "--guard-m", "0.8"])
+    dual = make_policy(cfg.impl, cfg.g_checkpoint, cfg.e_checkpoint, cfg.done_gate, cfg.switch_window, cfg.range_stop_m, cfg.guard_m)
+    assert dual.explore.guard_m == dual.goal.guard_m == 0.8
+    plain = make_policy("aion", PolicyConfig(impl="aion").g_checkpoint, "checkpoints/aion-e.pt")
+    assert PolicyConfig(impl="aion").guard_m == 0.0 and plain.explore.guard_m == plain.goal.guard_m == 0.0
+    with pytest.raises(ValueError, match="guard_m=-0.5"):
+        PolicyConfig(impl="aion", guard_m=-0.5)
+    args = policy_args("aion+guard+range-stop")
+    assert args[args.index("--guard-m") + 1] == str(GUARD_AHEAD_M) and "--guard-m" not in policy_args("aion")
+    assert label("aion+guard").endswith(", trained seats with the forward guard") and "guard" not in label("aion")
+
+
+def test_policy_service_guard_turns_away_from_a_wall_and_counts_it():
+    """Over a real Zenoh session, the guarded policy service answers Features whose f_dist shows a wall
+    0.4 m ahead with the explorer's next choice instead of its Forward, and counts the veto for Health;
+    with the way clear it flies Forward."""
+    import dataclasses
+    import time
+
+    import numpy as np
+    import torch
+
+    from aion_msgs import Features, Header
+    from aion_msgs import keys as K
+    from services.common import Node, free_port
+    from services.policy import PolicyConfig, PolicyService
+    from sim.drone import FORWARD, TURN_LEFT
+
+    class PrefersForwardThenLeft(torch.nn.Module):
+        def forward(self, obs, prev, state):  # noqa: ANN001, ANN201
+            logits = torch.zeros(1, 5)
+            logits[0, FORWARD], logits[0, TURN_LEFT] = 2.0, 1.0
+            return logits, torch.zeros(1, 1), state
+
+        def initial_state(self) -> None:
+            return None
+
+    cfg = PolicyConfig(impl="aion", guard_m=1.056, connect="", listen=f"tcp/127.0.0.1:{free_port()}", ns="policyguardtest", action_hold_s=0.0,
+                       inference_hz=0.0)
+    wall = Features(header=Header(seq=0, stamp_ns=0, source="perception-1"), episode_id=1, frame_seq=0, frame_stamp_ns=0, target_class="Laptop",
+                    f_dist=np.full(30, 0.4 / 3.0, np.float32), f_roi=np.zeros(4, np.float32), f_bbox=np.zeros(6, np.float32),
+                    f_semantic=np.zeros(9, np.float32), target_detected=False, detection_count=0, altitude_m=1.2, rgb=np.zeros((64, 64, 3), np.uint8))
+    with Node("policy", cfg) as node:
+        svc = PolicyService(cfg, node)
+        svc.policy.explore.net = PrefersForwardThenLeft()
+
+        def answer(f: Features):
+            node.publish(K.features(cfg.ns), f)
+            t0 = time.monotonic()
+            while (a := svc.step()) is None and time.monotonic() - t0 < 1.0:
+                time.sleep(0.005)
+            return a
+
+        a = answer(wall)
+        assert a is not None and a.action == TURN_LEFT and a.policy == "aion-e" and node.counters["forward_guard_vetoes"] == 1
+        clear = dataclasses.replace(wall, header=Header(seq=1, stamp_ns=0, source="perception-1"), frame_seq=1, frame_stamp_ns=1,
+                                    f_dist=np.ones(30, np.float32))
+        a = answer(clear)
+        assert a is not None and a.action == FORWARD and node.counters["forward_guard_vetoes"] == 1
