@@ -68,7 +68,7 @@ if TYPE_CHECKING:
 
 EPISODES = Path(__file__).resolve().parent.parent / "data" / "episodes" / "objectnav_test.json"
 SUMMARY_KEYS = ("g_sr_seen", "g_sr_unseen", "g_spl_seen", "g_spl_unseen", "g_cr", "e_fcr_min", "e_cr_max", "g_fcr_max", "dual_sr",
-                "gs_sr_seen", "gs_sr_unseen", "gs_spl_seen", "gs_spl_unseen", "gs_cr", "eg_fcr_min", "eg_cr_max",
+                "gs_sr_seen", "gs_sr_unseen", "gs_spl_seen", "gs_spl_unseen", "gs_cr", "eg_fcr_min", "eg_cr_max", "dual_sr_guard",
                 *(f"{a}_{m}" for a in ARCHS for m in ("sr_seen", "spl_seen", "cr")))
 NOTES = ("A trained policy is scored only on the split it was trained on (under the other split some of its 'unseen' classes "
          "were training targets); rows for the 14/8 split need policies trained with --split 14/8. Perception: simulator masks through the detector-error model (as the reference builds f_bbox from ground truth); "
@@ -543,6 +543,7 @@ def finish_table_5(proc: subprocess.Popen, args: argparse.Namespace, summary: di
         return
     overall = json.loads((args.out / "table5.json").read_text())["overall_sr"]
     summary["dual_sr"] = overall.get("AION-e & AION-g", math.nan)
+    summary["dual_sr_guard"] = overall.get("AION-e & AION-g, trained seats with the forward guard", math.nan)  # services.dual_eval.label("aion+guard")
 
 
 def main(argv: list[str] | None = None) -> int:

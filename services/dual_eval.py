@@ -177,7 +177,7 @@ def write(rows: list[dict], out: Path, flown: dict, g_checkpoint: str = "") -> d
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.dual_eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--impls", default=f"aion,mjo,ssnet,aion+{SCRIPTED_EXPLORER}",
+    ap.add_argument("--impls", default=f"aion,mjo,ssnet,aion+{SCRIPTED_EXPLORER},aion+{GUARD}",
                     help="goal-reaching policies paired with AION-e, as policy --impl; '+scripted-explorer' seats the scripted explorer "
                          "instead, '+done-gate' masks the goal policy's Done until the detected box is centred, '+paper-handover' hands over on "
                          "any two detections of the episode instead of two in a row, '+range-stop' has the goal policy say Done once the centred "
