@@ -194,7 +194,8 @@ class PolicyService:
 def main(cfg: PolicyConfig) -> None:
     with Node("policy", cfg) as node:
         svc = PolicyService(cfg, node)
-        log.info("policy up: %s at <= %.1f Hz, frames decided on >= %.2f s apart", svc.policy.name, cfg.inference_hz, cfg.action_hold_s)
+        log.info("policy up: %s at <= %.1f Hz, frames decided on >= %.2f s apart%s", svc.policy.name, cfg.inference_hz, cfg.action_hold_s,
+                 f", forward guard within {cfg.guard_m:.2f} m" if cfg.guard_m else "")
         for _ in node.run(0.002):
             act = svc.step()
             if act is not None:

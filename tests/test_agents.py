@@ -370,10 +370,12 @@ def test_table3_from_an_ablation_checkpoint(tmp_path):
 
 def test_evaluate_runs_table5_beside_the_others(tmp_path):
     r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "5", "--dual-episodes", "1", "--dual-max-steps", "3",
-                        "--dual-houses", "Ihlen", "--dual-impls", "aion", "--out", str(tmp_path), "--logs", str(tmp_path / "logs")], capture_output=True, text=True, timeout=600)
+                        "--dual-houses", "Ihlen", "--dual-impls", "aion,aion+guard", "--out", str(tmp_path), "--logs", str(tmp_path / "logs")],
+                       capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "# Table 5 format" in r.stdout and (tmp_path / "table5.csv").exists()
-    assert "dual_sr=0.0 " in r.stdout.strip().splitlines()[-1]  # 3 actions never reach the target
+    last = r.stdout.strip().splitlines()[-1]
+    assert "dual_sr=0.0 " in last and "dual_sr_guard=0.0 " in last  # 3 actions never reach the target
     assert "--impls aion" in r.stdout and "AION-e & MJO" not in (tmp_path / "table5.md").read_text()
 
 
