@@ -449,6 +449,10 @@ def goal_note(args: argparse.Namespace) -> str:
     return "" if args.goal_motion == "discrete" else MOTION_NOTE[args.goal_motion] + " At most 100 actions an episode."
 
 
+GUARDED_VARIANTS = ("aion-e-egocentric-map",)
+"""Table 4 variants also flown with the forward guard, rows '<stem>+guard' (AION-e's own is 'aion-e+guard')."""
+
+
 def table4_runs(args: argparse.Namespace) -> list[tuple[str, Callable[[], tuple[list[dict], list[Track]]]]]:
     """Table 4's rows in order, each as (checkpoint stem or reference name, a function that flies its runs)."""
     runs, motion, steps = args.explore_runs or (2 if args.quick else 5), args.explore_motion, args.explore_steps
@@ -489,10 +493,6 @@ def table4_summary(rows: list[dict]) -> dict[str, float]:
     if by_algo["AION-g"]:
         out["g_fcr_max"] = max(x["fcr"] for x in by_algo["AION-g"])
     return out
-
-
-GUARDED_VARIANTS = ("aion-e-egocentric-map",)
-"""Table 4 variants also flown with the forward guard, rows '<stem>+guard' (AION-e's own is 'aion-e+guard')."""
 
 
 def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:

@@ -109,7 +109,8 @@ def f_dist(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, z: np.nda
 def forward_blocked(f_dist_scaled: np.ndarray, half_width_m: float, ahead_m: float, hfov_rad: float = math.pi / 2) -> bool:
     """Whether the scan (f_dist as the policy sees it, ranges / DIST_MAX_M) has a return inside the corridor
     ``half_width_m`` either side of the body's path over the next ``ahead_m`` straight on. Each sector is
-    placed at its edge nearest dead ahead, the conservative reading of its minimum range."""
+    placed at its edge nearest dead ahead, the conservative reading of its minimum range. ``hfov_rad``: the
+    field of view f_dist was cut from (DepthGeometry.hfov_rad; 90 degrees for sim.world.CameraConfig's default)."""
     n = len(f_dist_scaled)
     edges = np.linspace(-hfov_rad / 2, hfov_rad / 2, n + 1)
     lo, hi = edges[:-1], edges[1:]
