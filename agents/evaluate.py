@@ -31,6 +31,10 @@ run as its own process: the services sit above agents).
 Trajectory figures: trajectories_rooms.png (AION-g, per room type) and
 trajectories_houses.png (AION-e and AION-g, per house).
 
+Fewer Table 4 runs or Table 5 episodes than the paper's 5 (--quick among them) write table4_quick.* and
+trajectories_houses_quick.png, and table5_quick/, beside the committed tables, never over them
+(Tables 2-3 below 150 episodes a room type: table2_quick, table3_quick).
+
 The last line is machine-readable; a figure not computed prints as nan.
 """
 
@@ -234,7 +238,7 @@ def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = F
     return rows, tracks
 
 
-def write_table4(rows: list[dict], out: Path, motion: str, steps: int) -> None:
+def write_table4(rows: list[dict], out: Path, motion: str, steps: int, stem: str = "table4") -> None:
     models = list(dict.fromkeys(r["model"] for r in rows))
     hs = houses.EVAL_HOUSES
     lines = [f"# Table 4 format: exploration in the held-out houses, {steps} steps, target absent ({rows[0]['runs']} runs per house, {motion} mode)", "",
@@ -246,8 +250,8 @@ def write_table4(rows: list[dict], out: Path, motion: str, steps: int) -> None:
               MOTION_NOTE[motion] + " A goal policy's Done is masked (exploration runs never end early).", ""]
     if any(GUARD in str(r["model"]) for r in rows):
         lines += [GUARD_NOTE, ""]
-    write_text(out / "table4.md", "\n".join(lines))
-    write_csv(out / "table4.csv", rows)
+    write_text(out / f"{stem}.md", "\n".join(lines))
+    write_csv(out / f"{stem}.csv", rows)
     print("\n".join(lines))
 
 
@@ -449,13 +453,31 @@ def goal_note(args: argparse.Namespace) -> str:
     return "" if args.goal_motion == "discrete" else MOTION_NOTE[args.goal_motion] + " At most 100 actions an episode."
 
 
+PAPER_RUNS = 5
+"""Table 4 runs per house and Table 5 episodes per (house, target), as the paper flies them; fewer are a quick
+run, whose tables are written apart (table4_quick.*, table5_quick/) so they never replace the committed ones."""
+
+
+def explore_runs(args: argparse.Namespace) -> int:
+    return int(args.explore_runs or (2 if args.quick else PAPER_RUNS))
+
+
+def dual_episodes(args: argparse.Namespace) -> int:
+    return int(args.dual_episodes or (1 if args.quick else PAPER_RUNS))
+
+
+def table5_out(args: argparse.Namespace) -> Path:
+    """Where Table 5 is written: --out, or its table5_quick/ folder for fewer episodes than the paper's."""
+    return args.out if dual_episodes(args) >= PAPER_RUNS else args.out / "table5_quick"
+
+
 GUARDED_VARIANTS = ("aion-e-egocentric-map",)
 """Table 4 variants also flown with the forward guard, rows '<stem>+guard' (AION-e's own is 'aion-e+guard')."""
 
 
 def table4_runs(args: argparse.Namespace) -> list[tuple[str, Callable[[], tuple[list[dict], list[Track]]]]]:
     """Table 4's rows in order, each as (checkpoint stem or reference name, a function that flies its runs)."""
-    runs, motion, steps = args.explore_runs or (2 if args.quick else 5), args.explore_motion, args.explore_steps
+    runs, motion, steps = explore_runs(args), args.explore_motion, args.explore_steps
 
     def policy_rows(path: Path, turn_deg: float, label: Callable[[AionPolicy], str] = label_of, **kw: float):
         def go() -> tuple[list[dict], list[Track]]:
@@ -504,10 +526,11 @@ def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
         if not todo:
             print(f"--only {','.join(args.only)} names no Table 4 row ({','.join(names)}): Table 4 left as it is")
             return
-    kept = [{**r, "steps": int(r.get("steps") or EXPLORE_STEPS)} for r in read_rows(args.out / "table4.csv")] if args.only else []
+    stem = "table4" if explore_runs(args) >= PAPER_RUNS else "table4_quick"
+    kept = [{**r, "steps": int(r.get("steps") or EXPLORE_STEPS)} for r in read_rows(args.out / f"{stem}.csv")] if args.only else []
     flown_with = {r["steps"] for r in kept}  # a table written before the column existed was flown with 150
     if flown_with - {args.explore_steps}:
-        raise SystemExit(f"--explore-steps {args.explore_steps}: {args.out / 'table4.csv'} holds runs of {sorted(flown_with)} steps; "
+        raise SystemExit(f"--explore-steps {args.explore_steps}: {args.out / f'{stem}.csv'} holds runs of {sorted(flown_with)} steps; "
                          "--only merges rows flown with the same budget (fly them all again without --only)")
     rows, tracks = [], []
     for name, go in todo:
@@ -518,16 +541,16 @@ def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
     if args.only:
         rows = merge_rows(kept, rows, by="house", refs=("scripted", "oracle"))
     summary |= table4_summary(rows)
-    write_table4(rows, args.out, args.explore_motion, args.explore_steps)
+    write_table4(rows, args.out, args.explore_motion, args.explore_steps, stem)
     if tracks and (not args.only or {"aion-e", "aion-g"} <= set(args.only)):  # the figure shows AION-e and AION-g side by side: both or neither
-        plot_tracks(tracks, args.out / "trajectories_houses.png", cols=3,
+        plot_tracks(tracks, args.out / f"trajectories_houses{stem.removeprefix('table4')}.png", cols=3,
                     suptitle=f"Exploration in the held-out houses, {args.explore_steps} steps, target absent")
 
 
 def start_table_5(args: argparse.Namespace) -> subprocess.Popen:
     """The stack-based Table 5 runs as its own process tree, started first so it overlaps Tables 2-4."""
-    cmd = [sys.executable, "-m", "services.dual_eval", "--episodes", str(args.dual_episodes or (1 if args.quick else 5)),
-           "--max-steps", str(args.dual_max_steps), "--houses", args.dual_houses, "--out", str(args.out), "--logs", str(args.logs),
+    cmd = [sys.executable, "-m", "services.dual_eval", "--episodes", str(dual_episodes(args)),
+           "--max-steps", str(args.dual_max_steps), "--houses", args.dual_houses, "--out", str(table5_out(args)), "--logs", str(args.logs),
            *(["--impls", args.dual_impls] if args.dual_impls else [])]
     args.dual_log.parent.mkdir(parents=True, exist_ok=True)
     print(f"Table 5 (dual policy through the stack) started alongside, log {args.dual_log}: " + " ".join(cmd))
@@ -541,7 +564,7 @@ def finish_table_5(proc: subprocess.Popen, args: argparse.Namespace, summary: di
     if rc != 0:
         print(f"dual-policy evaluation failed (exit {rc}); log: {args.dual_log}")
         return
-    overall = json.loads((args.out / "table5.json").read_text())["overall_sr"]
+    overall = json.loads((table5_out(args) / "table5.json").read_text())["overall_sr"]
     summary["dual_sr"] = overall.get("AION-e & AION-g", math.nan)
     summary["dual_sr_guard"] = overall.get("AION-e & AION-g, trained seats with the forward guard", math.nan)  # services.dual_eval.label("aion+guard")
 

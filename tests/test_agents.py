@@ -373,10 +373,11 @@ def test_evaluate_runs_table5_beside_the_others(tmp_path):
                         "--dual-houses", "Ihlen", "--dual-impls", "aion,aion+guard", "--out", str(tmp_path), "--logs", str(tmp_path / "logs")],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    assert "# Table 5 format" in r.stdout and (tmp_path / "table5.csv").exists()
+    assert "# Table 5 format" in r.stdout and (tmp_path / "table5_quick" / "table5.csv").exists()  # 1 episode: apart from the paper's 5
+    assert not (tmp_path / "table5.csv").exists()
     last = r.stdout.strip().splitlines()[-1]
     assert "dual_sr=0.0 " in last and "dual_sr_guard=0.0 " in last  # 3 actions never reach the target
-    assert "--impls aion" in r.stdout and "AION-e & MJO" not in (tmp_path / "table5.md").read_text()
+    assert "--impls aion" in r.stdout and "AION-e & MJO" not in (tmp_path / "table5_quick" / "table5.md").read_text()
 
 
 def test_imitation_learns_a_teacher_and_hands_over_to_a3c(tmp_path):

@@ -109,11 +109,12 @@ def test_evaluate_table4_tiny(tmp_path):
     out = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "4", *short, "--checkpoints", str(tmp_path / "none"),
                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
-    md = (tmp_path / "table4.md").read_text()
+    md = (tmp_path / "table4_quick.md").read_text()  # fewer runs than the paper's 5: never over the committed table4.*
+    assert not (tmp_path / "table4.md").exists()
     assert "20 steps, target absent" in md and "scripted explorer" in md and "FCR" in md and all(h in md for h in ("Chemistry", "Beechwood", "Ihlen"))
     assert "dynamic mode" in md and "held 0.5 s" in md  # the paper's IsaacSim protocol by default
     assert "e_fcr_min=nan" in out.stdout.strip().splitlines()[-1]
-    csv_path = tmp_path / "table4.csv"
+    csv_path = tmp_path / "table4_quick.csv"
     rows = list(csv.DictReader(csv_path.open()))
     for r in rows:
         if r["model"].startswith("oracle"):
@@ -130,7 +131,7 @@ def test_evaluate_table4_tiny(tmp_path):
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert "oracle explorer" not in out.stderr  # not flown again
     assert list(csv.DictReader(csv_path.open())) == rows  # the scripted rows flown again give the same numbers (seeded), in place
-    assert "| oracle explorer (privileged: true map and pose; upper reference) | 1.5 |" in (tmp_path / "table4.md").read_text()
+    assert "| oracle explorer (privileged: true map and pose; upper reference) | 1.5 |" in (tmp_path / "table4_quick.md").read_text()
     out = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "4", "--only", "mjo", "--checkpoints", str(tmp_path / "none"),
                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and "names no Table 4 row" in out.stdout and list(csv.DictReader(csv_path.open())) == rows
