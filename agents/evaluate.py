@@ -33,7 +33,7 @@ trajectories_houses.png (AION-e and AION-g, per house).
 
 Fewer Table 4 runs or Table 5 episodes than the paper's 5 (--quick among them) write table4_quick.* and
 trajectories_houses_quick.png, and table5_quick/, beside the committed tables, never over them
-(Tables 2-3 below 150 episodes a room type: table2_quick, table3_quick).
+(Tables 2-3 below 150 episodes a room type: table2_quick, table3_quick, trajectories_rooms_quick.png).
 
 The last line is machine-readable; a figure not computed prints as nan.
 """
@@ -397,7 +397,7 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
             rows += split_rows(label, res, splits)
             if name == "aion-g" and "18/4" in splits and not args.done_gate:
                 g_results = res
-                plot_tracks(tracks, args.out / f"trajectories_rooms{MOTION_SUFFIX[args.goal_motion]}.png", suptitle=f"{label} in the test rooms (green start, X end)")
+                plot_tracks(tracks, args.out / f"trajectories_rooms{'_quick' if quick else ''}{MOTION_SUFFIX[args.goal_motion]}.png", suptitle=f"{label} in the test rooms (green start, X end)")
         if args.only or args.done_gate:
             rows = merge_rows(read_rows(args.out / f"{stem}.csv"), rows, replaces=gate_replaces(rows, args.done_gate))
         if args.goal_motion == "discrete":  # the eval line holds the paper's protocol
