@@ -435,7 +435,7 @@ def test_imitation_learns_a_teacher_and_hands_over_to_a3c(tmp_path):
     r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "3,4", "--explore-runs", "1", "--explore-steps", "20", "--checkpoints", str(tmp_path / "ckpts"),
                         "--out", str(tmp_path / "eval")], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "| AION-e, imitation only (60 imitation + 0 A3C steps) |" in (tmp_path / "eval" / "table4.md").read_text()
+    assert "| AION-e, imitation only (60 imitation + 0 A3C steps) |" in (tmp_path / "eval" / "table4_quick.md").read_text()  # 1 run: quick
     assert "Table 3 skipped" in r.stdout  # an AION-e variant is no AION-g ablation
 
 
