@@ -37,3 +37,33 @@ def untrained_checkpoint(path: Path, steps: int = 8, **train: Any) -> Path:
     net = make_net(cfg.net_config())
     save_checkpoint(path, net, SharedAdam(net.parameters(), cfg.lr), steps, cfg)
     return path
+
+
+def forward_then_left_net(n_actions: int = 6) -> Any:
+    """A stand-in policy net whose greedy choice is Forward, then TurnLeft: for tests of what acts on its logits."""
+    import torch
+
+    from sim.drone import FORWARD, TURN_LEFT
+
+    class ForwardThenLeft(torch.nn.Module):
+        def forward(self, obs, prev, state):  # noqa: ANN001, ANN201
+            logits = torch.zeros(1, n_actions)
+            logits[0, FORWARD], logits[0, TURN_LEFT] = 2.0, 1.0
+            return logits, torch.zeros(1, 1), state
+
+        def initial_state(self) -> None:
+            return None
+
+    return ForwardThenLeft()
+
+
+def publish_and_step(node: Any, svc: Any, key: str, msg: Any, timeout_s: float = 1.0) -> Any:
+    """Publish ``msg`` on ``key`` through the service's own Zenoh node and step the service until it answers
+    (or ``timeout_s`` passes, None)."""
+    import time
+
+    node.publish(key, msg)
+    t0 = time.monotonic()
+    while (a := svc.step()) is None and time.monotonic() - t0 < timeout_s:
+        time.sleep(0.005)
+    return a

@@ -873,18 +873,13 @@ def test_forward_guard_flies_the_next_choice_when_forward_is_blocked(tmp_path):
     action; rows are named apart and the eval line's eg_* keys come from the guarded row."""
     from agents.aion_policy import GUARD_AHEAD_M, AionPolicy
     from agents.evaluate import GUARD, label_of, table4_summary
+    from tests.helpers import forward_then_left_net
     from tests.helpers import untrained_checkpoint as untrained
-
-    class PrefersForwardThenLeft(torch.nn.Module):
-        def forward(self, obs, prev, state):  # noqa: ANN001, ANN201
-            logits = torch.zeros(1, 6)
-            logits[0, FORWARD], logits[0, TURN_LEFT] = 2.0, 1.0
-            return logits, torch.zeros(1, 1), state
 
     ckpt = untrained(tmp_path / "e.pt", policy="e")
     guarded, plain = AionPolicy(ckpt, guard_m=GUARD_AHEAD_M), AionPolicy(ckpt)
     for p in (guarded, plain):
-        p.net = PrefersForwardThenLeft()
+        p.net = forward_then_left_net()
     rest = {k: np.zeros(1, np.float32) for k in guarded.keys}
     wall, clear = np.full(30, 0.4 / 3.0, np.float32), np.ones(30, np.float32)
     assert guarded.act(rest | {"f_dist": wall}) == TURN_LEFT and int(guarded.prev.item()) == TURN_LEFT and guarded.guard_vetoes == 1
@@ -910,23 +905,15 @@ def test_forward_guard_keeps_a_forward_flying_drone_off_the_walls_in_the_dynamic
     from agents.aion_policy import GUARD_AHEAD_M, AionPolicy
     from agents.wrappers import AionFeatures
     from sim.envs import EnvConfig, ExplorationEnv
+    from tests.helpers import forward_then_left_net
     from tests.helpers import untrained_checkpoint as untrained
-
-    class PrefersForwardThenLeft(torch.nn.Module):
-        def forward(self, obs, prev, state):  # noqa: ANN001, ANN201
-            logits = torch.zeros(1, 6)
-            logits[0, FORWARD], logits[0, TURN_LEFT] = 2.0, 1.0
-            return logits, torch.zeros(1, 1), state
-
-        def initial_state(self) -> None:
-            return None
 
     ckpt = untrained(tmp_path / "e.pt", policy="e")
     env = AionFeatures(ExplorationEnv(EnvConfig(scene_ids=("house_1",), max_steps=60, turn_deg=15.0, geodesics=False, motion="dynamic")))
     flown = {}
     for guard_m in (0.0, GUARD_AHEAD_M):
         pol = AionPolicy(ckpt, guard_m=guard_m)
-        pol.net = PrefersForwardThenLeft()
+        pol.net = forward_then_left_net()
         hits = forwards = 0
         for seed in (3, 4):
             obs, info = env.reset(seed=seed)

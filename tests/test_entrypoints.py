@@ -260,25 +260,15 @@ def test_policy_service_guard_turns_away_from_a_wall_and_counts_it():
     0.4 m ahead with the explorer's next choice instead of its Forward, and counts the veto for Health;
     with the way clear it flies Forward."""
     import dataclasses
-    import time
 
     import numpy as np
-    import torch
 
     from aion_msgs import Features, Header
     from aion_msgs import keys as K
     from services.common import Node, free_port
     from services.policy import PolicyConfig, PolicyService
     from sim.drone import FORWARD, TURN_LEFT
-
-    class PrefersForwardThenLeft(torch.nn.Module):
-        def forward(self, obs, prev, state):  # noqa: ANN001, ANN201
-            logits = torch.zeros(1, 5)
-            logits[0, FORWARD], logits[0, TURN_LEFT] = 2.0, 1.0
-            return logits, torch.zeros(1, 1), state
-
-        def initial_state(self) -> None:
-            return None
+    from tests.helpers import forward_then_left_net, publish_and_step
 
     cfg = PolicyConfig(impl="aion", guard_m=1.056, connect="", listen=f"tcp/127.0.0.1:{free_port()}", ns="policyguardtest", action_hold_s=0.0,
                        inference_hz=0.0)
@@ -287,14 +277,10 @@ def test_policy_service_guard_turns_away_from_a_wall_and_counts_it():
                     f_semantic=np.zeros(9, np.float32), target_detected=False, detection_count=0, altitude_m=1.2, rgb=np.zeros((64, 64, 3), np.uint8))
     with Node("policy", cfg) as node:
         svc = PolicyService(cfg, node)
-        svc.policy.explore.net = PrefersForwardThenLeft()
+        svc.policy.explore.net = forward_then_left_net(n_actions=5)
 
-        def answer(f: Features):
-            node.publish(K.features(cfg.ns), f)
-            t0 = time.monotonic()
-            while (a := svc.step()) is None and time.monotonic() - t0 < 1.0:
-                time.sleep(0.005)
-            return a
+        def answer(f: Features):  # noqa: ANN202
+            return publish_and_step(node, svc, K.features(cfg.ns), f)
 
         a = answer(wall)
         assert a is not None and a.action == TURN_LEFT and a.policy == "aion-e" and node.counters["forward_guard_vetoes"] == 1

@@ -207,12 +207,12 @@ def test_perception_places_each_frame_by_odometry_received_after_its_capture():
 def test_policy_service_drops_features_without_the_map_its_explorer_reads():
     """The map explorer behind perception without --memory: the policy logs, counts and drops, never dies; with f_map it acts."""
     import dataclasses
-    import time
 
     from aion_msgs import Features, Header
     from aion_msgs import keys as K
     from services.common import Node, free_port
     from services.policy import E_MAP_CHECKPOINT, PolicyConfig, PolicyService
+    from tests.helpers import publish_and_step
 
     cfg = PolicyConfig(impl="aion", e_checkpoint=E_MAP_CHECKPOINT, connect="", listen=f"tcp/127.0.0.1:{free_port()}", ns="policymaptest")
     bare = Features(header=Header(seq=0, stamp_ns=0, source="perception-1"), episode_id=1, frame_seq=0, frame_stamp_ns=0, target_class="Laptop",
@@ -222,12 +222,8 @@ def test_policy_service_drops_features_without_the_map_its_explorer_reads():
         svc = PolicyService(cfg, node)
         assert svc.needs_map
 
-        def answer(f: Features):
-            node.publish(K.features(cfg.ns), f)
-            t0 = time.monotonic()
-            while (a := svc.step()) is None and time.monotonic() - t0 < 1.0:
-                time.sleep(0.005)
-            return a
+        def answer(f: Features):  # noqa: ANN202
+            return publish_and_step(node, svc, K.features(cfg.ns), f)
 
         assert answer(bare) is None and node.counters["features_without_map"] == 1
         mapped = dataclasses.replace(bare, header=Header(seq=1, stamp_ns=0, source="perception-1"), f_map=np.zeros((3, 48, 48), np.uint8))
