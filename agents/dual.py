@@ -13,7 +13,7 @@ that many consecutive decisions; 0 counts them over the whole episode, as the
 paper does. The reference counts ground-truth boxes, which never fire on an
 absent target; a noisy detector's false positives come one frame at a time
 while a real sighting lasts, and two of them an episode apart handed the
-drone to the goal seat with the target nowhere in view (README, Table 5)."""
+drone to the goal seat with the target nowhere in view (docs/experiments.md, Table 5)."""
 
 from __future__ import annotations
 

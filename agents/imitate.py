@@ -2,12 +2,12 @@
 
     python -m agents.imitate [--teacher oracle] [--rounds 7] [--episodes 40] [--out runs/imitate-e]
     python -m agents.train --policy e --init-from runs/imitate-e/checkpoint.pt --coverage-per-m2 3 --motion dynamic
-    python -m agents.imitate --policy g --student-from checkpoints/aion-g.pt --lr 3e-4   # the geodesic teacher (README)
+    python -m agents.imitate --policy g --student-from checkpoints/aion-g.pt --lr 3e-4   # the geodesic teacher (docs/experiments.md)
     python -m agents.imitate --policy g --student-from checkpoints/aion-g-dynamic.pt --goal-scenes mixed --start-geodesic-m 2,8 \
         --start-in-view --motion dynamic --episode-steps 100 --episodes 60 --rounds 7 --lr 1e-4 --teacher-done-within-m 1.0   # the goal seat
 
 Why: from scratch, A3C at this machine's budget settles AION-e on one fixed
-action (README, "AION-e"). A teacher that explores well can be copied. The
+action (docs/experiments.md, "AION-e"). A teacher that explores well can be copied. The
 defaults are the shipped AION-e's recipe: the oracle explorer
 (agents/oracle.py, privileged: it plans on the true map; the student sees
 only its usual inputs) with greedy DAgger rollouts. ``--teacher scripted``
@@ -19,7 +19,7 @@ probability 1 - beta) and the teacher labels every state it reaches, so the
 student also learns to recover from its own mistakes. Greedy rollouts visit
 the states the greedy tables see, such as the loops an argmax policy falls
 into (greedy validation FCR 53.4 against 29.6 after sampled rollouts;
-README, "AION-e"); seven rounds beat five (55.1 against 49.6 on 32 validation
+docs/experiments.md, "AION-e"); seven rounds beat five (55.1 against 49.6 on 32 validation
 runs). The loss is the cross-entropy to the teacher's action plus the
 critic's error on the discounted r_e return of the flown episode, so the
 critic A3C starts from is not random. The checkpoint has the training format
@@ -28,7 +28,7 @@ rewritten after every round, so a stopped run keeps its last student. Each
 round's episodes are kept beside it (data/round<N>.npz, about 10 MB a round),
 so ``--init-from`` continues the aggregation over sessions: every earlier round
 is trained on again, as in one long run (a checkpoint without its data
-continues on new data only, which validated worse: README, "AION-e").
+continues on new data only, which validated worse: docs/experiments.md, "AION-e").
 
 Beside another job on few cores, run it with OMP_NUM_THREADS=1: torch's intra-op
 threads then stop fighting for the cores (a round's fit ran about 10x faster so here).

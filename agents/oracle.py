@@ -143,7 +143,7 @@ class GoalOracle:
     ``done_within_m``: a teacher's Done waits, while it can still close in, until
     the nearest target instance is this near (the judge allows 1.5 m). A student
     copies a Done on the judge's edge as a Done a little beyond it, which fails
-    (README, "AION-g in the dynamic mode").
+    (docs/experiments.md, "AION-g in the dynamic mode").
     """
 
     name = "geodesic oracle"

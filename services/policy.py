@@ -38,10 +38,10 @@ IMPLS = ("scripted", "aion", *ARCHS)
 AION_G_STACK = "checkpoints/aion-g-seat.pt"
 """The stack flies the dynamic mode and hands the goal seat a target first seen 2-8 m away, so its AION-g is
 checkpoints/aion-g-dynamic.pt (A3C in the dynamic mode from checkpoints/aion-g.pt, Table 2's) taught that task by
-DAgger of the geodesic oracle (agents.imitate --policy g; README, "AION-g in the dynamic mode")."""
+DAgger of the geodesic oracle (agents.imitate --policy g; docs/experiments.md, "AION-g in the dynamic mode")."""
 
 E_MAP_CHECKPOINT = "checkpoints/ablations/aion-e-egocentric-map.pt"
-"""The explorer that reads f_map (agents.memory; README, AION-e): it needs perception --memory."""
+"""The explorer that reads f_map (agents.memory; docs/experiments.md, AION-e): it needs perception --memory."""
 
 
 def resolve_impl(impl: str) -> str:
@@ -71,7 +71,7 @@ class PolicyConfig(ServiceConfig):
     0 = two anywhere in the episode, the paper's rule (agents.dual)."""
     done_gate: bool = False
     """Mask the goal policy's Done until the detected target box is centred (not in the paper; see
-    agents.aion_policy.box_centred and the README's Table 2 rows '+ Done gate')."""
+    agents.aion_policy.box_centred and results/table2.md's rows '+ Done gate')."""
     range_stop_m: float = 0.0
     """The goal policy says Done as soon as the detected target box is centred and its measured range
     (Features.target_range_m) is within this (not in the paper; agents.aion_policy.in_range, calibrated 1.2 m); 0 = off."""
