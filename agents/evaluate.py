@@ -569,6 +569,17 @@ def finish_table_5(proc: subprocess.Popen, args: argparse.Namespace, summary: di
     summary["dual_sr_guard"] = overall.get("AION-e & AION-g, trained seats with the forward guard", math.nan)  # services.dual_eval.label("aion+guard")
 
 
+def one_thread_per_process() -> None:
+    """Tables 2-4 fly up to --jobs processes beside Table 5's four-service stack; with torch's default of a
+    thread per core they fight over the cores (make eval QUICK=1 on 2 cores: 28.0 min, against 17.2
+    with one thread each). A set OMP_NUM_THREADS wins; the spawned jobs and the stack inherit it."""
+    import torch
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if os.environ["OMP_NUM_THREADS"].isdigit() and int(os.environ["OMP_NUM_THREADS"]) > 0:
+        torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agents.evaluate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="a small seeded subset: 10 episodes per room type, 2 runs per house, 1 dual episode per target")
@@ -619,6 +630,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--done-gate is for Table 2 alone (--tables 2), not --tables {','.join(map(str, sorted(args.tables)))}")
     args.out.mkdir(parents=True, exist_ok=True)
     args.dual_log = args.logs / "table5.log"
+    one_thread_per_process()
     summary = dict.fromkeys(SUMMARY_KEYS, math.nan)
     dual = start_table_5(args) if 5 in args.tables else None
     try:

@@ -224,6 +224,24 @@ def test_training_writes_tensorboard_and_curve(tmp_path):
     assert any((out / "tb").iterdir()) and (out / "learning_curve.png").stat().st_size > 1000
 
 
+def test_evaluation_runs_one_torch_thread_a_process_unless_told(monkeypatch):
+    import os
+
+    from agents.evaluate import one_thread_per_process
+
+    before = torch.get_num_threads()
+    monkeypatch.setenv("OMP_NUM_THREADS", "unset by the test")  # recorded, so the teardown leaves the env as it was
+    try:
+        monkeypatch.delenv("OMP_NUM_THREADS")
+        one_thread_per_process()
+        assert os.environ["OMP_NUM_THREADS"] == "1" and torch.get_num_threads() == 1  # the spawned jobs and the stack inherit it
+        monkeypatch.setenv("OMP_NUM_THREADS", "2")
+        one_thread_per_process()
+        assert os.environ["OMP_NUM_THREADS"] == "2" and torch.get_num_threads() == 2  # a user's setting wins
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_ablation_flags_are_validated_and_named():
     from agents.train import TrainConfig
 
