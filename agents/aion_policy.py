@@ -68,6 +68,8 @@ class AionPolicy:
         if not path.exists():
             raise ValueError(f"checkpoint {str(path)!r} not found; train one with `make train-g` / `make train-e`")
         data = torch.load(path, map_location="cpu", weights_only=True)
+        self.checkpoint_path = path
+        """Where the weights came from (results name it with its sha256, agents.provenance)."""
         self.cfg = NetConfig(**data["net"])
         self.net = make_net(self.cfg)
         self.net.load_state_dict(data["model"])

@@ -64,6 +64,7 @@ from .figures import Track, plot_tracks
 from .files import write_csv, write_text
 from .memory import reads_map
 from .oracle import OracleExplorer
+from .provenance import checkpoint_id, episodes_sha256, markdown, stamp
 from .scripted import ScriptedPolicy
 from .wrappers import AionFeatures
 
@@ -138,6 +139,13 @@ def label_of(policy) -> str:  # noqa: ANN001
     return f"{model_label(policy.name)}{gate}{stop}{guard} ({steps_text(policy)})"
 
 
+def policy_checkpoints(policy) -> str:  # noqa: ANN001
+    """The provenance cell of a policy's rows: its checkpoint with hash and steps, or what it is when it has none."""
+    if (path := getattr(policy, "checkpoint_path", None)) is not None:
+        return checkpoint_id(path)
+    return "none (privileged oracle)" if getattr(policy, "privileged", False) else "none (scripted)"
+
+
 def run_policy(policy, episodes: list[dict], desc: str, tracks_per_type: int = 0,  # noqa: ANN001
                motion: str = "discrete", ends: list[dict] | None = None) -> tuple[list[tuple[dict, EpisodeRecord]], list[Track]]:
     """Fly ``episodes`` greedily; ``ends``, when given, collects each episode's last step info and whether it ended by Done."""
@@ -167,8 +175,11 @@ def run_policy(policy, episodes: list[dict], desc: str, tracks_per_type: int = 0
     return out, tracks
 
 
-def split_rows(name: str, results: list[tuple[dict, EpisodeRecord]], splits: tuple[str, ...] = tuple(catalog.SPLITS)) -> list[dict]:
+def split_rows(name: str, results: list[tuple[dict, EpisodeRecord]], splits: tuple[str, ...] = tuple(catalog.SPLITS),
+               checkpoints: str = "unknown") -> list[dict]:
+    """One row per split: SR/SPL/CR over its seen and its unseen targets, stamped with the checkpoints and the episodes flown."""
     rows = []
+    episodes_hash = episodes_sha256([e for e, _ in results])
     for split in splits:
         unseen = set(catalog.split_classes(split, "unseen"))
         row: dict[str, object] = {"model": name, "split": split}
@@ -176,7 +187,7 @@ def split_rows(name: str, results: list[tuple[dict, EpisodeRecord]], splits: tup
             recs = [r for e, r in results if (e["target_class"] in unseen) == (which == "unseen")]
             s = summarize(recs)
             row |= {f"{which}_sr": s["sr"], f"{which}_spl": s["spl"], f"{which}_cr": s["cr"], f"{which}_n": len(recs)}
-        rows.append(row)
+        rows.append(stamp(row, checkpoints, episodes_hash))
     return rows
 
 
@@ -187,7 +198,7 @@ def write_split_table(rows: list[dict], out: Path, stem: str, title: str, note: 
     for r in rows:
         lines.append(f"| {r['model']} | {r['split']} | {r['seen_sr']:.1f} | {r['seen_spl']:.1f} | {r['seen_cr']:.1f} | "
                      f"{r['unseen_sr']:.1f} | {r['unseen_spl']:.1f} | {r['unseen_cr']:.1f} | {r['seen_n']}/{r['unseen_n']} |")
-    lines += ["", CR_DEFINITION, "", SPL_DEFINITION, "", NOTES, ""]
+    lines += ["", CR_DEFINITION, "", SPL_DEFINITION, "", NOTES, "", markdown(rows, group_key="split")]
     write_text(out / f"{stem}.md", "\n".join(lines))
     write_csv(out / f"{stem}.csv", rows)
     print("\n".join(lines))
@@ -213,6 +224,7 @@ def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = F
     env = AionFeatures(ExplorationEnv(cfg), objects=objects, memory=reads_map(policy),
                        odometry_drift=odometry_drift)
     rows, tracks = [], []
+    ckpt = policy_checkpoints(policy)
     for house in house_ids:
         goal = target or explore_target(house)
         fcrs, coll, moves = [], 0, 0
@@ -232,8 +244,10 @@ def run_explore(policy, name: str, runs: int, turn_deg: float, objects: bool = F
             if k == 0:
                 spec = env.unwrapped.world.spec  # type: ignore[attr-defined]
                 tracks.append(Track(spec, np.array(poses), f"{name}\n{house}: FCR {fcrs[-1]:.0f} %, {info['collisions']} collisions"))
-        rows.append({"model": name, "house": house, "target_absent": goal, "runs": runs, "steps": steps, "fcr": float(np.mean(fcrs)),
-                     "cr": 100.0 * coll / moves if moves else 0.0, "collisions": coll, "move_steps": moves})
+        flown = [{"scene_id": house, "target_class": goal, "seed": seed0 + k, "steps": steps, "motion": motion, "turn_deg": turn_deg}
+                 for k in range(runs)]
+        rows.append(stamp({"model": name, "house": house, "target_absent": goal, "runs": runs, "steps": steps, "fcr": float(np.mean(fcrs)),
+                           "cr": 100.0 * coll / moves if moves else 0.0, "collisions": coll, "move_steps": moves}, ckpt, flown))
     env.close()
     return rows, tracks
 
@@ -250,6 +264,7 @@ def write_table4(rows: list[dict], out: Path, motion: str, steps: int, stem: str
               MOTION_NOTE[motion] + " A goal policy's Done is masked (exploration runs never end early).", ""]
     if any(GUARD in str(r["model"]) for r in rows):
         lines += [GUARD_NOTE, ""]
+    lines += [markdown(rows, group_key="house")]
     write_text(out / f"{stem}.md", "\n".join(lines))
     write_csv(out / f"{stem}.csv", rows)
     print("\n".join(lines))
@@ -261,23 +276,24 @@ def goal_checkpoints(ckpts: Path) -> list[Path]:
     return [p for p in (*(ckpts / f"{n}.pt" for n in names), *(ckpts / f"{n}-14-8.pt" for n in names)) if p.exists()]
 
 
-Job = tuple[str, str, tuple[str, ...], list[tuple[dict, EpisodeRecord]], list[Track]]
+Job = tuple[str, str, tuple[str, ...], list[tuple[dict, EpisodeRecord]], list[Track], str]
 
 
 def goal_job(path: Path | None, episodes: list[dict], tracks_per_type: int, motion: str = "discrete", done_gate: bool = False,
              range_stop_m: float = 0.0) -> Job:
     """One goal-reaching policy over the episodes (a checkpoint, or None for the scripted pilot):
-    label, name, the splits it may be scored on, results, tracks. A trained policy is scored only on
+    label, name, the splits it may be scored on, results, tracks, its checkpoint's provenance. A trained policy is scored only on
     the split it was trained on: under another split some of its 'unseen' classes were training targets.
     done_gate: the policy's Done masked unless the detected box is centred (AionPolicy), its own rows;
     range_stop_m: Done called once the centred detection is that near (AionPolicy), its own rows, named '<name>+range-stop'."""
     if path is None:
         res = run_policy(ScriptedPolicy(), episodes, "scripted", motion=motion)[0]
-        return "scripted pilot (reference floor, no learning)", "scripted", tuple(catalog.SPLITS), res, []
+        return "scripted pilot (reference floor, no learning)", "scripted", tuple(catalog.SPLITS), res, [], "none (scripted)"
     policy = load_policy(path, done_gate=done_gate, range_stop_m=range_stop_m)
     tracks_per_type = tracks_per_type if policy.name == "aion-g" and not (done_gate or range_stop_m) else 0
     res, tracks = run_policy(policy, episodes, label_of(policy), tracks_per_type, motion)
-    return label_of(policy), policy.name + ("+range-stop" if range_stop_m else ""), (policy.train_split,), res, tracks
+    return (label_of(policy), policy.name + ("+range-stop" if range_stop_m else ""), (policy.train_split,), res, tracks,
+            policy_checkpoints(policy))
 
 
 def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int, motion: str = "discrete", done_gate: bool = False,
@@ -387,17 +403,19 @@ def table2_summary(rows: list[dict]) -> dict[str, float]:
 def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
     episodes = episode_list(args.per_type)
     quick = args.per_type < 150
-    rows, ablation_rows, g_results = [], [], None
+    rows, ablation_rows, g_results, g_ckpt = [], [], None, "unknown"
     if 2 in args.tables:
         paths = table2_paths(args)
         stops = [p for p in paths if p is not None and p.stem.startswith("aion-g")] if args.range_stop_m and not args.done_gate else []
         stem = ("table2_quick" if quick else "table2") + MOTION_SUFFIX[args.goal_motion]
-        for label, name, splits, res, tracks in run_jobs([*paths, *stops], episodes, args.jobs, args.goal_motion, args.done_gate,
-                                                         [0.0] * len(paths) + [args.range_stop_m] * len(stops)):
-            rows += split_rows(label, res, splits)
+        for label, name, splits, res, tracks, ckpt in run_jobs([*paths, *stops], episodes, args.jobs, args.goal_motion, args.done_gate,
+                                                               [0.0] * len(paths) + [args.range_stop_m] * len(stops)):
+            rows += split_rows(label, res, splits, ckpt)
             if name == "aion-g" and "18/4" in splits and not args.done_gate:
-                g_results = res
-                plot_tracks(tracks, args.out / f"trajectories_rooms{'_quick' if quick else ''}{MOTION_SUFFIX[args.goal_motion]}.png", suptitle=f"{label} in the test rooms (green start, X end)")
+                g_results, g_ckpt = res, ckpt
+                plot_tracks(tracks, args.out / f"trajectories_rooms{'_quick' if quick else ''}{MOTION_SUFFIX[args.goal_motion]}.png",
+                            suptitle=f"{label} in the test rooms (green start, X end)",
+                            drawn_from={"checkpoints": ckpt, "episodes_sha256": episodes_sha256(episodes)})
         if args.only or args.done_gate:
             rows = merge_rows(read_rows(args.out / f"{stem}.csv"), rows, replaces=gate_replaces(rows, args.done_gate))
         if args.goal_motion == "discrete":  # the eval line holds the paper's protocol
@@ -419,13 +437,13 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
         todo: list[Path | None] = [*([g_path] if g_results is None and with_g else []), *ablations]
         done = run_jobs(todo, episodes, args.jobs, args.goal_motion)
         if g_results is not None:
-            ablation_rows += split_rows(label_of(load_policy(g_path)), g_results, ("18/4",))
-        for path, (label, _, _, res, _) in zip(todo, done, strict=True):
+            ablation_rows += split_rows(label_of(load_policy(g_path)), g_results, ("18/4",), g_ckpt)
+        for path, (label, _, _, res, _, ckpt) in zip(todo, done, strict=True):
             assert path is not None
             if path == g_path:
-                ablation_rows += split_rows(label, res, ("18/4",))
+                ablation_rows += split_rows(label, res, ("18/4",), ckpt)
                 continue
-            ablation_rows += split_rows(ablation_label(load_policy(path), path), res, ("18/4",))
+            ablation_rows += split_rows(ablation_label(load_policy(path), path), res, ("18/4",), ckpt)
         stem3 = ("table3_quick" if quick else "table3") + MOTION_SUFFIX[args.goal_motion]
         if merge3:
             ablation_rows = merge_rows(read_rows(args.out / f"{stem3}.csv"), ablation_rows, replaces=gate_replaces(ablation_rows, False))
@@ -543,8 +561,10 @@ def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
     summary |= table4_summary(rows)
     write_table4(rows, args.out, args.explore_motion, args.explore_steps, stem)
     if tracks and (not args.only or {"aion-e", "aion-g"} <= set(args.only)):  # the figure shows AION-e and AION-g side by side: both or neither
+        drawn = sorted({str(r.get("checkpoints")) for r in rows if model_key(r, "house")[0] in ("AION-e", "AION-g")})
         plot_tracks(tracks, args.out / f"trajectories_houses{stem.removeprefix('table4')}.png", cols=3,
-                    suptitle=f"Exploration in the held-out houses, {args.explore_steps} steps, target absent")
+                    suptitle=f"Exploration in the held-out houses, {args.explore_steps} steps, target absent",
+                    drawn_from={"checkpoints": " | ".join(drawn)})
 
 
 def start_table_5(args: argparse.Namespace) -> subprocess.Popen:

@@ -25,7 +25,7 @@ class Track:
     target: str = ""
 
 
-def plot_tracks(tracks: list[Track], path: Path, cols: int = 4, suptitle: str = "") -> Path:
+def plot_tracks(tracks: list[Track], path: Path, cols: int = 4, suptitle: str = "", drawn_from: dict[str, str] | None = None) -> Path:
     n = len(tracks)
     cols = max(1, min(cols, n))
     rows = (n + cols - 1) // cols
@@ -39,7 +39,7 @@ def plot_tracks(tracks: list[Track], path: Path, cols: int = 4, suptitle: str = 
         fig.colorbar(sc, ax=axes.ravel().tolist(), shrink=0.6, label="altitude (m)")
     if suptitle:
         fig.suptitle(suptitle, fontsize=11)
-    return save_figure(fig, path, dpi=80)
+    return save_figure(fig, path, dpi=80, drawn_from=drawn_from)
 
 
 def _draw(ax, tr: Track):  # noqa: ANN001, ANN202

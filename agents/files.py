@@ -30,20 +30,26 @@ def write_text(path: Path, text: str) -> Path:
 
 
 def write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
+    """Every key of every row is a column (a row kept from an older table may lack newer ones: left empty)."""
     def write(p: Path) -> None:
         with open(p, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)), restval="")
             w.writeheader()
             w.writerows(rows)
 
     return atomic_write(path, write)
 
 
-def save_figure(fig: Any, path: Path, dpi: int = 90) -> Path:
-    """Save a matplotlib figure atomically and close it."""
+def save_figure(fig: Any, path: Path, dpi: int = 90, drawn_from: dict[str, str] | None = None) -> Path:
+    """Save a matplotlib figure atomically and close it; a PNG carries the run's provenance and ``drawn_from``
+    (what its data was: a CSV, checkpoints, episodes) in its text chunks."""
     import matplotlib.pyplot as plt
 
+    from .provenance import png_provenance
+
+    fmt = path.suffix.lstrip(".") or "png"
+    meta = png_provenance(drawn_from) if fmt == "png" else None
     try:
-        return atomic_write(path, lambda p: fig.savefig(p, dpi=dpi, format=path.suffix.lstrip(".") or "png"))
+        return atomic_write(path, lambda p: fig.savefig(p, dpi=dpi, format=fmt, metadata=meta))
     finally:
         plt.close(fig)

@@ -25,6 +25,7 @@ from agents.aion_policy import GUARD_AHEAD_M, RANGE_STOP_M
 from agents.baselines import LABELS
 from agents.dual import SWITCH_AFTER_DETECTIONS, SWITCH_WINDOW_DECISIONS
 from agents.files import write_csv, write_text
+from agents.provenance import checkpoints_id, episodes_sha256, markdown, stamp
 from sim import catalog, houses
 from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION
@@ -105,8 +106,17 @@ def g_path(pairing: str, g_checkpoint: str = "") -> Path:
     return Path(g_checkpoint if g_checkpoint and impl == "aion" else default_g_checkpoint(impl))
 
 
+def seats_id(pairing: str, g_checkpoint: str = "") -> str:
+    """The provenance of a pairing's rows: the explorer's and the goal seat's checkpoints with their hashes."""
+    mods = parse_pairing(pairing)[1]
+    e_seat = "scripted" if SCRIPTED_EXPLORER in mods or not E_CHECKPOINT.is_file() else (
+        E_MAP_CHECKPOINT if MAP_EXPLORER in mods else E_CHECKPOINT)
+    return checkpoints_id(e_seat, g_path(pairing, g_checkpoint))
+
+
 def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, logs: Path, g_checkpoint: str = "") -> list[dict]:
     rows = []
+    flown = episodes_sha256([{"scene_id": h, "target_class": t, "seed": s, "max_steps": max_steps} for h, t, s in episodes])
     with tqdm(total=len(impls) * len(episodes), desc="dual policy (stack)", unit="ep") as bar:
         for impl in impls:
             spec = StackSpec(clock="sim", log_dir=logs / impl, extra={"policy": policy_args(impl, g_checkpoint),
@@ -114,9 +124,10 @@ def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, 
             with Stack(spec) as st:
                 assert st.node is not None
                 results = fly_episodes(st, episodes, max_steps, LatencyMonitor(st.node), bar, impl)
+            seats = seats_id(impl, g_checkpoint)
             for (house, target, _), r in zip(episodes, results, strict=True):
-                rows.append({"pairing": label(impl, g_checkpoint), "impl": impl, "house": house, "target": target, "success": bool(r.success),
-                             "collisions": r.collisions, "move_steps": r.move_steps, "steps": r.steps})
+                rows.append(stamp({"pairing": label(impl, g_checkpoint), "impl": impl, "house": house, "target": target, "success": bool(r.success),
+                                   "collisions": r.collisions, "move_steps": r.move_steps, "steps": r.steps}, seats, flown))
     return rows
 
 
@@ -167,7 +178,8 @@ def write(rows: list[dict], out: Path, flown: dict, g_checkpoint: str = "") -> d
     lines += ["", CR_DEFINITION, "", f"Seats: AION-e {E_CHECKPOINT}{map_seat}; AION-g {g_path('aion', g_checkpoint)} in the aion pairings "
               "(the stack's AION-g: checkpoints/aion-g-dynamic.pt taught the goal seat's task by imitation); a baseline checkpoints/<name>.pt. "
               f"Hand-over: the target detected in {SWITCH_AFTER_DETECTIONS} of any {SWITCH_WINDOW_DECISIONS} consecutive decisions "
-              "(agents.dual; not the paper's any two), unless the pairing says otherwise.", ""]
+              "(agents.dual; not the paper's any two), unless the pairing says otherwise.", "",
+              markdown(list({r["pairing"]: r for r in rows}.values()), name_key="pairing")]
     write_text(out / "table5.md", "\n".join(lines))
     write_text(out / "table5.json", json.dumps({"rows": rows, "overall_sr": overall, **flown}, indent=1))
     write_csv(out / "table5.csv", rows)

@@ -108,6 +108,8 @@ class DynamicMotion:
         self.setpoint = (0.0, 0.0, 0.0, 0.0)  # forward, left, up, yaw rate (body FLU)
         self.collisions = 0
         self._in_contact = False
+        self._owed_s = 0.0
+        """Time asked of ``advance`` that no whole substep has run yet (wall-clock steps are rarely whole substeps)."""
         self.z_max = world.spec.ceiling_m - CEILING_MARGIN_M
 
     @property
@@ -133,14 +135,22 @@ class DynamicMotion:
         self.setpoint = (0.0, 0.0, 0.0, 0.0)
         self.collisions = 0
         self._in_contact = False
+        self._owed_s = 0.0
 
     def set_velocity_body(self, forward_m_s: float, left_m_s: float, up_m_s: float, yaw_rate_rad_s: float) -> None:
         self.setpoint = (float(forward_m_s), float(left_m_s), float(up_m_s), float(yaw_rate_rad_s))
 
     def advance(self, duration_s: float) -> int:
-        """Run physics for ``duration_s`` of sim time; returns contacts begun meanwhile."""
+        """Run physics for ``duration_s`` of sim time; returns contacts begun meanwhile.
+
+        The part of ``duration_s`` short of a whole substep is carried to the next call, so physics
+        keeps to the clock however the caller's steps fall (the wall-clock sim loop steps every ~5 ms,
+        1.2 substeps at 240 Hz: rounding per call flew ~17 % slow)."""
         before = self.collisions
-        for _ in range(max(1, round(duration_s / self.dt_s))):
+        self._owed_s += max(0.0, duration_s)
+        n = int(math.floor(self._owed_s / self.dt_s + 1e-6))
+        self._owed_s = max(0.0, self._owed_s - n * self.dt_s)
+        for _ in range(n):
             self._substep()
         return self.collisions - before
 

@@ -120,13 +120,23 @@ def test_evaluate_gives_a_baseline_its_table2_row(tmp_path):
     from agents.files import write_csv
 
     rows = read_rows(tmp_path / "table2_quick.csv")
-    kept = dict(rows[0], model="AION-g (9 steps)", seen_sr=42.0)
+    kept = dict(rows[0], model="AION-g (9 steps)", seen_sr=42.0, run_commit="an-earlier-commit", checkpoints="checkpoints/aion-g.pt sha256=ab steps=9")
     write_csv(tmp_path / "table2_quick.csv", [kept, *[dict(r, model="MJO (w/ f_bbox) (1 steps)", seen_sr=-1.0) for r in rows if r["model"].startswith("MJO")],
                                               *[r for r in rows if r["model"].startswith("scripted")]])
     r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--per-type", "1", "--tables", "2", "--only", "mjo", "--checkpoints", str(ckpts), "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    models = [m["model"] for m in read_rows(tmp_path / "table2_quick.csv")]
+    merged = read_rows(tmp_path / "table2_quick.csv")
+    models = [m["model"] for m in merged]
+    # every row names where it came from; the kept one keeps its own run and checkpoint, the new one names the file flown
+    from agents.provenance import display_path, git_commit, sha256_file
+
+    assert merged[0]["run_commit"] == "an-earlier-commit" and merged[0]["checkpoints"].endswith("steps=9")
+    assert merged[1]["checkpoints"] == f"{display_path(ckpts / 'mjo.pt')} sha256={sha256_file(ckpts / 'mjo.pt')} steps=8"
+    assert merged[1]["run_commit"] == git_commit() and "--only mjo" in merged[1]["run_command"]
+    assert merged[1]["episodes_sha256"] == merged[0]["episodes_sha256"] and len(merged[1]["episodes_sha256"]) == 64
+    md = (tmp_path / "table2_quick.md").read_text()
+    assert "## Provenance" in md and sha256_file(ckpts / "mjo.pt") in md and "an-earlier" in md
     assert models[0] == "AION-g (9 steps)" and models[1].startswith("MJO (w/ f_bbox) (8 steps)") and models[-1].startswith("scripted")
     assert len(models) == 4 and "g_sr_seen=42.0" in r.stdout.strip().splitlines()[-1]
     r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "2", "--only", "ssnet", "--checkpoints", str(ckpts), "--out", str(tmp_path)],

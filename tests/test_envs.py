@@ -164,6 +164,24 @@ def test_dynamic_mode_tracks_velocity_and_stops_at_walls():
     world.close()
 
 
+def test_dynamic_physics_keeps_to_the_clock_in_steps_shorter_than_a_substep():
+    # The wall-clock sim loop advances by whatever time passed (~5 ms, 1.2 substeps at 240 Hz): the
+    # remainder is carried, so 2 s in 5 ms steps flies as far as 2 s at once (rounding per call lost 17 %).
+    runs = {}
+    for step_s in (2.0, 0.005, 0.0061):
+        world = World(empty_room(10.0, 4.0))
+        m = DynamicMotion(world, physics_hz=240.0)
+        m.reset(np.array([1.0, 2.0, 1.2]), 0.0)
+        m.set_velocity_body(0.8, 0.0, 0.0, 0.0)
+        for _ in range(round(2.0 / step_s)):
+            m.advance(step_s)
+        runs[step_s] = (m.time_s, m.position_m[0])
+        world.close()
+    for t_s, x_m in runs.values():
+        assert t_s == pytest.approx(2.0, abs=1.5 / 240)
+        assert x_m == pytest.approx(runs[2.0][1], abs=0.01)
+
+
 def test_collision_probe_ignores_and_leaves_the_dynamic_drone_alone():
     # A probe 0.15 m ahead overlaps the drone's own sphere: it must not count as a hit, and once tested it must
     # not stay behind as a static body the hovering drone is pushed off (the dynamic-mode GoalOracle's failure).
