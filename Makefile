@@ -7,7 +7,7 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap train-g train-e imitate-e train-baseline eval
+.PHONY: help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap train-g train-e imitate-e train-baseline eval validate episodes
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/' | expand -t 14
@@ -51,6 +51,12 @@ imitate-e: $(STAMP)  ## the shipped AION-e: DAgger from the oracle explorer (run
 train-baseline: $(STAMP)  ## A3C for a Table 2 baseline, ARCH=basemodel|sceneprior|mjo|ssnet (resumes from runs/train-<arch>)
 	@test -n "$(ARCH)" || { echo "set ARCH=basemodel|sceneprior|mjo|ssnet" >&2; exit 2; }
 	$(PY) -m agents.train --policy g --arch $(ARCH) $(ARGS)
+
+validate: $(STAMP)  ## score the shipped checkpoints and rules on the validation episodes (results/validation/; what picks them)
+	$(PY) -m agents.validate $(ARGS)
+
+episodes: $(STAMP)  ## regenerate the committed test and validation episode lists (data/episodes/)
+	$(PY) scripts/make_episode_lists.py
 
 eval: $(STAMP)  ## Tables 2-5 and trajectory figures under results/ (QUICK=1: a small seeded subset)
 	$(PY) -m agents.evaluate $(if $(QUICK),--quick) $(ARGS)

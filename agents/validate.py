@@ -1,0 +1,231 @@
+"""Validation: score checkpoints and inference-time rules on episodes no table reports (docs/evaluation.md).
+
+    python -m agents.validate                                  # the shipped goal policies and explorer, with and without their rules
+    python -m agents.validate --goal runs/train-g/best.pt,runs/train-g/checkpoint.pt --explore none
+    python -m agents.validate --range-stop-m 0,0.8,1.0,1.2 --explore none
+
+Every choice that shapes a reported figure (which checkpoint ships, best or last, a threshold,
+an inference-time rule) is made here, never on the test episodes of Tables 2-5:
+- goal-reaching policies (AION-g, the baselines) fly data/episodes/objectnav_val.json: the
+  training rooms 1-20 with their split's seen classes as targets, on seeds of their own, 100 actions,
+  discrete motion, greedy, each checkpoint on the split it was trained on;
+- explorers fly data/episodes/explore_val.json: generated houses outside the exploration
+  training ids, 150 actions, dynamic mode, a target absent from the house.
+Writes results/validation/goal.{md,csv} and explore.{md,csv}; a row of a checkpoint and rule
+flown again replaces its old row, other rows are kept with their own provenance. ``--pick`` prints,
+per checkpoint, the rule the selection criterion prefers (goal: SPL, then SR; explore: FCR with CR
+<= 1 %, then FCR).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from pathlib import Path
+
+from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, summarize
+
+from .aion_policy import GUARD_AHEAD_M, RANGE_STOP_M, AionPolicy
+from .files import write_csv, write_text
+from .provenance import ROOT, display_path, markdown, stamp
+
+EPISODES = ROOT / "data" / "episodes"
+GOAL_LIST = EPISODES / "objectnav_val.json"
+EXPLORE_LIST = EPISODES / "explore_val.json"
+OUT = ROOT / "results" / "validation"
+CHECKPOINTS = ROOT / "checkpoints"
+GOAL_STEPS = 100
+"""Actions per validation goal episode, as Table 2 flies."""
+EXPLORE_CR_MAX = 1.0
+"""An explorer rule is preferred only while its CR stays within this (the CR <= 1 % target of Table 4)."""
+
+
+def goal_episodes(split: str, per_type: int = 0) -> list[dict]:
+    """The split's validation episodes: the first ``per_type`` of each room type (0: all)."""
+    eps = json.loads(GOAL_LIST.read_text())["splits"][split]
+    if not per_type:
+        return eps
+    seen: dict[str, int] = {}
+    out = []
+    for e in eps:
+        seen[e["room_type"]] = seen.get(e["room_type"], 0) + 1
+        if seen[e["room_type"]] <= per_type:
+            out.append(e)
+    return out
+
+
+def explore_runs(runs_per_house: int = 0) -> list[dict]:
+    """The validation exploration runs: the first ``runs_per_house`` in each house (0: all)."""
+    runs = json.loads(EXPLORE_LIST.read_text())["runs"]
+    if not runs_per_house:
+        return runs
+    seen: dict[str, int] = {}
+    out = []
+    for r in runs:
+        seen[r["scene_id"]] = seen.get(r["scene_id"], 0) + 1
+        if seen[r["scene_id"]] <= runs_per_house:
+            out.append(r)
+    return out
+
+
+def rule_name(range_stop_m: float = 0.0, guard_m: float = 0.0) -> str:
+    if range_stop_m:
+        return f"range stop {range_stop_m:.2f} m"
+    return f"forward guard {guard_m:.3f} m" if guard_m else "none (the paper's)"
+
+
+def goal_row(path: Path, range_stop_m: float, per_type: int) -> dict:
+    """One goal checkpoint with one rule over its split's validation episodes."""
+    from .evaluate import label_of, policy_checkpoints, run_policy
+
+    policy = AionPolicy(path, range_stop_m=range_stop_m)
+    episodes = goal_episodes(policy.train_split, per_type)
+    results, _ = run_policy(policy, episodes, f"{path.name} ({rule_name(range_stop_m)})")
+    s = summarize([r for _, r in results])
+    row = {"model": label_of(policy), "checkpoint": display_path(path), "split": policy.train_split, "rule": rule_name(range_stop_m),
+           "range_stop_m": range_stop_m, "sr": s["sr"], "spl": s["spl"], "cr": s["cr"], "n": len(results)}
+    return stamp(row, policy_checkpoints(policy), episodes)
+
+
+def explore_row(path: Path, guard_m: float, runs_per_house: int) -> dict:
+    """One explorer with one rule over the validation runs: mean FCR, and CR over all moves."""
+    from .evaluate import label_of, policy_checkpoints, run_explore
+
+    policy = AionPolicy(path, guard_m=guard_m)
+    runs = explore_runs(runs_per_house)
+    fcr, coll, moves = [], 0, 0
+    for run in runs:  # each run its own seed, as listed
+        row = run_explore(policy, label_of(policy), 1, 15.0, house_ids=(run["scene_id"],), seed0=run["seed"], target=run["target_class"])[0][0]
+        fcr.append(row["fcr"])
+        coll, moves = coll + row["collisions"], moves + row["move_steps"]
+    out = {"model": label_of(policy), "checkpoint": display_path(path), "rule": rule_name(guard_m=guard_m), "guard_m": guard_m,
+           "fcr": sum(fcr) / len(fcr), "cr": 100.0 * coll / moves if moves else 0.0, "collisions": coll, "move_steps": moves, "runs": len(runs)}
+    return stamp(out, policy_checkpoints(policy), [{**r, "steps": 150, "motion": "dynamic", "turn_deg": 15.0} for r in runs])
+
+
+def merge(old: list[dict], new: list[dict]) -> list[dict]:
+    """Old rows with each (checkpoint, rule) flown now replaced in place; new ones appended."""
+    fresh = {(r["checkpoint"], r["rule"]): r for r in new}
+    out = [fresh.pop((r["checkpoint"], r["rule"]), r) for r in old]
+    return out + list(fresh.values())
+
+
+def read(path: Path) -> list[dict]:
+    from .evaluate import read_rows
+
+    return read_rows(path)
+
+
+def pick(rows: list[dict], kind: str) -> dict[str, dict]:
+    """Per checkpoint, the row the criterion prefers: goal, highest SPL then SR; explore, highest FCR among rules with
+    CR <= EXPLORE_CR_MAX (all rules when none is)."""
+    best: dict[str, dict] = {}
+    for ckpt in dict.fromkeys(r["checkpoint"] for r in rows):
+        mine = [r for r in rows if r["checkpoint"] == ckpt]
+        if kind == "goal":
+            best[ckpt] = max(mine, key=lambda r: (r["spl"], r["sr"]))
+        else:
+            safe = [r for r in mine if r["cr"] <= EXPLORE_CR_MAX] or mine
+            best[ckpt] = max(safe, key=lambda r: r["fcr"])
+    return best
+
+
+def write_goal(rows: list[dict], out: Path) -> None:
+    lines = ["# Validation: goal reaching in the training rooms, seen classes (data/episodes/objectnav_val.json)", "",
+             "Never a test episode: these pick checkpoints and rules; Tables 2-3 report the test rooms.", "",
+             "| Model | Checkpoint | Split | Rule | SR | SPL | CR | n |", "|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['model']} | {r['checkpoint']} | {r['split']} | {r['rule']} | {r['sr']:.1f} | {r['spl']:.1f} | {r['cr']:.1f} | {r['n']} |"
+              for r in rows]
+    lines += ["", "Preferred (highest SPL, then SR): " + "; ".join(f"{c}: {r['rule']}" for c, r in pick(rows, "goal").items()), "",
+              CR_DEFINITION, "", SPL_DEFINITION, "", markdown(rows, group_key="rule")]
+    write_text(out / "goal.md", "\n".join(lines))
+    write_csv(out / "goal.csv", rows)
+    print("\n".join(lines[:-1]))
+
+
+def write_explore(rows: list[dict], out: Path) -> None:
+    houses = sorted({r["scene_id"] for r in explore_runs()})
+    lines = [f"# Validation: exploration in generated houses outside the training ids ({', '.join(houses)}; data/episodes/explore_val.json)", "",
+             "Never a test episode: these pick explorers and rules; Table 4 reports the held-out houses. 150 actions, dynamic mode, target absent.", "",
+             "| Model | Checkpoint | Rule | FCR | CR | collisions / moves | runs |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['model']} | {r['checkpoint']} | {r['rule']} | {r['fcr']:.1f} | {r['cr']:.1f} | {r['collisions']} / {r['move_steps']} | {r['runs']} |"
+              for r in rows]
+    lines += ["", f"Preferred (highest FCR with CR <= {EXPLORE_CR_MAX:.0f} %): " + "; ".join(f"{c}: {r['rule']}" for c, r in pick(rows, "explore").items()),
+              "", FCR_DEFINITION, "", CR_DEFINITION, "", markdown(rows, group_key="rule")]
+    write_text(out / "explore.md", "\n".join(lines))
+    write_csv(out / "explore.csv", rows)
+    print("\n".join(lines[:-1]))
+
+
+def floats(text: str, field: str, ap: argparse.ArgumentParser) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        ap.error(f"{field} {text!r}: must be comma-separated metres, e.g. 0,{RANGE_STOP_M}")
+    if bad := [v for v in vals if not (math.isfinite(v) and 0 <= v <= 5)]:
+        ap.error(f"{field} {bad}: each value must be finite and in [0, 5] m (0: the rule off)")
+    return vals
+
+
+def paths(text: str, default: list[Path], field: str, ap: argparse.ArgumentParser) -> list[Path]:
+    if text == "none":
+        return []
+    out = [Path(p) for p in text.split(",") if p.strip()] if text else default
+    if missing := [str(p) for p in out if not p.is_file()]:
+        ap.error(f"{field} {','.join(missing)}: no such checkpoint file")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .evaluate import goal_checkpoints, one_thread_per_process
+
+    ap = argparse.ArgumentParser(prog="python -m agents.validate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--goal", default="", help="goal-reaching checkpoints, comma-separated; 'none' for none "
+                    "(default: AION-g and every baseline in checkpoints/)")
+    ap.add_argument("--explore", default="", help="explorer checkpoints, comma-separated; 'none' for none (default: checkpoints/aion-e.pt)")
+    ap.add_argument("--range-stop-m", default=f"0,{RANGE_STOP_M}", help="range-stop thresholds flown for each AION-g checkpoint, m "
+                    "(0: the rule off; default %(default)s)")
+    ap.add_argument("--guard-m", default=f"0,{GUARD_AHEAD_M}", help="forward-guard reaches flown for each explorer, m (0: off; default %(default)s)")
+    ap.add_argument("--per-type", type=int, default=0, help="goal episodes per room type, 1-25 (default 0: all 25)")
+    ap.add_argument("--runs-per-house", type=int, default=0, help="exploration runs per house, 1-3 (default 0: all 3)")
+    ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="goal rows flown in parallel processes (default %(default)s)")
+    ap.add_argument("--out", type=Path, default=OUT, help="output folder (default results/validation)")
+    args = ap.parse_args(argv)
+    if not 0 <= args.per_type <= 25:
+        ap.error(f"--per-type {args.per_type}: must be in 0..25 (0: all)")
+    if not 0 <= args.runs_per_house <= 3:
+        ap.error(f"--runs-per-house {args.runs_per_house}: must be in 0..3 (0: all)")
+    if args.jobs < 1:
+        ap.error(f"--jobs {args.jobs}: must be >= 1")
+    goal = paths(args.goal, goal_checkpoints(CHECKPOINTS), "--goal", ap)
+    explore = paths(args.explore, [CHECKPOINTS / "aion-e.pt"], "--explore", ap)
+    stops, guards = floats(args.range_stop_m, "--range-stop-m", ap), floats(args.guard_m, "--guard-m", ap)
+    one_thread_per_process()
+    if goal:
+        todo = [(p, s) for p in goal for s in (stops if AionPolicy(p).name == "aion-g" else [0.0])]
+        rows = run_goal(todo, args.per_type, args.jobs)
+        if not args.per_type:
+            rows = merge(read(args.out / "goal.csv"), rows)
+        write_goal(rows, args.out if not args.per_type else args.out / "quick")
+    if explore:
+        rows = [explore_row(p, g, args.runs_per_house) for p in explore for g in guards]
+        if not args.runs_per_house:
+            rows = merge(read(args.out / "explore.csv"), rows)
+        write_explore(rows, args.out if not args.runs_per_house else args.out / "quick")
+    return 0
+
+
+def run_goal(todo: list[tuple[Path, float]], per_type: int, jobs: int) -> list[dict]:
+    if jobs <= 1 or len(todo) <= 1:
+        return [goal_row(p, s, per_type) for p, s in todo]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+        return list(pool.map(goal_row, [p for p, _ in todo], [s for _, s in todo], [per_type] * len(todo)))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
