@@ -16,7 +16,8 @@ from sim.navgrid import CENTRAL_FRACTION, SUCCESS_DIST_M
 from sim.world import DRONE_RADIUS_M
 
 from .features import forward_blocked
-from .networks import NetConfig, make_net, obs_keys, obs_to_tensors
+from .networks import NetConfig, obs_keys, obs_to_tensors
+from .registry import make_net
 
 
 def box_centred(f_bbox: np.ndarray) -> bool:

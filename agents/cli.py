@@ -1,4 +1,5 @@
-"""Command lines generated from config dataclasses: one --flag per field, help from the field's docstring."""
+"""Command lines: generated from config dataclasses (one --flag per field, help from the field's docstring), and
+argparse types that refuse a bad value at parse time in one usage line naming the option, the value and the range."""
 
 from __future__ import annotations
 
@@ -6,7 +7,9 @@ import argparse
 import ast
 import dataclasses
 import inspect
+import math
 import typing
+from collections.abc import Callable
 from typing import Any
 
 
@@ -25,6 +28,62 @@ def whole_number(text: str) -> int:
     return int(value)
 
 
+def _range(lo: float | None, hi: float | None, unit: str) -> str:
+    u = f" {unit}" if unit else ""
+    if lo is not None and hi is not None:
+        return f"in [{lo:g}, {hi:g}]{u}"
+    return f">= {lo:g}{u}" if lo is not None else f"<= {hi:g}{u}"
+
+
+def int_in(lo: int | None = 1, hi: int | None = None) -> Callable[[str], int]:
+    """An integer count in [lo, hi]: ``type=int_in(1)`` refuses 0, -3 and 2.5."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer; must be {_range(lo, hi, '')}") from None
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"{v} is out of range; must be an integer {_range(lo, hi, '')}")
+        return v
+    return parse
+
+
+def float_in(lo: float | None = 0.0, hi: float | None = None, unit: str = "") -> Callable[[str], float]:
+    """A finite number in [lo, hi] (NaN and infinity are refused: they pass every comparison's negation)."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number; must be finite and {_range(lo, hi, unit)}") from None
+        if not math.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"{text} is out of range; must be finite and {_range(lo, hi, unit)}")
+        return v
+    return parse
+
+
+def floats_in(lo: float | None = 0.0, hi: float | None = None, unit: str = "") -> Callable[[str], list[float]]:
+    """A comma-separated, non-empty list of finite numbers in [lo, hi]."""
+    one = float_in(lo, hi, unit)
+
+    def parse(text: str) -> list[float]:
+        vals = [one(v.strip()) for v in text.split(",") if v.strip()]
+        if not vals:
+            raise argparse.ArgumentTypeError(f"{text!r} holds no value; give comma-separated numbers {_range(lo, hi, unit)}")
+        return vals
+    return parse
+
+
+def finite_float(text: str) -> float:
+    """Any finite number: NaN and infinity pass every range check written as a negated comparison, so none gets in."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not finite; give a finite number")
+    return value
+
+
 def dataclass_parser(cls: type, prog: str, description: str | None) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=prog, description=description, formatter_class=HelpFormatter)
     docs = field_docs(cls)
@@ -37,7 +96,7 @@ def dataclass_parser(cls: type, prog: str, description: str | None) -> argparse.
         if t is bool:
             ap.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=helptext)
         else:
-            kind: Any = whole_number if t is int else t if t in (float, str) else str
+            kind: Any = whole_number if t is int else finite_float if t is float else str
             ap.add_argument(flag, type=kind, default=default, help=helptext)
     return ap
 

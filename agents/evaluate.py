@@ -58,8 +58,10 @@ from sim import catalog, houses
 from sim.envs import EnvConfig, ExplorationEnv, ObjectNavEnv, load_scene
 from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
 
+from . import paths
 from .aion_policy import GUARD_AHEAD_M, GUARD_HALF_WIDTH_M, RANGE_STOP_M, AionPolicy
 from .baselines import ARCHS, LABELS
+from .cli import float_in, int_in
 from .figures import Track, plot_tracks
 from .files import write_csv, write_text
 from .memory import reads_map
@@ -71,7 +73,7 @@ from .wrappers import AionFeatures
 if TYPE_CHECKING:
     from collections.abc import Callable
 
-EPISODES = Path(__file__).resolve().parent.parent / "data" / "episodes" / "objectnav_test.json"
+EPISODES = paths.EPISODES / "objectnav_test.json"
 SUMMARY_KEYS = ("g_sr_seen", "g_sr_unseen", "g_spl_seen", "g_spl_unseen", "g_cr", "e_fcr_min", "e_cr_max", "g_fcr_max", "dual_sr",
                 "gs_sr_seen", "gs_sr_unseen", "gs_spl_seen", "gs_spl_unseen", "gs_cr", "eg_fcr_min", "eg_cr_max", "dual_sr_guard",
                 *(f"{a}_{m}" for a in ARCHS for m in ("sr_seen", "spl_seen", "cr")))
@@ -477,7 +479,7 @@ run, whose tables are written apart (table4_quick.*, table5_quick/) so they neve
 
 
 def explore_runs(args: argparse.Namespace) -> int:
-    return int(args.explore_runs or (2 if args.quick else PAPER_RUNS))
+    return int(args.explore_runs or (2 if args.quick else PAPER_RUNS))  # None: the default
 
 
 def dual_episodes(args: argparse.Namespace) -> int:
@@ -603,7 +605,7 @@ def one_thread_per_process() -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agents.evaluate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="a small seeded subset: 10 episodes per room type, 2 runs per house, 1 dual episode per target")
-    ap.add_argument("--per-type", type=int, default=0, help="Table 2/3 episodes per room type (overrides --quick; default 150)")
+    ap.add_argument("--per-type", type=int_in(1, 150), default=None, help="Table 2/3 episodes per room type, 1-150 (overrides --quick; default 150)")
     ap.add_argument("--tables", default="2,3,4,5", help="which tables to make (default %(default)s)")
     ap.add_argument("--only", default="", help="Table 2: evaluate only these checkpoint stems (e.g. sceneprior,aion-g-14-8; 'scripted' "
                     "for the floor) and merge their rows into the existing table, keeping the other models' rows; with --tables 3 "
@@ -612,31 +614,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--done-gate", action="store_true", help="Table 2 only: fly the goal policies with Done masked unless the detected "
                     "target box is centred (not in the paper; agents.aion_policy.box_centred); their rows, named '+ Done gate', "
                     "are merged into the existing table beside the ungated ones")
-    ap.add_argument("--range-stop-m", type=float, default=RANGE_STOP_M, help="Table 2: AION-g also flown with Done called once the centred "
+    ap.add_argument("--range-stop-m", type=float_in(0.0, 5.0, "m"), default=RANGE_STOP_M, help="Table 2: AION-g also flown with Done called once the centred "
                     "detection's measured range is within this (not in the paper; agents.aion_policy.in_range), rows named '+ range stop'; "
                     "0: not flown (default %(default)s m)")
-    ap.add_argument("--explore-runs", type=int, default=0, help="Table 4 runs per house (default 5, quick 2)")
-    ap.add_argument("--explore-steps", type=int, default=EXPLORE_STEPS, help="Table 4 actions per run (default %(default)s, the paper's)")
+    ap.add_argument("--explore-runs", type=int_in(1, 100), default=None, help="Table 4 runs per house, 1-100 (default 5, quick 2)")
+    ap.add_argument("--explore-steps", type=int_in(1, 1000), default=EXPLORE_STEPS, help="Table 4 actions per run (default %(default)s, the paper's)")
     ap.add_argument("--explore-motion", choices=tuple(MOTION_NOTE), default="dynamic",
                     help="Table 4 motion: dynamic (velocity references held 0.5 s, the paper's IsaacSim protocol) or discrete (default %(default)s)")
     ap.add_argument("--goal-motion", choices=tuple(MOTION_NOTE), default="discrete",
                     help="Tables 2/3 motion: discrete (0.15 m moves, the paper's AI2-THOR protocol) or dynamic (as the stack flies; "
                          "written as table2_dynamic / table3_dynamic, left out of the eval line) (default %(default)s)")
-    ap.add_argument("--dual-episodes", type=int, default=0, help="Table 5 episodes per (house, target) (default 5, quick 1)")
-    ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="Table 2 policies evaluated in parallel processes (default %(default)s)")
-    ap.add_argument("--dual-max-steps", type=int, default=150, help="Table 5 actions per episode (default %(default)s)")
+    ap.add_argument("--dual-episodes", type=int_in(1, 100), default=None, help="Table 5 episodes per (house, target), 1-100 (default 5, quick 1)")
+    ap.add_argument("--jobs", type=int_in(1, 64), default=min(2, os.cpu_count() or 1), help="Table 2 policies evaluated in parallel processes (default %(default)s)")
+    ap.add_argument("--dual-max-steps", type=int_in(1, 1000), default=150, help="Table 5 actions per episode (default %(default)s)")
     ap.add_argument("--dual-impls", default="", help="Table 5 pairings, as services.dual_eval --impls (default: its default, the four pairings; "
                     "dual_sr needs 'aion')")
     ap.add_argument("--dual-houses", default=",".join(houses.EVAL_HOUSES), help="Table 5 houses (default %(default)s)")
-    ap.add_argument("--checkpoints", type=Path, default=Path("checkpoints"), help="folder of aion-g.pt, aion-e.pt, <baseline>.pt, ablations/ (default %(default)s)")
-    ap.add_argument("--out", type=Path, default=Path("results"), help="output folder (default %(default)s)")
+    ap.add_argument("--checkpoints", type=Path, default=paths.CHECKPOINTS, help="folder of aion-g.pt, aion-e.pt, <baseline>.pt, ablations/ "
+                    "(default: the repository's checkpoints/)")
+    ap.add_argument("--out", type=Path, default=paths.RESULTS, help="output folder (default: the repository's results/)")
     ap.add_argument("--logs", type=Path, default=Path("runs/dual_eval"), help="Table 5 stack logs (default %(default)s)")
     args = ap.parse_args(argv)
     args.per_type = args.per_type or (10 if args.quick else 150)
-    if not 1 <= args.per_type <= 150:
-        ap.error(f"--per-type {args.per_type} must be in 1..150")
-    if args.explore_steps < 1:
-        ap.error(f"--explore-steps {args.explore_steps} must be >= 1")
     try:
         args.tables = {int(t) for t in args.tables.split(",") if t}
     except ValueError:
@@ -644,8 +643,6 @@ def main(argv: list[str] | None = None) -> int:
     if not args.tables or not args.tables <= {2, 3, 4, 5}:
         ap.error(f"--tables {sorted(args.tables)} must be a subset of [2, 3, 4, 5]")
     args.only = [n.strip().removesuffix(".pt") for n in args.only.split(",") if n.strip()]
-    if args.range_stop_m < 0:
-        ap.error(f"--range-stop-m {args.range_stop_m} must be >= 0 (0: no range-stop rows)")
     if args.done_gate and args.tables != {2}:
         ap.error(f"--done-gate is for Table 2 alone (--tables 2), not --tables {','.join(map(str, sorted(args.tables)))}")
     args.out.mkdir(parents=True, exist_ok=True)

@@ -53,8 +53,9 @@ from sim.envs import MOTIONS
 
 from .aion_policy import gated_logits
 from .files import atomic_write
-from .networks import NetConfig, PolicyNet, make_net, obs_keys, obs_to_tensors
+from .networks import NetConfig, PolicyNet, obs_keys, obs_to_tensors
 from .oracle import GoalOracle, OracleExplorer
+from .registry import make_net
 from .scripted import ScriptedPolicy
 from .train import GOAL_SCENES, TrainConfig, check_same_net, load_checkpoint, make_env
 

@@ -208,15 +208,6 @@ class AionNet(PolicyNet):
         return self.actor(h), self.critic(h).squeeze(1), (h, c)
 
 
-def make_net(cfg: NetConfig) -> PolicyNet:
-    """The network a config names: AionNet, or one of the baselines (same forward signature)."""
-    if cfg.arch == "aion":
-        return AionNet(cfg)
-    from .baselines import BUILDERS
-
-    return BUILDERS[cfg.arch](cfg)
-
-
 def obs_keys(cfg: NetConfig) -> tuple[str, ...]:
     """Observation entries the network reads (what a policy must be given)."""
     if cfg.arch != "aion":

@@ -18,8 +18,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parent.parent
-"""The repository root; checkpoint and data paths in provenance are relative to it."""
+from .paths import ROOT, display_path
 
 RUN_KEYS = ("run_command", "run_commit", "run_date")
 ROW_KEYS = ("checkpoints", "episodes_sha256")
@@ -59,14 +58,6 @@ def checkpoint_id(path: Path | str | None) -> str:
 def checkpoints_id(*paths: Path | str | None) -> str:
     """Several checkpoints (the dual policy's two seats) in one cell, joined by ' + '."""
     return " + ".join(checkpoint_id(p) for p in paths)
-
-
-def display_path(path: Path | str) -> str:
-    p = Path(path).resolve()
-    try:
-        return str(p.relative_to(ROOT))
-    except ValueError:
-        return str(p)
 
 
 @cache

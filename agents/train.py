@@ -36,7 +36,8 @@ from tqdm import tqdm
 from .aion_policy import gated_logits
 from .cli import parse_dataclass
 from .files import atomic_write, save_figure
-from .networks import NetConfig, PolicyNet, make_net, obs_keys, obs_to_tensors
+from .networks import NetConfig, PolicyNet, obs_keys, obs_to_tensors
+from .registry import make_net
 from .rewards import ExploreRewardConfig, GoalRewardConfig
 
 GOAL_SCENES = ("rooms", "houses", "mixed")

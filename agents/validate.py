@@ -21,21 +21,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 from pathlib import Path
 
 from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, summarize
 
 from .aion_policy import GUARD_AHEAD_M, RANGE_STOP_M, AionPolicy
+from .cli import floats_in, int_in
 from .files import write_csv, write_text
-from .provenance import ROOT, display_path, markdown, stamp
+from .paths import CHECKPOINTS, EPISODES, RESULTS, display_path
+from .provenance import markdown, stamp
 
-EPISODES = ROOT / "data" / "episodes"
 GOAL_LIST = EPISODES / "objectnav_val.json"
 EXPLORE_LIST = EPISODES / "explore_val.json"
-OUT = ROOT / "results" / "validation"
-CHECKPOINTS = ROOT / "checkpoints"
+OUT = RESULTS / "validation"
 GOAL_STEPS = 100
 """Actions per validation goal episode, as Table 2 flies."""
 EXPLORE_CR_MAX = 1.0
@@ -159,16 +158,6 @@ def write_explore(rows: list[dict], out: Path) -> None:
     print("\n".join(lines[:-1]))
 
 
-def floats(text: str, field: str, ap: argparse.ArgumentParser) -> list[float]:
-    try:
-        vals = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        ap.error(f"{field} {text!r}: must be comma-separated metres, e.g. 0,{RANGE_STOP_M}")
-    if bad := [v for v in vals if not (math.isfinite(v) and 0 <= v <= 5)]:
-        ap.error(f"{field} {bad}: each value must be finite and in [0, 5] m (0: the rule off)")
-    return vals
-
-
 def paths(text: str, default: list[Path], field: str, ap: argparse.ArgumentParser) -> list[Path]:
     if text == "none":
         return []
@@ -185,23 +174,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--goal", default="", help="goal-reaching checkpoints, comma-separated; 'none' for none "
                     "(default: AION-g and every baseline in checkpoints/)")
     ap.add_argument("--explore", default="", help="explorer checkpoints, comma-separated; 'none' for none (default: checkpoints/aion-e.pt)")
-    ap.add_argument("--range-stop-m", default=f"0,{RANGE_STOP_M}", help="range-stop thresholds flown for each AION-g checkpoint, m "
+    ap.add_argument("--range-stop-m", type=floats_in(0.0, 5.0, "m"), default=f"0,{RANGE_STOP_M}", help="range-stop thresholds flown for each AION-g checkpoint, m "
                     "(0: the rule off; default %(default)s)")
-    ap.add_argument("--guard-m", default=f"0,{GUARD_AHEAD_M}", help="forward-guard reaches flown for each explorer, m (0: off; default %(default)s)")
-    ap.add_argument("--per-type", type=int, default=0, help="goal episodes per room type, 1-25 (default 0: all 25)")
-    ap.add_argument("--runs-per-house", type=int, default=0, help="exploration runs per house, 1-3 (default 0: all 3)")
-    ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="goal rows flown in parallel processes (default %(default)s)")
+    ap.add_argument("--guard-m", type=floats_in(0.0, 5.0, "m"), default=f"0,{GUARD_AHEAD_M}", help="forward-guard reaches flown for each explorer, m (0: off; default %(default)s)")
+    ap.add_argument("--per-type", type=int_in(0, 25), default=0, help="goal episodes per room type, 1-25 (default 0: all 25)")
+    ap.add_argument("--runs-per-house", type=int_in(0, 3), default=0, help="exploration runs per house, 1-3 (default 0: all 3)")
+    ap.add_argument("--jobs", type=int_in(1, 64), default=min(2, os.cpu_count() or 1), help="goal rows flown in parallel processes (default %(default)s)")
     ap.add_argument("--out", type=Path, default=OUT, help="output folder (default results/validation)")
     args = ap.parse_args(argv)
-    if not 0 <= args.per_type <= 25:
-        ap.error(f"--per-type {args.per_type}: must be in 0..25 (0: all)")
-    if not 0 <= args.runs_per_house <= 3:
-        ap.error(f"--runs-per-house {args.runs_per_house}: must be in 0..3 (0: all)")
-    if args.jobs < 1:
-        ap.error(f"--jobs {args.jobs}: must be >= 1")
     goal = paths(args.goal, goal_checkpoints(CHECKPOINTS), "--goal", ap)
     explore = paths(args.explore, [CHECKPOINTS / "aion-e.pt"], "--explore", ap)
-    stops, guards = floats(args.range_stop_m, "--range-stop-m", ap), floats(args.guard_m, "--guard-m", ap)
+    stops, guards = args.range_stop_m, args.guard_m
     one_thread_per_process()
     if goal:
         todo = [(p, s) for p in goal for s in (stops if AionPolicy(p).name == "aion-g" else [0.0])]

@@ -23,8 +23,10 @@ from tqdm import tqdm
 
 from agents.aion_policy import GUARD_AHEAD_M, RANGE_STOP_M
 from agents.baselines import LABELS
+from agents.cli import int_in
 from agents.dual import SWITCH_AFTER_DETECTIONS, SWITCH_WINDOW_DECISIONS
 from agents.files import write_csv, write_text
+from agents.paths import RESULTS, display_path
 from agents.provenance import checkpoints_id, episodes_sha256, markdown, stamp
 from sim import catalog, houses
 from sim.envs import load_scene
@@ -32,6 +34,7 @@ from sim.metrics import CR_DEFINITION
 
 from .monitor import LatencyMonitor
 from .policy import AION_G_STACK, E_MAP_CHECKPOINT, IMPLS, default_g_checkpoint
+from .policy import E_CHECKPOINT as POLICY_E_CHECKPOINT
 from .stack import Stack, StackSpec
 from .sweep import fly_episodes
 
@@ -46,7 +49,7 @@ def episode_list(per_target: int, seed: int, house_ids: tuple[str, ...] = houses
     return out
 
 
-E_CHECKPOINT = Path("checkpoints/aion-e.pt")
+E_CHECKPOINT = Path(POLICY_E_CHECKPOINT)
 SCRIPTED_EXPLORER = "scripted-explorer"
 """Pairing suffix: the scripted explorer (no learning) in AION-e's seat, a reference for the explorer's share."""
 DONE_GATE = "done-gate"
@@ -83,7 +86,7 @@ def label(pairing: str, g_checkpoint: str = "") -> str:
     if MAP_EXPLORER in mods:
         explorer = "AION-e with f_map"
     elif SCRIPTED_EXPLORER not in mods and not E_CHECKPOINT.is_file():
-        explorer = f"scripted explorer (no {E_CHECKPOINT})"
+        explorer = f"scripted explorer (no {display_path(E_CHECKPOINT)})"
     else:
         explorer = "scripted explorer" if SCRIPTED_EXPLORER in mods else "AION-e"
     return f"{explorer} & {goal}" + (", trained seats with the forward guard" if GUARD in mods else "")
@@ -173,9 +176,9 @@ def write(rows: list[dict], out: Path, flown: dict, g_checkpoint: str = "") -> d
         overall[p] = 100.0 * sum(r["success"] for r in mine) / len(mine)
         lines.append(f"| {p} | **all** | SR {overall[p]:.1f} % over {len(mine)} episodes, CR "
                      f"{100.0 * sum(r['collisions'] for r in mine) / max(moves, 1):.1f} % |" + " |" * (2 * len(houses.EVAL_HOUSES) - 1))
-    map_seat = f", AION-e with f_map {E_MAP_CHECKPOINT} (perception --memory, placed by the vehicle's odometry)" if any(
+    map_seat = f", AION-e with f_map {display_path(E_MAP_CHECKPOINT)} (perception --memory, placed by the vehicle's odometry)" if any(
         MAP_EXPLORER in parse_pairing(r["impl"])[1] for r in rows) else ""
-    lines += ["", CR_DEFINITION, "", f"Seats: AION-e {E_CHECKPOINT}{map_seat}; AION-g {g_path('aion', g_checkpoint)} in the aion pairings "
+    lines += ["", CR_DEFINITION, "", f"Seats: AION-e {display_path(E_CHECKPOINT)}{map_seat}; AION-g {display_path(g_path('aion', g_checkpoint))} in the aion pairings "
               "(the stack's AION-g: checkpoints/aion-g-dynamic.pt taught the goal seat's task by imitation); a baseline checkpoints/<name>.pt. "
               f"Hand-over: the target detected in {SWITCH_AFTER_DETECTIONS} of any {SWITCH_WINDOW_DECISIONS} consecutive decisions "
               "(agents.dual; not the paper's any two), unless the pairing says otherwise.", "",
@@ -194,15 +197,15 @@ def main(argv: list[str] | None = None) -> int:
                          "instead, '+done-gate' masks the goal policy's Done until the detected box is centred, '+paper-handover' hands over on "
                          "any two detections of the episode instead of two in a row, '+range-stop' has the goal policy say Done once the centred "
                          "detection is within the calibrated range, '+map-explorer' seats the explorer that reads f_map "
-                         f"({E_MAP_CHECKPOINT}, perception --memory), '+guard' masks both trained seats' Forward while f_dist shows "
+                         f"({display_path(E_MAP_CHECKPOINT)}, perception --memory), '+guard' masks both trained seats' Forward while f_dist shows "
                          f"a return in the body's corridor within {GUARD_AHEAD_M:.2f} m (default %(default)s)")
-    ap.add_argument("--g-checkpoint", default="", help=f"AION-g checkpoint for the aion pairings (default {AION_G_STACK}, the stack's; "
+    ap.add_argument("--g-checkpoint", default="", help=f"AION-g checkpoint for the aion pairings (default {display_path(AION_G_STACK)}, the stack's; "
                     "another one is named in the pairing's label)")
-    ap.add_argument("--episodes", type=int, default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")
-    ap.add_argument("--max-steps", type=int, default=150, help="actions per episode, each held 0.5 s (default %(default)s)")
+    ap.add_argument("--episodes", type=int_in(1, 100), default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")
+    ap.add_argument("--max-steps", type=int_in(1, 1000), default=150, help="actions per episode, each held 0.5 s (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
     ap.add_argument("--houses", default=",".join(houses.EVAL_HOUSES), help="held-out houses (default %(default)s)")
-    ap.add_argument("--out", type=Path, default=Path("results"), help="table folder (default %(default)s)")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="table folder (default: the repository's results/)")
     ap.add_argument("--logs", type=Path, default=Path("runs/dual_eval"), help="service logs (default %(default)s)")
     ap.add_argument("--keep-others", action=argparse.BooleanOptionalAction, default=True,
                     help="keep the rows of pairings not flown now from an earlier table5.json in --out that flew the same episode list "

@@ -25,6 +25,7 @@ import numpy as np
 from agents.baselines import ARCHS
 from agents.dual import SWITCH_AFTER_DETECTIONS, SWITCH_WINDOW_DECISIONS, DualPolicy
 from agents.memory import reads_map
+from agents.paths import CHECKPOINTS, display_path
 from agents.scripted import ScriptedPolicy
 from agents.text import TextEncoder
 from aion_msgs import Action, EpisodeResult, Features
@@ -35,25 +36,29 @@ from .common import FRAME_JITTER_NS, Node, ServiceConfig, run_main
 
 log = logging.getLogger("aion.policy")
 IMPLS = ("scripted", "aion", *ARCHS)
-AION_G_STACK = "checkpoints/aion-g-seat.pt"
+AION_G_STACK = str(CHECKPOINTS / "aion-g-seat.pt")
 """The stack flies the dynamic mode and hands the goal seat a target first seen 2-8 m away, so its AION-g is
 checkpoints/aion-g-dynamic.pt (A3C in the dynamic mode from checkpoints/aion-g.pt, Table 2's) taught that task by
 DAgger of the geodesic oracle (agents.imitate --policy g; docs/experiments.md, "AION-g in the dynamic mode")."""
 
-E_MAP_CHECKPOINT = "checkpoints/ablations/aion-e-egocentric-map.pt"
+E_MAP_CHECKPOINT = str(CHECKPOINTS / "ablations" / "aion-e-egocentric-map.pt")
+E_CHECKPOINT = str(CHECKPOINTS / "aion-e.pt")
 """The explorer that reads f_map (agents.memory; docs/experiments.md, AION-e): it needs perception --memory."""
 
 
 def resolve_impl(impl: str) -> str:
-    """auto: the trained AION policies when the stack's AION-g ships, else the scripted pilot."""
+    """auto: the trained AION policies, which ship; never a silent fall-back to the scripted pilot."""
     if impl != "auto":
         return impl
-    return "aion" if Path(AION_G_STACK).exists() else "scripted"
+    if missing := [p for p in (AION_G_STACK, E_CHECKPOINT) if not Path(p).is_file()]:
+        raise ValueError(f"--impl auto flies the shipped AION policies, but {', '.join(map(display_path, missing))} is missing "
+                         "(restore it with git, or pass --impl scripted for the hand-written pilot)")
+    return "aion"
 
 
 def default_g_checkpoint(impl: str) -> str:
     """The goal seat's checkpoint for an --impl: AION_G_STACK for aion, checkpoints/<impl>.pt for a baseline."""
-    return AION_G_STACK if impl == "aion" else f"checkpoints/{impl}.pt"
+    return AION_G_STACK if impl == "aion" else str(CHECKPOINTS / f"{impl}.pt")
 
 
 @dataclass
@@ -63,7 +68,7 @@ class PolicyConfig(ServiceConfig):
     basemodel, sceneprior, mjo, ssnet: that baseline (checkpoints/<impl>.pt) reaches the goal after AION-e."""
     g_checkpoint: str = ""
     """Goal-reaching checkpoint (default checkpoints/aion-g-seat.pt for aion, checkpoints/<impl>.pt for a baseline)."""
-    e_checkpoint: str = "checkpoints/aion-e.pt"
+    e_checkpoint: str = E_CHECKPOINT
     """AION-e checkpoint; '' (or a missing file: the log says so) puts the scripted explorer in its seat. One that reads
     f_map (E_MAP_CHECKPOINT) needs perception --memory."""
     switch_window: int = SWITCH_WINDOW_DECISIONS

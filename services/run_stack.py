@@ -21,7 +21,9 @@ from tqdm import tqdm
 
 from agents.aion_policy import GUARD_AHEAD_M
 from agents.baselines import ARCHS, LABELS
+from agents.cli import float_in, int_in
 from agents.files import write_text
+from agents.paths import display_path
 from sim import catalog, houses
 from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
@@ -58,17 +60,17 @@ def episode_list(scene: str, n: int, seed: int) -> list[tuple[str, int]]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.run_stack", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--episodes", type=int, default=3, help="episodes to fly (default %(default)s)")
+    ap.add_argument("--episodes", type=int_in(1, 10_000), default=3, help="episodes to fly (default %(default)s)")
     ap.add_argument("--scene", default="Beechwood", help=f"scene id (default %(default)s; held-out: {', '.join(houses.EVAL_HOUSES)})")
-    ap.add_argument("--max-steps", type=int, default=80, help="actions per episode, each held 0.5 s (default %(default)s)")
+    ap.add_argument("--max-steps", type=int_in(1, 10_000), default=150, help="actions per episode, each held 0.5 s (default %(default)s, Table 5's)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
-    ap.add_argument("--inference-hz", type=float, default=2.7, help="policy rate cap; decisions are also at least one 0.5 s action hold apart (default %(default)s)")
+    ap.add_argument("--inference-hz", type=float_in(0.0, 100.0, "Hz"), default=2.7, help="policy rate cap; decisions are also at least one 0.5 s action hold apart (default %(default)s)")
     ap.add_argument("--flight-backend", default="pymavlink", choices=["pymavlink", "mavsdk"], help="MAVLink library of flight control")
     ap.add_argument("--impl", default="auto", choices=["auto", "aion", "scripted", *ARCHS],
                     help="policies: aion (shipped checkpoints), scripted, a baseline (checkpoints/<name>.pt reaches the goal after AION-e), "
-                         f"or auto = aion when {AION_G_STACK} exists (default %(default)s)")
+                         f"or auto = aion, which fails naming the file when {display_path(AION_G_STACK)} is missing (default %(default)s)")
     ap.add_argument("--map-explorer", action="store_true",
-                    help=f"seat the explorer that reads f_map ({E_MAP_CHECKPOINT}, not in the paper); perception builds the map "
+                    help=f"seat the explorer that reads f_map ({display_path(E_MAP_CHECKPOINT)}, not in the paper); perception builds the map "
                          "from flight control's odometry (perception --memory); with --impl aion or a baseline")
     ap.add_argument("--guard", action="store_true",
                     help=f"forward guard on both trained seats: Forward masked while f_dist shows a return in the body's corridor "
@@ -76,14 +78,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("runs/stack"), help="logs, latency JSON/CSV and results (default %(default)s)")
     ap.add_argument("--ns", default="aion", help="Zenoh key namespace (default %(default)s)")
     args = ap.parse_args(argv)
-    if args.episodes < 1 or args.max_steps < 1:
-        ap.error("--episodes and --max-steps must be >= 1")
     logging.basicConfig(level=logging.WARNING)
     try:
         episodes = episode_list(args.scene, args.episodes, args.seed)
     except ValueError as e:
         ap.error(str(e))
-    impl = resolve_impl(args.impl)
+    try:
+        impl = resolve_impl(args.impl)
+    except ValueError as e:
+        ap.error(str(e))
     if (args.map_explorer or args.guard) and impl == "scripted":
         ap.error("--map-explorer and --guard act on trained seats: use them with --impl aion or a baseline")
     explorer = ["--e-checkpoint", E_MAP_CHECKPOINT] if args.map_explorer else []
@@ -123,8 +126,8 @@ def main(argv: list[str] | None = None) -> int:
         rate = mon.actions / ep_time if ep_time > 0 else 0.0
         js, cs = mon.write(args.out)
     s = summarize(records)
-    goal = f"{'AION-g' if impl == 'aion' else LABELS.get(impl, impl)} from {default_g_checkpoint(impl)}"
-    seat = f"AION-e with f_map from {E_MAP_CHECKPOINT}" if args.map_explorer else "AION-e from checkpoints/aion-e.pt, else the scripted explorer"
+    goal = f"{'AION-g' if impl == 'aion' else LABELS.get(impl, impl)} from {display_path(default_g_checkpoint(impl))}"
+    seat = f"AION-e with f_map from {display_path(E_MAP_CHECKPOINT)}" if args.map_explorer else "AION-e from checkpoints/aion-e.pt, else the scripted explorer"
     who = "scripted pilot (no learned policy)" if impl == "scripted" else f"{goal} ({seat}){', forward guard' if args.guard else ''}"
     print(f"\n{len(records)} episodes in {args.scene} (held-out), unseen targets, dual policy: {who}")
     print(f"  SR {s['sr']:.1f} %  SPL {s['spl']:.1f} %  CR {s['cr']:.1f} %  FCR {s.get('fcr', float('nan')):.1f} %")

@@ -25,7 +25,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from agents.cli import float_in, floats_in, int_in  # noqa: E402
 from agents.files import save_figure, write_csv  # noqa: E402
+from agents.paths import display_path  # noqa: E402
 from aion_msgs import EpisodeCommand, EpisodeResult  # noqa: E402
 from sim import catalog, houses  # noqa: E402
 from sim.envs import load_scene  # noqa: E402
@@ -119,27 +121,25 @@ def _save(fig, path: Path) -> Path:  # noqa: ANN001
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--latencies-ms", default="0,100,200,400,800", help="comma-separated injected delays (default %(default)s)")
-    ap.add_argument("--jitter-ms", type=float, default=0.0, help="Gaussian jitter std added to each delay (default %(default)s)")
-    ap.add_argument("--inference-hz", default="2.7", help="comma-separated policy rate caps; above 2 Hz the 0.5 s action hold paces decisions (default %(default)s)")
-    ap.add_argument("--episodes", type=int, default=20, help="episodes per point (default %(default)s)")
-    ap.add_argument("--max-steps", type=int, default=80, help="actions per episode, each held 0.5 s (default %(default)s)")
+    ap.add_argument("--latencies-ms", type=floats_in(0.0, 60_000.0, "ms"), default="0,100,200,400,800", help="comma-separated injected delays (default %(default)s)")
+    ap.add_argument("--jitter-ms", type=float_in(0.0, 60_000.0, "ms"), default=0.0, help="Gaussian jitter std added to each delay (default %(default)s)")
+    ap.add_argument("--inference-hz", type=floats_in(0.01, 100.0, "Hz"), default="2.7",
+                    help="comma-separated policy rate caps; above 2 Hz the 0.5 s action hold paces decisions (default %(default)s)")
+    ap.add_argument("--episodes", type=int_in(1, 10_000), default=20, help="episodes per point (default %(default)s)")
+    ap.add_argument("--max-steps", type=int_in(1, 10_000), default=80, help="actions per episode, each held 0.5 s (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
     ap.add_argument("--impl", default="auto", choices=["auto", *IMPLS],
-                    help=f"policy service --impl; auto = aion when {AION_G_STACK} exists, else scripted (default %(default)s)")
+                    help=f"policy service --impl; auto = aion, which fails naming the file when {display_path(AION_G_STACK)} is missing (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/sweep"), help="output folder (default %(default)s)")
     args = ap.parse_args(argv)
-    try:
-        delays = [float(x) for x in args.latencies_ms.split(",") if x]
-        rates = [float(x) for x in args.inference_hz.split(",") if x]
-    except ValueError:
-        ap.error(f"--latencies-ms {args.latencies_ms!r} and --inference-hz {args.inference_hz!r} must be comma-separated numbers")
-    if not delays or not rates or min(delays) < 0 or min(rates) <= 0 or args.episodes < 1:
-        ap.error("need >= 1 latency (>= 0), >= 1 rate (> 0) and --episodes >= 1")
+    delays, rates = args.latencies_ms, args.inference_hz
     logging.basicConfig(level=logging.WARNING)
     args.out.mkdir(parents=True, exist_ok=True)
     episodes = episode_list(args.episodes, args.seed)
-    impl = resolve_impl(args.impl)
+    try:
+        impl = resolve_impl(args.impl)
+    except ValueError as e:
+        ap.error(str(e))
     who = "scripted pilot, no learning" if impl == "scripted" else f"AION-e + {'AION-g' if impl == 'aion' else impl}"
     print(f"sweep: policy {who}")
     rows = []

@@ -30,7 +30,7 @@ def box_object(iid: int, cls: str, pos: tuple[float, float, float], size: tuple[
 def untrained_checkpoint(path: Path, steps: int = 8, **train: Any) -> Path:
     """A checkpoint as agents.train writes it, without training (tested elsewhere): for tests of what reads it,
     where only the training config (ablation, arch, split) and the step count matter."""
-    from agents.networks import make_net
+    from agents.registry import make_net
     from agents.train import SharedAdam, TrainConfig, save_checkpoint
 
     cfg = TrainConfig(**train)

@@ -400,7 +400,8 @@ def test_evaluate_runs_table5_beside_the_others(tmp_path):
 
 def test_imitation_learns_a_teacher_and_hands_over_to_a3c(tmp_path):
     from agents import imitate
-    from agents.networks import make_net, obs_keys
+    from agents.networks import obs_keys
+    from agents.registry import make_net
     from agents.train import TrainConfig
 
     assert np.allclose(imitate.discounted(np.array([1.0, 0.0, 2.0]), 0.5), [1.5, 1.0, 2.0])
@@ -511,7 +512,8 @@ def test_goal_oracle_reaches_an_in_view_target_in_the_dynamic_mode():
 def test_greedy_dagger_flies_the_students_argmax():
     """--greedy rollouts do not depend on the sampling stream; sampled ones do."""
     from agents import imitate
-    from agents.networks import make_net, obs_keys
+    from agents.networks import obs_keys
+    from agents.registry import make_net
     from agents.train import TrainConfig, make_env
 
     cfg = TrainConfig(policy="e")
@@ -616,7 +618,8 @@ def test_goal_oracle_reaches_the_target_on_the_shortest_path_without_collisions(
 
 def test_imitation_fit_trains_every_step_of_episodes_of_different_lengths():
     from agents import imitate
-    from agents.networks import make_net, obs_keys
+    from agents.networks import obs_keys
+    from agents.registry import make_net
     from agents.train import TrainConfig
 
     cfg = TrainConfig(policy="e").net_config()

@@ -9,8 +9,9 @@ import torch
 
 from agents.aion_policy import AionPolicy
 from agents.baselines import ARCHS, SsNet, relation_graph
-from agents.networks import NetConfig, make_net, obs_keys, obs_to_tensors
+from agents.networks import NetConfig, obs_keys, obs_to_tensors
 from agents.perception import N_OBJECTS, DetectorNoise, SimPerception
+from agents.registry import make_net
 from agents.train import load_checkpoint
 from sim import catalog
 

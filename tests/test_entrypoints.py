@@ -72,6 +72,41 @@ def test_bad_flag_value_is_a_clear_error():
     assert out.returncode != 0 and "backend" in out.stderr and "pymavlink" in out.stderr
 
 
+BAD_VALUES = [
+    ("services.run_stack", ["--episodes", "0"], "--episodes"), ("services.run_stack", ["--inference-hz", "-5"], "--inference-hz"),
+    ("services.run_stack", ["--inference-hz", "nan"], "--inference-hz"), ("services.run_stack", ["--max-steps", "-1"], "--max-steps"),
+    ("services.sweep", ["--max-steps", "0"], "--max-steps"), ("services.sweep", ["--latencies-ms", "0,-5"], "--latencies-ms"),
+    ("services.sweep", ["--inference-hz", "inf"], "--inference-hz"), ("services.dual_eval", ["--episodes", "-2"], "--episodes"),
+    ("agents.evaluate", ["--explore-runs", "-1"], "--explore-runs"), ("agents.evaluate", ["--dual-episodes", "0"], "--dual-episodes"),
+    ("agents.evaluate", ["--per-type", "151"], "--per-type"), ("agents.evaluate", ["--range-stop-m", "nan"], "--range-stop-m"),
+    ("services.policy", ["--inference-hz", "nan"], "--inference-hz"), ("services.flight_control", ["--setpoint-hz", "nan"], "--setpoint-hz"),
+    ("services.sim", ["--frame-hz", "nan"], "--frame-hz"),
+]
+
+
+@pytest.mark.parametrize("mod, args, field", BAD_VALUES, ids=[f"{m}{a}" for m, a, _ in BAD_VALUES])
+def test_bad_values_are_one_usage_line_at_parse_time(mod, args, field):
+    """Refused before anything starts: exit 2, the option named with the value and what is allowed, no traceback."""
+    out = subprocess.run([sys.executable, "-m", mod, *args], capture_output=True, text=True, timeout=120)
+    last = out.stderr.strip().splitlines()[-1]
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-1500:]
+    assert field in last and args[-1].split(",")[-1] in last and ("must be" in last or "finite" in last), last
+
+
+def test_defaults_resolve_from_the_package_not_the_working_directory(tmp_path, monkeypatch):
+    from services.policy import AION_G_STACK, PolicyConfig, resolve_impl
+
+    monkeypatch.chdir(tmp_path)  # nothing named checkpoints/ here
+    assert resolve_impl("auto") == "aion" and Path(PolicyConfig(impl="aion").g_checkpoint).is_file()
+    assert Path(PolicyConfig().e_checkpoint).is_file()
+    import services.policy as P
+
+    monkeypatch.setattr(P, "AION_G_STACK", str(tmp_path / "gone.pt"))  # auto never falls back to the scripted pilot silently
+    with pytest.raises(ValueError, match="gone.pt is missing.*--impl scripted"):
+        resolve_impl("auto")
+    assert Path(AION_G_STACK).is_file()
+
+
 def test_run_stack_tiny(tmp_path):
     out = subprocess.run([sys.executable, "-m", "services.run_stack", "--episodes", "1", "--max-steps", "4", "--out", str(tmp_path), "--ns", "aiontest"],
                          capture_output=True, text=True, timeout=300)
@@ -101,6 +136,13 @@ def test_dual_eval_tiny(tmp_path):
     assert "scripted explorer & AION-g" in data["overall_sr"] and len(data["overall_sr"]) == 2 and "CR (collision rate)" in (tmp_path / "table5.md").read_text()
     log = (tmp_path / "logs" / "aion+scripted-explorer" / "policy-1.log").read_text()
     assert "scripted explorer stands in" in log
+    from agents.provenance import sha256_file
+
+    seats = {r["impl"]: r["checkpoints"] for r in data["rows"]}  # each row names both seats with their hashes
+    g_sha, e_sha = sha256_file(ROOT / "checkpoints" / "aion-g-seat.pt"), sha256_file(ROOT / "checkpoints" / "aion-e.pt")
+    assert seats["aion"].startswith("checkpoints/aion-e.pt sha256=" + e_sha) and g_sha in seats["aion"]
+    assert seats["aion+scripted-explorer"].startswith("scripted + checkpoints/aion-g-seat.pt sha256=" + g_sha)
+    assert "## Provenance" in (tmp_path / "table5.md").read_text()
 
 
 def test_evaluate_table4_tiny(tmp_path):

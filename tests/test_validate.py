@@ -1,0 +1,75 @@
+"""The validation split: disjoint from every test episode, and what make validate writes from it."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from agents import validate as V
+from sim import catalog, houses, rooms
+
+from agents.paths import ROOT  # noqa: E402
+
+
+def test_validation_lists_share_nothing_with_the_test_episodes():
+    test = json.loads((ROOT / "data" / "episodes" / "objectnav_test.json").read_text())["episodes"]
+    test_rooms = {e["scene_id"] for e in test}
+    for split in catalog.SPLITS:
+        eps = V.goal_episodes(split)
+        assert len(eps) == 25 * len(catalog.ROOM_TYPES)
+        assert {e["scene_id"] for e in eps} <= set(rooms.room_ids("train")) and not {e["scene_id"] for e in eps} & test_rooms
+        assert {e["target_class"] for e in eps} <= set(catalog.split_classes(split, "seen"))  # never an unseen class
+        assert len({e["seed"] for e in eps}) == len(eps)
+    runs = V.explore_runs()
+    trained = set(houses.house_ids())
+    assert runs and not {r["scene_id"] for r in runs} & (trained | set(houses.EVAL_HOUSES))
+    first = V.goal_episodes("18/4", 2)
+    assert first == [e for t in catalog.ROOM_TYPES for e in [x for x in V.goal_episodes("18/4") if x["room_type"] == t][:2]]
+    assert len(V.explore_runs(1)) == len({r["scene_id"] for r in runs})
+
+
+def test_the_lists_regenerate_byte_for_byte(tmp_path, monkeypatch):
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import make_episode_lists as M
+
+    for name, make in (("objectnav_val", M.goal_val_list), ("explore_val", M.explore_val_list)):
+        assert json.dumps(make(), indent=1) + "\n" == (ROOT / "data" / "episodes" / f"{name}.json").read_text()
+
+
+def row(ckpt, rule, **kw):
+    return {"checkpoint": ckpt, "rule": rule, "sr": 0.0, "spl": 0.0, "fcr": 0.0, "cr": 0.0, **kw}
+
+
+def test_pick_prefers_spl_for_goals_and_fcr_within_the_cr_bound_for_explorers():
+    goal = [row("a", "none", spl=50.0, sr=90.0), row("a", "stop 1.2", spl=60.0, sr=85.0), row("b", "none", spl=10.0)]
+    assert V.pick(goal, "goal")["a"]["rule"] == "stop 1.2" and V.pick(goal, "goal")["b"]["rule"] == "none"
+    explore = [row("e", "none", fcr=60.0, cr=2.0), row("e", "guard", fcr=55.0, cr=0.5), row("f", "none", fcr=40.0, cr=3.0)]
+    assert V.pick(explore, "explore")["e"]["rule"] == "guard"  # the unsafe rule loses however well it covers
+    assert V.pick(explore, "explore")["f"]["rule"] == "none"  # none within the bound: the best of all
+    merged = V.merge([row("a", "none", spl=1.0), row("b", "none")], [row("a", "none", spl=2.0), row("c", "none")])
+    assert [(r["checkpoint"], r["spl"]) for r in merged] == [("a", 2.0), ("b", 0.0), ("c", 0.0)]
+
+
+def test_validate_entry_point_scores_a_checkpoint_with_provenance(tmp_path):
+    from agents.provenance import sha256_file
+    from tests.helpers import untrained_checkpoint
+
+    ckpt = untrained_checkpoint(tmp_path / "g.pt", steps=5)
+    r = subprocess.run([sys.executable, "-m", "agents.validate", "--goal", str(ckpt), "--per-type", "1", "--range-stop-m", "0,1.2",
+                        "--explore", "none", "--jobs", "1", "--out", str(tmp_path / "v")], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    from agents.evaluate import read_rows
+
+    rows = read_rows(tmp_path / "v" / "quick" / "goal.csv")  # a subset is written apart from the full validation
+    assert [x["rule"] for x in rows] == ["none (the paper's)", "range stop 1.20 m"] and all(x["n"] == 4 for x in rows)
+    assert all(sha256_file(ckpt) in x["checkpoints"] and x["episodes_sha256"] == rows[0]["episodes_sha256"] for x in rows)
+    assert "Preferred" in (tmp_path / "v" / "quick" / "goal.md").read_text()
+
+
+@pytest.mark.parametrize("args, field", [(["--per-type", "-1"], "--per-type"), (["--runs-per-house", "9"], "--runs-per-house"),
+                                         (["--range-stop-m", "nan"], "--range-stop-m"), (["--guard-m", "-1"], "--guard-m"),
+                                         (["--goal", "no/such.pt"], "--goal"), (["--jobs", "0"], "--jobs")])
+def test_validate_refuses_bad_values_in_one_line(args, field):
+    r = subprocess.run([sys.executable, "-m", "agents.validate", *args], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and field in r.stderr.strip().splitlines()[-1] and "Traceback" not in r.stderr
