@@ -211,3 +211,36 @@ def test_map_explorer_flies_on_the_vehicles_odometry(tmp_path):
     for t in got["telemetry"][1:]:
         o = next(o for o in odo if o.header.stamp_ns >= t.header.stamp_ns)
         assert np.hypot(o.north_m - t.north_m, o.east_m - t.east_m) < 0.1 and abs(o.yaw_rad - t.yaw_rad) < 0.06
+
+
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+def test_wall_clock_physics_flies_as_far_as_the_clock_says(tmp_path, backend):
+    """0.8 m/s forward for 2 s of wall time moves 1.6 m (within 5 %) through the running stack: the sim loop's
+    ~5 ms steps are not whole 240 Hz substeps, and physics must not drop the remainder (it flew ~17 % slow)."""
+    from services.common import Node, ServiceConfig
+    from sim.drone import FORWARD
+
+    spec = StackSpec(log_dir=tmp_path / "logs", extra={"flight_control": ["--backend", backend]})
+    with Stack(spec) as st:
+        # the newest live policy instance leads: this one, flying Forward only (Ihlen, seed 7: 5.9 m clear ahead)
+        pilot = Node("policy", ServiceConfig(instance="policy-forward", ns=spec.ns, connect=spec.endpoint, log_level="WARNING"))
+        try:
+            pilot.ready()
+            time.sleep(1.0)
+            ack = st.command(EpisodeCommand(header=st.node.header("cmd"), command="reset", scene_id="Ihlen", target_class=TARGET, seed=7, max_steps=200))
+            tel = st.node.subscribe(K.telemetry(spec.ns), Telemetry, latest=False)
+            t_end, seen = time.monotonic() + 6.0, []
+            while time.monotonic() < t_end:
+                pilot.publish(K.actions(spec.ns), Action(header=pilot.header("action"), episode_id=ack.episode_id, action=FORWARD,
+                                                         policy="forward", frame_seq=0, frame_stamp_ns=0))
+                time.sleep(0.1)
+                seen += tel.poll()
+        finally:
+            pilot.close()
+    assert min(t.collisions for t in seen[-20:]) == 0
+    t0_ns = seen[-1].header.stamp_ns - 3_000_000_000  # after 3 s at full speed (the velocity lag's tau is 0.67 s)
+    first = next(t for t in seen if t.header.stamp_ns >= t0_ns)
+    last = next(t for t in seen if t.header.stamp_ns >= first.header.stamp_ns + 2_000_000_000)
+    dt_s = (last.header.stamp_ns - first.header.stamp_ns) / 1e9
+    moved_m = float(np.hypot(last.north_m - first.north_m, last.east_m - first.east_m))
+    assert moved_m / dt_s * 2.0 == pytest.approx(1.6, rel=0.05), (moved_m, dt_s)
