@@ -5,6 +5,7 @@ Checkpoints come from agents.train and are loaded with weights_only=True.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,21 @@ RANGE_STOP_M = SUCCESS_DIST_M - 0.3
 """Range stop threshold: Done once the centred detection is this near (target_range_m). 0.3 m under the
 success distance because the range is to the object's visible surface, the success rule's to its centre;
 picked on the training rooms (scripts/range_stop.py)."""
+
+
+def selected_rule(checkpoint: Path | str, record: Path | None = None) -> dict | None:
+    """The inference-time rule validation chose for this checkpoint (checkpoints/selection.json, made by
+    ``make validate ARGS=--select``), or None when none was chosen for exactly this file (its sha256 differs)."""
+    from .paths import CHECKPOINTS, display_path
+    from .provenance import sha256_file
+
+    record_path = record or CHECKPOINTS / "selection.json"
+    if not record_path.is_file():
+        return None
+    entry = json.loads(record_path.read_text()).get(display_path(checkpoint))
+    if entry is None or entry.get("sha256") != sha256_file(Path(checkpoint)):
+        return None
+    return dict(entry)
 
 
 def in_range(obs: dict[str, np.ndarray], range_m: float) -> bool:

@@ -59,14 +59,14 @@ from sim.envs import EnvConfig, ExplorationEnv, ObjectNavEnv, load_scene
 from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
 
 from . import paths
-from .aion_policy import GUARD_AHEAD_M, GUARD_HALF_WIDTH_M, RANGE_STOP_M, AionPolicy
+from .aion_policy import GUARD_AHEAD_M, GUARD_HALF_WIDTH_M, RANGE_STOP_M, AionPolicy, selected_rule
 from .baselines import ARCHS, LABELS
 from .cli import float_in, int_in
 from .figures import Track, plot_tracks
 from .files import write_csv, write_text
 from .memory import reads_map
 from .oracle import OracleExplorer
-from .provenance import checkpoint_id, episodes_sha256, markdown, stamp
+from .provenance import begin_run, checkpoint_id, episodes_sha256, markdown, stamp
 from .scripted import ScriptedPolicy
 from .wrappers import AionFeatures
 
@@ -82,9 +82,8 @@ NOTES = ("A trained policy is scored only on the split it was trained on (under 
          "f_semantic from MiniLM class-name embeddings instead of CLIP. Baselines: MiniLM embeddings instead of GloVe, "
          "a CNN trained with the policy instead of frozen ResNet-18 features (agents/baselines.py). "
          "'+ Done gate': Done masked unless the detected box is centred; '+ range stop': Done called as soon as the detected box "
-         f"is centred and the median depth range inside it is within {RANGE_STOP_M:.1f} m (--range-stop-m; picked on the training rooms, "
-         "scripts/range_stop.py); "
-         "neither is in the paper.")
+         "is centred and the median depth range inside it is within the checkpoint's threshold (chosen on the validation episodes, "
+         "results/validation/goal.md, recorded in checkpoints/selection.json); neither is in the paper.")
 
 
 def episode_list(per_type: int) -> list[dict]:
@@ -313,6 +312,15 @@ def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int, motion: 
         return list(pool.map(goal_job, paths, [episodes] * n, [2] * n, [motion] * n, [done_gate] * n, stops_m))
 
 
+def range_stop_for(path: Path, asked_m: float | None) -> float:
+    """The range stop a checkpoint's '+ range stop' rows fly: --range-stop-m when given, else the threshold validation
+    chose for exactly this file (checkpoints/selection.json; 0 when it chose none), else RANGE_STOP_M."""
+    if asked_m is not None:
+        return asked_m
+    chosen = selected_rule(path)
+    return RANGE_STOP_M if chosen is None else float(chosen["range_stop_m"])
+
+
 def table2_paths(args: argparse.Namespace) -> list[Path | None]:
     """The checkpoints Table 2 evaluates (None is the scripted pilot): all of them, or those --only names."""
     paths: list[Path | None] = [*goal_checkpoints(args.checkpoints), *([] if args.done_gate else [None])]
@@ -408,10 +416,11 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
     rows, ablation_rows, g_results, g_ckpt = [], [], None, "unknown"
     if 2 in args.tables:
         paths = table2_paths(args)
-        stops = [p for p in paths if p is not None and p.stem.startswith("aion-g")] if args.range_stop_m and not args.done_gate else []
+        stops = [(p, r) for p in paths if p is not None and p.stem.startswith("aion-g") and (r := range_stop_for(p, args.range_stop_m))
+                 ] if not args.done_gate else []
         stem = ("table2_quick" if quick else "table2") + MOTION_SUFFIX[args.goal_motion]
-        for label, name, splits, res, tracks, ckpt in run_jobs([*paths, *stops], episodes, args.jobs, args.goal_motion, args.done_gate,
-                                                               [0.0] * len(paths) + [args.range_stop_m] * len(stops)):
+        for label, name, splits, res, tracks, ckpt in run_jobs([*paths, *(p for p, _ in stops)], episodes, args.jobs, args.goal_motion,
+                                                               args.done_gate, [0.0] * len(paths) + [r for _, r in stops]):
             rows += split_rows(label, res, splits, ckpt)
             if name == "aion-g" and "18/4" in splits and not args.done_gate:
                 g_results, g_ckpt = res, ckpt
@@ -614,9 +623,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--done-gate", action="store_true", help="Table 2 only: fly the goal policies with Done masked unless the detected "
                     "target box is centred (not in the paper; agents.aion_policy.box_centred); their rows, named '+ Done gate', "
                     "are merged into the existing table beside the ungated ones")
-    ap.add_argument("--range-stop-m", type=float_in(0.0, 5.0, "m"), default=RANGE_STOP_M, help="Table 2: AION-g also flown with Done called once the centred "
+    ap.add_argument("--range-stop-m", type=float_in(0.0, 5.0, "m"), default=None, help="Table 2: AION-g also flown with Done called once the centred "
                     "detection's measured range is within this (not in the paper; agents.aion_policy.in_range), rows named '+ range stop'; "
-                    "0: not flown (default %(default)s m)")
+                    f"0: not flown (default: each checkpoint's validation-selected threshold, checkpoints/selection.json, else {RANGE_STOP_M:.1f} m)")
     ap.add_argument("--explore-runs", type=int_in(1, 100), default=None, help="Table 4 runs per house, 1-100 (default 5, quick 2)")
     ap.add_argument("--explore-steps", type=int_in(1, 1000), default=EXPLORE_STEPS, help="Table 4 actions per run (default %(default)s, the paper's)")
     ap.add_argument("--explore-motion", choices=tuple(MOTION_NOTE), default="dynamic",
@@ -648,6 +657,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     args.dual_log = args.logs / "table5.log"
     one_thread_per_process()
+    begin_run()
     summary = dict.fromkeys(SUMMARY_KEYS, math.nan)
     dual = start_table_5(args) if 5 in args.tables else None
     try:

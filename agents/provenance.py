@@ -11,6 +11,7 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import json
+import os
 import shlex
 import subprocess
 import sys
@@ -90,11 +91,25 @@ def command_line(argv: list[str] | None = None) -> str:
     return shlex.join([*prog, *argv[1:]])
 
 
+RUN_ENV = "AION_RUN_PROVENANCE"
+"""Set by the first process of a run (``begin_run``) so the processes it starts stamp the same command, commit and date."""
+
+
 @cache
 def run() -> dict[str, str]:
-    """This process's command, commit and start date (UTC), the same for every row it writes."""
+    """The run's command, commit and start date (UTC), the same for every row it writes, in every process it started."""
+    if inherited := os.environ.get(RUN_ENV):
+        return dict(json.loads(inherited))
     date = dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
     return {"run_command": command_line(), "run_commit": git_commit(), "run_date": date}
+
+
+def begin_run() -> dict[str, str]:
+    """Fix this run's provenance now, before any work (a commit made while it runs does not change it), and hand it to
+    the processes it starts."""
+    r = run()
+    os.environ[RUN_ENV] = json.dumps(r)
+    return r
 
 
 def stamp(row: dict[str, Any], checkpoints: str, episodes: list[dict] | str) -> dict[str, Any]:

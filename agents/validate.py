@@ -12,9 +12,10 @@ an inference-time rule) is made here, never on the test episodes of Tables 2-5:
 - explorers fly data/episodes/explore_val.json: generated houses outside the exploration
   training ids, 150 actions, dynamic mode, a target absent from the house.
 Writes results/validation/goal.{md,csv} and explore.{md,csv}; a row of a checkpoint and rule
-flown again replaces its old row, other rows are kept with their own provenance. ``--pick`` prints,
-per checkpoint, the rule the selection criterion prefers (goal: SPL, then SR; explore: FCR with CR
-<= 1 %, then FCR).
+flown again replaces its old row, other rows are kept with their own provenance. Each table names,
+per checkpoint, the rule the criterion prefers (goal: the highest SPL within 2 points of the best SR;
+explore: the highest FCR with CR <= 1 %); ``--select`` records that choice in checkpoints/selection.json,
+which Tables 2-5 and the stack then fly.
 """
 
 from __future__ import annotations
@@ -29,8 +30,8 @@ from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, summarize
 from .aion_policy import GUARD_AHEAD_M, RANGE_STOP_M, AionPolicy
 from .cli import floats_in, int_in
 from .files import write_csv, write_text
-from .paths import CHECKPOINTS, EPISODES, RESULTS, display_path
-from .provenance import markdown, stamp
+from .paths import CHECKPOINTS, EPISODES, RESULTS, ROOT, display_path
+from .provenance import begin_run, markdown, stamp
 
 GOAL_LIST = EPISODES / "objectnav_val.json"
 EXPLORE_LIST = EPISODES / "explore_val.json"
@@ -39,6 +40,11 @@ GOAL_STEPS = 100
 """Actions per validation goal episode, as Table 2 flies."""
 EXPLORE_CR_MAX = 1.0
 """An explorer rule is preferred only while its CR stays within this (the CR <= 1 % target of Table 4)."""
+SR_TOLERANCE = 2.0
+"""A goal rule may trade at most this many points of SR (about one standard error over 100 episodes) for SPL."""
+SELECTION = CHECKPOINTS / "selection.json"
+"""What validation chose for each shipped checkpoint (its sha256, the rule, the figures and their provenance); the
+policies and the tables read the rule from here (agents.aion_policy.selected_rule)."""
 
 
 def goal_episodes(split: str, per_type: int = 0) -> list[dict]:
@@ -118,17 +124,35 @@ def read(path: Path) -> list[dict]:
 
 
 def pick(rows: list[dict], kind: str) -> dict[str, dict]:
-    """Per checkpoint, the row the criterion prefers: goal, highest SPL then SR; explore, highest FCR among rules with
-    CR <= EXPLORE_CR_MAX (all rules when none is)."""
+    """Per checkpoint, the row the criterion prefers. Goal: the highest SPL among rules whose SR is within
+    SR_TOLERANCE of the best SR (SR first, as the paper ranks; then the path). Explore: the highest FCR among
+    rules with CR <= EXPLORE_CR_MAX (all rules when none is)."""
     best: dict[str, dict] = {}
     for ckpt in dict.fromkeys(r["checkpoint"] for r in rows):
         mine = [r for r in rows if r["checkpoint"] == ckpt]
         if kind == "goal":
-            best[ckpt] = max(mine, key=lambda r: (r["spl"], r["sr"]))
+            top = max(r["sr"] for r in mine)
+            best[ckpt] = max((r for r in mine if r["sr"] >= top - SR_TOLERANCE), key=lambda r: (r["spl"], r["sr"]))
         else:
             safe = [r for r in mine if r["cr"] <= EXPLORE_CR_MAX] or mine
             best[ckpt] = max(safe, key=lambda r: r["fcr"])
     return best
+
+
+def record_selection(rows: list[dict], kind: str, path: Path = SELECTION) -> dict[str, dict]:
+    """Write each checkpoint's preferred rule into the selection record, with the row that chose it."""
+    from .provenance import sha256_file
+
+    record = json.loads(path.read_text()) if path.is_file() else {}
+    for ckpt, row in pick(rows, kind).items():
+        record[ckpt] = {"sha256": sha256_file(ROOT / ckpt),
+                        "rule": row["rule"], "range_stop_m": float(row.get("range_stop_m") or 0.0), "guard_m": float(row.get("guard_m") or 0.0),
+                        "criterion": (f"highest SPL among rules within {SR_TOLERANCE:.0f} points of the best validation SR" if kind == "goal"
+                                      else f"highest validation FCR among rules with CR <= {EXPLORE_CR_MAX:.0f} %"),
+                        "validation": {k: row[k] for k in ("sr", "spl", "cr", "fcr", "n", "runs", "episodes_sha256", "run_command", "run_commit", "run_date")
+                                       if k in row}}
+    write_text(path, json.dumps(dict(sorted(record.items())), indent=1) + "\n")
+    return record
 
 
 def write_goal(rows: list[dict], out: Path) -> None:
@@ -137,7 +161,7 @@ def write_goal(rows: list[dict], out: Path) -> None:
              "| Model | Checkpoint | Split | Rule | SR | SPL | CR | n |", "|---|---|---|---|---|---|---|---|"]
     lines += [f"| {r['model']} | {r['checkpoint']} | {r['split']} | {r['rule']} | {r['sr']:.1f} | {r['spl']:.1f} | {r['cr']:.1f} | {r['n']} |"
               for r in rows]
-    lines += ["", "Preferred (highest SPL, then SR): " + "; ".join(f"{c}: {r['rule']}" for c, r in pick(rows, "goal").items()), "",
+    lines += ["", f"Preferred (highest SPL among rules within {SR_TOLERANCE:.0f} points of the best SR): " + "; ".join(f"{c}: {r['rule']}" for c, r in pick(rows, "goal").items()), "",
               CR_DEFINITION, "", SPL_DEFINITION, "", markdown(rows, group_key="rule")]
     write_text(out / "goal.md", "\n".join(lines))
     write_csv(out / "goal.csv", rows)
@@ -181,22 +205,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs-per-house", type=int_in(0, 3), default=0, help="exploration runs per house, 1-3 (default 0: all 3)")
     ap.add_argument("--jobs", type=int_in(1, 64), default=min(2, os.cpu_count() or 1), help="goal rows flown in parallel processes (default %(default)s)")
     ap.add_argument("--out", type=Path, default=OUT, help="output folder (default results/validation)")
+    ap.add_argument("--select", action="store_true", help="write each checkpoint's preferred rule into checkpoints/selection.json "
+                    "(full validation lists only), which the tables and the stack then fly")
     args = ap.parse_args(argv)
     goal = paths(args.goal, goal_checkpoints(CHECKPOINTS), "--goal", ap)
     explore = paths(args.explore, [CHECKPOINTS / "aion-e.pt"], "--explore", ap)
     stops, guards = args.range_stop_m, args.guard_m
     one_thread_per_process()
-    if goal:
+    begin_run()
+    if goal or (args.select and (args.out / "goal.csv").is_file()):  # --goal none --select: choose again from the rows kept
         todo = [(p, s) for p in goal for s in (stops if AionPolicy(p).name == "aion-g" else [0.0])]
         rows = run_goal(todo, args.per_type, args.jobs)
         if not args.per_type:
             rows = merge(read(args.out / "goal.csv"), rows)
         write_goal(rows, args.out if not args.per_type else args.out / "quick")
-    if explore:
+        if args.select and not args.per_type:
+            record_selection(rows, "goal")
+    if explore or (args.select and (args.out / "explore.csv").is_file()):
         rows = [explore_row(p, g, args.runs_per_house) for p in explore for g in guards]
         if not args.runs_per_house:
             rows = merge(read(args.out / "explore.csv"), rows)
         write_explore(rows, args.out if not args.runs_per_house else args.out / "quick")
+        if args.select and not args.runs_per_house:
+            record_selection(rows, "explore")
     return 0
 
 

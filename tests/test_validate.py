@@ -7,9 +7,8 @@ import sys
 import pytest
 
 from agents import validate as V
-from sim import catalog, houses, rooms
-
 from agents.paths import ROOT  # noqa: E402
+from sim import catalog, houses, rooms
 
 
 def test_validation_lists_share_nothing_with_the_test_episodes():
@@ -42,8 +41,10 @@ def row(ckpt, rule, **kw):
 
 
 def test_pick_prefers_spl_for_goals_and_fcr_within_the_cr_bound_for_explorers():
-    goal = [row("a", "none", spl=50.0, sr=90.0), row("a", "stop 1.2", spl=60.0, sr=85.0), row("b", "none", spl=10.0)]
-    assert V.pick(goal, "goal")["a"]["rule"] == "stop 1.2" and V.pick(goal, "goal")["b"]["rule"] == "none"
+    goal = [row("a", "none", spl=50.0, sr=90.0), row("a", "stop 1.2", spl=60.0, sr=88.5), row("a", "stop 1.5", spl=70.0, sr=85.0),
+            row("b", "none", spl=10.0)]
+    assert V.pick(goal, "goal")["a"]["rule"] == "stop 1.2"  # SPL bought with more than 2 points of SR is refused
+    assert V.pick(goal, "goal")["b"]["rule"] == "none"
     explore = [row("e", "none", fcr=60.0, cr=2.0), row("e", "guard", fcr=55.0, cr=0.5), row("f", "none", fcr=40.0, cr=3.0)]
     assert V.pick(explore, "explore")["e"]["rule"] == "guard"  # the unsafe rule loses however well it covers
     assert V.pick(explore, "explore")["f"]["rule"] == "none"  # none within the bound: the best of all
@@ -73,3 +74,21 @@ def test_validate_entry_point_scores_a_checkpoint_with_provenance(tmp_path):
 def test_validate_refuses_bad_values_in_one_line(args, field):
     r = subprocess.run([sys.executable, "-m", "agents.validate", *args], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and field in r.stderr.strip().splitlines()[-1] and "Traceback" not in r.stderr
+
+
+def test_selection_is_recorded_per_file_and_lapses_when_the_file_changes(tmp_path):
+    from agents.aion_policy import selected_rule
+    from agents.provenance import sha256_file
+    from tests.helpers import untrained_checkpoint
+
+    ckpt = untrained_checkpoint(tmp_path / "g.pt", steps=3)
+    rows = [row(str(ckpt), "none (the paper's)", sr=95.0, spl=50.0, range_stop_m=0.0, n=100),
+            row(str(ckpt), "range stop 1.20 m", sr=94.0, spl=62.0, range_stop_m=1.2, n=100),
+            row(str(ckpt), "range stop 1.50 m", sr=80.0, spl=64.0, range_stop_m=1.5, n=100)]  # better SPL, 15 points of SR: never
+    record = tmp_path / "selection.json"
+    V.record_selection(rows, "goal", record)
+    entry = json.loads(record.read_text())[str(ckpt)]
+    assert entry["rule"] == "range stop 1.20 m" and entry["sha256"] == sha256_file(ckpt) and entry["validation"]["spl"] == 62.0
+    assert selected_rule(ckpt, record)["range_stop_m"] == 1.2
+    untrained_checkpoint(ckpt, steps=4)  # retrained: what was chosen for the old file no longer applies
+    assert selected_rule(ckpt, record) is None
