@@ -27,7 +27,7 @@ from agents.cli import int_in
 from agents.dual import SWITCH_AFTER_DETECTIONS, SWITCH_WINDOW_DECISIONS
 from agents.files import write_csv, write_text
 from agents.paths import RESULTS, display_path
-from agents.provenance import checkpoints_id, episodes_sha256, markdown, stamp
+from agents.provenance import begin_run, checkpoints_id, episodes_sha256, markdown, stamp
 from sim import catalog, houses
 from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION
@@ -228,6 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     if bad_h := [h for h in house_ids if h not in houses.EVAL_HOUSES]:
         ap.error(f"--houses {bad_h} unknown; valid: {list(houses.EVAL_HOUSES)}")
     logging.basicConfig(level=logging.WARNING)
+    begin_run()
     t0 = time.monotonic()
     rows = run(impls, episode_list(args.episodes, args.seed, house_ids), args.max_steps, args.logs, args.g_checkpoint)
     flown = {"per_target": args.episodes, "max_steps": args.max_steps, "seed": args.seed, "houses": list(house_ids)}
