@@ -23,7 +23,7 @@ from .registry import make_net
 
 def box_centred(f_bbox: np.ndarray) -> bool:
     """Whether the detected target box (f_bbox: cx, cy, w, h, area, H) is centred as success needs:
-    its centre in the central CENTRAL_FRACTION of the image in x and y (FACTS.md section 1)."""
+    its centre in the central CENTRAL_FRACTION of the image in x and y (docs/reference.md section 1)."""
     lo, hi = (1 - CENTRAL_FRACTION) / 2, (1 + CENTRAL_FRACTION) / 2
     return bool(f_bbox[4] > 0 and lo <= f_bbox[0] <= hi and lo <= f_bbox[1] <= hi)
 

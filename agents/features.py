@@ -1,4 +1,4 @@
-"""Depth and box features of AION (paper Sec. III-C, FACTS.md section 2).
+"""Depth and box features of AION (paper Sec. III-C, docs/reference.md section 2).
 
 Camera frame is OpenCV's (x right, y down, z forward); the body frame is
 FLU. ``pitch_rad`` > 0 tilts the camera down. Sector 0 of ``f_dist`` is the

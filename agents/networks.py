@@ -1,4 +1,4 @@
-"""AION-g and AION-e networks (FACTS.md section 3).
+"""AION-g and AION-e networks (docs/reference.md section 3).
 
 Goal reaching: f_rgb -> 128, f_semantic 9 (raw), f_bbox MLP 6->64->64,
 f_dist Conv1d(1->16, k5) -> Conv1d(16->32, k3) -> global average pool -> 32,

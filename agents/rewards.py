@@ -1,4 +1,4 @@
-"""AION rewards (paper eqs. r_g and r_e; FACTS.md section 3), every constant named here.
+"""AION rewards (paper eqs. r_g and r_e; docs/reference.md section 3), every constant named here.
 
 Goal reaching: r_g = R_d + R_parent + R_bbox + R_suc + R_c + gamma_g
 Exploration:   r_e = R_forward + R_dir + R_safe + gamma_e  (+ R_cov, our departure, off by default)

@@ -5,7 +5,7 @@
 Worker processes (spawn) share one model and one Adam (amsgrad, shared
 state); each rolls out up to ``rollout`` steps, computes GAE (tau 1.0) and
 the loss = policy + 0.5 value - 0.01 entropy, clips the gradient norm and
-steps the shared optimiser (FACTS.md section 3). Checkpoints are written
+steps the shared optimiser (docs/reference.md section 3). Checkpoints are written
 atomically and loaded with weights_only=True; a run resumes from the last
 one in ``--out``. Beside it, best.pt keeps the weights with the highest
 recent SR (AION-e: FCR) seen at a checkpoint, so a policy collapse late in a
@@ -106,7 +106,7 @@ class TrainConfig:
     value_coef: float = 0.5
     max_grad_norm: float = 50.0
     max_episode_steps: int = 50
-    """50 steps per goal-reaching training episode (FACTS.md section 1); exploration uses 150."""
+    """50 steps per goal-reaching training episode (docs/reference.md section 1); exploration uses 150."""
     split: str = "18/4"
     """Seen/unseen split; only seen classes are training targets."""
     seed: int = 0

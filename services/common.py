@@ -1,7 +1,7 @@
 """What every service shares: config -> CLI, the Zenoh session, liveliness,
 health, decoding that never kills a service, and injected delay/jitter/drop.
 
-Zenoh rules (FACTS.md section 7): subscribers hand samples to Rust-side
+Zenoh rules (docs/reference.md section 7): subscribers hand samples to Rust-side
 channels (a RingChannel(1) for latest-value topics, a FIFO otherwise), so no
 Python runs in Zenoh callbacks; large frames are published with BLOCK
 congestion control; the session is closed on SIGINT/SIGTERM; services are

@@ -1,6 +1,6 @@
 """A PX4-compatible vehicle on a MAVLink 2 UDP endpoint, flying sim.drone.DynamicMotion.
 
-It speaks the part of PX4 that offboard control uses (FACTS.md section 6):
+It speaks the part of PX4 that offboard control uses (docs/reference.md section 6):
 heartbeat with PX4's autopilot id and custom-mode encoding, ARM and
 DO_SET_MODE acknowledged, OFFBOARD accepted only after the setpoint stream
 has run for about a second at > 2 Hz, velocity + yaw-rate setpoints in

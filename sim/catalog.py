@@ -1,9 +1,9 @@
 """Object catalog: the 22 target classes of the paper's Table 1, their parents,
 furniture and distractor props, with sizes, heights, looks and priors.
 
-Sizes are W x H x D in metres (FACTS.md section 4 where it gives them).
+Sizes are W x H x D in metres (docs/reference.md section 4 where it gives them).
 Heights of targets follow from their parents' surfaces, which are chosen so
-that targets sit at the heights FACTS.md lists (counter objects 0.9-1.0 m,
+that targets sit at the heights docs/reference.md section 4 lists (counter objects 0.9-1.0 m,
 Painting 1.6 m, Television 1.2 m, ...).
 """
 
@@ -162,7 +162,7 @@ def split_classes(split: str, which: str) -> tuple[str, ...]:
     return SPLITS[split][which]
 
 
-# --- Parents and priors (MJO-style; FACTS.md section 4) ----------------------
+# --- Parents and priors (MJO-style; docs/reference.md section 4) ----------------------
 # Probability that a target sits on/near each parent. "Wall" means hung on any
 # free wall and gives no parent reward (it is not an object).
 PARENT_PRIORS: dict[str, dict[str, float]] = {
@@ -209,7 +209,7 @@ ROOM_PROPS: dict[str, tuple[str, ...]] = {
     "bathroom": ("Cloth", "Plunger", "ScrubBrush", "Bottle", "Candle", "Basket", "Box"),
 }
 
-# Typical floor areas (FACTS.md section 4) and the spread we draw from.
+# Typical floor areas (docs/reference.md section 4) and the spread we draw from.
 ROOM_AREA_M2: dict[str, tuple[float, float]] = {
     "kitchen": (12.0, 0.25),
     "living_room": (28.0, 0.2),

@@ -5,7 +5,7 @@
   not made and counts as a collision.
 * :class:`DynamicMotion` (IsaacSim/PX4-like): velocity setpoints in the body
   frame tracked through first-order lags (0.67 s horizontal, 0.25 s vertical,
-  FACTS.md section 6) with a 3 m/s^2 horizontal acceleration limit, physics at
+  docs/reference.md section 6) with a 3 m/s^2 horizontal acceleration limit, physics at
   a fixed rate in PyBullet, contacts counted. It is stepped by sim time
   (:meth:`DynamicMotion.advance`), which is what the MAVLink vehicle drives.
 

@@ -54,7 +54,7 @@ def load_scene(scene_id: str) -> SceneSpec:
 
 
 def judge_done(spec: SceneSpec, target: str, instances: np.ndarray, target_mask: np.ndarray, position_m: np.ndarray) -> bool:
-    """FACTS.md section 1: on Done, a target instance is visible, the nearest visible one is
+    """docs/reference.md section 1: on Done, a target instance is visible, the nearest visible one is
     within 1.5 m (3D, to its centre), and the box around the visible target pixels has its
     centre in the central 80 % of the image."""
     if not target_mask.any():
@@ -352,7 +352,7 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
 
 
 class ObjectNavEnv(_DroneEnv):
-    """Goal-reaching in single rooms: 6 actions, Done ends the episode (FACTS.md section 1)."""
+    """Goal-reaching in single rooms: 6 actions, Done ends the episode (docs/reference.md section 1)."""
 
     n_actions = 6
 

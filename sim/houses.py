@@ -1,4 +1,4 @@
-"""ProcTHOR-style multi-room houses from a seed (FACTS.md section 4).
+"""ProcTHOR-style multi-room houses from a seed (docs/reference.md section 4).
 
 A grid outline with corner cuts; rooms grown as rectangles, then L-shapes,
 from seed cells in proportion to their area ratios; the best of several

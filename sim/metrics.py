@@ -1,4 +1,4 @@
-"""Episode metrics: SR, SPL, CR and FCR (paper Sec. IV, FACTS.md section 5)."""
+"""Episode metrics: SR, SPL, CR and FCR (paper Sec. IV, docs/reference.md section 5)."""
 
 from __future__ import annotations
 

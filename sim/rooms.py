@@ -1,7 +1,7 @@
 """iTHOR-style single rooms: 4 room types x 30 rooms, generated from their id.
 
 Scene ids read ``<room_type>_<n>`` with n in 1..30 (e.g. ``kitchen_7``);
-rooms 1-20 of each type are for training, 21-30 for testing (FACTS.md 4).
+rooms 1-20 of each type are for training, 21-30 for testing (docs/reference.md section 4).
 """
 
 from __future__ import annotations
