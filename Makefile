@@ -7,7 +7,7 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap train-g train-e imitate-e train-baseline eval validate episodes
+.PHONY: help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap train-g train-e imitate-e train-baseline eval validate episodes figures
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/' | expand -t 14
@@ -54,6 +54,9 @@ train-baseline: $(STAMP)  ## A3C for a Table 2 baseline, ARCH=basemodel|scenepri
 
 validate: $(STAMP)  ## score the shipped checkpoints and rules on the validation episodes (results/validation/; what picks them)
 	$(PY) -m agents.validate $(ARGS)
+
+figures: $(STAMP)  ## redraw every learning-curve PNG under results/ from the training logs kept there
+	$(PY) scripts/make_figures.py $(ARGS)
 
 episodes: $(STAMP)  ## regenerate the committed test and validation episode lists (data/episodes/)
 	$(PY) scripts/make_episode_lists.py

@@ -8,9 +8,11 @@ just before (render cost depends on the view): render, RgbdFrame and Features
 through msgpack, the perception backend, the policy, the flight-control
 reference and a pymavlink send, back to back. Across processes: the real
 stack (wall clock) with the policy unthrottled. Backends: the sim perception
-backend (masks + detector noise, MiniLM patch similarities) and the scripted
-policy. Also the unthrottled inference rate (frames at 60 Hz) and the four
-processes' resident memory. The last line is machine-readable.
+backend (masks + detector noise, MiniLM patch similarities) and the policy
+`--impl` flies (default aion: the shipped AION-e and AION-g, as make run-stack
+does). Also the unthrottled closed-loop decision rate of that policy (frames at 60 Hz),
+the scripted pilot's beside it for reference, and the four processes' resident
+memory. The last line is machine-readable.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from aion_msgs import keys as K  # noqa: E402
 from services.common import ServiceConfig, free_port  # noqa: E402
 from services.monitor import LatencyMonitor, percentiles  # noqa: E402
 from services.perception import PerceptionConfig, PerceptionService  # noqa: E402
-from services.policy import make_policy, obs_of  # noqa: E402
+from services.policy import E_CHECKPOINT, IMPLS, default_g_checkpoint, make_policy, obs_of  # noqa: E402
 from services.stack import Stack, StackSpec  # noqa: E402
 from sim.drone import action_velocity  # noqa: E402
 from sim.envs import load_scene  # noqa: E402
@@ -64,7 +66,7 @@ class _FakeNode:
         return None
 
 
-def in_process(poses: list[Pose], frame_hz: float) -> list[float]:
+def in_process(poses: list[Pose], frame_hz: float, impl: str) -> list[float]:
     """The pipeline at the poses the 4-process run flew (render cost depends on the view), one frame
     every 1/frame_hz s as there (back to back, caches stay warm and the figure is flattered)."""
     spec = load_scene(SCENE)
@@ -72,7 +74,7 @@ def in_process(poses: list[Pose], frame_hz: float) -> list[float]:
     world = World(spec, cam)
     node = _FakeNode()
     perception = PerceptionService(PerceptionConfig(), node)  # type: ignore[arg-type]
-    policy = make_policy("scripted")
+    policy = make_policy(impl, default_g_checkpoint(impl) if impl != "scripted" else "", E_CHECKPOINT)
     port = free_port()
     rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
     tx = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=191)
@@ -187,9 +189,10 @@ def rss_mb(pids: list[int]) -> float:
     return total / 1024.0
 
 
-def across_processes(seconds: float, frame_hz: float, log_dir: Path) -> tuple[dict, float, float, list[Pose]]:
+def across_processes(seconds: float, frame_hz: float, log_dir: Path, impl: str) -> tuple[dict, float, float, list[Pose]]:
     """Latency, action rate, RSS, and the camera poses of the frames (from the telemetry sent with each)."""
-    spec = StackSpec(log_dir=log_dir, extra={"policy": ["--inference-hz", "0", "--action-hold-s", "0"], "sim": ["--frame-hz", str(frame_hz)]})
+    spec = StackSpec(log_dir=log_dir, extra={"policy": ["--impl", impl, "--inference-hz", "0", "--action-hold-s", "0"],
+                                             "sim": ["--frame-hz", str(frame_hz)]})
     with Stack(spec) as st:
         assert st.node is not None
         mon = LatencyMonitor(st.node)
@@ -217,6 +220,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0, help="seconds of flight per stack phase (default %(default)s)")
     ap.add_argument("--frames", type=int, default=120, help="at most this many of the flown poses replayed in process per repeat (default %(default)s)")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved in-process / 4-process repeats; medians reported (default %(default)s)")
+    ap.add_argument("--impl", default="aion", choices=IMPLS, help="the policy flown (default %(default)s: the shipped AION-e and AION-g, "
+                    "make run-stack's)")
     ap.add_argument("--out", type=Path, default=Path("runs/bench"), help="logs (default %(default)s)")
     ap.add_argument("--echo-port", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--echo-seconds", type=float, default=0.0, help=argparse.SUPPRESS)
@@ -228,13 +233,15 @@ def main() -> None:
     # after it, and the figures are medians over repeats (a ratio in one run, as the reference asks).
     reps = []
     for i in range(args.repeats):
-        lat, _, mem, poses = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_{i}")
-        inproc = percentiles(in_process(poses[: args.frames], FRAME_HZ))
-        _, rate, _, _ = across_processes(args.seconds / 2, 60.0, args.out / f"logs_60hz_{i}")
+        lat, _, mem, poses = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_{i}", args.impl)
+        inproc = percentiles(in_process(poses[: args.frames], FRAME_HZ, args.impl))
+        _, rate, _, _ = across_processes(args.seconds / 2, 60.0, args.out / f"logs_60hz_{i}", args.impl)
+        _, scripted_rate, _, _ = (0.0, rate, 0.0, []) if args.impl == "scripted" else across_processes(
+            args.seconds / 2, 60.0, args.out / f"logs_60hz_scripted_{i}", "scripted")
         e2e = lat["frame_to_setpoint"]
         reps.append({"inproc_p50": inproc["p50"], "inproc_p99": inproc["p99"], "e2e_p50": e2e["p50"], "e2e_p99": e2e["p99"], "n": e2e["n"],
                      "features_p50": lat["frame_to_features"]["p50"], "action_p50": lat["frame_to_action"]["p50"], "ratio": e2e["p50"] / inproc["p50"],
-                     "p99_over": e2e["p99"] / e2e["p50"], "rate": rate, "mem": mem})
+                     "p99_over": e2e["p99"] / e2e["p50"], "rate": rate, "scripted_rate": scripted_rate, "mem": mem})
         r = reps[-1]
         print(f"repeat {i + 1}/{args.repeats}: in-process p50 {r['inproc_p50']:.1f} ms, 4 processes p50 {r['e2e_p50']:.1f} / p99 {r['e2e_p99']:.1f} ms, "
               f"ratio {r['ratio']:.2f}, unthrottled {r['rate']:.1f} Hz", flush=True)
@@ -248,13 +255,16 @@ def main() -> None:
     print(f"{'  one Zenoh hop, idle peers (ms)':34s}{floor[200]:10.2f} (200 B) / {floor[182_000]:.2f} (182 KB, one RgbdFrame)")
     print(f"{'p50 ratio (4 processes / 1)':34s}{m['ratio']:10.2f}{'<= ' + str(REF_P50_RATIO):>11s}")
     print(f"{'p99 / p50 (4 processes)':34s}{m['p99_over']:10.2f}{'<= ' + str(REF_P99_OVER_P50):>11s}")
-    print(f"{'unthrottled inference (Hz)':34s}{m['rate']:10.1f}{'>= ' + str(REF_HZ):>11s}   (frames at 60 Hz; paper: 2.7 Hz on a GPU with YOLO/CLIP/DINOv2)")
+    print(f"{'unthrottled decisions, ' + args.impl + ' (Hz)':34s}{m['rate']:10.1f}{'>= ' + str(REF_HZ):>11s}   "
+          "(closed loop, frames at 60 Hz; paper: 2.7 Hz on a GPU with YOLO/CLIP/DINOv2)")
+    print(f"{'  the same, scripted pilot (Hz)':34s}{m['scripted_rate']:10.1f}   (no network: the stack's own ceiling)")
     print(f"{'RSS of the 4 processes (MB)':34s}{m['mem']:10.0f}{'< ' + str(int(REF_RSS_MB)):>11s}")
-    print("backends: perception=sim (masks + detector noise, MiniLM patch similarities), policy=scripted, flight=pymavlink; "
+    print(f"backends: perception=sim (masks + detector noise, MiniLM patch similarities), policy={args.impl}, flight=pymavlink; "
           f"render of the {SCENE} house at the same flown poses on both paths (capture stamp before rendering)")
     print(
         f"stack_latency: e2e_p50_ms={m['e2e_p50']:.2f} e2e_p99_ms={m['e2e_p99']:.2f} inproc_p50_ms={m['inproc_p50']:.2f} "
-        f"p50_ratio={m['ratio']:.3f} p99_over_p50={m['p99_over']:.3f} unthrottled_hz={m['rate']:.1f} rss_mb={m['mem']:.0f}"
+        f"p50_ratio={m['ratio']:.3f} p99_over_p50={m['p99_over']:.3f} unthrottled_hz={m['rate']:.1f} "
+        f"scripted_unthrottled_hz={m['scripted_rate']:.1f} policy={args.impl} rss_mb={m['mem']:.0f}"
     )
 
 

@@ -86,8 +86,11 @@ def run_point(delay_ms: float, jitter_ms: float, hz: float, episodes: list[tuple
         e2e = [v for _, v in mon.samples["frame_to_setpoint"]]
     s = summarize([record_of(r) for r in results])
     return {"delay_ms": delay_ms, "jitter_ms": jitter_ms, "inference_hz": hz, "episodes": len(results), "sr": s["sr"], "spl": s["spl"],
-            "cr": s["cr"], "fcr": s.get("fcr", float("nan")), "e2e_p50_ms": lat["frame_to_setpoint"]["p50"], "e2e_p90_ms": lat["frame_to_setpoint"]["p90"],
-            "e2e_p99_ms": lat["frame_to_setpoint"]["p99"], "e2e_max_ms": lat["frame_to_setpoint"]["max"], "wall_s": time.monotonic() - t0, "_e2e": e2e}
+            "cr": s["cr"], "fcr": s.get("fcr", float("nan")), "sim_e2e_p50_ms": lat["frame_to_setpoint"]["p50"],
+            "sim_e2e_p90_ms": lat["frame_to_setpoint"]["p90"], "sim_e2e_p99_ms": lat["frame_to_setpoint"]["p99"],
+            "sim_e2e_max_ms": lat["frame_to_setpoint"]["max"], "wall_s": time.monotonic() - t0, "_e2e": e2e}
+    # Lockstep: every stamp is sim time, so the latency columns are sim-clock figures (named sim_*), set by the
+    # injected delay and the tick, frame and setpoint periods, not by how fast this machine ran.
 
 
 def plot(rows: list[dict], out: Path, who: str) -> list[Path]:
@@ -152,9 +155,10 @@ def main(argv: list[str] | None = None) -> int:
     write_csv(args.out / "sweep.csv", [{k: r[k] for k in keys} for r in rows])
     (args.out / "sweep.json").write_text(json.dumps({"points": [{k: r[k] for k in keys} for r in rows], "cr_definition": CR_DEFINITION}, indent=2))
     pngs = plot(rows, args.out, who)
-    print(f"\n{'delay ms':>9}{'Hz':>6}{'SR %':>7}{'SPL %':>7}{'CR %':>7}{'FCR %':>7}{'e2e p50':>9}{'e2e p99':>9}{'wall s':>8}")
+    print(f"\n{'delay ms':>9}{'Hz':>6}{'SR %':>7}{'SPL %':>7}{'CR %':>7}{'FCR %':>7}{'sim p50':>9}{'sim p99':>9}{'wall s':>8}   (latency: ms of sim time)")
     for r in rows:
-        print(f"{r['delay_ms']:9g}{r['inference_hz']:6g}{r['sr']:7.1f}{r['spl']:7.1f}{r['cr']:7.1f}{r['fcr']:7.1f}{r['e2e_p50_ms']:9.1f}{r['e2e_p99_ms']:9.1f}{r['wall_s']:8.0f}")
+        print(f"{r['delay_ms']:9g}{r['inference_hz']:6g}{r['sr']:7.1f}{r['spl']:7.1f}{r['cr']:7.1f}{r['fcr']:7.1f}{r['sim_e2e_p50_ms']:9.1f}"
+              f"{r['sim_e2e_p99_ms']:9.1f}{r['wall_s']:8.0f}")
     print(f"{CR_DEFINITION}\nsweep took {time.monotonic() - t0:.0f} s; wrote {args.out / 'sweep.csv'}, {args.out / 'sweep.json'}, " + ", ".join(map(str, pngs)))
     return 0
 

@@ -122,7 +122,10 @@ def test_sweep_tiny(tmp_path):
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     pts = json.loads((tmp_path / "sweep.json").read_text())["points"]
     assert [p["delay_ms"] for p in pts] == [0.0, 300.0]
-    assert pts[1]["e2e_p50_ms"] >= pts[0]["e2e_p50_ms"] + 250  # the injected delay shows up in the measured latency
+    # Lockstep latencies are sim time, named so; the delay is applied once: at most one frame period (100 ms), one tick
+    # (25 ms) and one setpoint period (50 ms) beyond it, never twice and never dropped
+    assert "e2e_p50_ms" not in pts[0] and pts[0]["sim_e2e_p50_ms"] < 175
+    assert 300 <= pts[1]["sim_e2e_p50_ms"] <= 300 + 175, pts[1]
     assert (tmp_path / "sweep_metrics.png").stat().st_size > 1000 and (tmp_path / "sweep_latency.png").exists()
 
 

@@ -65,3 +65,21 @@ def test_figures_carry_their_provenance(tmp_path):
     meta = P.read_png_provenance(path)
     assert meta["csv"] == "results/x.csv" and meta["run_commit"] == P.git_commit() and meta["run_command"] == P.command_line(sys.argv)
     assert json.loads(json.dumps(meta)) == meta
+
+
+def test_make_figures_redraws_from_the_kept_logs_and_names_them(tmp_path):
+    sys.path.insert(0, str(P.ROOT / "scripts"))
+    import make_figures as F
+
+    for _, _, runs in F.FIGURES.values():  # every figure's logs are kept in results/
+        for stem, _ in runs:
+            assert (P.ROOT / "results" / f"{stem}_progress.csv").is_file(), stem
+    rows = [{"steps": s, "wall_s": s, "episodes": s, "recent_sr": "nan", "recent_return": 0, "recent_len": 1, "recent_fcr": s / 1000}
+            for s in range(0, 500, 10)]
+    write_csv(tmp_path / "train-e_progress.csv", rows)
+    png = F.draw("aion-e_fcr_curve.png", 5, results=tmp_path)
+    meta = P.read_png_provenance(png)
+    assert P.sha256_file(tmp_path / "train-e_progress.csv") in meta["progress_csv_sha256"] and meta["window_rows"] == "5"
+    write_csv(tmp_path / "train-e_progress.csv", [dict(r, recent_fcr="nan") for r in rows])
+    with pytest.raises(SystemExit, match="no rows with recent_fcr"):
+        F.draw("aion-e_fcr_curve.png", 5, results=tmp_path)
