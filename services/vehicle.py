@@ -2,8 +2,11 @@
 
 It speaks the part of PX4 that offboard control uses (docs/reference.md section 6):
 heartbeat with PX4's autopilot id and custom-mode encoding, ARM and
-DO_SET_MODE acknowledged, OFFBOARD accepted only after the setpoint stream
-has run for about a second at > 2 Hz, velocity + yaw-rate setpoints in
+DO_SET_MODE acknowledged, OFFBOARD accepted once a velocity setpoint newer than
+COM_OF_LOSS_T has arrived (PX4's own check, src/modules/commander/
+HealthAndArmingChecks/checks/offboardCheck.cpp; its docs ask for a second of
+stream first, its code does not, so MAVSDK's usual one-setpoint-then-start()
+flow works as on PX4), velocity + yaw-rate setpoints in
 BODY_NED or LOCAL_NED (type_mask 1479), the telemetry MAVSDK and
 QGroundControl wait for, AUTOPILOT_VERSION / message-interval requests, and
 the failsafe: no setpoint for COM_OF_LOSS_T leaves OFFBOARD for Hold.
@@ -35,8 +38,7 @@ MODE_NAMES = {(PX4_MAIN_OFFBOARD, 0): "OFFBOARD", (PX4_MAIN_AUTO, PX4_SUB_AUTO_L
               (PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND): "LAND", (PX4_MAIN_MANUAL, 0): "MANUAL", (PX4_MAIN_ALTCTL, 0): "ALTCTL"}
 TYPE_MASK_VEL_YAWRATE = 1479
 COM_OF_LOSS_T_S = 1.0
-OFFBOARD_PRESTREAM_S = 1.0
-MIN_STREAM_HZ = 2.0
+"""PX4's COM_OF_LOSS_T default: an offboard setpoint older than this is lost (no OFFBOARD; in OFFBOARD, the failsafe)."""
 # Home of the local frame (a spot in Singapore, where AION was made); only for GLOBAL_POSITION_INT.
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 1.2966, 103.7764, 10.0
 
@@ -74,8 +76,6 @@ class Px4Vehicle:
         self._last_hb = -math.inf
         self._last_tel = -math.inf
         self._last_sp = -math.inf
-        self._stream_start = math.inf
-        self._sp_times: list[float] = []
         self.setpoint = (0.0, 0.0, 0.0, 0.0)
         self.t_s = 0.0
 
@@ -123,8 +123,6 @@ class Px4Vehicle:
         """The sim clock jumped forward (lockstep episode alignment): carry the stream over."""
         shift = t_s - self.t_s
         self._last_sp += shift
-        self._stream_start += shift
-        self._sp_times = [t + shift for t in self._sp_times]
         self._last_hb += shift
         self._last_tel += shift
         self.t_s = t_s
@@ -144,10 +142,7 @@ class Px4Vehicle:
         if msg.type_mask & 0b111000 == 0b111000 or msg.coordinate_frame not in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_LOCAL_NED):
             return  # only velocity setpoints in these frames are supported
         self.stats.setpoints += 1
-        if self.t_s - self._last_sp > 0.5:  # a new stream begins after a gap
-            self._stream_start = self.t_s
         self._last_sp = self.t_s
-        self._sp_times = [t for t in self._sp_times if self.t_s - t < 1.0] + [self.t_s]
         yaw_rate = 0.0 if msg.type_mask & (1 << 11) else -float(msg.yaw_rate)  # NED clockwise -> FLU
         if msg.coordinate_frame == mavlink.MAV_FRAME_BODY_NED:
             fwd, left, up = float(msg.vx), -float(msg.vy), -float(msg.vz)
@@ -159,9 +154,9 @@ class Px4Vehicle:
             up = -float(msg.vz)
         self.setpoint = (fwd, left, up, yaw_rate)
 
-    def _stream_ok(self) -> bool:
-        recent = [t for t in self._sp_times if self.t_s - t < 1.0]
-        return self.t_s - self._last_sp < 0.5 and self.t_s - self._stream_start >= OFFBOARD_PRESTREAM_S and len(recent) > MIN_STREAM_HZ
+    def _offboard_available(self) -> bool:
+        """PX4's offboardCheck.cpp: a setpoint with a control mode (here velocity, the only one taken) newer than COM_OF_LOSS_T."""
+        return self.t_s - self._last_sp <= COM_OF_LOSS_T_S
 
     def _on_command(self, msg) -> None:  # noqa: ANN001
         cmd = msg.command
@@ -184,11 +179,10 @@ class Px4Vehicle:
 
     def _set_mode(self, main: int, sub: int) -> int:
         if main == PX4_MAIN_OFFBOARD:
-            if not self._stream_ok():
+            if not self._offboard_available():
                 self.stats.rejected_offboard += 1
                 return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
             self.failsafe = False
-            self._last_sp = self.t_s
         self.main_mode, self.sub_mode = main, (sub if main == PX4_MAIN_AUTO else 0)
         return mavlink.MAV_RESULT_ACCEPTED
 
@@ -197,7 +191,6 @@ class Px4Vehicle:
         self.failsafe = True
         self.main_mode, self.sub_mode = PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER
         self.setpoint = (0.0, 0.0, 0.0, 0.0)
-        self._stream_start = math.inf
 
     def _send_requested(self, msg_id: int) -> int:
         if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:

@@ -99,6 +99,24 @@ def test_px4_heartbeat_arming_offboard_and_failsafe(rig):
     assert hb.system_status == mav.MAV_STATE_CRITICAL
 
 
+def test_offboard_needs_one_fresh_setpoint_as_px4s_check_does(rig):
+    """PX4 (commander/HealthAndArmingChecks/checks/offboardCheck.cpp) accepts OFFBOARD once a setpoint with a control mode
+    is newer than COM_OF_LOSS_T: no stream of a second first. A setpoint older than that is lost."""
+    world, motion, vehicle, gcs = rig
+    t, _ = _run(vehicle, motion, gcs, 0.3, 0.0)
+    gcs.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    gcs.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_BODY_NED, 1479, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    t, _ = _run(vehicle, motion, gcs, 0.05, t)
+    gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, PX4_MAIN_OFFBOARD, 0, 0, 0, 0, 0)
+    t, seen = _run(vehicle, motion, gcs, 0.1, t)
+    assert _ack(seen, mav.MAV_CMD_DO_SET_MODE) == mav.MAV_RESULT_ACCEPTED and vehicle.mode_name == "OFFBOARD"
+    t, _ = _run(vehicle, motion, gcs, 1.2, t)  # that one setpoint ages past COM_OF_LOSS_T: the failsafe, then no re-entry
+    assert vehicle.mode_name == "HOLD" and vehicle.stats.failsafes == 1
+    gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, PX4_MAIN_OFFBOARD, 0, 0, 0, 0, 0)
+    t, seen = _run(vehicle, motion, gcs, 0.1, t)
+    assert _ack(seen, mav.MAV_CMD_DO_SET_MODE) == mav.MAV_RESULT_TEMPORARILY_REJECTED and vehicle.mode_name == "HOLD"
+
+
 def test_unknown_commands_are_acked_unsupported_and_garbage_ignored(rig):
     world, motion, vehicle, gcs = rig
     t, _ = _run(vehicle, motion, gcs, 0.2, 0.0)
@@ -144,8 +162,8 @@ def test_mavsdk_arms_starts_offboard_and_moves_forward(rig):
         assert system is not None
         action, offboard = ActionAsync(system), OffboardAsync(system)
         await action.arm()
+        # MAVSDK's documented flow: one setpoint, then start() at once (PX4's offboardCheck.cpp wants no more)
         await offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
-        await asyncio.sleep(1.3)  # PX4 wants the stream to run ~1 s before OFFBOARD
         await offboard.start()
         x0 = motion.position_m[0]
         await offboard.set_velocity_body(VelocityBodyYawspeed(0.8, 0.0, 0.0, 0.0))
