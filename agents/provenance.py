@@ -63,13 +63,14 @@ def checkpoints_id(*paths: Path | str | None) -> str:
 
 @cache
 def git_commit() -> str:
-    """HEAD's hash, with '-dirty' when tracked files differ from it (a figure from uncommitted code says so)."""
+    """HEAD's hash, with '-dirty' when tracked files other than results and prose differ from it (a figure from
+    uncommitted code or data says so; an edited README does not move a figure)."""
     def git(*args: str) -> str:
         return subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, text=True, check=True).stdout.strip()
 
     try:
         head = git("rev-parse", "HEAD")
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)results"))
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)results", ":(exclude)*.md"))
     except (OSError, subprocess.CalledProcessError):
         return "unknown (not a git checkout)"
     return head + ("-dirty" if dirty else "")
