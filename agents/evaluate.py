@@ -66,6 +66,7 @@ from .figures import Track, plot_tracks
 from .files import write_csv, write_text
 from .memory import reads_map
 from .oracle import OracleExplorer
+from .parallel import map_spawned
 from .provenance import begin_run, checkpoint_id, episodes_sha256, markdown, stamp
 from .scripted import ScriptedPolicy
 from .wrappers import AionFeatures
@@ -302,14 +303,7 @@ def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int, motion: 
     """Each policy's episodes in its own spawned process when jobs > 1 (results come back in order);
     stops_m: each path's range stop (none by default)."""
     stops_m = stops_m or [0.0] * len(paths)
-    if jobs <= 1 or len(paths) <= 1:
-        return [goal_job(p, episodes, 2, motion, done_gate, r) for p, r in zip(paths, stops_m, strict=True)]
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-        n = len(paths)
-        return list(pool.map(goal_job, paths, [episodes] * n, [2] * n, [motion] * n, [done_gate] * n, stops_m))
+    return map_spawned(goal_job, [(p, episodes, 2, motion, done_gate, r) for p, r in zip(paths, stops_m, strict=True)], jobs)
 
 
 def range_stop_for(path: Path, asked_m: float | None) -> float:

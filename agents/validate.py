@@ -30,6 +30,7 @@ from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, summarize
 from .aion_policy import GUARD_AHEAD_M, RANGE_STOP_M, AionPolicy
 from .cli import floats_in, int_in
 from .files import write_csv, write_text
+from .parallel import map_spawned
 from .paths import CHECKPOINTS, EPISODES, RESULTS, ROOT, display_path
 from .provenance import begin_run, markdown, stamp
 
@@ -232,13 +233,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run_goal(todo: list[tuple[Path, float]], per_type: int, jobs: int) -> list[dict]:
-    if jobs <= 1 or len(todo) <= 1:
-        return [goal_row(p, s, per_type) for p, s in todo]
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-        return list(pool.map(goal_row, [p for p, _ in todo], [s for _, s in todo], [per_type] * len(todo)))
+    return map_spawned(goal_row, [(p, s, per_type) for p, s in todo], jobs)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,49 @@
+"""Jobs in spawned processes end with their parent: no orphan keeps flying after SIGTERM or Ctrl-C."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from agents.parallel import map_spawned
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_results_come_back_in_order_in_process_and_spawned():
+    calls = [(2, 3), (3, 2), (5, 1)]
+    assert map_spawned(pow, calls, jobs=1) == map_spawned(pow, calls, jobs=2) == [8, 9, 5]
+
+
+def children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_ends_the_workers_with_the_parent(sig):
+    code = "import time\nfrom agents.parallel import map_spawned\nmap_spawned(time.sleep, [(60,), (60,), (60,)], 2)\n"
+    parent = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    t_end = time.monotonic() + 60
+    while time.monotonic() < t_end and len([c for c in children(parent.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]) < 2:
+        time.sleep(0.2)
+    workers = [c for c in children(parent.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+    assert len(workers) == 2
+    parent.send_signal(sig)
+    parent.wait(30)
+    time.sleep(0.5)
+    alive = [w for w in workers if Path(f"/proc/{w}").exists() and "Z" not in (Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0])]
+    assert not alive, f"workers {alive} outlived their parent"
+    assert parent.returncode != 0 and "KeyboardInterrupt" in parent.stderr.read()
