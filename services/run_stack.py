@@ -1,10 +1,14 @@
 """Start the four services, fly a few dual-policy episodes, print the metrics, stop everything.
 
-    python -m services.run_stack [--episodes 3] [--scene Beechwood] [--max-steps 80] [--map-explorer] [--guard]
+    python -m services.run_stack [--episodes 3] [--scene Beechwood] [--max-steps 150] [--map-explorer] [--guard]
 
 Episodes run in a held-out house with unseen targets (18/4 split) in the
 dynamic mode, through real Zenoh sessions between real processes and real
-MAVLink on a loopback UDP socket.
+MAVLink on a loopback UDP socket. Each episode's result is appended to
+<out>/episodes.jsonl the moment it ends, the summary to <out>/summary.json.
+Ctrl-C, SIGTERM and SIGHUP stop every service and keep what was flown (exit
+130); a service that dies is reported by name with the end of its log, and
+the run exits 3.
 """
 
 from __future__ import annotations
@@ -12,6 +16,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -31,7 +37,7 @@ from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRe
 from .common import free_port
 from .monitor import LatencyMonitor
 from .policy import AION_G_STACK, E_MAP_CHECKPOINT, default_g_checkpoint, resolve_impl
-from .stack import Stack, StackSpec
+from .stack import ServiceDied, Stack, StackSpec
 
 DEFAULT_ZENOH_PORT = 7447
 
@@ -100,45 +106,106 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"starting sim, perception, policy, flight_control (logs in {spec.log_dir}) ...", flush=True)
     print(f"to swap the policy while it flies, in another terminal: make swap NS={spec.ns} ZENOH={spec.endpoint}", flush=True)
-    records, rows = [], []
+    args.out.mkdir(parents=True, exist_ok=True)
+    journal = args.out / "episodes.jsonl"
+    journal.write_text("")  # this run's episodes, one line each the moment it ends
+    rows: list[dict] = []
+    lat: dict = {}
+    rate, ending, died = 0.0, "done", None
+    written: list[Path] = []
     t0 = time.monotonic()
-    with Stack(spec) as stack:
-        assert stack.node is not None
-        mon = LatencyMonitor(stack.node)
-        waiter = stack.results()
-        print(f"stack up in {time.monotonic() - t0:.1f} s; flying {len(episodes)} episode(s) in {args.scene}", flush=True)
-        bar = tqdm(episodes, desc="episodes", unit="ep")
-        ep_time = 0.0
-        for target, seed in bar:
-            bar.set_postfix_str(f"target={target}")
-            t_ep = time.monotonic()
-            ack = stack.command(_reset(stack, args.scene, target, seed, args.max_steps))
-            res = waiter.wait(ack.episode_id, args.max_steps * 0.5 * 3 + 60, on_tick=mon.poll)
-            ep_time += time.monotonic() - t_ep
-            rec = EpisodeRecord(res.success, res.shortest_path_m, res.path_length_m, res.collisions, res.move_steps, res.fcr)
-            records.append(rec)
-            rows.append({"target": target, "seed": seed, "success": res.success, "steps": res.steps, "path_m": res.path_length_m,
-                         "shortest_m": res.shortest_path_m, "collisions": res.collisions, "move_steps": res.move_steps, "fcr": res.fcr, "reason": res.reason})
-            tqdm.write(f"  {target:12s} success={res.success!s:5s} steps={res.steps:3d} path={res.path_length_m:5.2f} m "
-                       f"collisions={res.collisions} fcr={100 * (res.fcr or 0):4.1f} % ({res.reason})")
-        mon.poll()
-        lat = mon.summary()
-        rate = mon.actions / ep_time if ep_time > 0 else 0.0
-        js, cs = mon.write(args.out)
-    s = summarize(records)
+    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        with Stack(spec) as stack:
+            assert stack.node is not None
+            mon = LatencyMonitor(stack.node)
+            pids = ", ".join(f"{n} (pid {p.pid})" for n, p in stack.procs.items())
+            print(f"stack up in {time.monotonic() - t0:.1f} s: {pids}; flying {len(episodes)} episode(s) in {args.scene}", flush=True)
+            try:
+                ep_time = fly(stack, mon, episodes, args, rows, journal)
+            except KeyboardInterrupt:
+                ending, ep_time = "interrupted", 0.0
+            except ServiceDied as e:
+                ending, died, ep_time = "service died", e, 0.0
+                print(f"\n{e} during an episode; the last lines of its log:\n{e.log_tail}", flush=True)
+            mon.poll()
+            lat = mon.summary()
+            rate = mon.actions / ep_time if ep_time > 0 else 0.0
+            written += mon.write(args.out)
+    except KeyboardInterrupt:  # during start-up or shut-down
+        ending = "interrupted"
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    report(rows, lat, rate, impl, args, ending)
+    write_text(args.out / "episodes.json", json.dumps({"summary": summarize([_record(r) for r in rows]), "episodes": rows, "latency": lat,
+                                                        "inference_hz": rate, "ending": ending}, indent=2))
+    write_text(args.out / "summary.json", json.dumps({"episodes": len(rows), "asked": len(episodes), "ending": ending,
+                                                       **({"died": died.name, "exit_code": died.returncode} if died else {}),
+                                                       **summarize([_record(r) for r in rows])}, indent=2))
+    print("  wrote " + ", ".join(map(str, [journal, args.out / "summary.json", args.out / "episodes.json", *written])))
+    if ending == "interrupted":
+        print(f"interrupted after {len(rows)} of {len(episodes)} episode(s): every service stopped, the episodes flown are kept")
+        return 130
+    return 3 if died else 0
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    """SIGTERM and SIGHUP stop a run as Ctrl-C does: every service stopped, the episodes flown kept."""
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _record(r: dict) -> EpisodeRecord:
+    return EpisodeRecord(r["success"], r["shortest_m"], r["path_m"], r["collisions"], r["move_steps"], r["fcr"])
+
+
+def fly(stack: Stack, mon: LatencyMonitor, episodes: list[tuple[str, int]], args: argparse.Namespace, rows: list[dict],
+        journal: Path) -> float:
+    """Fly the episodes, appending each result to ``rows`` and to the journal as it ends; seconds spent in episodes.
+    A service that dies raises ServiceDied at once (the episode's line names it)."""
+    waiter = stack.results()
+    ep_time = 0.0
+    bar = tqdm(episodes, desc="episodes", unit="ep")
+    for target, seed in bar:
+        bar.set_postfix_str(f"target={target}")
+        t_ep = time.monotonic()
+        ack = stack.command(_reset(stack, args.scene, target, seed, args.max_steps))
+        try:
+            res = waiter.wait(ack.episode_id, args.max_steps * 0.5 * 3 + 60, on_tick=stack.watching(mon.poll))
+        except ServiceDied as e:
+            _journal(journal, {"target": target, "seed": seed, "success": False, "reason": str(e)})
+            raise
+        ep_time += time.monotonic() - t_ep
+        row = {"target": target, "seed": seed, "success": res.success, "steps": res.steps, "path_m": res.path_length_m,
+               "shortest_m": res.shortest_path_m, "collisions": res.collisions, "move_steps": res.move_steps, "fcr": res.fcr, "reason": res.reason}
+        rows.append(row)
+        _journal(journal, row)
+        tqdm.write(f"  {target:12s} success={res.success!s:5s} steps={res.steps:3d} path={res.path_length_m:5.2f} m "
+                   f"collisions={res.collisions} fcr={100 * (res.fcr or 0):4.1f} % ({res.reason})")
+    return ep_time
+
+
+def _journal(path: Path, row: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def report(rows: list[dict], lat: dict, rate: float, impl: str, args: argparse.Namespace, ending: str) -> None:
+    s = summarize([_record(r) for r in rows])
     goal = f"{'AION-g' if impl == 'aion' else LABELS.get(impl, impl)} from {display_path(default_g_checkpoint(impl))}"
     seat = f"AION-e with f_map from {display_path(E_MAP_CHECKPOINT)}" if args.map_explorer else "AION-e from checkpoints/aion-e.pt, else the scripted explorer"
     who = "scripted pilot (no learned policy)" if impl == "scripted" else f"{goal} ({seat}){', forward guard' if args.guard else ''}"
-    print(f"\n{len(records)} episodes in {args.scene} (held-out), unseen targets, dual policy: {who}")
+    flown = f"{len(rows)} episodes" + ("" if ending == "done" else f" ({ending})")
+    print(f"\n{flown} in {args.scene} (held-out), unseen targets, dual policy: {who}")
     print(f"  SR {s['sr']:.1f} %  SPL {s['spl']:.1f} %  CR {s['cr']:.1f} %  FCR {s.get('fcr', float('nan')):.1f} %")
     print(f"  decision rate {rate:.2f} Hz (cap {args.inference_hz} Hz, and one decision per 0.5 s action hold)")
     for hop in ("frame_to_features", "frame_to_action", "frame_to_setpoint"):
-        h = lat[hop]
-        print(f"  latency {hop:18s} p50 {h['p50']:7.1f}  p90 {h['p90']:7.1f}  p99 {h['p99']:7.1f}  max {h['max']:7.1f} ms  (n={h['n']})")
+        if hop in lat:
+            h = lat[hop]
+            print(f"  latency {hop:18s} p50 {h['p50']:7.1f}  p90 {h['p90']:7.1f}  p99 {h['p99']:7.1f}  max {h['max']:7.1f} ms  (n={h['n']})")
     print(f"  {CR_DEFINITION}\n  {SPL_DEFINITION}\n  {FCR_DEFINITION}")
-    write_text(args.out / "episodes.json", json.dumps({"summary": s, "episodes": rows, "latency": lat, "inference_hz": rate}, indent=2))
-    print(f"  wrote {js}, {cs}, {args.out / 'episodes.json'}")
-    return 0
 
 
 def _reset(stack: Stack, scene: str, target: str, seed: int, max_steps: int):  # noqa: ANN202

@@ -14,7 +14,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -55,6 +55,14 @@ class StackSpec:
         if role == "flight_control":
             base += ["--mavlink-url", f"udpin://127.0.0.1:{self.mavlink_port}"]
         return base + list(self.extra.get(role, []))
+
+
+class ServiceDied(RuntimeError):
+    """A service the stack started exited while the stack was in use: which, its exit code, the end of its log."""
+
+    def __init__(self, name: str, returncode: int, log_tail: str) -> None:
+        self.name, self.returncode, self.log_tail = name, returncode, log_tail
+        super().__init__(f"service {name} died (exit code {returncode})")
 
 
 class Stack:
@@ -131,6 +139,24 @@ class Stack:
         finally:
             for w in watches.values():
                 w.sub.undeclare()
+
+    def check_alive(self, log_lines: int = 8) -> None:
+        """Raise ServiceDied for the first service that exited unasked (stop_role forgets the ones stopped on purpose)."""
+        for name, p in self.procs.items():
+            if p.poll() is not None:
+                raise ServiceDied(name, p.returncode, self.log_tail(name, log_lines))
+
+    def watching(self, tick: Callable[[], None]) -> Callable[[], None]:
+        """``tick`` (a monitor's poll) followed by check_alive: what a driver runs while it waits for an episode."""
+        def both() -> None:
+            tick()
+            self.check_alive()
+        return both
+
+    def log_tail(self, name: str, lines: int = 8) -> str:
+        if self.spec.log_dir is None or not (path := self.spec.log_dir / f"{name}.log").is_file():
+            return "(no log kept)"
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
 
     def stop_role(self, name: str, sig: int = signal.SIGTERM) -> None:
         p = self.procs.pop(name)
@@ -224,4 +250,4 @@ def raw_put(node: Node, key: str, payload: bytes) -> None:
     node.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
-__all__ = ["ROLES", "ResultWaiter", "Stack", "StackSpec", "raw_put"]
+__all__ = ["ROLES", "ResultWaiter", "ServiceDied", "Stack", "StackSpec", "raw_put"]

@@ -61,7 +61,7 @@ def fly_episodes(st: Stack, episodes: list[tuple[str, str, int]], max_steps: int
     out: list[EpisodeResult] = []
     for scene, target, seed in episodes:
         ack = st.command(EpisodeCommand(header=st.node.header("c"), command="reset", scene_id=scene, target_class=target, seed=seed, max_steps=max_steps))
-        out.append(waiter.wait(ack.episode_id, max_steps * 0.5 * 4 + 120, on_tick=mon.poll))
+        out.append(waiter.wait(ack.episode_id, max_steps * 0.5 * 4 + 120, on_tick=st.watching(mon.poll)))
         bar.update()
         bar.set_postfix_str(f"{label} SR={summarize([record_of(r) for r in out])['sr']:.0f}%")
     mon.poll()

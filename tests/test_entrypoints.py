@@ -3,8 +3,10 @@
 import csv
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -114,6 +116,66 @@ def test_run_stack_tiny(tmp_path):
     assert "SR" in out.stdout and "latency frame_to_setpoint" in out.stdout
     data = json.loads((tmp_path / "episodes.json").read_text())
     assert len(data["episodes"]) == 1 and (tmp_path / "latency.csv").exists()
+    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 1 and json.loads(lines[0])["target"] == data["episodes"][0]["target"]
+    assert json.loads((tmp_path / "summary.json").read_text())["ending"] == "done"
+
+
+def start_run_stack(tmp_path, *args):
+    """run_stack as a user starts it, read line by line until the stack is up; the services' pids from that line."""
+    import re
+    import select
+
+    proc = subprocess.Popen([sys.executable, "-m", "services.run_stack", "--impl", "scripted", "--out", str(tmp_path), "--ns", f"aion{os.getpid()}",
+                             *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    t_end, seen = time.monotonic() + 120, ""
+    while time.monotonic() < t_end and "stack up in" not in seen:
+        if select.select([proc.stdout], [], [], 1.0)[0]:
+            seen += proc.stdout.readline()
+        assert proc.poll() is None, seen + proc.stderr.read()
+    pids = {n: int(p) for n, p in re.findall(r"(\S+-\d) \(pid (\d+)\)", seen)}
+    assert set(pids) == {"sim-1", "perception-1", "policy-1", "flight_control-1"}, seen
+    return proc, pids
+
+
+def gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+def test_run_stack_stops_everything_on_each_signal_and_keeps_what_it_flew(tmp_path, sig):
+    proc, pids = start_run_stack(tmp_path, "--episodes", "3", "--max-steps", "30")
+    time.sleep(2.0)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err[-2000:]
+    assert "interrupted after" in out and "SR" in out
+    assert all(gone(p) for p in pids.values()), {n: p for n, p in pids.items() if not gone(p)}
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["ending"] == "interrupted" and summary["asked"] == 3
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == summary["episodes"]
+
+
+def test_run_stack_names_a_service_that_dies_within_two_seconds(tmp_path):
+    proc, pids = start_run_stack(tmp_path, "--episodes", "2", "--max-steps", "60")
+    time.sleep(3.0)
+    os.kill(pids["perception-1"], signal.SIGKILL)
+    t_kill = time.monotonic()
+    line = ""
+    while "died" not in line and time.monotonic() - t_kill < 30:
+        line = proc.stdout.readline()
+    reported_s = time.monotonic() - t_kill
+    out, err = proc.communicate(timeout=60)
+    assert "service perception-1 died (exit code -9)" in line and reported_s < 2.0, (line, reported_s)
+    assert proc.returncode == 3 and "Traceback" not in err, err[-2000:]
+    assert json.loads((tmp_path / "summary.json").read_text())["died"] == "perception-1"
+    last = json.loads((tmp_path / "episodes.jsonl").read_text().splitlines()[-1])
+    assert last["reason"] == "service perception-1 died (exit code -9)" and not last["success"]
+    assert all(gone(p) for p in pids.values())
 
 
 def test_sweep_tiny(tmp_path):

@@ -1,6 +1,5 @@
 """Jobs in spawned processes end with their parent: no orphan keeps flying after SIGTERM or Ctrl-C."""
 
-import os
 import signal
 import subprocess
 import sys
