@@ -86,6 +86,10 @@ class ServiceConfig:
             raise ValueError(f"clock {self.clock!r} unknown; valid: ['sim', 'wall']")
         if self.inject_stall_ms < 0 or self.inject_stall_every_s <= 0:
             raise ValueError(f"inject: stall_ms={self.inject_stall_ms} must be >= 0 and stall_every_s={self.inject_stall_every_s} > 0")
+        if self.inject_delay_ms < 0 or self.inject_jitter_ms < 0:
+            raise ValueError(f"inject_delay_ms={self.inject_delay_ms}, inject_jitter_ms={self.inject_jitter_ms}: each must be >= 0 ms")
+        if not 0.0 <= self.inject_drop <= 1.0:
+            raise ValueError(f"inject_drop={self.inject_drop} must be a probability in [0, 1]")
 
 
 def zenoh_config(cfg: ServiceConfig) -> zenoh.Config:

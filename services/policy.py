@@ -107,6 +107,10 @@ class PolicyConfig(ServiceConfig):
             raise ValueError(f"action_hold_s={self.action_hold_s} must be >= 0")
         if not self.g_checkpoint and self.impl != "scripted":
             self.g_checkpoint = default_g_checkpoint(self.impl)
+        if self.impl != "scripted" and not Path(self.g_checkpoint).is_file():
+            raise ValueError(f"g_checkpoint={self.g_checkpoint!r}: no such file (the goal seat's weights for --impl {self.impl})")
+        if self.e_checkpoint and not Path(self.e_checkpoint).is_file() and self.e_checkpoint != E_CHECKPOINT:
+            raise ValueError(f"e_checkpoint={self.e_checkpoint!r}: no such file ('' seats the scripted explorer)")
 
 
 def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "", done_gate: bool = False,

@@ -33,7 +33,7 @@ from aion_msgs import (
 from aion_msgs import keys as K
 from sim import catalog
 from sim.drone import ACTION_HOLD_S, DynamicMotion
-from sim.envs import judge_done, load_scene
+from sim.envs import check_scene_id, judge_done, load_scene
 from sim.metrics import CoverageMap
 from sim.navgrid import NavGrid
 from sim.world import CameraConfig, World
@@ -77,6 +77,13 @@ class SimConfig(ServiceConfig):
             raise ValueError(f"tick_s={self.tick_s} must be in [0.001, 0.1]")
         if self.frame_hz <= 0 or self.frame_hz > 60:
             raise ValueError(f"frame_hz={self.frame_hz} must be in (0, 60]")
+        host, _, port = self.mavlink_target.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"mavlink_target={self.mavlink_target!r} must be host:port with a port in 1..65535, e.g. 127.0.0.1:14540")
+        try:
+            check_scene_id(self.idle_scene)
+        except ValueError as e:
+            raise ValueError(f"idle_scene: {e}") from None
 
 
 class Episode:

@@ -35,7 +35,7 @@ them (start nodes, success nodes, distance fields) cost ~45 ms of every ~75 ms r
 TARGET_CHARSET = "".join(sorted(set("".join(catalog.CLASS_NAMES)) | set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 _-")))
 
 
-def _check_scene_id(scene_id: str) -> None:
+def check_scene_id(scene_id: str) -> None:
     if houses.is_house_id(scene_id):
         return
     try:
@@ -49,7 +49,7 @@ def _check_scene_id(scene_id: str) -> None:
 
 def load_scene(scene_id: str) -> SceneSpec:
     """A room (``kitchen_7``) or a house (``house_12``, ``Beechwood``) from its id."""
-    _check_scene_id(scene_id)
+    check_scene_id(scene_id)
     return houses.make_house(scene_id) if houses.is_house_id(scene_id) else rooms.make_room(scene_id)
 
 
@@ -112,7 +112,7 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
         if not config.scene_ids:
             raise ValueError("scene_ids is empty; give at least one scene id")
         for sid in config.scene_ids:
-            _check_scene_id(sid)  # fail early, naming what is valid
+            check_scene_id(sid)  # fail early, naming what is valid
         for t in config.target_classes:
             catalog.check_target(t)
         if config.max_steps < 1:

@@ -82,7 +82,10 @@ BAD_VALUES = [
     ("agents.evaluate", ["--explore-runs", "-1"], "--explore-runs"), ("agents.evaluate", ["--dual-episodes", "0"], "--dual-episodes"),
     ("agents.evaluate", ["--per-type", "151"], "--per-type"), ("agents.evaluate", ["--range-stop-m", "nan"], "--range-stop-m"),
     ("services.policy", ["--inference-hz", "nan"], "--inference-hz"), ("services.flight_control", ["--setpoint-hz", "nan"], "--setpoint-hz"),
-    ("services.sim", ["--frame-hz", "nan"], "--frame-hz"),
+    ("services.sim", ["--frame-hz", "nan"], "--frame-hz"), ("services.policy", ["--inject-delay-ms", "-5"], "inject_delay_ms"),
+    ("services.policy", ["--inject-drop", "2"], "inject_drop"), ("services.perception", ["--inject-delay-ms", "nan"], "--inject-delay-ms"),
+    ("services.policy", ["--impl", "aion", "--g-checkpoint", "nofile.pt"], "g_checkpoint"),
+    ("services.sim", ["--idle-scene", "NoSuch"], "idle_scene"), ("services.sim", ["--mavlink-target", "nohostport"], "mavlink_target"),
 ]
 
 
@@ -92,7 +95,7 @@ def test_bad_values_are_one_usage_line_at_parse_time(mod, args, field):
     out = subprocess.run([sys.executable, "-m", mod, *args], capture_output=True, text=True, timeout=120)
     last = out.stderr.strip().splitlines()[-1]
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-1500:]
-    assert field in last and args[-1].split(",")[-1] in last and ("must be" in last or "finite" in last), last
+    assert field in last and args[-1].split(",")[-1] in last and any(w in last for w in ("must be", "finite", "no such", "unknown")), last
 
 
 def test_defaults_resolve_from_the_package_not_the_working_directory(tmp_path, monkeypatch):
