@@ -67,8 +67,10 @@ eval: $(STAMP)  ## Tables 2-5 and trajectory figures under results/ (QUICK=1: a 
 sweep: $(STAMP)  ## episodes at 0-800 ms injected latency, lockstep on the sim clock; CSV/JSON and plots in runs/sweep
 	$(PY) -m services.sweep $(ARGS)
 
-swap: $(STAMP)  ## start another policy instance into a running stack (NS=... ZENOH=tcp/127.0.0.1:7447)
-	$(PY) -m services.policy --instance policy-$$$$ $(if $(NS),--ns $(NS)) $(if $(ZENOH),--connect $(ZENOH))
+IMPL ?= aion
+swap: $(STAMP)  ## start another policy instance into a running stack (NS=... ZENOH=tcp/127.0.0.1:17447; IMPL=aion, the stack's default)
+	@echo "starting policy instance policy-$$PPID (--impl $(IMPL)) into namespace $(or $(NS),aion) at $(or $(ZENOH),tcp/127.0.0.1:17447)"
+	$(PY) -m services.policy --instance policy-$$PPID --impl $(IMPL) $(if $(NS),--ns $(NS)) --connect $(or $(ZENOH),tcp/127.0.0.1:17447)
 
 bench: $(STAMP)  ## simulator throughput, stack latency and lockstep speed against their references
 	$(PY) bench/sim_throughput.py

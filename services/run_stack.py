@@ -34,12 +34,12 @@ from sim import catalog, houses
 from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
 
-from .common import free_port
 from .monitor import LatencyMonitor
 from .policy import AION_G_STACK, E_MAP_CHECKPOINT, default_g_checkpoint, resolve_impl
 from .stack import ServiceDied, Stack, StackSpec
 
-DEFAULT_ZENOH_PORT = 7447
+ZENOH_PORT, MAVLINK_PORT = 17447, 14640
+"""Defaults beside, never on, zenohd's 7447 and PX4 SITL's 14540, so a real router or SITL on the same machine keeps its ports."""
 
 
 def _port_free(port: int) -> bool:
@@ -47,6 +47,17 @@ def _port_free(port: int) -> bool:
 
     with socket.socket() as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a port in TIME_WAIT is free to listen on
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def _udp_port_free(port: int) -> bool:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         try:
             s.bind(("127.0.0.1", port))
         except OSError:
@@ -83,6 +94,10 @@ def main(argv: list[str] | None = None) -> int:
                          f"within {GUARD_AHEAD_M:.2f} m, a Forward's stopping distance (policy --guard-m; not in the paper)")
     ap.add_argument("--out", type=Path, default=Path("runs/stack"), help="logs, latency JSON/CSV and results (default %(default)s)")
     ap.add_argument("--ns", default="aion", help="Zenoh key namespace (default %(default)s)")
+    ap.add_argument("--zenoh-port", type=int_in(1, 65535), default=ZENOH_PORT, help="loopback TCP port the sim listens on for the "
+                    "other services (default %(default)s; zenohd's own 7447 is left alone)")
+    ap.add_argument("--mavlink-port", type=int_in(1, 65535), default=MAVLINK_PORT, help="loopback UDP port of the vehicle's MAVLink link "
+                    "(default %(default)s; PX4 SITL's own 14540 is left alone)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     try:
@@ -99,12 +114,18 @@ def main(argv: list[str] | None = None) -> int:
     explorer += ["--guard-m", str(GUARD_AHEAD_M)] if args.guard else []
     spec = StackSpec(
         ns=args.ns,
-        zenoh_port=DEFAULT_ZENOH_PORT if _port_free(DEFAULT_ZENOH_PORT) else free_port(),
+        zenoh_port=args.zenoh_port,
+        mavlink_port=args.mavlink_port,
         extra={"policy": ["--inference-hz", str(args.inference_hz), "--impl", impl, *explorer], "flight_control": ["--backend", args.flight_backend],
                "perception": ["--memory"] if args.map_explorer else []},
         log_dir=args.out / "logs",
     )
-    print(f"starting sim, perception, policy, flight_control (logs in {spec.log_dir}) ...", flush=True)
+    if not _port_free(args.zenoh_port):
+        ap.error(f"--zenoh-port {args.zenoh_port}: already in use on 127.0.0.1 (another stack or router?); pick another")
+    if not _udp_port_free(args.mavlink_port):
+        ap.error(f"--mavlink-port {args.mavlink_port}: already in use on 127.0.0.1 (a PX4 SITL or another stack?); pick another")
+    print(f"starting sim, perception, policy, flight_control on Zenoh tcp/127.0.0.1:{args.zenoh_port} and MAVLink "
+          f"udp 127.0.0.1:{args.mavlink_port} (logs in {spec.log_dir}) ...", flush=True)
     print(f"to swap the policy while it flies, in another terminal: make swap NS={spec.ns} ZENOH={spec.endpoint}", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     journal = args.out / "episodes.jsonl"

@@ -117,6 +117,7 @@ def test_run_stack_tiny(tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert "SR" in out.stdout and "latency frame_to_setpoint" in out.stdout
+    assert "Zenoh tcp/127.0.0.1:17447 and MAVLink udp 127.0.0.1:14640" in out.stdout  # beside zenohd's and PX4 SITL's ports
     data = json.loads((tmp_path / "episodes.json").read_text())
     assert len(data["episodes"]) == 1 and (tmp_path / "latency.csv").exists()
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
@@ -129,8 +130,11 @@ def start_run_stack(tmp_path, *args):
     import re
     import select
 
+    from services.common import free_port
+
     proc = subprocess.Popen([sys.executable, "-m", "services.run_stack", "--impl", "scripted", "--out", str(tmp_path), "--ns", f"aion{os.getpid()}",
-                             *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+                             "--zenoh-port", str(free_port()), "--mavlink-port", str(free_port()), *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     t_end, seen = time.monotonic() + 120, ""
     while time.monotonic() < t_end and "stack up in" not in seen:
         if select.select([proc.stdout], [], [], 1.0)[0]:
@@ -398,3 +402,14 @@ def test_policy_service_guard_turns_away_from_a_wall_and_counts_it():
                                     f_dist=np.ones(30, np.float32))
         a = answer(clear)
         assert a is not None and a.action == FORWARD and node.counters["forward_guard_vetoes"] == 1
+
+
+def test_run_stack_refuses_a_port_in_use_in_one_line():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        out = subprocess.run([sys.executable, "-m", "services.run_stack", "--zenoh-port", str(port)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and f"--zenoh-port {port}: already in use" in out.stderr.strip().splitlines()[-1]
