@@ -28,6 +28,9 @@ FAR_M = 20.0
 NO_ROI = (-1.0, -1.0, -1.0)
 NO_RANGE_M = -1.0
 """target_range_m when no target box is detected."""
+MAX_RANGE_M = 50.0
+"""target_range_m's upper bound (a finite observation space): beyond any indoor range; the simulator's far
+plane (20 m) along its widest ray stays under 36 m."""
 
 
 @dataclass(frozen=True)
@@ -165,7 +168,7 @@ def target_range_m(geo: DepthGeometry, z: np.ndarray, box: np.ndarray | None) ->
     x1, y1 = min(math.ceil(box[2]), geo.width_px), min(math.ceil(box[3]), geo.height_px)
     if x1 <= x0 or y1 <= y0:
         return NO_RANGE_M
-    return float(np.median(z[y0:y1, x0:x1] * geo.ray_scale[y0:y1, x0:x1]))
+    return min(float(np.median(z[y0:y1, x0:x1] * geo.ray_scale[y0:y1, x0:x1])), MAX_RANGE_M)
 
 
 def bbox_from_mask(mask: np.ndarray, altitude_m: float) -> np.ndarray:

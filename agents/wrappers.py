@@ -11,7 +11,7 @@ from gymnasium import spaces
 from sim.metrics import RayCaster
 from sim.world import CameraConfig
 
-from .features import N_SECTORS, NO_RANGE_M, DepthGeometry
+from .features import MAX_RANGE_M, N_SECTORS, NO_RANGE_M, DepthGeometry
 from .memory import LAYERS, MAP_CELLS, EgoMap, Odometry
 from .perception import N_OBJECTS, DetectorNoise, FeatureExtractor, SimPerception
 from .text import EMBED_DIM, TextEncoder
@@ -43,7 +43,7 @@ class AionFeatures(gym.Wrapper):
             "f_bbox": spaces.Box(0.0, 10.0, (6,), f),
             "f_semantic": spaces.Box(-1.0, 1.0, (9,), f),
             "detected": spaces.Box(0.0, 1.0, (1,), f),
-            "target_range_m": spaces.Box(NO_RANGE_M, np.inf, (1,), f),
+            "target_range_m": spaces.Box(NO_RANGE_M, MAX_RANGE_M, (1,), f),
             "target_embedding": spaces.Box(-1.0, 1.0, (EMBED_DIM,), f),
             "altitude": spaces.Box(0.0, 10.0, (1,), f),
         }
@@ -61,7 +61,7 @@ class AionFeatures(gym.Wrapper):
     def _features(self, raw: dict[str, Any], info: dict[str, Any]) -> dict[str, np.ndarray]:
         alt = float(raw["altitude"][0])
         out = self.extractor(raw["rgb"], raw["depth"], raw["semantic"], alt)
-        out["target_embedding"] = self.extractor.target_embedding
+        out["target_embedding"] = self.extractor.target_embedding.copy()  # the caller's own: never the extractor's array
         out["altitude"] = raw["altitude"]
         if self.memory is not None:
             *position_m, yaw_rad = info["pose"]

@@ -343,7 +343,7 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
             "success": success,
             "steps": self.steps,
             "path_length_m": self.path_length_m,
-            "shortest_path_m": self.shortest_path_m,
+            "shortest_path_m": self.shortest_path_m if self.config.geodesics else None,  # None, not NaN: NaN != NaN breaks replay checks
             "collisions": self.collisions,
             "move_steps": self.move_steps,
             "target_detections": self.target_detections,

@@ -15,6 +15,17 @@ from tests.helpers import box_object, empty_room
 def test_check_env_passes():
     check_env(ObjectNavEnv(EnvConfig(scene_ids=("kitchen_2",))), skip_render_check=True)
     check_env(ExplorationEnv(EnvConfig(scene_ids=("house_5",), max_steps=150, turn_deg=15)), skip_render_check=True)
+    # as Table 4 and training fly it, without geodesics (the info's shortest path is None, not a NaN that never equals itself)
+    check_env(ExplorationEnv(EnvConfig(scene_ids=("house_5",), max_steps=150, turn_deg=15, geodesics=False)), skip_render_check=True)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")  # check_env's note that a wrapper is not the raw env
+def test_check_env_passes_on_the_feature_wrapper():
+    """Each observation is the caller's own (no array shared with the extractor or an earlier step), every bound finite."""
+    for env in (AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=("kitchen_2",)))),
+                AionFeatures(ExplorationEnv(EnvConfig(scene_ids=("house_5",), max_steps=150, turn_deg=15, geodesics=False)))):
+        check_env(env, skip_render_check=True)
+        assert all(np.isfinite(space.high).all() and np.isfinite(space.low).all() for space in env.observation_space.spaces.values())
 
 
 def _rollout(env, seed, n):
