@@ -215,3 +215,16 @@ def test_dynamic_env_runs_same_interface():
     for a in (FORWARD, TURN_LEFT, FORWARD):
         obs, _, _, _, info = env.step(a)
     assert info["path_length_m"] > 0.2
+
+
+def test_stable_baselines3_ppo_trains_on_the_wrapped_env_unchanged():
+    """The snippet in the README: SB3's PPO on AionFeatures + r_g, no adapter (a few hundred steps)."""
+    sb3 = pytest.importorskip("stable_baselines3")
+    from agents.rewards import GoalReward
+
+    env = GoalReward(AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=("kitchen_1", "kitchen_2"), max_steps=50))))
+    model = sb3.PPO("MultiInputPolicy", env, n_steps=128, batch_size=64, verbose=0, seed=0)
+    model.learn(total_timesteps=256)
+    obs, _ = env.reset(seed=0)
+    action, _ = model.predict(obs, deterministic=True)
+    assert model.num_timesteps >= 256 and env.action_space.contains(int(action))
