@@ -139,6 +139,9 @@ class FlightControl:
         self._last_mode_req = -(1 << 62)
         self.episode_control = K.episode_control(cfg.ns)
         self._pose_count = 0
+        self._in_offboard = False
+        self._left_ns = 0
+        """When the vehicle last left OFFBOARD (0: never since it first entered)."""
 
     def _refresh_leader(self) -> None:
         """Follow the newest live policy instance; hover until its first action arrives."""
@@ -206,8 +209,25 @@ class FlightControl:
         n, e, d, yaw = self.link.pose_ned
         self.node.publish(K.odometry(self.cfg.ns), Odometry(self.node.header("odometry"), n, e, d, yaw))
 
+    def _watch_mode(self, t_ns: int) -> None:
+        """Log and count every way in and out of OFFBOARD once it was reached: a failsafe and its recovery are never silent."""
+        now = self.link.connected and self.link.armed and self.link.offboard
+        if now == self._in_offboard:
+            return
+        if now:
+            log.info("vehicle in OFFBOARD%s", " again (recovered)" if self._left_ns else "")
+            if self._left_ns:
+                self.node.counters["offboard_recoveries"] += 1
+                log.warning("offboard recovered after %.1f s out of it", (t_ns - self._left_ns) / 1e9)
+        else:
+            self._left_ns = t_ns
+            self.node.counters["offboard_lost"] += 1
+            log.warning("vehicle left OFFBOARD (armed=%s, connected=%s): hovering until it is back", self.link.armed, self.link.connected)
+        self._in_offboard = now
+
     def _manage_mode(self, t_ns: int) -> None:
         """Arm, then ask for OFFBOARD once the stream has run 1.2 s; again after any failsafe."""
+        self._watch_mode(t_ns)
         assert self.stream_start_ns is not None
         if not self.link.connected or t_ns - self.stream_start_ns < 1.2e9 or t_ns - self._last_mode_req < 1e9:
             return

@@ -217,3 +217,23 @@ def test_flight_control_links_read_the_vehicles_local_position(rig, backend):
         assert position_m == pytest.approx(motion.position_m, abs=1e-4) and yaw_rad == pytest.approx(2.2, abs=1e-4)
     finally:
         link.close()
+
+
+def test_flight_control_logs_and_counts_every_failsafe_and_recovery(caplog):
+    """A vehicle that drops out of OFFBOARD and comes back is never silent: both are logged and counted in Health."""
+    from collections import Counter
+    from types import SimpleNamespace
+
+    from services.flight_control import FlightControl
+
+    fc = object.__new__(FlightControl)
+    fc.link = SimpleNamespace(connected=True, armed=True, offboard=False)
+    fc.node = SimpleNamespace(counters=Counter())
+    fc._in_offboard, fc._left_ns = False, 0
+    caplog.set_level("INFO", logger="aion.flight")
+    for t_s, offboard in ((1, False), (2, True), (3, True), (4, False), (8, True)):
+        fc.link.offboard = offboard
+        fc._watch_mode(int(t_s * 1e9))
+    assert fc.node.counters == Counter(offboard_lost=1, offboard_recoveries=1)
+    text = caplog.text
+    assert "left OFFBOARD" in text and "recovered after 4.0 s" in text
