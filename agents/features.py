@@ -94,6 +94,8 @@ class DepthGeometry:
 
 def f_dist(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, z: np.ndarray | None = None) -> np.ndarray:
     """Laser-scan-like minimum horizontal range per sector, clipped at 3 m, divided by 3.
+    Sectors run left to right across the image; AION's public code runs them right to left (the same values
+    reversed, checked on rendered depth images): reverse one to compare with the other (docs/reference.md section 2).
     ``z``: ``geo.valid_depth(depth_m)`` when the caller already has it."""
     z = geo.valid_depth(depth_m) if z is None else z
     f = geo.factors
