@@ -87,15 +87,22 @@ NOTES = ("A trained policy is scored only on the split it was trained on (under 
          "results/validation/goal.md, recorded in checkpoints/selection.json); neither is in the paper.")
 
 
+def first_of_each(items: list[dict], key: str, n: int) -> list[dict]:
+    """The first ``n`` items of each value of ``key``, in order (0: all): a list's subset that stays its prefix."""
+    if not n:
+        return items
+    seen: dict[str, int] = {}
+    out = []
+    for item in items:
+        seen[item[key]] = seen.get(item[key], 0) + 1
+        if seen[item[key]] <= n:
+            out.append(item)
+    return out
+
+
 def episode_list(per_type: int) -> list[dict]:
     """The first ``per_type`` episodes of each room type of the committed list."""
-    per: dict[str, int] = {}
-    out = []
-    for e in json.loads(EPISODES.read_text())["episodes"]:
-        per[e["room_type"]] = per.get(e["room_type"], 0) + 1
-        if per[e["room_type"]] <= per_type:
-            out.append(e)
-    return out
+    return first_of_each(json.loads(EPISODES.read_text())["episodes"], "room_type", per_type)
 
 
 def load_policy(path: Path, **kw):  # noqa: ANN003, ANN201

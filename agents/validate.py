@@ -29,6 +29,7 @@ from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, summarize
 
 from .aion_policy import GUARD_AHEAD_M, RANGE_STOP_M, AionPolicy
 from .cli import floats_in, int_in
+from .evaluate import first_of_each
 from .files import write_csv, write_text
 from .parallel import map_spawned
 from .paths import CHECKPOINTS, EPISODES, RESULTS, ROOT, display_path
@@ -50,30 +51,12 @@ policies and the tables read the rule from here (agents.aion_policy.selected_rul
 
 def goal_episodes(split: str, per_type: int = 0) -> list[dict]:
     """The split's validation episodes: the first ``per_type`` of each room type (0: all)."""
-    eps = json.loads(GOAL_LIST.read_text())["splits"][split]
-    if not per_type:
-        return eps
-    seen: dict[str, int] = {}
-    out = []
-    for e in eps:
-        seen[e["room_type"]] = seen.get(e["room_type"], 0) + 1
-        if seen[e["room_type"]] <= per_type:
-            out.append(e)
-    return out
+    return first_of_each(json.loads(GOAL_LIST.read_text())["splits"][split], "room_type", per_type)
 
 
 def explore_runs(runs_per_house: int = 0) -> list[dict]:
     """The validation exploration runs: the first ``runs_per_house`` in each house (0: all)."""
-    runs = json.loads(EXPLORE_LIST.read_text())["runs"]
-    if not runs_per_house:
-        return runs
-    seen: dict[str, int] = {}
-    out = []
-    for r in runs:
-        seen[r["scene_id"]] = seen.get(r["scene_id"], 0) + 1
-        if seen[r["scene_id"]] <= runs_per_house:
-            out.append(r)
-    return out
+    return first_of_each(json.loads(EXPLORE_LIST.read_text())["runs"], "scene_id", runs_per_house)
 
 
 def rule_name(range_stop_m: float = 0.0, guard_m: float = 0.0) -> str:
