@@ -379,7 +379,7 @@ def test_table3_from_an_ablation_checkpoint(tmp_path):
     untrained(ckpts / "ablations" / "aion-g-no-parent-reward.pt", no_reward="parent")  # --only: one more row, the old ones kept
     (tmp_path / "table3_quick.csv").write_text((tmp_path / "table3_quick.csv").read_text().replace("w/o f_bbox", "w/o f_bbox earlier run"))
     md = table3("--only", "aion-g-no-parent-reward")
-    assert "w/o f_bbox earlier run (" in md and "w/o R_parent (" in md and md.count("w/o f_bbox") == 1
+    assert "w/o f_bbox earlier run (" in md and "w/o R_parent (" in md and md.split("## Provenance")[0].count("w/o f_bbox") == 1
     untrained(ckpts / "aion-g.pt")  # --tables 2,3 --only aion-g: evaluated once, its row replaced in both tables
     md = table3("--tables", "2,3", "--only", "aion-g")
     assert "| AION-g (" in md and "w/o f_bbox earlier run (" in md and "w/o R_parent (" in md
