@@ -244,11 +244,20 @@ def test_evaluate_table4_tiny(tmp_path):
                           "--checkpoints", str(tmp_path / "none"), "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert "oracle explorer" not in out.stderr  # not flown again
-    assert list(csv.DictReader(csv_path.open())) == rows  # the scripted rows flown again give the same numbers (seeded), in place
+    again = list(csv.DictReader(csv_path.open()))
+    run_keys = ("run_command", "run_date", "run_commit")
+
+    def figures(rr):
+        return [{k: v for k, v in r.items() if k not in run_keys} for r in rr]
+
+    assert figures(again) == figures(rows)  # the scripted rows flown again give the same numbers (seeded), in place
+    for old, new in zip(rows, again, strict=True):  # each row names the run it came from: the re-flown ones this run, the kept ones theirs
+        flown = new["model"].startswith("scripted")
+        assert ("--only scripted-explorer" in new["run_command"]) == flown and (new == old) == (not flown)
     assert "| oracle explorer (privileged: true map and pose; upper reference) | 1.5 |" in (tmp_path / "table4_quick.md").read_text()
     out = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "4", "--only", "mjo", "--checkpoints", str(tmp_path / "none"),
                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0 and "names no Table 4 row" in out.stdout and list(csv.DictReader(csv_path.open())) == rows
+    assert out.returncode == 0 and "names no Table 4 row" in out.stdout and list(csv.DictReader(csv_path.open())) == again
 
 
 def test_dual_eval_seats_another_aion_g(tmp_path):
@@ -257,7 +266,7 @@ def test_dual_eval_seats_another_aion_g(tmp_path):
 
     ck = "runs/x/aion-g-dynamic.pt"
     assert policy_args("aion", ck)[-2:] == ["--g-checkpoint", ck] and "--g-checkpoint" not in policy_args("mjo", ck)
-    assert g_path("aion+scripted-explorer", ck) == Path(ck) and g_path("mjo", ck) == Path("checkpoints/mjo.pt")
+    assert g_path("aion+scripted-explorer", ck) == Path(ck) and g_path("mjo", ck) == ROOT / "checkpoints" / "mjo.pt"  # from the package
     assert label("aion", ck).endswith("& AION-g (aion-g-dynamic)") and label("aion").endswith("& AION-g")
     assert "--done-gate" in policy_args("aion+done-gate") and "--done-gate" not in policy_args("aion+scripted-explorer")
     assert label("mjo+done-gate").endswith("& MJO + Done gate") and label("aion+scripted-explorer+done-gate").startswith("scripted explorer &")
@@ -265,7 +274,7 @@ def test_dual_eval_seats_another_aion_g(tmp_path):
     assert label("aion+paper-handover").endswith("& AION-g, hand-over on any 2 detections")
     out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--g-checkpoint", str(tmp_path / "nope.pt")], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "--g-checkpoint" in out.stderr and "no such file" in out.stderr
-    assert policy_args("aion+map-explorer")[:4] == ["--impl", "aion", "--e-checkpoint", "checkpoints/ablations/aion-e-egocentric-map.pt"]
+    assert policy_args("aion+map-explorer")[:4] == ["--impl", "aion", "--e-checkpoint", str(ROOT / "checkpoints/ablations/aion-e-egocentric-map.pt")]
     assert label("aion+map-explorer").startswith("AION-e with f_map &")
     out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--impls", "aion+map-explorer+scripted-explorer"],
                          capture_output=True, text=True, timeout=120)
@@ -279,7 +288,7 @@ def test_stack_flies_the_dynamic_mode_aion_g():
     from agents.aion_policy import AionPolicy
     from services.policy import AION_G_STACK, PolicyConfig, resolve_impl
 
-    assert PolicyConfig(impl="aion").g_checkpoint == AION_G_STACK and PolicyConfig(impl="mjo").g_checkpoint == "checkpoints/mjo.pt"
+    assert PolicyConfig(impl="aion").g_checkpoint == AION_G_STACK and PolicyConfig(impl="mjo").g_checkpoint == str(ROOT / "checkpoints" / "mjo.pt")
     assert resolve_impl("auto") == "aion" and resolve_impl("ssnet") == "ssnet"
     data = torch.load(AION_G_STACK, weights_only=True)
     assert data["train"]["policy"] == "g" and data["train"]["motion"] == "dynamic" and data["imitation"]["motion"] == "dynamic"
