@@ -156,6 +156,7 @@ def test_recent_means_are_nan_without_episodes_or_fcr():
     assert (m["sr"], m["return"], m["length"]) == (50.0, 1.0, 20.0) and math.isnan(m["fcr"])
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: make test-all
 def test_training_keeps_the_best_weights_across_resumes(tmp_path):
     out = tmp_path / "best-run"
     cmd = [sys.executable, "-m", "agents.train", "--policy", "g", "--workers", "1", "--rollout", "8", "--max-episode-steps", "2",
@@ -398,6 +399,7 @@ def test_evaluate_runs_table5_beside_the_others(tmp_path):
     assert "--impls aion" in r.stdout and "AION-e & MJO" not in (tmp_path / "table5_quick" / "table5.md").read_text()
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: make test-all
 def test_imitation_learns_a_teacher_and_hands_over_to_a3c(tmp_path):
     from agents import imitate
     from agents.networks import obs_keys
