@@ -89,10 +89,20 @@ BAD_VALUES = [
 ]
 
 
-@pytest.mark.parametrize("mod, args, field", BAD_VALUES, ids=[f"{m}{a}" for m, a, _ in BAD_VALUES])
-def test_bad_values_are_one_usage_line_at_parse_time(mod, args, field):
+@pytest.fixture(scope="module")
+def refusals() -> dict[int, subprocess.CompletedProcess]:
+    """Every bad-value command line, run a few at a time (each is a fresh interpreter importing torch)."""
+    with ThreadPoolExecutor(max(2, os.cpu_count() or 2)) as pool:
+        runs = {i: pool.submit(subprocess.run, [sys.executable, "-m", mod, *args], capture_output=True, text=True, timeout=120, cwd=ROOT)
+                for i, (mod, args, _) in enumerate(BAD_VALUES)}
+        return {i: f.result() for i, f in runs.items()}
+
+
+@pytest.mark.parametrize("case", range(len(BAD_VALUES)), ids=[f"{m}{a}" for m, a, _ in BAD_VALUES])
+def test_bad_values_are_one_usage_line_at_parse_time(case, refusals):
     """Refused before anything starts: exit 2, the option named with the value and what is allowed, no traceback."""
-    out = subprocess.run([sys.executable, "-m", mod, *args], capture_output=True, text=True, timeout=120)
+    _, args, field = BAD_VALUES[case]
+    out = refusals[case]
     last = out.stderr.strip().splitlines()[-1]
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-1500:]
     assert field in last and args[-1].split(",")[-1] in last and any(w in last for w in ("must be", "finite", "no such", "unknown")), last

@@ -4,8 +4,6 @@ import json
 import subprocess
 import sys
 
-import pytest
-
 from agents import validate as V
 from agents.paths import ROOT  # noqa: E402
 from sim import catalog, houses, rooms
@@ -68,12 +66,18 @@ def test_validate_entry_point_scores_a_checkpoint_with_provenance(tmp_path):
     assert "Preferred" in (tmp_path / "v" / "quick" / "goal.md").read_text()
 
 
-@pytest.mark.parametrize("args, field", [(["--per-type", "-1"], "--per-type"), (["--runs-per-house", "9"], "--runs-per-house"),
-                                         (["--range-stop-m", "nan"], "--range-stop-m"), (["--guard-m", "-1"], "--guard-m"),
-                                         (["--goal", "no/such.pt"], "--goal"), (["--jobs", "0"], "--jobs")])
-def test_validate_refuses_bad_values_in_one_line(args, field):
-    r = subprocess.run([sys.executable, "-m", "agents.validate", *args], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and field in r.stderr.strip().splitlines()[-1] and "Traceback" not in r.stderr
+BAD = [(["--per-type", "-1"], "--per-type"), (["--runs-per-house", "9"], "--runs-per-house"), (["--range-stop-m", "nan"], "--range-stop-m"),
+       (["--guard-m", "-1"], "--guard-m"), (["--goal", "no/such.pt"], "--goal"), (["--jobs", "0"], "--jobs")]
+
+
+def test_validate_refuses_bad_values_in_one_line():
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as pool:  # fresh interpreters importing torch, two at a time
+        runs = list(pool.map(lambda a: subprocess.run([sys.executable, "-m", "agents.validate", *a], capture_output=True, text=True,
+                                                      timeout=120), [args for args, _ in BAD]))
+    for (args, field), r in zip(BAD, runs, strict=True):
+        assert r.returncode == 2 and field in r.stderr.strip().splitlines()[-1] and "Traceback" not in r.stderr, (args, r.stderr[-500:])
 
 
 def test_selection_is_recorded_per_file_and_lapses_when_the_file_changes(tmp_path):
