@@ -30,8 +30,8 @@ def box_centred(f_bbox: np.ndarray) -> bool:
 
 RANGE_STOP_M = SUCCESS_DIST_M - 0.3
 """Range stop threshold: Done once the centred detection is this near (target_range_m). 0.3 m under the
-success distance because the range is to the object's visible surface, the success rule's to its centre;
-picked on the training rooms (scripts/range_stop.py)."""
+success distance because the range is to the object's visible surface, the success rule's to its centre.
+The default where validation chose none for a checkpoint (selected_rule; docs/evaluation.md)."""
 
 
 def selected_rule(checkpoint: Path | str, record: Path | None = None) -> dict | None:

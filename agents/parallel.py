@@ -14,7 +14,8 @@ from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 
-def _interrupt(signum: int, frame: Any) -> None:
+def raise_interrupt(signum: int, frame: Any) -> None:
+    """A signal handler that stops a run as Ctrl-C does (SIGTERM, SIGHUP): the cleanup on the way out runs."""
     raise KeyboardInterrupt(f"signal {signum}")
 
 
@@ -24,7 +25,7 @@ def map_spawned(fn: Callable[..., Any], calls: Sequence[tuple[Any, ...]], jobs: 
     if jobs <= 1 or len(calls) <= 1:
         return [fn(*args) for args in calls]
     pool = ProcessPoolExecutor(max_workers=min(jobs, len(calls)), mp_context=mp.get_context("spawn"))
-    previous = signal.signal(signal.SIGTERM, _interrupt)
+    previous = signal.signal(signal.SIGTERM, raise_interrupt)
     try:
         futures = [pool.submit(fn, *args) for args in calls]
         return [f.result() for f in futures]

@@ -21,9 +21,7 @@ from typing import Any
 
 from .paths import ROOT, display_path
 
-RUN_KEYS = ("run_command", "run_commit", "run_date")
-ROW_KEYS = ("checkpoints", "episodes_sha256")
-KEYS = (*ROW_KEYS, *RUN_KEYS)
+KEYS = ("checkpoints", "episodes_sha256", "run_command", "run_commit", "run_date")
 """The provenance columns of every results CSV, last in each row."""
 
 

@@ -29,7 +29,7 @@ from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, summarize
 
 from .aion_policy import GUARD_AHEAD_M, RANGE_STOP_M, AionPolicy
 from .cli import floats_in, int_in
-from .evaluate import first_of_each
+from .evaluate import first_of_each, read_rows
 from .files import write_csv, write_text
 from .parallel import map_spawned
 from .paths import CHECKPOINTS, EPISODES, RESULTS, ROOT, display_path
@@ -99,12 +99,6 @@ def merge(old: list[dict], new: list[dict]) -> list[dict]:
     fresh = {(r["checkpoint"], r["rule"]): r for r in new}
     out = [fresh.pop((r["checkpoint"], r["rule"]), r) for r in old]
     return out + list(fresh.values())
-
-
-def read(path: Path) -> list[dict]:
-    from .evaluate import read_rows
-
-    return read_rows(path)
 
 
 def pick(rows: list[dict], kind: str) -> dict[str, dict]:
@@ -201,14 +195,14 @@ def main(argv: list[str] | None = None) -> int:
         todo = [(p, s) for p in goal for s in (stops if AionPolicy(p).name == "aion-g" else [0.0])]
         rows = run_goal(todo, args.per_type, args.jobs)
         if not args.per_type:
-            rows = merge(read(args.out / "goal.csv"), rows)
+            rows = merge(read_rows(args.out / "goal.csv"), rows)
         write_goal(rows, args.out if not args.per_type else args.out / "quick")
         if args.select and not args.per_type:
             record_selection(rows, "goal")
     if explore or (args.select and (args.out / "explore.csv").is_file()):
         rows = [explore_row(p, g, args.runs_per_house) for p in explore for g in guards]
         if not args.runs_per_house:
-            rows = merge(read(args.out / "explore.csv"), rows)
+            rows = merge(read_rows(args.out / "explore.csv"), rows)
         write_explore(rows, args.out if not args.runs_per_house else args.out / "quick")
         if args.select and not args.runs_per_house:
             record_selection(rows, "explore")

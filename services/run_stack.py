@@ -18,6 +18,7 @@ import json
 import logging
 import os
 import signal
+import socket
 import sys
 import time
 from pathlib import Path
@@ -29,6 +30,7 @@ from agents.aion_policy import GUARD_AHEAD_M
 from agents.baselines import ARCHS, LABELS
 from agents.cli import float_in, int_in
 from agents.files import write_text
+from agents.parallel import raise_interrupt
 from agents.paths import display_path
 from sim import catalog, houses
 from sim.envs import load_scene
@@ -42,22 +44,11 @@ ZENOH_PORT, MAVLINK_PORT = 17447, 14640
 """Defaults beside, never on, zenohd's 7447 and PX4 SITL's 14540, so a real router or SITL on the same machine keeps its ports."""
 
 
-def _port_free(port: int) -> bool:
-    import socket
-
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a port in TIME_WAIT is free to listen on
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def _udp_port_free(port: int) -> bool:
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+def _port_free(port: int, kind: int = socket.SOCK_STREAM) -> bool:
+    """Whether 127.0.0.1:port can be bound (TCP by default, SOCK_DGRAM for UDP); a TCP port in TIME_WAIT counts as free."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        if kind == socket.SOCK_STREAM:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("127.0.0.1", port))
         except OSError:
@@ -122,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     if not _port_free(args.zenoh_port):
         ap.error(f"--zenoh-port {args.zenoh_port}: already in use on 127.0.0.1 (another stack or router?); pick another")
-    if not _udp_port_free(args.mavlink_port):
+    if not _port_free(args.mavlink_port, socket.SOCK_DGRAM):
         ap.error(f"--mavlink-port {args.mavlink_port}: already in use on 127.0.0.1 (a PX4 SITL or another stack?); pick another")
     print(f"starting sim, perception, policy, flight_control on Zenoh tcp/127.0.0.1:{args.zenoh_port} and MAVLink "
           f"udp 127.0.0.1:{args.mavlink_port} (logs in {spec.log_dir}) ...", flush=True)
@@ -135,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     rate, ending, died = 0.0, "done", None
     written: list[Path] = []
     t0 = time.monotonic()
-    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    previous = {sig: signal.signal(sig, raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}  # stop as Ctrl-C does
     try:
         with Stack(spec) as stack:
             assert stack.node is not None
@@ -169,11 +160,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"interrupted after {len(rows)} of {len(episodes)} episode(s): every service stopped, the episodes flown are kept")
         return 130
     return 3 if died else 0
-
-
-def _interrupt(signum: int, frame: object) -> None:
-    """SIGTERM and SIGHUP stop a run as Ctrl-C does: every service stopped, the episodes flown kept."""
-    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def _record(r: dict) -> EpisodeRecord:

@@ -39,7 +39,7 @@ from sim.navgrid import NavGrid
 from sim.world import CameraConfig, World
 
 from .common import DEFAULT_ENDPOINT, Node, ServiceConfig, run_main
-from .vehicle import Px4Vehicle
+from .vehicle import Px4Vehicle, parse_target
 
 log = logging.getLogger("aion.sim")
 EPISODE_ALIGN_S = 10.0
@@ -77,9 +77,7 @@ class SimConfig(ServiceConfig):
             raise ValueError(f"tick_s={self.tick_s} must be in [0.001, 0.1]")
         if self.frame_hz <= 0 or self.frame_hz > 60:
             raise ValueError(f"frame_hz={self.frame_hz} must be in (0, 60]")
-        host, _, port = self.mavlink_target.rpartition(":")
-        if not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise ValueError(f"mavlink_target={self.mavlink_target!r} must be host:port with a port in 1..65535, e.g. 127.0.0.1:14540")
+        parse_target(self.mavlink_target)
         try:
             check_scene_id(self.idle_scene)
         except ValueError as e:

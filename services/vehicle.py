@@ -59,13 +59,19 @@ class VehicleStats:
     rejected_offboard: int = 0
 
 
+def parse_target(target: str) -> tuple[str, int]:
+    """``host:port`` of the MAVLink peer the vehicle sends to; a ValueError naming the field otherwise."""
+    host, _, port = target.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"mavlink_target={target!r} must be host:port with a port in 1..65535, e.g. 127.0.0.1:14540")
+    return host, int(port)
+
+
 class Px4Vehicle:
     """MAVLink side of the simulated drone. Call :meth:`tick` from the sim loop with sim time."""
 
     def __init__(self, motion: DynamicMotion, target: str = "127.0.0.1:14540", telemetry_hz: float = 30.0) -> None:
-        host, _, port = target.rpartition(":")
-        if not host or not port.isdigit():
-            raise ValueError(f"mavlink target {target!r} must be host:port, e.g. 127.0.0.1:14540")
+        host, port = parse_target(target)
         self.motion = motion
         self.conn = mavutil.mavlink_connection(f"udpout:{host}:{port}", source_system=1, source_component=1, dialect="common")
         self.armed = False
