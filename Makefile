@@ -68,9 +68,15 @@ sweep: $(STAMP)  ## episodes at 0-800 ms injected latency, lockstep on the sim c
 	$(PY) -m services.sweep $(ARGS)
 
 IMPL ?= aion
-swap: $(STAMP)  ## start another policy instance into a running stack (NS=... ZENOH=tcp/127.0.0.1:17447; IMPL=aion, the stack's default)
-	@echo "starting policy instance policy-$$PPID (--impl $(IMPL)) into namespace $(or $(NS),aion) at $(or $(ZENOH),tcp/127.0.0.1:17447)"
-	$(PY) -m services.policy --instance policy-$$PPID --impl $(IMPL) $(if $(NS),--ns $(NS)) --connect $(or $(ZENOH),tcp/127.0.0.1:17447)
+SERVICE ?= policy
+MAVLINK ?= 14641
+SWAP_ARGS.policy = --impl $(IMPL)
+SWAP_ARGS.perception =
+SWAP_ARGS.flight_control = --mavlink-url udpin://127.0.0.1:$(MAVLINK)
+swap: $(STAMP)  ## start another instance into a running stack; it takes over (SERVICE=policy|perception|flight_control, IMPL=aion, NS, ZENOH, MAVLINK)
+	@case "$(SERVICE)" in policy|perception|flight_control) ;; *) echo "SERVICE=$(SERVICE): unknown; valid: policy, perception, flight_control" >&2; exit 2;; esac
+	@echo "starting $(SERVICE) instance $(SERVICE)-$$PPID ($(strip $(SWAP_ARGS.$(SERVICE)))) into namespace $(or $(NS),aion) at $(or $(ZENOH),tcp/127.0.0.1:17447)"
+	$(PY) -m services.$(SERVICE) --instance $(SERVICE)-$$PPID $(SWAP_ARGS.$(SERVICE)) $(if $(NS),--ns $(NS)) --connect $(or $(ZENOH),tcp/127.0.0.1:17447)
 
 bench: $(STAMP)  ## simulator throughput, stack latency and lockstep speed against their references
 	$(PY) bench/sim_throughput.py

@@ -251,6 +251,42 @@ class LivelinessWatch:
         live = self.poll()
         return max(live, key=lambda k: live[k]) if live else None
 
+    def follows(self, source: str) -> bool:
+        """Whether a consumer takes a message from ``source``: the newest live instance's only; anyone's while
+        no instance of the role is live (a bridge or test publishing without a liveliness token)."""
+        newest = self.newest()
+        return newest is None or source == newest
+
+
+class Succession:
+    """Swapping a service: the newest live instance of a role leads, the others stay quiet, so a swap never
+    doubles a stream (no duplicate Features, never two flight controls streaming setpoints; docs/stack.md).
+
+    Made before :meth:`Node.ready`: the instances already live are read with a liveliness query, so every one
+    of them is older than this one, and one that appears later is newer, in every process alike."""
+
+    def __init__(self, node: Node, query_timeout_s: float = 2.0) -> None:
+        self.node = node
+        self.watch = node.watch(node.role)
+        for reply in node.session.liveliness().get(K.liveliness(node.role, "*", node.cfg.ns), timeout=query_timeout_s):
+            if reply.ok is not None:
+                self.watch.since.setdefault(str(reply.ok.key_expr).rsplit("/", 1)[-1], 0)
+        self._was_leading: bool | None = None
+
+    def leading(self) -> bool:
+        """True while no instance of the role went live after this one (before it is ready: while no other is live)."""
+        live = self.watch.poll()
+        if self.node.ready_ns is None:
+            return not live
+        live.setdefault(self.node.instance, self.node.ready_ns)
+        now = max(live, key=lambda k: live[k]) == self.node.instance
+        if now != self._was_leading:
+            if self._was_leading is not None:
+                log.info("%s: %s", self.node.instance, "leading again" if now else f"{max(live, key=lambda k: live[k])} took over; going quiet")
+                self.node.counters["handed_over" if not now else "took_back"] += 1
+            self._was_leading = now
+        return now
+
 
 class Node:
     """One service instance's Zenoh presence. Use as a context manager."""
@@ -278,6 +314,8 @@ class Node:
         self.lockstep_timeouts = 0
         self.session = zenoh.open(zenoh_config(cfg))
         self.token: Any = None
+        self.ready_ns: int | None = None
+        """Wall time this instance declared its liveliness token (Succession ranks instances by it)."""
         self._last_health = 0
 
     def ready(self) -> None:
@@ -289,6 +327,7 @@ class Node:
         if self.token is None:
             gc.collect()
             gc.freeze()
+            self.ready_ns = now_ns()
             self.token = self.session.liveliness().declare_token(K.liveliness(self.role, self.instance, self.cfg.ns))
 
     def __enter__(self) -> Node:

@@ -35,7 +35,7 @@ from sim.metrics import CR_DEFINITION
 from .monitor import LatencyMonitor
 from .policy import AION_G_STACK, E_MAP_CHECKPOINT, IMPLS, default_g_checkpoint
 from .policy import E_CHECKPOINT as POLICY_E_CHECKPOINT
-from .stack import Stack, StackSpec
+from .stack import Stack, StackSpec, add_stack_args, spec_args
 from .sweep import fly_episodes
 
 
@@ -117,12 +117,13 @@ def seats_id(pairing: str, g_checkpoint: str = "") -> str:
     return checkpoints_id(e_seat, g_path(pairing, g_checkpoint))
 
 
-def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, logs: Path, g_checkpoint: str = "") -> list[dict]:
+def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, logs: Path, g_checkpoint: str = "",
+        ports: dict | None = None) -> list[dict]:
     rows = []
     flown = episodes_sha256([{"scene_id": h, "target_class": t, "seed": s, "max_steps": max_steps} for h, t, s in episodes])
     with tqdm(total=len(impls) * len(episodes), desc="dual policy (stack)", unit="ep") as bar:
         for impl in impls:
-            spec = StackSpec(clock="sim", log_dir=logs / impl, extra={"policy": policy_args(impl, g_checkpoint),
+            spec = StackSpec(**(ports or {}), clock="sim", log_dir=logs / impl, extra={"policy": policy_args(impl, g_checkpoint),
                                                                       "perception": ["--memory"] if MAP_EXPLORER in parse_pairing(impl)[1] else []})
             with Stack(spec) as st:
                 assert st.node is not None
@@ -210,7 +211,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keep-others", action=argparse.BooleanOptionalAction, default=True,
                     help="keep the rows of pairings not flown now from an earlier table5.json in --out that flew the same episode list "
                          "(so --impls mjo re-evaluates one pairing); --no-keep-others writes only this run's (default %(default)s)")
+    add_stack_args(ap)
     args = ap.parse_args(argv)
+    ports = spec_args(ap, args)
     impls = [i for i in args.impls.split(",") if i]
     parsed = {i: parse_pairing(i) for i in impls}
     if bad := [i for i, (g, mods) in parsed.items() if g not in IMPLS or g == "scripted" or not mods <= set(SUFFIXES)
@@ -228,9 +231,10 @@ def main(argv: list[str] | None = None) -> int:
     if bad_h := [h for h in house_ids if h not in houses.EVAL_HOUSES]:
         ap.error(f"--houses {bad_h} unknown; valid: {list(houses.EVAL_HOUSES)}")
     logging.basicConfig(level=logging.WARNING)
+    print(f"dual_eval: each pairing's stack on {StackSpec(**ports).describe()}")
     begin_run()
     t0 = time.monotonic()
-    rows = run(impls, episode_list(args.episodes, args.seed, house_ids), args.max_steps, args.logs, args.g_checkpoint)
+    rows = run(impls, episode_list(args.episodes, args.seed, house_ids), args.max_steps, args.logs, args.g_checkpoint, ports)
     flown = {"per_target": args.episodes, "max_steps": args.max_steps, "seed": args.seed, "houses": list(house_ids)}
     if args.keep_others:
         rows = merge_earlier(rows, args.out / "table5.json", flown)

@@ -8,7 +8,10 @@ It arms and switches to OFFBOARD itself once the stream has run; it hovers
 when the action is stale or missing, and on Done it hovers and reports to the
 simulator's judge. It relays the vehicle's local position (LOCAL_POSITION_NED
 with ATTITUDE's yaw) as Odometry. Only actions of the newest live policy instance are
-followed; while a new one takes over the drone hovers.
+followed; while a new one takes over the drone hovers. Only the newest live
+flight control streams (services.common.Succession): one swapped in on a second
+MAVLink link of the vehicle waits until the old one has gone quiet, then flies
+on from the action being held.
 
 The same command flies a real PX4 SITL (which sends to udp 14540):
 ``python -m services.flight_control --mavlink-url udpin://0.0.0.0:14540``.
@@ -27,7 +30,7 @@ from aion_msgs import Action, EpisodeCommand, EpisodeResult, Odometry, VelocityS
 from aion_msgs import keys as K
 from sim.drone import DONE, action_velocity
 
-from .common import Node, ServiceConfig, now_ns, run_main
+from .common import Node, ServiceConfig, Succession, now_ns, run_main
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
@@ -37,6 +40,11 @@ log = logging.getLogger("aion.flight")
 PX4_OFFBOARD = 6
 POLL_S = 0.002
 """Actions are polled this often; the 20 Hz stream and new actions go out from the same loop."""
+HANDOVER_GAP_S = 0.3
+"""A flight control taking over from a live one sends its first setpoint this long after it went live, and only once no
+other instance's setpoint has been seen for QUIET_S: the old one has gone quiet, so two never stream at once. The
+vehicle holds the last setpoint meanwhile (PX4 does until COM_OF_LOSS_T, 1 s)."""
+QUIET_S = 0.15
 
 
 @dataclass
@@ -142,6 +150,29 @@ class FlightControl:
         self._in_offboard = False
         self._left_ns = 0
         """When the vehicle last left OFFBOARD (0: never since it first entered)."""
+        self.seat = Succession(node)
+        self._lead_from_ns: int | None = None
+        self.others = node.subscribe(K.setpoints(cfg.ns), VelocitySetpoint, latest=False)
+        self._other_sp_ns = -(1 << 62)
+
+    def _leading(self, t_ns: int) -> bool:
+        """Whether this instance streams: the newest live one, after HANDOVER_GAP_S and QUIET_S when it takes over."""
+        for sp in self.others.poll():
+            if sp.header.source != self.node.instance:
+                self._other_sp_ns = t_ns
+        if not self.seat.leading():
+            self._lead_from_ns = None
+            return False
+        if self._lead_from_ns is None:
+            taking_over = len(self.seat.watch.since) > 1
+            self._lead_from_ns = t_ns + int(HANDOVER_GAP_S * 1e9 if taking_over else 0)
+            if taking_over:
+                log.info("taking over the vehicle from %s", ", ".join(n for n in self.seat.watch.since if n != self.node.instance))
+        if t_ns < self._lead_from_ns or t_ns - self._other_sp_ns < QUIET_S * 1e9:
+            return False
+        if self.stream_start_ns is None:
+            self.stream_start_ns = t_ns
+        return True
 
     def _refresh_leader(self) -> None:
         """Follow the newest live policy instance; hover until its first action arrives."""
@@ -167,11 +198,12 @@ class FlightControl:
         return (fwd, 0.0, up, yaw_rate), a
 
     def step(self, t_ns: int) -> None:
-        if self.stream_start_ns is None:
-            self.stream_start_ns = t_ns
         self._refresh_leader()
         for r in self.results.poll():
             self.finished.add(r.episode_id)
+        leading = self._leading(t_ns)
+        if not leading:
+            self.stream_start_ns = None
         fresh = False
         for a in self.actions.poll():
             if not self._accept(a) or a.episode_id < self.episode_id or a.episode_id in self.finished:
@@ -182,7 +214,11 @@ class FlightControl:
             fresh = True
             if a.action == DONE and a.episode_id not in self.done_episodes:
                 self.done_episodes.add(a.episode_id)
-                self._report_done(a)
+                if leading:
+                    self._report_done(a)
+        if not leading:
+            self.link.poll()  # a quiet instance keeps hearing the vehicle and following the actions, and sends nothing
+            return
         if not fresh and t_ns - self._last_sp_ns < 0.999e9 / self.cfg.setpoint_hz:
             self._read_vehicle()  # telemetry is read between setpoints, never ahead of a new action
             return  # between stream setpoints; a new action goes out at once

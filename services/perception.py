@@ -6,7 +6,9 @@ Frames are taken from a latest-value channel, so a slow backend skips frames
 instead of queueing them. ``--memory`` adds f_map (agents.memory, not in the
 paper) for an explorer that reads it, placed by flight control's Odometry (the
 vehicle's MAVLink local position): each frame waits for the first odometry
-received at or after its capture.
+received at or after its capture. Only the newest live perception instance
+publishes (services.common.Succession): a swapped-in one takes over, the old
+one goes quiet; the new one's f_map starts empty.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from sim import catalog
 from sim.drone import ACTION_HOLD_S
 from sim.metrics import RayCaster
 
-from .common import FRAME_JITTER_NS, Node, ServiceConfig, run_main
+from .common import FRAME_JITTER_NS, Node, ServiceConfig, Succession, run_main
 
 log = logging.getLogger("aion.perception")
 
@@ -116,6 +118,7 @@ class PerceptionService:
         self._waiting: RgbdFrame | None = None
         self._waiting_since_ns = 0
         self._map_episode = -1
+        self.seat = Succession(node)
 
     def _extractor_for(self, frame: RgbdFrame) -> FeatureExtractor:
         i = frame.intrinsics
@@ -134,6 +137,9 @@ class PerceptionService:
     def step(self) -> Features | None:
         """The features of the newest frame; with --memory, once the odometry that places it has come."""
         frame = self.frames.latest_msg()
+        if not self.seat.leading():
+            self._waiting = None  # a newer instance leads: quiet, no duplicate Features
+            return None
         if frame is not None:
             self.node.tick("frames_in")
             if self._waiting is not None:

@@ -12,6 +12,9 @@ learning). Each action carries the sequence number and capture stamp of the
 frame it answers. Decisions are paced by the inference rate and by the action
 hold: the next one answers the first frame captured a hold (0.5 s) after the
 last decided frame, so each action is flown whole and judged from a fresh view.
+It takes Features from the newest live perception instance only, and only the
+newest live policy instance decides (services.common.Succession): the one
+swapped in leads, the old one goes quiet.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from aion_msgs import Action, EpisodeResult, Features
 from aion_msgs import keys as K
 from sim.drone import ACTION_HOLD_S
 
-from .common import FRAME_JITTER_NS, Node, ServiceConfig, run_main
+from .common import FRAME_JITTER_NS, Node, ServiceConfig, Succession, run_main
 
 log = logging.getLogger("aion.policy")
 IMPLS = ("scripted", "aion", *ARCHS)
@@ -159,12 +162,20 @@ class PolicyService:
         self.rate_gap_ns = int(1e9 / cfg.inference_hz) if cfg.inference_hz > 0 else 0
         self.hold_ns = int(1e9 * cfg.action_hold_s)
         self.last_frame_ns = -(1 << 62)
+        self.perceptions = node.watch("perception")
+        self.seat = Succession(node)
         self.needs_map = reads_map(self.policy.explore)
         if self.needs_map:
             log.info("the explorer reads f_map: perception must run with --memory")
 
     def step(self) -> Action | None:
         f = self.features.latest_msg()
+        if not self.seat.leading():
+            self._pending = None  # a newer policy instance leads: quiet
+            return None
+        if f is not None and not self.perceptions.follows(f.header.source):
+            self.node.counters["ignored_features"] += 1  # from a perception instance that no longer leads
+            f = None
         if f is not None and self.needs_map and f.f_map is None:
             self.node.counters["features_without_map"] += 1
             if self.node.counters["features_without_map"] == 1:

@@ -7,8 +7,9 @@ dynamic mode, through real Zenoh sessions between real processes and real
 MAVLink on a loopback UDP socket. Each episode's result is appended to
 <out>/episodes.jsonl the moment it ends, the summary to <out>/summary.json.
 Ctrl-C, SIGTERM and SIGHUP stop every service and keep what was flown (exit
-130); a service that dies is reported by name with the end of its log, and
-the run exits 3.
+130); a service that dies or goes silent is reported by name with the end of
+its log, and the run exits 3, unless ``--restart on-failure`` started it again
+and the new instance went live (the episode flies on; its line names the restart).
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import sys
 import time
 from pathlib import Path
@@ -38,22 +38,10 @@ from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRe
 
 from .monitor import LatencyMonitor
 from .policy import AION_G_STACK, E_MAP_CHECKPOINT, default_g_checkpoint, resolve_impl
-from .stack import ServiceDied, Stack, StackSpec
+from .stack import ServiceDied, Stack, StackSpec, add_stack_args, spec_args
 
 ZENOH_PORT, MAVLINK_PORT = 17447, 14640
 """Defaults beside, never on, zenohd's 7447 and PX4 SITL's 14540, so a real router or SITL on the same machine keeps its ports."""
-
-
-def _port_free(port: int, kind: int = socket.SOCK_STREAM) -> bool:
-    """Whether 127.0.0.1:port can be bound (TCP by default, SOCK_DGRAM for UDP); a TCP port in TIME_WAIT counts as free."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        if kind == socket.SOCK_STREAM:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
 
 
 def episode_list(scene: str, n: int, seed: int) -> list[tuple[str, int]]:
@@ -85,10 +73,7 @@ def main(argv: list[str] | None = None) -> int:
                          f"within {GUARD_AHEAD_M:.2f} m, a Forward's stopping distance (policy --guard-m; not in the paper)")
     ap.add_argument("--out", type=Path, default=Path("runs/stack"), help="logs, latency JSON/CSV and results (default %(default)s)")
     ap.add_argument("--ns", default="aion", help="Zenoh key namespace (default %(default)s)")
-    ap.add_argument("--zenoh-port", type=int_in(1, 65535), default=ZENOH_PORT, help="loopback TCP port the sim listens on for the "
-                    "other services (default %(default)s; zenohd's own 7447 is left alone)")
-    ap.add_argument("--mavlink-port", type=int_in(1, 65535), default=MAVLINK_PORT, help="loopback UDP port of the vehicle's MAVLink link "
-                    "(default %(default)s; PX4 SITL's own 14540 is left alone)")
+    add_stack_args(ap, ZENOH_PORT, MAVLINK_PORT)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     try:
@@ -105,25 +90,21 @@ def main(argv: list[str] | None = None) -> int:
     explorer += ["--guard-m", str(GUARD_AHEAD_M)] if args.guard else []
     spec = StackSpec(
         ns=args.ns,
-        zenoh_port=args.zenoh_port,
-        mavlink_port=args.mavlink_port,
+        **spec_args(ap, args),
         extra={"policy": ["--inference-hz", str(args.inference_hz), "--impl", impl, *explorer], "flight_control": ["--backend", args.flight_backend],
                "perception": ["--memory"] if args.map_explorer else []},
         log_dir=args.out / "logs",
     )
-    if not _port_free(args.zenoh_port):
-        ap.error(f"--zenoh-port {args.zenoh_port}: already in use on 127.0.0.1 (another stack or router?); pick another")
-    if not _port_free(args.mavlink_port, socket.SOCK_DGRAM):
-        ap.error(f"--mavlink-port {args.mavlink_port}: already in use on 127.0.0.1 (a PX4 SITL or another stack?); pick another")
-    print(f"starting sim, perception, policy, flight_control on Zenoh tcp/127.0.0.1:{args.zenoh_port} and MAVLink "
-          f"udp 127.0.0.1:{args.mavlink_port} (logs in {spec.log_dir}) ...", flush=True)
-    print(f"to swap the policy while it flies, in another terminal: make swap NS={spec.ns} ZENOH={spec.endpoint}", flush=True)
+    print(f"starting sim, perception, policy, flight_control on {spec.describe()} (logs in {spec.log_dir}) ...", flush=True)
+    print(f"to swap a service while it flies, in another terminal: make swap SERVICE=policy|perception|flight_control NS={spec.ns} "
+          f"ZENOH={spec.endpoint} MAVLINK={spec.mavlink_swap_port}", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     journal = args.out / "episodes.jsonl"
     journal.write_text("")  # this run's episodes, one line each the moment it ends
     rows: list[dict] = []
     lat: dict = {}
     rate, ending, died = 0.0, "done", None
+    restarts: list[dict] = []
     written: list[Path] = []
     t0 = time.monotonic()
     previous = {sig: signal.signal(sig, raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}  # stop as Ctrl-C does
@@ -140,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
             except ServiceDied as e:
                 ending, died, ep_time = "service died", e, 0.0
                 print(f"\n{e} during an episode; the last lines of its log:\n{e.log_tail}", flush=True)
+            restarts = stack.restarts
             mon.poll()
             lat = mon.summary()
             rate = mon.actions / ep_time if ep_time > 0 else 0.0
@@ -150,10 +132,13 @@ def main(argv: list[str] | None = None) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     report(rows, lat, rate, impl, args, ending)
+    for r in restarts:
+        print(f"  {r['why']}: restarted as {r['as']}, which went live (--restart on-failure)")
     write_text(args.out / "episodes.json", json.dumps({"summary": summarize([_record(r) for r in rows]), "episodes": rows, "latency": lat,
                                                         "inference_hz": rate, "ending": ending}, indent=2))
     write_text(args.out / "summary.json", json.dumps({"episodes": len(rows), "asked": len(episodes), "ending": ending,
-                                                       **({"died": died.name, "exit_code": died.returncode} if died else {}),
+                                                       **({"died": died.name, "exit_code": died.returncode, "why": str(died)} if died else {}),
+                                                       "restarts": [{k: r[k] for k in ("service", "why", "as")} for r in restarts],
                                                        **summarize([_record(r) for r in rows])}, indent=2))
     print("  wrote " + ", ".join(map(str, [journal, args.out / "summary.json", args.out / "episodes.json", *written])))
     if ending == "interrupted":
@@ -176,6 +161,7 @@ def fly(stack: Stack, mon: LatencyMonitor, episodes: list[tuple[str, int]], args
     for target, seed in bar:
         bar.set_postfix_str(f"target={target}")
         t_ep = time.monotonic()
+        before = len(stack.restarts)
         ack = stack.command(_reset(stack, args.scene, target, seed, args.max_steps))
         try:
             res = waiter.wait(ack.episode_id, args.max_steps * 0.5 * 3 + 60, on_tick=stack.watching(mon.poll))
@@ -185,6 +171,8 @@ def fly(stack: Stack, mon: LatencyMonitor, episodes: list[tuple[str, int]], args
         ep_time += time.monotonic() - t_ep
         row = {"target": target, "seed": seed, "success": res.success, "steps": res.steps, "path_m": res.path_length_m,
                "shortest_m": res.shortest_path_m, "collisions": res.collisions, "move_steps": res.move_steps, "fcr": res.fcr, "reason": res.reason}
+        if restarted := [f"{r['why']}; restarted as {r['as']}" for r in stack.restarts[before:]]:
+            row["restarts"] = restarted
         rows.append(row)
         _journal(journal, row)
         tqdm.write(f"  {target:12s} success={res.success!s:5s} steps={res.steps:3d} path={res.path_length_m:5.2f} m "

@@ -53,7 +53,8 @@ class SimConfig(ServiceConfig):
     connect: str = ""
     """Zenoh endpoints to connect to (none by default: the sim is the rendezvous)."""
     mavlink_target: str = "127.0.0.1:14540"
-    """host:port the vehicle sends MAVLink to (where flight control or MAVSDK listens), as PX4 SITL does."""
+    """host:port the vehicle sends MAVLink to (where flight control or MAVSDK listens), as PX4 SITL does; comma-separated
+    for one link per partner (a second flight control swapped in listens on the second)."""
     frame_hz: float = 10.0
     """Camera frames published per second (sim time)."""
     physics_hz: float = 240.0
@@ -281,6 +282,7 @@ class SimService:
 def _count(node: Node, svc: SimService) -> None:
     node.counters["vehicle_setpoints"] = svc.vehicle.stats.setpoints
     node.counters["vehicle_failsafes"] = svc.vehicle.stats.failsafes
+    node.counters["vehicle_stream_overlaps"] = svc.vehicle.stats.stream_overlaps
     node.counters["vehicle_armed"] = int(svc.vehicle.armed)
     node.counters["vehicle_offboard"] = int(svc.vehicle.offboard)
 

@@ -7,6 +7,7 @@ a Zenoh session exists) on free loopback ports, in their own namespace.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import os
 import signal
@@ -21,6 +22,7 @@ from typing import Any
 
 import zenoh
 
+from agents.cli import int_in
 from aion_msgs import EpisodeCommand, EpisodeResult, Health
 from aion_msgs import keys as K
 
@@ -28,6 +30,13 @@ from .common import Node, ServiceConfig, free_port
 
 log = logging.getLogger("aion.stack")
 ROLES = ("sim", "perception", "policy", "flight_control")
+SILENT_AFTER_S = 5.0
+"""A live process whose 1 Hz Health has not come for this long is reported silent (hung, stopped, cut off)."""
+START_GRACE_S = 60.0
+"""A restarted service has this long to load its models and go live."""
+MAX_RESTARTS = 3
+"""Restarts per role with --restart on-failure; one more failure ends the run."""
+RESTART_CHOICES = ("no", "on-failure")
 
 
 @dataclass
@@ -41,28 +50,121 @@ class StackSpec:
     log_dir: Path | None = None
     clock: str = "wall"
     """wall or sim (lockstep) for every service."""
+    mavlink_swap_port: int = field(default_factory=free_port)
+    """The vehicle's second MAVLink link, where a flight control swapped in (or restarted) beside a live one listens."""
+    listen: str = ""
+    """Zenoh endpoint the sim listens on ('' = tcp/127.0.0.1:<zenoh_port>, loopback only)."""
+    connect: str = ""
+    """Comma-separated Zenoh endpoints every service and the driver also connect to (a zenohd router, another host)."""
+    restart: str = "no"
+    """on-failure: a service (not the sim, which holds the episode) that dies or goes silent is started again, MAX_RESTARTS per role."""
+
+    def __post_init__(self) -> None:
+        if self.restart not in RESTART_CHOICES:
+            raise ValueError(f"restart={self.restart!r} unknown; valid: {list(RESTART_CHOICES)}")
+        if self.listen:
+            self.zenoh_port = parse_tcp_endpoint(self.listen)[1]
 
     @property
     def endpoint(self) -> str:
-        return f"tcp/127.0.0.1:{self.zenoh_port}"
+        """Where the services reach the sim: its listen endpoint, a wildcard host read as loopback."""
+        if not self.listen:
+            return f"tcp/127.0.0.1:{self.zenoh_port}"
+        host, port = parse_tcp_endpoint(self.listen)
+        return f"tcp/{'127.0.0.1' if host in ('0.0.0.0', '[::]') else host}:{port}"
 
-    def argv(self, role: str, instance: str | None = None) -> list[str]:
+    def connects(self) -> str:
+        return ",".join(e for e in (self.endpoint, self.connect) if e)
+
+    def argv(self, role: str, instance: str | None = None, mavlink_port: int | None = None) -> list[str]:
         base = [sys.executable, "-m", f"services.{role}", "--ns", self.ns, "--instance", instance or f"{role}-1", "--clock", self.clock]
         if role == "sim":
-            base += ["--listen", self.endpoint, "--mavlink-target", f"127.0.0.1:{self.mavlink_port}"]
+            base += ["--listen", self.listen or self.endpoint, "--mavlink-target",
+                     f"127.0.0.1:{self.mavlink_port},127.0.0.1:{self.mavlink_swap_port}"]
+            base += ["--connect", self.connect] if self.connect else []
         else:
-            base += ["--connect", self.endpoint]
+            base += ["--connect", self.connects()]
         if role == "flight_control":
-            base += ["--mavlink-url", f"udpin://127.0.0.1:{self.mavlink_port}"]
+            base += ["--mavlink-url", f"udpin://127.0.0.1:{mavlink_port or self.mavlink_port}"]
         return base + list(self.extra.get(role, []))
+
+    def describe(self) -> str:
+        """The ports and endpoints a run uses, as it prints them."""
+        extra = f", also connected to {self.connect}" if self.connect else ""
+        return (f"Zenoh {self.listen or self.endpoint}{extra}; MAVLink udp 127.0.0.1:{self.mavlink_port} "
+                f"(a swapped-in flight control: {self.mavlink_swap_port})")
+
+
+def parse_tcp_endpoint(endpoint: str) -> tuple[str, int]:
+    """``tcp/<host>:<port>`` -> (host, port); a ValueError naming the value otherwise."""
+    proto, _, hostport = endpoint.partition("/")
+    host, _, port = hostport.rpartition(":")
+    if proto != "tcp" or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"listen={endpoint!r} must be tcp/<host>:<port> with a port in 1..65535, e.g. tcp/127.0.0.1:17447")
+    return host, int(port)
 
 
 class ServiceDied(RuntimeError):
-    """A service the stack started exited while the stack was in use: which, its exit code, the end of its log."""
+    """A service the stack started exited (or went silent) while the stack was in use: which, its exit code, the end of its log."""
 
-    def __init__(self, name: str, returncode: int, log_tail: str) -> None:
+    def __init__(self, name: str, returncode: int | None, log_tail: str, why: str = "") -> None:
         self.name, self.returncode, self.log_tail = name, returncode, log_tail
-        super().__init__(f"service {name} died (exit code {returncode})")
+        super().__init__(f"service {name} {why or f'died (exit code {returncode})'}")
+
+
+def add_stack_args(ap: argparse.ArgumentParser, zenoh_port: int | None = None, mavlink_port: int | None = None) -> None:
+    """The flags every driver of a stack takes: ports, endpoints, restarts (defaults None: free ports)."""
+    free = "a free one"
+    ap.add_argument("--zenoh-port", type=int_in(1, 65535), default=zenoh_port, help="loopback TCP port the sim listens on for the other "
+                    f"services (default {zenoh_port or free}; zenohd's own 7447 is left alone)")
+    ap.add_argument("--listen", default="", help="Zenoh endpoint the sim listens on instead, tcp/<host>:<port> "
+                    "(e.g. tcp/0.0.0.0:17447 for services on other hosts; default: loopback only)")
+    ap.add_argument("--connect", default="", help="comma-separated Zenoh endpoints every service also connects to (a zenohd router)")
+    ap.add_argument("--mavlink-port", type=int_in(1, 65535), default=mavlink_port, help="loopback UDP port of the vehicle's MAVLink link "
+                    f"(default {mavlink_port or free}; PX4 SITL's own 14540 is left alone); the next port is its second link, for a swap")
+    ap.add_argument("--restart", default="no", choices=RESTART_CHOICES, help="on-failure: start a service that died or went silent "
+                    f"again (not the sim; at most {MAX_RESTARTS} per role); default %(default)s")
+
+
+def spec_args(ap: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str, Any]:
+    """StackSpec keywords from add_stack_args' flags, checked at parse time (a port in use, a malformed endpoint)."""
+    try:
+        zenoh_port = parse_tcp_endpoint(args.listen)[1] if args.listen else args.zenoh_port
+    except ValueError as e:
+        ap.error(str(e))
+    zenoh_port = zenoh_port or free_port()
+    mavlink_port = args.mavlink_port or free_udp_pair()
+    if not port_free(zenoh_port):
+        ap.error(f"--zenoh-port {zenoh_port}: already in use on 127.0.0.1 (another stack or router?); pick another")
+    for port in (mavlink_port, mavlink_port + 1):
+        if port > 65535 or not port_free(port, socket.SOCK_DGRAM):
+            ap.error(f"--mavlink-port {mavlink_port}: udp {port} must be free and at most 65535 (the vehicle's links are this port and "
+                     "the next; a PX4 SITL or another stack?); pick another")
+    return {"zenoh_port": zenoh_port, "mavlink_port": mavlink_port, "mavlink_swap_port": mavlink_port + 1, "listen": args.listen,
+            "connect": args.connect, "restart": args.restart}
+
+
+def port_free(port: int, kind: int = socket.SOCK_STREAM) -> bool:
+    """Whether 127.0.0.1:port can be bound (TCP by default, SOCK_DGRAM for UDP); a TCP port in TIME_WAIT counts as free."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        if kind == socket.SOCK_STREAM:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def free_udp_pair() -> int:
+    """A UDP port p with p + 1 free too (the vehicle's two MAVLink links)."""
+    for _ in range(100):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            p = int(s.getsockname()[1])
+        if p < 65535 and port_free(p, socket.SOCK_DGRAM) and port_free(p + 1, socket.SOCK_DGRAM):
+            return p
+    raise RuntimeError("no two adjacent free UDP ports on 127.0.0.1")
 
 
 class Stack:
@@ -72,25 +174,39 @@ class Stack:
         self.spec = spec or StackSpec()
         self.procs: dict[str, subprocess.Popen] = {}
         self.node: Node | None = None
-        self._sim_health: Any = None
+        self._health: Any = None
         self._sim_counters: dict[str, int] = {}
+        self._heard: dict[str, float] = {}
+        """Instance -> monotonic time of its latest Health (started: the start time plus START_GRACE_S)."""
+        self._mavlink_ports: dict[str, int] = {}
+        self.restarts: list[dict[str, Any]] = []
+        """What --restart on-failure did: the service, why, the instance that replaced it, when (monotonic s)."""
 
     def start_role(self, role: str, instance: str | None = None) -> subprocess.Popen:
+        """Start one instance; a second flight control listens on the vehicle's other MAVLink link."""
         name = instance or f"{role}-1"
         out: Any = subprocess.DEVNULL
         if self.spec.log_dir is not None:
             self.spec.log_dir.mkdir(parents=True, exist_ok=True)
             out = open(self.spec.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - owned by the process
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
-        proc = subprocess.Popen(self.spec.argv(role, instance), stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        port = None
+        if role == "flight_control":
+            held = {self._mavlink_ports[n] for n, p in self.procs.items() if n in self._mavlink_ports and p.poll() is None}
+            port = next((p for p in (self.spec.mavlink_port, self.spec.mavlink_swap_port) if p not in held), None)
+            if port is None:
+                raise RuntimeError(f"both MAVLink links are held by live flight controls; stop one before starting {name}")
+            self._mavlink_ports[name] = port
+        proc = subprocess.Popen(self.spec.argv(role, instance, port), stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
         self.procs[name] = proc
+        self._heard[name] = time.monotonic() + START_GRACE_S
         return proc
 
     def start(self, timeout_s: float = 60.0) -> None:
         self.start_role("sim")
         _wait_port(self.spec.zenoh_port, timeout_s, self.procs["sim-1"])
-        self.node = Node("driver", ServiceConfig(instance="driver", ns=self.spec.ns, connect=self.spec.endpoint, log_level="WARNING"))
-        self._sim_health = self.node.session.declare_subscriber(K.health("sim", "*", self.spec.ns), zenoh.handlers.RingChannel(1))  # latest only: a full FIFO would block the session
+        self.node = Node("driver", ServiceConfig(instance="driver", ns=self.spec.ns, connect=self.spec.connects(), log_level="WARNING"))
+        self._health = self.node.session.declare_subscriber(K.health("*", "*", self.spec.ns), zenoh.handlers.RingChannel(256))
         for role in ROLES[1:]:
             self.start_role(role)
         self.wait_alive(ROLES, timeout_s)
@@ -109,12 +225,19 @@ class Stack:
     def sim_counters(self) -> dict[str, int]:
         """The sim's counters in its latest Health (1 Hz): vehicle state, and in lockstep how often it went
         on without a service (lockstep_left: killed; lockstep_timeouts: alive but silent)."""
-        assert self.node is not None and self._sim_health is not None
-        while (s := self._sim_health.try_recv()) is not None:
-            h = self.node.decode(str(s.key_expr), Health, s.payload.to_bytes())
-            if h is not None:
-                self._sim_counters = dict(h.counters)
+        self._read_health()
         return self._sim_counters
+
+    def _read_health(self) -> None:
+        """Every instance's Health: when each was last heard, and the sim's counters."""
+        assert self.node is not None and self._health is not None
+        while (s := self._health.try_recv()) is not None:
+            h = self.node.decode(str(s.key_expr), Health, s.payload.to_bytes())
+            if h is None:
+                continue
+            self._heard[h.instance] = time.monotonic()
+            if h.role == "sim":
+                self._sim_counters = dict(h.counters)
 
     def wait_alive(self, names: Sequence[str], timeout_s: float) -> None:
         """Until each of ``names`` is alive: a role (any instance of it) or an instance started here
@@ -141,10 +264,29 @@ class Stack:
                 w.sub.undeclare()
 
     def check_alive(self, log_lines: int = 8) -> None:
-        """Raise ServiceDied for the first service that exited unasked (stop_role forgets the ones stopped on purpose)."""
-        for name, p in self.procs.items():
+        """Raise ServiceDied for the first service that exited unasked (stop_role forgets the ones stopped on purpose)
+        or went silent for SILENT_AFTER_S; with restart on-failure, start it again instead (the sim excepted)."""
+        self._read_health()
+        now = time.monotonic()
+        for name, p in list(self.procs.items()):
             if p.poll() is not None:
-                raise ServiceDied(name, p.returncode, self.log_tail(name, log_lines))
+                self._failed(ServiceDied(name, p.returncode, self.log_tail(name, log_lines)))
+            elif now - self._heard.get(name, now) > SILENT_AFTER_S:
+                self._failed(ServiceDied(name, None, self.log_tail(name, log_lines), f"went silent (no Health for {now - self._heard[name]:.1f} s)"))
+
+    def _failed(self, err: ServiceDied) -> None:
+        role = err.name.rsplit("-", 1)[0]
+        if self.spec.restart != "on-failure" or role == "sim" or sum(r["role"] == role for r in self.restarts) >= MAX_RESTARTS:
+            raise err
+        self.stop_role(err.name, signal.SIGKILL)  # a silent one may be hung or stopped: SIGTERM could wait forever
+        n = 1 + max(int(k.rsplit("-", 1)[1]) for k in [*self.procs, err.name, *(r["as"] for r in self.restarts)] if k.startswith(f"{role}-"))
+        new = f"{role}-{n}"
+        log.warning("%s; restarting it as %s", err, new)
+        print(f"{err}; restarting it as {new} (the end of its log:)\n{err.log_tail}", flush=True)
+        self.start_role(role, new)
+        self.wait_alive([new], START_GRACE_S)
+        self.restarts.append({"service": err.name, "role": role, "why": str(err), "as": new, "at_s": time.monotonic()})
+        print(f"  {new} is live: the stack goes on", flush=True)
 
     def watching(self, tick: Callable[[], None]) -> Callable[[], None]:
         """``tick`` (a monitor's poll) followed by check_alive: what a driver runs while it waits for an episode."""
@@ -160,6 +302,7 @@ class Stack:
 
     def stop_role(self, name: str, sig: int = signal.SIGTERM) -> None:
         p = self.procs.pop(name)
+        self._heard.pop(name, None)
         if p.poll() is None:
             p.send_signal(sig)
             try:
@@ -250,4 +393,4 @@ def raw_put(node: Node, key: str, payload: bytes) -> None:
     node.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
-__all__ = ["ROLES", "ResultWaiter", "ServiceDied", "Stack", "StackSpec", "raw_put"]
+__all__ = ["ROLES", "ResultWaiter", "ServiceDied", "Stack", "StackSpec", "add_stack_args", "port_free", "raw_put", "spec_args"]

@@ -35,7 +35,7 @@ from sim.metrics import CR_DEFINITION, EpisodeRecord, summarize  # noqa: E402
 
 from .monitor import LatencyMonitor  # noqa: E402
 from .policy import AION_G_STACK, IMPLS, resolve_impl  # noqa: E402
-from .stack import Stack, StackSpec  # noqa: E402
+from .stack import Stack, StackSpec, add_stack_args, spec_args  # noqa: E402
 
 
 def episode_list(n: int, seed: int) -> list[tuple[str, str, int]]:
@@ -69,8 +69,9 @@ def fly_episodes(st: Stack, episodes: list[tuple[str, str, int]], max_steps: int
 
 
 def run_point(delay_ms: float, jitter_ms: float, hz: float, episodes: list[tuple[str, str, int]], max_steps: int, out: Path, bar: tqdm,
-              impl: str = "scripted") -> dict:
+              impl: str = "scripted", ports: dict | None = None) -> dict:
     spec = StackSpec(
+        **(ports or {}),
         clock="sim",
         log_dir=out / "logs" / f"d{int(delay_ms)}_hz{hz:g}",
         extra={"policy": ["--impl", impl, "--inference-hz", str(hz), "--inject-delay-ms", str(delay_ms), "--inject-jitter-ms", str(jitter_ms),
@@ -134,7 +135,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--impl", default="auto", choices=["auto", *IMPLS],
                     help=f"policy service --impl; auto = aion, which fails naming the file when {display_path(AION_G_STACK)} is missing (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/sweep"), help="output folder (default %(default)s)")
+    add_stack_args(ap)
     args = ap.parse_args(argv)
+    ports = spec_args(ap, args)
     delays, rates = args.latencies_ms, args.inference_hz
     logging.basicConfig(level=logging.WARNING)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -144,13 +147,13 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         ap.error(str(e))
     who = "scripted pilot, no learning" if impl == "scripted" else f"AION-e + {'AION-g' if impl == 'aion' else impl}"
-    print(f"sweep: policy {who}")
+    print(f"sweep: policy {who}; each point's stack on {StackSpec(**ports).describe()}")
     rows = []
     t0 = time.monotonic()
     with tqdm(total=len(delays) * len(rates) * len(episodes), desc="sweep", unit="ep") as bar:
         for hz in rates:
             for d in delays:
-                rows.append(run_point(d, args.jitter_ms, hz, episodes, args.max_steps, args.out, bar, impl))
+                rows.append(run_point(d, args.jitter_ms, hz, episodes, args.max_steps, args.out, bar, impl, ports))
     keys = [k for k in rows[0] if not k.startswith("_")]
     write_csv(args.out / "sweep.csv", [{k: r[k] for k in keys} for r in rows])
     (args.out / "sweep.json").write_text(json.dumps({"points": [{k: r[k] for k in keys} for r in rows], "cr_definition": CR_DEFINITION}, indent=2))

@@ -12,7 +12,13 @@ QGroundControl wait for, AUTOPILOT_VERSION / message-interval requests, and
 the failsafe: no setpoint for COM_OF_LOSS_T leaves OFFBOARD for Hold.
 
 Like PX4 SITL it sends to the offboard port (default udp 14540) where MAVSDK
-(``udpin://0.0.0.0:14540``) or our flight control listens.
+(``udpin://0.0.0.0:14540``) or our flight control listens. Several targets
+(``127.0.0.1:14540,127.0.0.1:14541``) are several MAVLink links, as PX4 runs one
+mavlink instance per partner (src/modules/mavlink/mavlink_main.cpp): each gets
+heartbeat and telemetry, commands are acknowledged on the link they came on, and
+setpoints from any link fly the vehicle (a swapped-in flight control uses the
+second). ``stats.stream_overlaps`` counts setpoints that came while another link
+was streaming, which PX4 would take without a word.
 
 Frames: world x = north, world y = west (z up), so NED east = -y, down = -z,
 and NED yaw (clockwise from north) = -world yaw.
@@ -57,23 +63,34 @@ class VehicleStats:
     commands: int = 0
     failsafes: int = 0
     rejected_offboard: int = 0
+    stream_overlaps: int = 0
 
 
-def parse_target(target: str) -> tuple[str, int]:
-    """``host:port`` of the MAVLink peer the vehicle sends to; a ValueError naming the field otherwise."""
-    host, _, port = target.rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ValueError(f"mavlink_target={target!r} must be host:port with a port in 1..65535, e.g. 127.0.0.1:14540")
-    return host, int(port)
+def parse_target(target: str) -> list[tuple[str, int]]:
+    """Comma-separated ``host:port`` of the MAVLink peers the vehicle sends to, one link each; a ValueError naming the field otherwise."""
+    out = []
+    for one in target.split(","):
+        host, _, port = one.strip().rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"mavlink_target={target!r} must be host:port[,host:port] with ports in 1..65535, e.g. 127.0.0.1:14540")
+        out.append((host, int(port)))
+    return out
+
+
+OVERLAP_S = 0.1
+"""A setpoint on one link less than this after one on another counts as two streams at once (20 Hz streams are 0.05 s apart)."""
 
 
 class Px4Vehicle:
     """MAVLink side of the simulated drone. Call :meth:`tick` from the sim loop with sim time."""
 
     def __init__(self, motion: DynamicMotion, target: str = "127.0.0.1:14540", telemetry_hz: float = 30.0) -> None:
-        host, port = parse_target(target)
         self.motion = motion
-        self.conn = mavutil.mavlink_connection(f"udpout:{host}:{port}", source_system=1, source_component=1, dialect="common")
+        self.links = [mavutil.mavlink_connection(f"udpout:{host}:{port}", source_system=1, source_component=1, dialect="common")
+                      for host, port in parse_target(target)]
+        self.conn = self.links[0]
+        """The link being answered (the one the message in hand came on); heartbeat and telemetry go to every link."""
+        self._last_sp_link: dict[int, float] = {}
         self.armed = False
         self.main_mode, self.sub_mode = PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER
         self.failsafe = False
@@ -94,32 +111,39 @@ class Px4Vehicle:
         return self.main_mode == PX4_MAIN_OFFBOARD
 
     def close(self) -> None:
-        self.conn.close()
+        for link in self.links:
+            link.close()
 
     # -- main hook ----------------------------------------------------------------------
     def tick(self, t_s: float) -> None:
         """Read MAVLink, apply the mode logic, command the motion, send heartbeat and telemetry."""
         self.t_s = t_s
-        while True:
-            try:
-                msg = self.conn.recv_match(blocking=False)
-            except (OSError, ValueError, mavlink.MAVError):
-                msg = None  # not MAVLink, or nobody listening yet: ignore like PX4 does
-            if msg is None:
-                break
-            self._handle(msg)
+        for i, link in enumerate(self.links):
+            self.conn = link
+            while True:
+                try:
+                    msg = link.recv_match(blocking=False)
+                except (OSError, ValueError, mavlink.MAVError):
+                    msg = None  # not MAVLink, or nobody listening yet: ignore like PX4 does
+                if msg is None:
+                    break
+                self._handle(msg, i)
         if self.offboard and t_s - self._last_sp > COM_OF_LOSS_T_S:
             self._enter_failsafe()
         if self.armed and self.offboard:
             self.motion.set_velocity_body(*self.setpoint)
         else:
             self.motion.set_velocity_body(0.0, 0.0, 0.0, 0.0)  # Hold: the position controller stops it
+        for link in self.links:
+            self.conn = link
+            if t_s - self._last_hb >= 1.0:
+                self._heartbeat()
+            if t_s - self._last_tel >= self.telemetry_period_s:
+                self._telemetry()
         if t_s - self._last_hb >= 1.0:
             self._last_hb = t_s
-            self._heartbeat()
         if t_s - self._last_tel >= self.telemetry_period_s:
             self._last_tel = t_s
-            self._telemetry()
 
     def reset(self) -> None:
         """A new episode: keep arming and mode, forget the last setpoint."""
@@ -131,23 +155,27 @@ class Px4Vehicle:
         self._last_sp += shift
         self._last_hb += shift
         self._last_tel += shift
+        self._last_sp_link = {i: t + shift for i, t in self._last_sp_link.items()}
         self.t_s = t_s
 
     # -- inbound ----------------------------------------------------------------------------
-    def _handle(self, msg) -> None:  # noqa: ANN001 - pymavlink message classes
+    def _handle(self, msg, link: int = 0) -> None:  # noqa: ANN001 - pymavlink message classes
         kind = msg.get_type()
         if kind == "SET_POSITION_TARGET_LOCAL_NED":
-            self._on_setpoint(msg)
+            self._on_setpoint(msg, link)
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):
             self.stats.commands += 1
             self._on_command(msg)
         elif kind == "SET_MODE":
             self._set_mode(msg.custom_mode >> 16 & 0xFF, msg.custom_mode >> 24 & 0xFF)
 
-    def _on_setpoint(self, msg) -> None:  # noqa: ANN001
+    def _on_setpoint(self, msg, link: int = 0) -> None:  # noqa: ANN001
         if msg.type_mask & 0b111000 == 0b111000 or msg.coordinate_frame not in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_LOCAL_NED):
             return  # only velocity setpoints in these frames are supported
         self.stats.setpoints += 1
+        if any(t > self.t_s - OVERLAP_S for i, t in self._last_sp_link.items() if i != link):
+            self.stats.stream_overlaps += 1
+        self._last_sp_link[link] = self.t_s
         self._last_sp = self.t_s
         yaw_rate = 0.0 if msg.type_mask & (1 << 11) else -float(msg.yaw_rate)  # NED clockwise -> FLU
         if msg.coordinate_frame == mavlink.MAV_FRAME_BODY_NED:

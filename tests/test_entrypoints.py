@@ -86,6 +86,8 @@ BAD_VALUES = [
     ("services.policy", ["--inject-drop", "2"], "inject_drop"), ("services.perception", ["--inject-delay-ms", "nan"], "--inject-delay-ms"),
     ("services.policy", ["--impl", "aion", "--g-checkpoint", "nofile.pt"], "g_checkpoint"),
     ("services.sim", ["--idle-scene", "NoSuch"], "idle_scene"), ("services.sim", ["--mavlink-target", "nohostport"], "mavlink_target"),
+    ("services.run_stack", ["--listen", "tcp/nohost"], "listen"), ("services.dual_eval", ["--mavlink-port", "65535"], "--mavlink-port"),
+    ("services.sweep", ["--zenoh-port", "0"], "--zenoh-port"),
 ]
 
 
@@ -127,7 +129,7 @@ def test_run_stack_tiny(tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert "SR" in out.stdout and "latency frame_to_setpoint" in out.stdout
-    assert "Zenoh tcp/127.0.0.1:17447 and MAVLink udp 127.0.0.1:14640" in out.stdout  # beside zenohd's and PX4 SITL's ports
+    assert "Zenoh tcp/127.0.0.1:17447; MAVLink udp 127.0.0.1:14640 (a swapped-in flight control: 14641)" in out.stdout  # beside zenohd's and PX4 SITL's ports
     data = json.loads((tmp_path / "episodes.json").read_text())
     assert len(data["episodes"]) == 1 and (tmp_path / "latency.csv").exists()
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
@@ -192,6 +194,21 @@ def test_run_stack_names_a_service_that_dies_within_two_seconds(tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text())["died"] == "perception-1"
     last = json.loads((tmp_path / "episodes.jsonl").read_text().splitlines()[-1])
     assert last["reason"] == "service perception-1 died (exit code -9)" and not last["success"]
+    assert all(gone(p) for p in pids.values())
+
+
+def test_run_stack_restarts_a_killed_service_and_flies_on(tmp_path):
+    """--restart on-failure: perception killed mid-episode is started again, the episode ends on its own, exit 0."""
+    proc, pids = start_run_stack(tmp_path, "--episodes", "1", "--max-steps", "24", "--restart", "on-failure")
+    time.sleep(3.0)
+    os.kill(pids["perception-1"], signal.SIGKILL)
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0 and "Traceback" not in err, out[-2000:] + err[-2000:]
+    assert "service perception-1 died (exit code -9); restarting it as perception-2" in out
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["ending"] == "done" and [(r["service"], r["as"]) for r in summary["restarts"]] == [("perception-1", "perception-2")]
+    row = json.loads((tmp_path / "episodes.jsonl").read_text().splitlines()[-1])
+    assert row["reason"] in ("timeout", "done") and row["restarts"] == ["service perception-1 died (exit code -9); restarted as perception-2"]
     assert all(gone(p) for p in pids.values())
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from aion_msgs import Action, EpisodeCommand, Health, Telemetry
+from aion_msgs import Action, EpisodeCommand, Features, Health, Telemetry, VelocitySetpoint
 from aion_msgs import keys as K
 from services.stack import Stack, StackSpec, raw_put
 
@@ -244,3 +244,104 @@ def test_wall_clock_physics_flies_as_far_as_the_clock_says(tmp_path, backend):
     dt_s = (last.header.stamp_ns - first.header.stamp_ns) / 1e9
     moved_m = float(np.hypot(last.north_m - first.north_m, last.east_m - first.east_m))
     assert moved_m / dt_s * 2.0 == pytest.approx(1.6, rel=0.05), (moved_m, dt_s)
+
+
+def _instance_health(stack, role, instance, seconds=2.5):
+    sub = stack.node.session.declare_subscriber(K.health(role, instance, stack.spec.ns), zenoh.handlers.FifoChannel(64))
+    t_end = time.monotonic() + seconds
+    last = None
+    while time.monotonic() < t_end:
+        while (s := sub.try_recv()) is not None:
+            last = Health.from_bytes(s.payload.to_bytes())
+        time.sleep(0.05)
+    sub.undeclare()
+    return last
+
+
+def _sources(stack, key, cls, seconds=2.0):
+    inbox = stack.node.subscribe(key, cls, latest=False)
+    t_end = time.monotonic() + seconds
+    seen = []
+    while time.monotonic() < t_end:
+        seen += [m.header.source for m in inbox.poll()]
+        time.sleep(0.02)
+    inbox.sub.undeclare()
+    return seen
+
+
+def _stop_episode(stack, waiter, episode_id):
+    stack.command(EpisodeCommand(header=stack.node.header("cmd"), command="stop", episode_id=episode_id))
+    return waiter.wait(episode_id, 30)
+
+
+def test_perception_swap_mid_episode(stack):
+    """The newest perception instance leads, the policy follows it, the old one goes quiet: never two Features streams."""
+    waiter = stack.results()
+    ack = _reset(stack, max_steps=200)
+    time.sleep(2.0)
+    stack.start_role("perception", "perception-2")
+    stack.wait_alive(["perception-2"], 30)
+    time.sleep(1.0)
+    sources = _sources(stack, K.features(stack.spec.ns), Features)
+    assert sources and set(sources) == {"perception-2"}
+    h = _instance_health(stack, "perception", "perception-1")
+    assert h is not None and h.counters.get("handed_over", 0) == 1
+    actions = _sources(stack, K.actions(stack.spec.ns), Action, 2.0)
+    assert len(actions) >= 2, "the policy stopped deciding after the swap"
+    stack.check_alive()
+    assert _stop_episode(stack, waiter, ack.episode_id).reason in ("stop", "done")
+
+
+def test_flight_control_swap_mid_episode(stack):
+    """A second flight control on the vehicle's second MAVLink link takes over once the first has gone quiet: one stream at a
+    time, no failsafe, the drone flies on; the first one retiring changes nothing."""
+    waiter = stack.results()
+    ack = _reset(stack, max_steps=200)
+    time.sleep(2.0)
+    stack.start_role("flight_control", "flight_control-2")
+    stack.wait_alive(["flight_control-2"], 30)
+    time.sleep(1.0)
+    sources = _sources(stack, K.setpoints(stack.spec.ns), VelocitySetpoint)
+    assert sources and set(sources) == {"flight_control-2"}
+    h = _instance_health(stack, "flight_control", "flight_control-1")
+    assert h is not None and h.counters.get("handed_over", 0) == 1
+    stack.stop_role("flight_control-1")
+    tel = _telemetry(stack, 3.0)
+    assert tel and all(t.mode == "OFFBOARD" for t in tel)
+    assert max(_speed(t) for t in tel) > 0.1 or len({round(t.yaw_rad, 2) for t in tel}) > 3, "the drone stopped flying after the swap"
+    c = stack.sim_counters()
+    assert c.get("vehicle_stream_overlaps", -1) == 0 and c.get("vehicle_failsafes", -1) == 0
+    assert _stop_episode(stack, waiter, ack.episode_id).reason in ("stop", "done")
+
+
+def test_silent_service_is_reported_by_name(stack):
+    """A live process that stops publishing (here SIGSTOP: hung) is reported within SILENT_AFTER_S."""
+    from services.stack import SILENT_AFTER_S, ServiceDied
+
+    pid = stack.procs["perception-1"].pid
+    os.kill(pid, signal.SIGSTOP)
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(ServiceDied, match="perception-1 went silent"):
+            while time.monotonic() - t0 < SILENT_AFTER_S + 5:
+                stack.check_alive()
+                time.sleep(0.1)
+        assert time.monotonic() - t0 <= SILENT_AFTER_S + 2.5
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
+def test_restart_on_failure_brings_a_killed_service_back(tmp_path):
+    """--restart on-failure: a killed perception is started again as perception-2, which leads, and the episode flies on."""
+    with Stack(StackSpec(log_dir=tmp_path / "logs", restart="on-failure")) as stack:
+        waiter = stack.results()
+        ack = _reset(stack, max_steps=200)
+        time.sleep(2.0)
+        os.kill(stack.procs["perception-1"].pid, signal.SIGKILL)
+        stack.procs["perception-1"].wait()
+        stack.check_alive()  # restarts it, back once live
+        assert [(r["service"], r["as"]) for r in stack.restarts] == [("perception-1", "perception-2")]
+        assert "died (exit code -9)" in stack.restarts[0]["why"]
+        assert set(_sources(stack, K.features(stack.spec.ns), Features)) == {"perception-2"}
+        assert len(_sources(stack, K.actions(stack.spec.ns), Action, 2.0)) >= 2
+        assert _stop_episode(stack, waiter, ack.episode_id).reason in ("stop", "done")
