@@ -49,6 +49,26 @@ COM_OF_LOSS_T_S = 1.0
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 1.2966, 103.7764, 10.0
 
 
+MPC_XY_P, MPC_Z_P = 0.95, 1.0
+"""PX4's position gains (m/s per m of error; src/modules/mc_pos_control/multicopter_position_control_gain_params.yaml)."""
+MPC_XY_VEL_MAX_M_S, MPC_Z_VEL_MAX_UP_M_S, MPC_Z_VEL_MAX_DN_M_S = 12.0, 3.0, 1.5
+"""PX4's velocity limits (multicopter_position_control_limits_params.yaml)."""
+MC_YAW_P, MC_YAWRATE_MAX_RAD_S = 2.8, math.radians(200.0)
+"""PX4's yaw gain (rad/s per rad) and yaw-rate limit (src/modules/mc_att_control)."""
+
+
+@dataclass
+class Setpoint:
+    """The latest offboard setpoint, in the message's own frame: NED position (LOCAL_NED only), velocity (BODY_NED:
+    forward, right, down; LOCAL_NED: north, east, down), NED yaw or yaw rate (clockwise)."""
+
+    position_ned_m: tuple[float, float, float] | None = None
+    velocity_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    body: bool = True
+    yaw_ned_rad: float | None = None
+    yaw_rate_ned_rad_s: float = 0.0
+
+
 def custom_mode(main: int, sub: int = 0) -> int:
     return (main << 16) | (sub << 24)
 
@@ -77,6 +97,10 @@ def parse_target(target: str) -> list[tuple[str, int]]:
     return out
 
 
+SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+           | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
+"""SYS_STATUS present, enabled and healthy (PX4: src/modules/mavlink/streams/SYS_STATUS.hpp, from the health report): MAVSDK's
+telemetry health (is_global_position_ok, armable) reads these bits, and its examples wait for them."""
 OVERLAP_S = 0.1
 """A setpoint on one link less than this after one on another counts as two streams at once (20 Hz streams are 0.05 s apart)."""
 
@@ -99,7 +123,7 @@ class Px4Vehicle:
         self._last_hb = -math.inf
         self._last_tel = -math.inf
         self._last_sp = -math.inf
-        self.setpoint = (0.0, 0.0, 0.0, 0.0)
+        self.setpoint = Setpoint()
         self.t_s = 0.0
 
     @property
@@ -131,7 +155,7 @@ class Px4Vehicle:
         if self.offboard and t_s - self._last_sp > COM_OF_LOSS_T_S:
             self._enter_failsafe()
         if self.armed and self.offboard:
-            self.motion.set_velocity_body(*self.setpoint)
+            self.motion.set_velocity_body(*self.command())
         else:
             self.motion.set_velocity_body(0.0, 0.0, 0.0, 0.0)  # Hold: the position controller stops it
         for link in self.links:
@@ -147,7 +171,7 @@ class Px4Vehicle:
 
     def reset(self) -> None:
         """A new episode: keep arming and mode, forget the last setpoint."""
-        self.setpoint = (0.0, 0.0, 0.0, 0.0)
+        self.setpoint = Setpoint()
 
     def rebase(self, t_s: float) -> None:
         """The sim clock jumped forward (lockstep episode alignment): carry the stream over."""
@@ -170,23 +194,55 @@ class Px4Vehicle:
             self._set_mode(msg.custom_mode >> 16 & 0xFF, msg.custom_mode >> 24 & 0xFF)
 
     def _on_setpoint(self, msg, link: int = 0) -> None:  # noqa: ANN001
-        if msg.type_mask & 0b111000 == 0b111000 or msg.coordinate_frame not in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_LOCAL_NED):
-            return  # only velocity setpoints in these frames are supported
+        """Take position and/or velocity with yaw or yaw rate, as mavlink_receiver.cpp does (the type_mask's ignore bits);
+        the controller in :meth:`command` follows it every tick."""
+        mask = int(msg.type_mask)
+        use_pos, use_vel = mask & 0b111 != 0b111, mask & 0b111000 != 0b111000
+        frame = msg.coordinate_frame
+        if not (use_pos or use_vel) or frame not in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_LOCAL_NED) or (
+                use_pos and frame != mavlink.MAV_FRAME_LOCAL_NED):
+            return  # acceleration or thrust only, other frames, body-frame positions: not emulated
         self.stats.setpoints += 1
         if any(t > self.t_s - OVERLAP_S for i, t in self._last_sp_link.items() if i != link):
             self.stats.stream_overlaps += 1
         self._last_sp_link[link] = self.t_s
         self._last_sp = self.t_s
-        yaw_rate = 0.0 if msg.type_mask & (1 << 11) else -float(msg.yaw_rate)  # NED clockwise -> FLU
-        if msg.coordinate_frame == mavlink.MAV_FRAME_BODY_NED:
-            fwd, left, up = float(msg.vx), -float(msg.vy), -float(msg.vz)
-        else:  # LOCAL_NED: rotate north/east into the body frame
-            yaw = self.motion.yaw_rad
-            vx_w, vy_w = float(msg.vx), -float(msg.vy)  # world x north, y west
+        self.setpoint = Setpoint(
+            position_ned_m=(float(msg.x), float(msg.y), float(msg.z)) if use_pos else None,
+            velocity_m_s=(float(msg.vx), float(msg.vy), float(msg.vz)) if use_vel else (0.0, 0.0, 0.0),
+            body=frame == mavlink.MAV_FRAME_BODY_NED,
+            yaw_ned_rad=None if mask & (1 << 10) else float(msg.yaw),
+            yaw_rate_ned_rad_s=0.0 if mask & (1 << 11) else float(msg.yaw_rate),
+        )
+
+    def command(self) -> tuple[float, float, float, float]:
+        """The setpoint as a body-frame velocity (forward, left, up) and yaw rate (counter-clockwise): a position error
+        through MPC_XY_P / MPC_Z_P plus the velocity feed-forward, clipped to MPC_XY_VEL_MAX and MPC_Z_VEL_MAX_UP/DN
+        (mc_pos_control); a yaw error through MC_YAW_P, clipped to MC_YAWRATE_MAX (mc_att_control)."""
+        sp = self.setpoint
+        yaw = self.motion.yaw_rad  # world (counter-clockwise); NED yaw is -yaw
+        if sp.body:
+            fwd, left, up = sp.velocity_m_s[0], -sp.velocity_m_s[1], -sp.velocity_m_s[2]
+        else:
+            vn, ve, vd = sp.velocity_m_s
+            if sp.position_ned_m is not None:
+                n, e, d = self.ned_state()[:3]
+                vn += MPC_XY_P * (sp.position_ned_m[0] - n)
+                ve += MPC_XY_P * (sp.position_ned_m[1] - e)
+                vd += MPC_Z_P * (sp.position_ned_m[2] - d)
+            if (h := math.hypot(vn, ve)) > MPC_XY_VEL_MAX_M_S:
+                vn, ve = vn * MPC_XY_VEL_MAX_M_S / h, ve * MPC_XY_VEL_MAX_M_S / h
+            vd = min(max(vd, -MPC_Z_VEL_MAX_UP_M_S), MPC_Z_VEL_MAX_DN_M_S)
+            vx_w, vy_w = vn, -ve  # world x north, y west
             fwd = math.cos(yaw) * vx_w + math.sin(yaw) * vy_w
             left = -math.sin(yaw) * vx_w + math.cos(yaw) * vy_w
-            up = -float(msg.vz)
-        self.setpoint = (fwd, left, up, yaw_rate)
+            up = -vd
+        if sp.yaw_ned_rad is not None:
+            err = (sp.yaw_ned_rad - (-yaw) + math.pi) % (2 * math.pi) - math.pi
+            yaw_rate_ned = min(max(MC_YAW_P * err, -MC_YAWRATE_MAX_RAD_S), MC_YAWRATE_MAX_RAD_S)
+        else:
+            yaw_rate_ned = sp.yaw_rate_ned_rad_s
+        return fwd, left, up, -yaw_rate_ned
 
     def _offboard_available(self) -> bool:
         """PX4's offboardCheck.cpp: a setpoint with a control mode (here velocity, the only one taken) newer than COM_OF_LOSS_T."""
@@ -224,7 +280,7 @@ class Px4Vehicle:
         self.stats.failsafes += 1
         self.failsafe = True
         self.main_mode, self.sub_mode = PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER
-        self.setpoint = (0.0, 0.0, 0.0, 0.0)
+        self.setpoint = Setpoint()
 
     def _send_requested(self, msg_id: int) -> int:
         if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
@@ -258,7 +314,7 @@ class Px4Vehicle:
         m.altitude_send(us, HOME_ALT_M - d, HOME_ALT_M - d, -d, -d, -d, -d)
         landed = mavlink.MAV_LANDED_STATE_IN_AIR if self.armed else mavlink.MAV_LANDED_STATE_ON_GROUND
         m.extended_sys_state_send(mavlink.MAV_VTOL_STATE_MC, landed)
-        m.sys_status_send(0, 0, 0, 100, 16000, 500, 90, 0, 0, 0, 0, 0, 0)
+        m.sys_status_send(SENSORS, SENSORS, SENSORS, 100, 16000, 500, 90, 0, 0, 0, 0, 0, 0)
         lat = HOME_LAT_DEG + n / 111_320.0
         lon = HOME_LON_DEG + e / (111_320.0 * math.cos(math.radians(HOME_LAT_DEG)))
         hdg = int((math.degrees(yaw) % 360) * 100)

@@ -10,8 +10,9 @@ from sim.rooms import room_structure
 from sim.scene import Lighting, RoomInfo, SceneObject, SceneSpec
 
 
-def empty_room(w: float = 10.0, d: float = 4.0, ceiling: float = 3.0, objects: tuple[SceneObject, ...] = ()) -> SceneSpec:
-    rect = (0.0, 0.0, w, d)
+def empty_room(w: float = 10.0, d: float = 4.0, ceiling: float = 3.0, objects: tuple[SceneObject, ...] = (),
+               x0: float = 0.0, y0: float = 0.0) -> SceneSpec:
+    rect = (x0, y0, x0 + w, y0 + d)
     return SceneSpec(
         scene_id="test_room",
         kind="room",

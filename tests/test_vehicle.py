@@ -237,3 +237,116 @@ def test_flight_control_logs_and_counts_every_failsafe_and_recovery(caplog):
     assert fc.node.counters == Counter(offboard_lost=1, offboard_recoveries=1)
     text = caplog.text
     assert "left OFFBOARD" in text and "recovered after 4.0 s" in text
+
+
+SPEEDUP = 5.0
+"""The example flows' sleeps are sim time: physics runs this much faster than the wall clock (their 26-55 s in 5-11 s).
+MAVSDK resends setpoints at 20 Hz of wall time, 4 Hz of sim time: still well inside COM_OF_LOSS_T."""
+
+
+def _example_flow(flow):
+    """One of MAVSDK-Python's offboard examples (examples/offboard_{position_ned,velocity_ned,velocity_body}.py), call for call,
+    in a 50 m hall around the local origin, on MAVSDK 4.x's asyncio binding; each sleep is divided by SPEEDUP. Returns the
+    vehicle's NED pose (north, east, down, yaw deg) after each step, and the mode after offboard.stop()."""
+    import asyncio
+
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action.action import ActionAsync
+    from mavsdk.asyncio.plugins.offboard.offboard import OffboardAsync
+    from mavsdk.asyncio.plugins.telemetry.telemetry import TelemetryAsync
+    from mavsdk.plugins.offboard.offboard import PositionNedYaw, VelocityBodyYawspeed, VelocityNedYaw
+
+    world = World(empty_room(50.0, 50.0, ceiling=14.0, x0=-25.0, y0=-25.0))
+    motion = DynamicMotion(world)
+    motion.reset(np.array([0.0, 0.0, 0.3]), 0.0)
+    port = _udp_port()
+    vehicle = Px4Vehicle(motion, f"127.0.0.1:{port}")
+    stop = threading.Event()
+
+    def physics():
+        t, last = 0.0, time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            vehicle.tick(t)
+            motion.advance(SPEEDUP * (now - last))
+            t += SPEEDUP * (now - last)
+            last = now
+            time.sleep(0.004)
+
+    def pose():
+        n, e, d, *_, yaw = vehicle.ned_state()
+        return n, e, d, float(np.degrees(yaw)) % 360.0
+
+    steps = {
+        "position_ned": [(PositionNedYaw(0.0, 0.0, -5.0, 0.0), 10), (PositionNedYaw(5.0, 0.0, -5.0, 90.0), 10),
+                         (PositionNedYaw(5.0, 10.0, -5.0, 90.0), 15), (PositionNedYaw(0.0, 10.0, 0.0, 180.0), 10)],
+        "velocity_ned": [(VelocityNedYaw(0.0, 0.0, -2.0, 0.0), 4), (VelocityNedYaw(2.0, 0.0, 0.0, 90.0), 4), (VelocityNedYaw(-2.0, 0.0, 0.0, 270.0), 4),
+                         (VelocityNedYaw(0.0, -2.0, 0.0, 90.0), 4), (VelocityNedYaw(0.0, 2.0, 0.0, 90.0), 4), (VelocityNedYaw(0.0, 0.0, 0.0, 180.0), 2),
+                         (VelocityNedYaw(0.0, 0.0, 1.0, 0.0), 4)],
+        "velocity_body": [(VelocityBodyYawspeed(0.0, 0.0, -1.0, 60.0), 5), (VelocityBodyYawspeed(0.0, 0.0, 0.0, -60.0), 5),
+                          (VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0), 2), (VelocityBodyYawspeed(5.0, 0.0, 0.0, 30.0), 15),
+                          (VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0), 5), (VelocityBodyYawspeed(0.0, -5.0, 0.0, 30.0), 15),
+                          (VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0), 8)],
+    }[flow]
+    initial = {"position_ned": PositionNedYaw(0.0, 0.0, 0.0, 0.0), "velocity_ned": VelocityNedYaw(0.0, 0.0, 0.0, 0.0),
+               "velocity_body": VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0)}[flow]
+
+    async def fly():
+        sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
+        await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = await sdk.first_autopilot(timeout_s=10.0)
+        assert system is not None
+        action, offboard, telemetry = ActionAsync(system), OffboardAsync(system), TelemetryAsync(system)
+        async for health in telemetry.subscribe_health():  # what the examples wait for
+            if health.is_global_position_ok and health.is_home_position_ok:
+                break
+        await action.arm()
+        send = {"position_ned": offboard.set_position_ned, "velocity_ned": offboard.set_velocity_ned,
+                "velocity_body": offboard.set_velocity_body}[flow]
+        await send(initial)
+        await offboard.start()
+        poses = []
+        for setpoint, sleep_s in steps:
+            await send(setpoint)
+            await asyncio.sleep(sleep_s / SPEEDUP)
+            poses.append(pose())
+        await offboard.stop()
+        await asyncio.sleep(0.5)
+        return poses, vehicle.mode_name
+
+    th = threading.Thread(target=physics, daemon=True)
+    th.start()
+    try:
+        return asyncio.run(asyncio.wait_for(fly(), 60))
+    finally:
+        stop.set()
+        th.join(5)
+        vehicle.close()
+        world.close()
+
+
+def _yaw_err_deg(a, b):
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+@pytest.mark.parametrize("flow", ["position_ned", "velocity_ned", "velocity_body"])
+def test_mavsdk_offboard_examples_fly_as_on_px4(flow):
+    """MAVSDK's three offboard examples, unchanged but for the binding and sped-up sleeps: each setpoint is reached (position
+    and yaw through PX4's position and yaw gains), and offboard.stop() leaves OFFBOARD for Hold."""
+    poses, mode_after_stop = _example_flow(flow)
+    assert mode_after_stop == "HOLD"
+    if flow == "position_ned":
+        for (n, e, d, yaw), (n_sp, e_sp, d_sp, yaw_sp) in zip(poses[:3], [(0, 0, -5, 0), (5, 0, -5, 90), (5, 10, -5, 90)], strict=True):
+            assert np.hypot(n - n_sp, e - e_sp) < 0.5 and abs(d - d_sp) < 0.3 and _yaw_err_deg(yaw, yaw_sp) < 5, (n, e, d, yaw)
+        n, e, d, yaw = poses[3]
+        assert np.hypot(n, e - 10) < 0.5 and d > -0.6 and _yaw_err_deg(yaw, 180) < 5, poses[3]  # down to the floor
+    elif flow == "velocity_ned":
+        assert -9.0 < poses[0][2] < -7.0  # 2 m/s up for 4 s
+        assert 6.5 < poses[1][0] < 9.0 and _yaw_err_deg(poses[1][3], 90) < 5  # north, facing east
+        assert _yaw_err_deg(poses[2][3], 270) < 5 and poses[2][0] < 3.0  # back south (3 m/s2 to turn 2 m/s around), facing west
+        assert poses[3][1] < -5.0 and poses[4][1] > poses[3][1] + 4.0  # west, then back east
+        assert _yaw_err_deg(poses[5][3], 180) < 5 and -5.5 < poses[6][2] < -3.0  # turned south, then 4 m down
+    else:
+        assert -6.0 < poses[0][2] < -4.5  # climbed 1 m/s for 5 s while turning
+        assert _yaw_err_deg(poses[1][3], 0) < 20  # turned back about as far as it turned (the sped-up sleeps jitter)
+        assert max(np.hypot(p[0], p[1]) for p in poses[3:]) > 8.0  # the 5 m/s circles carry it away from the start
