@@ -7,7 +7,6 @@ import signal
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -21,29 +20,46 @@ MODULES = ["services.sim", "services.perception", "services.policy", "services.f
 SCRIPTS = sorted(str(p.relative_to(ROOT)) for d in ("scripts", "bench") for p in (ROOT / d).glob("*.py"))
 
 
-@pytest.fixture(scope="module")
-def helps() -> dict[str, subprocess.CompletedProcess]:
-    """Every entry point's --help, run a few at a time: each is a fresh interpreter importing torch or
-    PyBullet, start-up that would otherwise queue one by one."""
-    cmds = {m: [sys.executable, "-m", m, "--help"] for m in MODULES} | {s: [sys.executable, s, "--help"] for s in SCRIPTS}
-    with ThreadPoolExecutor(max(2, os.cpu_count() or 2)) as pool:
-        runs = {k: pool.submit(subprocess.run, c, capture_output=True, text=True, timeout=120, cwd=ROOT) for k, c in cmds.items()}
-        return {k: f.result() for k, f in runs.items()}
+def run_entry(target: str, args: list[str], monkeypatch, capsys) -> tuple[int, str, str]:
+    """An entry point run in this interpreter as ``python -m target`` (or ``python target`` for a file) would run it:
+    the same __main__ code, without a fresh interpreter importing torch each time. (exit code, stdout, stderr)"""
+    import runpy
+    import warnings
+
+    monkeypatch.setattr(sys, "argv", [target, *args])
+    code = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # "found in sys.modules": the module was imported by an earlier case
+        try:
+            if target.endswith(".py"):
+                runpy.run_path(str(ROOT / target), run_name="__main__")
+            else:
+                runpy.run_module(target, run_name="__main__", alter_sys=True)
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    out = capsys.readouterr()
+    return code, out.out, out.err
 
 
 @pytest.mark.parametrize("mod", MODULES)
-def test_help(mod, helps):
-    out = helps[mod]
-    assert out.returncode == 0, out.stderr
-    assert "usage" in out.stdout.lower()
+def test_help(mod, monkeypatch, capsys):
+    code, out, err = run_entry(mod, ["--help"], monkeypatch, capsys)
+    assert code == 0, err
+    assert "usage" in out.lower()
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_script_help(script, helps):
+def test_script_help(script, monkeypatch, capsys):
     """Scripts and benchmarks print --help and do nothing else (none may run its job on --help)."""
-    out = helps[script]
-    assert out.returncode == 0, out.stderr
-    assert "usage" in out.stdout.lower() and "wrote" not in out.stdout
+    code, out, err = run_entry(script, ["--help"], monkeypatch, capsys)
+    assert code == 0, err
+    assert "usage" in out.lower() and "wrote" not in out
+
+
+def test_help_from_a_fresh_interpreter():
+    """One entry point started as users start it, so an import that only works inside pytest would show."""
+    out = subprocess.run([sys.executable, "-m", "services.run_stack", "--help"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0 and "usage" in out.stdout.lower(), out.stderr
 
 
 def test_generated_flags_document_themselves_and_take_step_budgets_as_written():
@@ -91,22 +107,14 @@ BAD_VALUES = [
 ]
 
 
-@pytest.fixture(scope="module")
-def refusals() -> dict[int, subprocess.CompletedProcess]:
-    """Every bad-value command line, run a few at a time (each is a fresh interpreter importing torch)."""
-    with ThreadPoolExecutor(max(2, os.cpu_count() or 2)) as pool:
-        runs = {i: pool.submit(subprocess.run, [sys.executable, "-m", mod, *args], capture_output=True, text=True, timeout=120, cwd=ROOT)
-                for i, (mod, args, _) in enumerate(BAD_VALUES)}
-        return {i: f.result() for i, f in runs.items()}
-
-
 @pytest.mark.parametrize("case", range(len(BAD_VALUES)), ids=[f"{m}{a}" for m, a, _ in BAD_VALUES])
-def test_bad_values_are_one_usage_line_at_parse_time(case, refusals):
+def test_bad_values_are_one_usage_line_at_parse_time(case, monkeypatch, capsys):
     """Refused before anything starts: exit 2, the option named with the value and what is allowed, no traceback."""
-    _, args, field = BAD_VALUES[case]
-    out = refusals[case]
-    last = out.stderr.strip().splitlines()[-1]
-    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-1500:]
+    mod, args, field = BAD_VALUES[case]
+    monkeypatch.chdir(ROOT)
+    code, _, err = run_entry(mod, args, monkeypatch, capsys)
+    last = err.strip().splitlines()[-1]
+    assert code == 2 and "Traceback" not in err, err[-1500:]
     assert field in last and args[-1].split(",")[-1] in last and any(w in last for w in ("must be", "finite", "no such", "unknown")), last
 
 
