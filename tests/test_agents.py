@@ -116,7 +116,7 @@ def test_frozen_encoder_seam(tmp_path):
     assert not any(p.requires_grad for p in net.rgb_enc.encoder.parameters())
 
 
-@pytest.mark.parametrize("policy", ["g", "e"])
+@pytest.mark.parametrize("policy", ["g", pytest.param("e", marks=pytest.mark.slow)])  # e: the same path for AION-e, in make test-all
 def test_training_entry_point_tiny_budget_and_resume(tmp_path, policy):
     out = tmp_path / f"train-{policy}"
     cmd = [sys.executable, "-m", "agents.train", "--policy", policy, "--workers", "1", "--rollout", "8", "--out", str(out)]
@@ -196,6 +196,7 @@ def gate_copy(dst: Path, gate: bool) -> Path:
     return dst
 
 
+@pytest.mark.slow  # ~40 s on 2 cores: make test-all
 def test_evaluate_done_gate_adds_rows_beside_the_ungated_ones(tmp_path):
     """--done-gate flies the named checkpoints gated and merges their '+ Done gate' rows into the table,
     leaving the ungated rows as they were; it is refused beside Tables 3-5."""
@@ -360,6 +361,7 @@ def test_coverage_reward_sums_to_the_area_seen_after_reset():
     env.close()
 
 
+@pytest.mark.slow  # ~40 s on 2 cores: make test-all
 def test_table3_from_an_ablation_checkpoint(tmp_path):
     """Rows are named from what the checkpoint was trained without (its training config), as the paper's Table 3."""
 
@@ -387,6 +389,7 @@ def test_table3_from_an_ablation_checkpoint(tmp_path):
     assert "| AION-g (" in (tmp_path / "table2_quick.md").read_text()
 
 
+@pytest.mark.slow  # ~40 s on 2 cores: make test-all
 def test_evaluate_runs_table5_beside_the_others(tmp_path):
     r = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "5", "--dual-episodes", "1", "--dual-max-steps", "3",
                         "--dual-houses", "Ihlen", "--dual-impls", "aion,aion+guard", "--out", str(tmp_path), "--logs", str(tmp_path / "logs")],
@@ -661,6 +664,7 @@ def test_imitation_of_the_goal_oracle_writes_an_aion_g_checkpoint(tmp_path):
     assert r.returncode != 0 and "cannot teach --policy g" in r.stderr
 
 
+@pytest.mark.slow  # ~40 s on 2 cores: make test-all
 def test_imitation_can_start_from_an_a3c_policy_and_says_so(tmp_path):
     from agents import imitate
     from agents.evaluate import label_of, load_policy
@@ -790,6 +794,7 @@ def test_a_gate_trained_checkpoint_takes_the_place_of_its_ungated_row():
     assert [r["model"] for r in kept][:2] == ["AION-g (374,135 steps)", "AION-g + Done gate (500,000 steps)"]
 
 
+@pytest.mark.slow  # ~40 s on 2 cores: make test-all
 def test_training_under_the_done_gate_masks_uncentred_dones(tmp_path):
     """The trainer's masked logits give Done no probability while the detected box is off-centre; an
     untrained policy, saying Done about every sixth step, then flies far longer episodes; and the

@@ -85,7 +85,7 @@ def test_object_states_from_masks_and_their_own_noise_stream():
     assert all((a is None and b is None) or (a is not None and b is not None and np.allclose(a, b)) for a, b in zip(with_objects, without, strict=True))
 
 
-@pytest.mark.parametrize("arch", ARCHS)
+@pytest.mark.parametrize("arch", [a if a in ("mjo", "ssnet") else pytest.param(a, marks=pytest.mark.slow) for a in ARCHS])  # the rest: make test-all
 def test_training_smoke_and_checkpoint_round_trip(tmp_path, arch):
     out = tmp_path / arch
     r = subprocess.run([sys.executable, "-m", "agents.train", "--policy", "g", "--arch", arch, "--workers", "1", "--rollout", "8",

@@ -70,14 +70,12 @@ BAD = [(["--per-type", "-1"], "--per-type"), (["--runs-per-house", "9"], "--runs
        (["--guard-m", "-1"], "--guard-m"), (["--goal", "no/such.pt"], "--goal"), (["--jobs", "0"], "--jobs")]
 
 
-def test_validate_refuses_bad_values_in_one_line():
-    from concurrent.futures import ThreadPoolExecutor
+def test_validate_refuses_bad_values_in_one_line(monkeypatch, capsys):
+    from tests.test_entrypoints import run_entry
 
-    with ThreadPoolExecutor(2) as pool:  # fresh interpreters importing torch, two at a time
-        runs = list(pool.map(lambda a: subprocess.run([sys.executable, "-m", "agents.validate", *a], capture_output=True, text=True,
-                                                      timeout=120), [args for args, _ in BAD]))
-    for (args, field), r in zip(BAD, runs, strict=True):
-        assert r.returncode == 2 and field in r.stderr.strip().splitlines()[-1] and "Traceback" not in r.stderr, (args, r.stderr[-500:])
+    for args, field in BAD:
+        code, _, err = run_entry("agents.validate", args, monkeypatch, capsys)
+        assert code == 2 and field in err.strip().splitlines()[-1] and "Traceback" not in err, (args, err[-500:])
 
 
 def test_selection_is_recorded_per_file_and_lapses_when_the_file_changes(tmp_path):
