@@ -35,7 +35,7 @@ from sim.metrics import CR_DEFINITION
 from .monitor import LatencyMonitor
 from .policy import AION_G_STACK, E_MAP_CHECKPOINT, IMPLS, default_g_checkpoint
 from .policy import E_CHECKPOINT as POLICY_E_CHECKPOINT
-from .stack import Stack, StackSpec, add_stack_args, spec_args
+from .stack import ServiceDied, Stack, StackSpec, add_stack_args, exit_died, spec_args
 from .sweep import fly_episodes
 
 
@@ -234,7 +234,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"dual_eval: each pairing's stack on {StackSpec(**ports).describe()}")
     begin_run()
     t0 = time.monotonic()
-    rows = run(impls, episode_list(args.episodes, args.seed, house_ids), args.max_steps, args.logs, args.g_checkpoint, ports)
+    try:
+        rows = run(impls, episode_list(args.episodes, args.seed, house_ids), args.max_steps, args.logs, args.g_checkpoint, ports)
+    except ServiceDied as e:
+        return exit_died(e)
     flown = {"per_target": args.episodes, "max_steps": args.max_steps, "seed": args.seed, "houses": list(house_ids)}
     if args.keep_others:
         rows = merge_earlier(rows, args.out / "table5.json", flown)

@@ -112,6 +112,12 @@ class ServiceDied(RuntimeError):
         super().__init__(f"service {name} {why or f'died (exit code {returncode})'}")
 
 
+def exit_died(err: ServiceDied) -> int:
+    """What a driver prints when a service died and was not restarted: its name, exit code, the end of its log; exit status 3."""
+    print(f"\n{err}; the last lines of its log:\n{err.log_tail}", file=sys.stderr, flush=True)
+    return 3
+
+
 def add_stack_args(ap: argparse.ArgumentParser, zenoh_port: int | None = None, mavlink_port: int | None = None) -> None:
     """The flags every driver of a stack takes: ports, endpoints, restarts (defaults None: free ports)."""
     free = "a free one"
@@ -393,4 +399,4 @@ def raw_put(node: Node, key: str, payload: bytes) -> None:
     node.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
-__all__ = ["ROLES", "ResultWaiter", "ServiceDied", "Stack", "StackSpec", "add_stack_args", "port_free", "raw_put", "spec_args"]
+__all__ = ["ROLES", "ResultWaiter", "ServiceDied", "Stack", "StackSpec", "add_stack_args", "exit_died", "port_free", "raw_put", "spec_args"]

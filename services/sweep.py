@@ -7,7 +7,9 @@ Each point starts a fresh four-service stack in lockstep on the sim clock
 with the delay injected on what the policy receives (features), and flies the
 same seeded list of unseen-target episodes in the held-out houses. Writes
 sweep.csv, sweep.json, per-point latency CSVs, and two plots: task metrics
-against latency, and the end-to-end latency distribution per point.
+against latency, and the end-to-end latency distribution per point. A service
+that dies is named with the end of its log and the sweep exits 3 (or, with
+``--restart on-failure``, it is started again and the point flies on).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from sim.metrics import CR_DEFINITION, EpisodeRecord, summarize  # noqa: E402
 
 from .monitor import LatencyMonitor  # noqa: E402
 from .policy import AION_G_STACK, IMPLS, resolve_impl  # noqa: E402
-from .stack import Stack, StackSpec, add_stack_args, spec_args  # noqa: E402
+from .stack import ServiceDied, Stack, StackSpec, add_stack_args, exit_died, spec_args  # noqa: E402
 
 
 def episode_list(n: int, seed: int) -> list[tuple[str, str, int]]:
@@ -150,10 +152,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"sweep: policy {who}; each point's stack on {StackSpec(**ports).describe()}")
     rows = []
     t0 = time.monotonic()
-    with tqdm(total=len(delays) * len(rates) * len(episodes), desc="sweep", unit="ep") as bar:
-        for hz in rates:
-            for d in delays:
-                rows.append(run_point(d, args.jitter_ms, hz, episodes, args.max_steps, args.out, bar, impl, ports))
+    try:
+        with tqdm(total=len(delays) * len(rates) * len(episodes), desc="sweep", unit="ep") as bar:
+            for hz in rates:
+                for d in delays:
+                    rows.append(run_point(d, args.jitter_ms, hz, episodes, args.max_steps, args.out, bar, impl, ports))
+    except ServiceDied as e:
+        return exit_died(e)
     keys = [k for k in rows[0] if not k.startswith("_")]
     write_csv(args.out / "sweep.csv", [{k: r[k] for k in keys} for r in rows])
     (args.out / "sweep.json").write_text(json.dumps({"points": [{k: r[k] for k in keys} for r in rows], "cr_definition": CR_DEFINITION}, indent=2))

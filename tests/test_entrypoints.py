@@ -187,21 +187,22 @@ def test_run_stack_stops_everything_on_each_signal_and_keeps_what_it_flew(tmp_pa
     assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == summary["episodes"]
 
 
-def test_run_stack_names_a_service_that_dies_within_two_seconds(tmp_path):
+@pytest.mark.parametrize("victim", ["perception-1", *(pytest.param(v, marks=pytest.mark.slow) for v in ("sim-1", "policy-1", "flight_control-1"))])
+def test_run_stack_names_a_service_that_dies_within_two_seconds(tmp_path, victim):
     proc, pids = start_run_stack(tmp_path, "--episodes", "2", "--max-steps", "60")
     time.sleep(3.0)
-    os.kill(pids["perception-1"], signal.SIGKILL)
+    os.kill(pids[victim], signal.SIGKILL)
     t_kill = time.monotonic()
     line = ""
     while "died" not in line and time.monotonic() - t_kill < 30:
         line = proc.stdout.readline()
     reported_s = time.monotonic() - t_kill
     out, err = proc.communicate(timeout=60)
-    assert "service perception-1 died (exit code -9)" in line and reported_s < 2.0, (line, reported_s)
+    assert f"service {victim} died (exit code -9)" in line and reported_s < 2.0, (line, reported_s)
     assert proc.returncode == 3 and "Traceback" not in err, err[-2000:]
-    assert json.loads((tmp_path / "summary.json").read_text())["died"] == "perception-1"
+    assert json.loads((tmp_path / "summary.json").read_text())["died"] == victim
     last = json.loads((tmp_path / "episodes.jsonl").read_text().splitlines()[-1])
-    assert last["reason"] == "service perception-1 died (exit code -9)" and not last["success"]
+    assert last["reason"] == f"service {victim} died (exit code -9)" and not last["success"]
     assert all(gone(p) for p in pids.values())
 
 
