@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
                 ending, ep_time = "interrupted", 0.0
             except ServiceDied as e:
                 ending, died, ep_time = "service died", e, 0.0
-                print(f"\n{e} during an episode; the last lines of its log:\n{e.log_tail}", flush=True)
+                print(f"\n{e} during an episode, at {e.when}; the last lines of its log:\n{e.log_tail}", flush=True)
             restarts = stack.restarts
             mon.poll()
             lat = mon.summary()
@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     write_text(args.out / "episodes.json", json.dumps({"summary": summarize([_record(r) for r in rows]), "episodes": rows, "latency": lat,
                                                         "inference_hz": rate, "ending": ending}, indent=2))
     write_text(args.out / "summary.json", json.dumps({"episodes": len(rows), "asked": len(episodes), "ending": ending,
-                                                       **({"died": died.name, "exit_code": died.returncode, "why": str(died)} if died else {}),
+                                                       **({"died": died.name, "exit_code": died.returncode, "why": str(died), "at": died.when} if died else {}),
                                                        "restarts": [{k: r[k] for k in ("service", "why", "as")} for r in restarts],
                                                        **summarize([_record(r) for r in rows])}, indent=2))
     print("  wrote " + ", ".join(map(str, [journal, args.out / "summary.json", args.out / "episodes.json", *written])))

@@ -109,12 +109,14 @@ class ServiceDied(RuntimeError):
 
     def __init__(self, name: str, returncode: int | None, log_tail: str, why: str = "") -> None:
         self.name, self.returncode, self.log_tail = name, returncode, log_tail
+        self.when = time.strftime("%Y-%m-%d %H:%M:%S")
+        """Local time it was found (a second of the exit: check_alive runs while every episode is awaited)."""
         super().__init__(f"service {name} {why or f'died (exit code {returncode})'}")
 
 
 def exit_died(err: ServiceDied) -> int:
     """What a driver prints when a service died and was not restarted: its name, exit code, the end of its log; exit status 3."""
-    print(f"\n{err}; the last lines of its log:\n{err.log_tail}", file=sys.stderr, flush=True)
+    print(f"\n{err} at {err.when}; the last lines of its log:\n{err.log_tail}", file=sys.stderr, flush=True)
     return 3
 
 
