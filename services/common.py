@@ -457,6 +457,7 @@ class Node:
             want = [w for w in want if w[0].seen.get(w[1], -1) < w[2]]
             if not want:
                 return
+            self.health()  # waiting, not hung: the driver's silence check stays quiet
             if time.monotonic() > t_end:
                 log.warning("lockstep: %d announced messages not here after %.0f s; going on without them", len(want), timeout_s)
                 self.lockstep_timeouts += 1

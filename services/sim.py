@@ -334,6 +334,7 @@ def run_lockstep(node: Node, svc: SimService, cfg: SimConfig) -> None:
                 node.counters["lockstep_left"] += 1
             if not waiting:
                 break
+            node.health()  # waiting on a slow service is lockstep's contract, not silence (1 Hz, rate-limited)
             if time.monotonic() > t_end:
                 for name in waiting:
                     log.warning("lockstep: %s alive but no ack for tick %d in %.0f s; going on without it", name, tick, cfg.ack_timeout_s)
