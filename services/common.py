@@ -420,9 +420,9 @@ class Node:
         sub = self.session.declare_subscriber(K.clock(self.cfg.ns), zenoh.handlers.FifoChannel(4096))
         ack_key = K.clock_ack(self.role, self.instance, self.cfg.ns)
         while not self.stop:
+            self.health()  # every pass (1 Hz, rate-limited): a service catching up on queued ticks is busy, not silent
             sample = sub.try_recv()
             if sample is None:
-                self.health()
                 time.sleep(0.0003)
                 continue
             clock = self.decode(K.clock(self.cfg.ns), Clock, sample.payload.to_bytes())

@@ -30,8 +30,9 @@ from .common import Node, ServiceConfig, free_port
 
 log = logging.getLogger("aion.stack")
 ROLES = ("sim", "perception", "policy", "flight_control")
-SILENT_AFTER_S = 5.0
-"""A live process whose 1 Hz Health has not come for this long is reported silent (hung, stopped, cut off)."""
+SILENT_AFTER_S = 10.0
+"""A live process whose 1 Hz Health has not come for this long is reported silent (hung, stopped, cut off): ten beats
+missed, so a loaded 2-core machine (a lockstep stack beside a test run) never reads as a hang."""
 START_GRACE_S = 60.0
 """A restarted service has this long to load its models and go live."""
 MAX_RESTARTS = 3
