@@ -26,8 +26,8 @@ def _reset(stack, max_steps, seed=1):
     return stack.command(EpisodeCommand(header=stack.node.header("cmd"), command="reset", scene_id=SCENE, target_class=TARGET, seed=seed, max_steps=max_steps))
 
 
-def _health(stack, role, seconds=2.5):
-    sub = stack.node.session.declare_subscriber(K.health(role, "*", stack.spec.ns), zenoh.handlers.FifoChannel(64))
+def _health(stack, role, seconds=2.5, instance="*"):
+    sub = stack.node.session.declare_subscriber(K.health(role, instance, stack.spec.ns), zenoh.handlers.FifoChannel(64))
     t_end = time.monotonic() + seconds
     last = None
     while time.monotonic() < t_end:
@@ -246,18 +246,6 @@ def test_wall_clock_physics_flies_as_far_as_the_clock_says(tmp_path, backend):
     assert moved_m / dt_s * 2.0 == pytest.approx(1.6, rel=0.05), (moved_m, dt_s)
 
 
-def _instance_health(stack, role, instance, seconds=2.5):
-    sub = stack.node.session.declare_subscriber(K.health(role, instance, stack.spec.ns), zenoh.handlers.FifoChannel(64))
-    t_end = time.monotonic() + seconds
-    last = None
-    while time.monotonic() < t_end:
-        while (s := sub.try_recv()) is not None:
-            last = Health.from_bytes(s.payload.to_bytes())
-        time.sleep(0.05)
-    sub.undeclare()
-    return last
-
-
 def _sources(stack, key, cls, seconds=2.0):
     inbox = stack.node.subscribe(key, cls, latest=False)
     t_end = time.monotonic() + seconds
@@ -274,18 +262,25 @@ def _stop_episode(stack, waiter, episode_id):
     return waiter.wait(episode_id, 30)
 
 
-def test_perception_swap_mid_episode(stack):
-    """The newest perception instance leads, the policy follows it, the old one goes quiet: never two Features streams."""
+def _swap_in(stack, role, key, cls):
+    """Mid-episode, a second instance of ``role``: only it publishes on ``key`` a second after it is live, and the first
+    counts one hand-over. Returns the result waiter and the episode's ack."""
     waiter = stack.results()
     ack = _reset(stack, max_steps=200)
     time.sleep(2.0)
-    stack.start_role("perception", "perception-2")
-    stack.wait_alive(["perception-2"], 30)
+    stack.start_role(role, f"{role}-2")
+    stack.wait_alive([f"{role}-2"], 30)
     time.sleep(1.0)
-    sources = _sources(stack, K.features(stack.spec.ns), Features)
-    assert sources and set(sources) == {"perception-2"}
-    h = _instance_health(stack, "perception", "perception-1")
+    sources = _sources(stack, key, cls)
+    assert sources and set(sources) == {f"{role}-2"}
+    h = _health(stack, role, instance=f"{role}-1")
     assert h is not None and h.counters.get("handed_over", 0) == 1
+    return waiter, ack
+
+
+def test_perception_swap_mid_episode(stack):
+    """The newest perception instance leads, the policy follows it, the old one goes quiet: never two Features streams."""
+    waiter, ack = _swap_in(stack, "perception", K.features(stack.spec.ns), Features)
     actions = _sources(stack, K.actions(stack.spec.ns), Action, 2.0)
     assert len(actions) >= 2, "the policy stopped deciding after the swap"
     stack.check_alive()
@@ -295,16 +290,7 @@ def test_perception_swap_mid_episode(stack):
 def test_flight_control_swap_mid_episode(stack):
     """A second flight control on the vehicle's second MAVLink link takes over once the first has gone quiet: one stream at a
     time, no failsafe, the drone flies on; the first one retiring changes nothing."""
-    waiter = stack.results()
-    ack = _reset(stack, max_steps=200)
-    time.sleep(2.0)
-    stack.start_role("flight_control", "flight_control-2")
-    stack.wait_alive(["flight_control-2"], 30)
-    time.sleep(1.0)
-    sources = _sources(stack, K.setpoints(stack.spec.ns), VelocitySetpoint)
-    assert sources and set(sources) == {"flight_control-2"}
-    h = _instance_health(stack, "flight_control", "flight_control-1")
-    assert h is not None and h.counters.get("handed_over", 0) == 1
+    waiter, ack = _swap_in(stack, "flight_control", K.setpoints(stack.spec.ns), VelocitySetpoint)
     stack.stop_role("flight_control-1")
     tel = _telemetry(stack, 3.0)
     assert tel and all(t.mode == "OFFBOARD" for t in tel)

@@ -57,6 +57,25 @@ def _run(vehicle, motion, gcs, seconds, t0, setpoint=None, dt=0.02):
     return t, seen
 
 
+def _physics_thread(vehicle, motion, speedup=1.0):
+    """Tick the vehicle and fly the physics on a thread, ``speedup`` times the wall clock, until the event is set."""
+    stop = threading.Event()
+
+    def physics():
+        t, last = 0.0, time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            vehicle.tick(t)
+            motion.advance(speedup * (now - last))
+            t += speedup * (now - last)
+            last = now
+            time.sleep(0.004)
+
+    th = threading.Thread(target=physics, daemon=True)
+    th.start()
+    return stop, th
+
+
 def _ack(seen, cmd):
     acks = [m for m in seen if m.get_type() == "COMMAND_ACK" and m.command == cmd]
     return acks[-1].result if acks else None
@@ -140,20 +159,7 @@ def test_mavsdk_arms_starts_offboard_and_moves_forward(rig):
     world, motion, vehicle, gcs = rig
     gcs.close()  # free the port: MAVSDK listens there instead
     port = vehicle.conn.destination_addr[1]
-    stop = threading.Event()
-
-    def physics():
-        t, last = 0.0, time.monotonic()
-        while not stop.is_set():
-            now = time.monotonic()
-            vehicle.tick(t)
-            motion.advance(now - last)
-            t += now - last
-            last = now
-            time.sleep(0.005)
-
-    th = threading.Thread(target=physics, daemon=True)
-    th.start()
+    stop, th = _physics_thread(vehicle, motion)
 
     async def fly():
         sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
@@ -261,17 +267,6 @@ def _example_flow(flow):
     motion.reset(np.array([0.0, 0.0, 0.3]), 0.0)
     port = _udp_port()
     vehicle = Px4Vehicle(motion, f"127.0.0.1:{port}")
-    stop = threading.Event()
-
-    def physics():
-        t, last = 0.0, time.monotonic()
-        while not stop.is_set():
-            now = time.monotonic()
-            vehicle.tick(t)
-            motion.advance(SPEEDUP * (now - last))
-            t += SPEEDUP * (now - last)
-            last = now
-            time.sleep(0.004)
 
     def pose():
         n, e, d, *_, yaw = vehicle.ned_state()
@@ -314,8 +309,7 @@ def _example_flow(flow):
         await asyncio.sleep(0.5)
         return poses, vehicle.mode_name
 
-    th = threading.Thread(target=physics, daemon=True)
-    th.start()
+    stop, th = _physics_thread(vehicle, motion, SPEEDUP)
     try:
         return asyncio.run(asyncio.wait_for(fly(), 60))
     finally:
