@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from sim.drone import ACTION_HOLD_S, DONE, FORWARD, FORWARD_M_S, TAU_XY_S
+from sim.clearance import BODY_CLEARANCE_M, FORWARD_REACH_M
+from sim.drone import DONE, FORWARD
 from sim.navgrid import CENTRAL_FRACTION, SUCCESS_DIST_M
-from sim.world import DRONE_RADIUS_M
 
 from .features import forward_blocked
 from .networks import NetConfig, obs_keys, obs_to_tensors
@@ -58,12 +58,13 @@ def in_range(obs: dict[str, np.ndarray], range_m: float) -> bool:
     return box_centred(obs["f_bbox"]) and 0.0 <= float(r[0]) <= range_m
 
 
-GUARD_HALF_WIDTH_M = 0.15
+GUARD_HALF_WIDTH_M = BODY_CLEARANCE_M
 """Forward guard corridor, either side of the path: the body's 0.12 m radius (sim.world.DRONE_RADIUS_M) and 3 cm."""
-GUARD_AHEAD_M = FORWARD_M_S * (ACTION_HOLD_S + TAU_XY_S) + DRONE_RADIUS_M
+GUARD_AHEAD_M = FORWARD_REACH_M
 """Forward guard reach, 1.06 m: a Forward from full speed flies 0.4 m in its hold, velocity tracking
 (tau 0.67 s, sim.drone) coasts 0.54 m more once the next action stops it, and the body's front is a radius
-ahead of the camera. In training houses no shorter reach kept every contact away (scripts/forward_guard.py)."""
+ahead of the camera (sim.clearance, the stopping distance flight control's shield uses too). In training houses
+no shorter reach kept every contact away (scripts/forward_guard.py)."""
 
 DONE_ONLY = torch.arange(6) == DONE
 """The goal policy's Done among its 6 logits."""

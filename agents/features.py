@@ -14,6 +14,8 @@ from functools import cached_property
 import cv2
 import numpy as np
 
+from sim.clearance import corridor_clearance_m
+
 N_SECTORS = 30
 DIST_MAX_M = 3.0
 SLICE_HALF_M = 0.25
@@ -122,7 +124,7 @@ def forward_blocked(f_dist_scaled: np.ndarray, half_width_m: float, ahead_m: flo
     inner = np.where(lo * hi < 0, 0.0, np.minimum(np.abs(lo), np.abs(hi)))
     rho = np.asarray(f_dist_scaled, dtype=np.float64) * DIST_MAX_M
     hit = rho < DIST_MAX_M * (1 - 1e-6)  # a sector at the clip saw nothing
-    return bool(np.any(hit & (rho * np.sin(inner) < half_width_m) & (rho * np.cos(inner) < ahead_m)))
+    return corridor_clearance_m((rho * np.cos(inner))[hit], (rho * np.sin(inner))[hit], half_width_m) < ahead_m
 
 
 def f_roi(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, z: np.ndarray | None = None) -> np.ndarray:
@@ -189,3 +191,40 @@ def bbox_feature(x0: float, y0: float, x1: float, y1: float, width: int, height:
     cx = (x0 + x1) / 2 / width
     cy = (y0 + y1) / 2 / height
     return np.array([cx, cy, w, h, w * h, altitude_m], dtype=np.float32)
+
+
+OBSTACLE_INCREMENT_DEG = 5.0
+OBSTACLE_MIN_CM, OBSTACLE_MAX_CM = 5, 1000
+"""The depth camera's near plane (sim.world.CameraConfig, 5 cm) and the range the scan reports out to (10 m)."""
+
+
+class ObstacleScan:
+    """Depth -> MAVLink OBSTACLE_DISTANCE sectors (72 x 5 deg, body FRD, sector 0 on the nose, clockwise): the
+    nearest horizontal range per sector of the points in f_dist's slice (within SLICE_HALF_M of the camera's
+    height, the floor excluded). Only sectors wholly inside the field of view are known; the rest are
+    OBSTACLE_UNKNOWN_CM, which flight control's shield treats as unseen space."""
+
+    def __init__(self, geo: DepthGeometry, bins: int = 72) -> None:
+        self.geo, self.bins = geo, bins
+        f = geo.factors
+        ru, _ = geo.rays
+        azimuth_deg = np.degrees(np.arctan2(ru, f["fwd"]))
+        self.bin = np.mod(np.rint(azimuth_deg / OBSTACLE_INCREMENT_DEG).astype(np.int64), bins).ravel()
+        # at the body's height the view is narrower than hfov when the camera pitches: atan(tan(hfov/2) cos(pitch))
+        half_fov_deg = math.degrees(math.atan(math.tan(geo.hfov_rad / 2) * math.cos(geo.pitch_rad)))
+        centres = np.arange(bins) * OBSTACLE_INCREMENT_DEG
+        centres = np.where(centres > 180, centres - 360, centres)
+        self.known = np.abs(centres) + OBSTACLE_INCREMENT_DEG / 2 <= half_fov_deg + 1e-6
+        self.ahead = (f["fwd"] > 0).ravel()
+
+    def __call__(self, depth_m: np.ndarray, altitude_m: float) -> np.ndarray:
+        """uint16 cm per sector (OBSTACLE_UNKNOWN_CM unseen, OBSTACLE_MAX_CM + 1 seen free)."""
+        z = self.geo.valid_depth(depth_m)
+        f = self.geo.factors
+        up = z * f["up"]
+        keep = ((np.abs(up) <= SLICE_HALF_M) & (altitude_m + up > GROUND_EPS_M)).ravel() & self.ahead
+        rho_cm = (z * f["rho"]).ravel()[keep] * 100.0
+        near = np.full(self.bins, OBSTACLE_MAX_CM + 1.0)
+        np.minimum.at(near, self.bin[keep], rho_cm)
+        out = np.clip(np.floor(near), OBSTACLE_MIN_CM, OBSTACLE_MAX_CM + 1)
+        return np.where(self.known, out, 65535).astype(np.uint16)

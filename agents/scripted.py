@@ -53,3 +53,27 @@ class ScriptedPolicy:
         if depth > 0 and abs(dx) > 0.15:
             return TURN_RIGHT if dx > 0 else TURN_LEFT
         return FORWARD
+
+
+RECKLESS_MODES = ("forward", "random")
+
+
+class RecklessPolicy:
+    """A pilot that never looks: always Forward, or seeded random moves and turns (never Done). It exists to
+    test what stands between a policy and the vehicle (services.shield), never to navigate."""
+
+    name = "reckless"
+
+    def __init__(self, mode: str = "forward", seed: int = 0) -> None:
+        if mode not in RECKLESS_MODES:
+            raise ValueError(f"reckless mode {mode!r} unknown; valid: {list(RECKLESS_MODES)}")
+        self.mode, self.seed, self.episodes = mode, seed, 0
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        """Each episode draws from its own stream: (seed, episode count)."""
+        self.rng = np.random.default_rng([self.seed, self.episodes])
+        self.episodes += 1
+
+    def act(self, obs: dict[str, np.ndarray]) -> int:
+        return FORWARD if self.mode == "forward" else int(self.rng.choice([ASCEND, DESCEND, FORWARD, TURN_LEFT, TURN_RIGHT]))

@@ -19,6 +19,11 @@ def features(ns: str = DEFAULT_NS) -> str:
     return f"{ns}/perception/features"
 
 
+def obstacles(ns: str = DEFAULT_NS) -> str:
+    """ObstacleDistance, published by perception from each frame's depth (flight control's shield reads it)."""
+    return f"{ns}/perception/obstacles"
+
+
 def actions(ns: str = DEFAULT_NS) -> str:
     """Action, published by the policy."""
     return f"{ns}/policy/action"
@@ -37,6 +42,11 @@ def odometry(ns: str = DEFAULT_NS) -> str:
 def telemetry(ns: str = DEFAULT_NS) -> str:
     """Telemetry, published by the simulator's vehicle."""
     return f"{ns}/sim/telemetry"
+
+
+def geofence(ns: str = DEFAULT_NS) -> str:
+    """Geofence, published by the simulator at each episode's start and every second."""
+    return f"{ns}/sim/geofence"
 
 
 def episode_control(ns: str = DEFAULT_NS) -> str:
@@ -69,4 +79,4 @@ def liveliness(role: str, instance: str, ns: str = DEFAULT_NS) -> str:
     return f"{ns}/alive/{role}/{instance}"
 
 
-ALL_TOPICS = (frames, features, actions, setpoints, odometry, telemetry, episode_results)
+ALL_TOPICS = (frames, features, obstacles, actions, setpoints, odometry, telemetry, geofence, episode_results)

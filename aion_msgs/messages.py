@@ -209,6 +209,58 @@ class Odometry(Message):
     yaw_rad: float = field(float_spec(), doc="clockwise from north")
 
 
+OBSTACLE_BINS = 72
+"""OBSTACLE_DISTANCE's 72 sectors (MAVLink common.xml)."""
+OBSTACLE_UNKNOWN_CM = 65535
+"""UINT16_MAX: nothing known in that sector (outside the sensor's view); max_distance_cm + 1 means seen free."""
+
+
+@dataclass(frozen=True)
+class ObstacleDistance(Message):
+    """Nearest obstacle per horizontal sector around the body, from one depth frame, in MAVLink's OBSTACLE_DISTANCE
+    convention (frame BODY_FRD): sector i is centred ``angle_offset_deg + i * increment_deg`` clockwise from the nose;
+    distances in cm; OBSTACLE_UNKNOWN_CM where the camera did not look, ``max_distance_cm + 1`` where it saw nothing
+    in range. Only obstacles at the body's height (the floor excluded) count."""
+
+    TYPE = "ObstacleDistance"
+    header: Header = field(header_spec())
+    episode_id: int = field(int_spec(0, _U64))
+    frame_seq: int = field(int_spec(0, _U64), doc="seq of the RgbdFrame it was computed from")
+    frame_stamp_ns: int = field(int_spec(0, _U64), doc="capture stamp of that frame: the data's age is measured from it")
+    distances_cm: np.ndarray = field(array_spec("uint16", (OBSTACLE_BINS,)), doc="per sector, cm")
+    increment_deg: float = field(float_spec(1.0, 5.0), doc="sector width")
+    angle_offset_deg: float = field(float_spec(-180.0, 180.0), doc="centre of sector 0, clockwise from the nose")
+    min_distance_cm: int = field(int_spec(0, 65535))
+    max_distance_cm: int = field(int_spec(1, 65534))
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.min_distance_cm >= self.max_distance_cm:
+            raise MessageError("ObstacleDistance.min_distance_cm", f"{self.min_distance_cm} must be below max_distance_cm {self.max_distance_cm}")
+
+
+@dataclass(frozen=True)
+class Geofence(Message):
+    """Where the vehicle may fly in an episode, in the vehicle's LOCAL_NED frame: a horizontal box and an altitude band
+    (height above the floor). The simulator publishes the scene's bounds; flight control holds every setpoint inside."""
+
+    TYPE = "Geofence"
+    header: Header = field(header_spec())
+    episode_id: int = field(int_spec(0, _U64))
+    north_min_m: float = field(float_spec())
+    north_max_m: float = field(float_spec())
+    east_min_m: float = field(float_spec())
+    east_max_m: float = field(float_spec())
+    alt_min_m: float = field(float_spec(0.0))
+    alt_max_m: float = field(float_spec(0.0))
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for lo, hi in (("north_min_m", "north_max_m"), ("east_min_m", "east_max_m"), ("alt_min_m", "alt_max_m")):
+            if getattr(self, lo) >= getattr(self, hi):
+                raise MessageError(f"Geofence.{lo}", f"{getattr(self, lo)} must be below {hi} {getattr(self, hi)}")
+
+
 EPISODE_COMMANDS = ("reset", "stop", "done")
 """reset: start an episode; stop: end it now; done: flight control reports the policy's Done (the judge decides)."""
 MOTION_MODES = ("discrete", "dynamic")
@@ -294,6 +346,8 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     VelocitySetpoint,
     Telemetry,
     Odometry,
+    ObstacleDistance,
+    Geofence,
     EpisodeCommand,
     EpisodeResult,
     Health,

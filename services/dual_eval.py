@@ -63,7 +63,9 @@ MAP_EXPLORER = "map-explorer"
 by the vehicle's odometry."""
 GUARD = "guard"
 """Pairing suffix: both trained seats with the forward guard at GUARD_AHEAD_M (policy --guard-m)."""
-SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER, RANGE_STOP, MAP_EXPLORER, GUARD)
+SHIELD = "shield"
+"""Pairing suffix: flight control's shield on (services.shield); every other row flies with it off, the paper's setup."""
+SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER, RANGE_STOP, MAP_EXPLORER, GUARD, SHIELD)
 
 
 def parse_pairing(pairing: str) -> tuple[str, set[str]]:
@@ -89,7 +91,8 @@ def label(pairing: str, g_checkpoint: str = "") -> str:
         explorer = f"scripted explorer (no {display_path(E_CHECKPOINT)})"
     else:
         explorer = "scripted explorer" if SCRIPTED_EXPLORER in mods else "AION-e"
-    return f"{explorer} & {goal}" + (", trained seats with the forward guard" if GUARD in mods else "")
+    return (f"{explorer} & {goal}" + (", trained seats with the forward guard" if GUARD in mods else "")
+            + (", shield in flight control" if SHIELD in mods else ""))
 
 
 def policy_args(pairing: str, g_checkpoint: str = "") -> list[str]:
@@ -123,8 +126,10 @@ def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, 
     flown = episodes_sha256([{"scene_id": h, "target_class": t, "seed": s, "max_steps": max_steps} for h, t, s in episodes])
     with tqdm(total=len(impls) * len(episodes), desc="dual policy (stack)", unit="ep") as bar:
         for impl in impls:
-            spec = StackSpec(**(ports or {}), clock="sim", log_dir=logs / impl, extra={"policy": policy_args(impl, g_checkpoint),
-                                                                      "perception": ["--memory"] if MAP_EXPLORER in parse_pairing(impl)[1] else []})
+            mods = parse_pairing(impl)[1]
+            spec = StackSpec(**(ports or {}), clock="sim", log_dir=logs / impl, extra={
+                "policy": policy_args(impl, g_checkpoint), "perception": ["--memory"] if MAP_EXPLORER in mods else [],
+                "flight_control": ["--shield", "on" if SHIELD in mods else "off"]})
             with Stack(spec) as st:
                 assert st.node is not None
                 results = fly_episodes(st, episodes, max_steps, LatencyMonitor(st.node), bar, impl)
@@ -199,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
                          "any two detections of the episode instead of two in a row, '+range-stop' has the goal policy say Done once the centred "
                          "detection is within the calibrated range, '+map-explorer' seats the explorer that reads f_map "
                          f"({display_path(E_MAP_CHECKPOINT)}, perception --memory), '+guard' masks both trained seats' Forward while f_dist shows "
-                         f"a return in the body's corridor within {GUARD_AHEAD_M:.2f} m (default %(default)s)")
+                         f"a return in the body's corridor within {GUARD_AHEAD_M:.2f} m, '+shield' turns flight control's shield on (every other "
+                         "row flies without it, the paper's setup) (default %(default)s)")
     ap.add_argument("--g-checkpoint", default="", help=f"AION-g checkpoint for the aion pairings (default {display_path(AION_G_STACK)}, the stack's; "
                     "another one is named in the pairing's label)")
     ap.add_argument("--episodes", type=int_in(1, 100), default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")

@@ -26,11 +26,22 @@ from typing import Any
 
 import zenoh
 
-from aion_msgs import Action, EpisodeCommand, EpisodeResult, Odometry, VelocitySetpoint
+from aion_msgs import (
+    Action,
+    EpisodeCommand,
+    EpisodeResult,
+    Geofence,
+    Header,
+    ObstacleDistance,
+    Odometry,
+    VelocitySetpoint,
+)
 from aion_msgs import keys as K
+from sim.clearance import BODY_CLEARANCE_M
 from sim.drone import DONE, action_velocity
 
 from .common import Node, ServiceConfig, Succession, now_ns, run_main
+from .shield import KINDS, Pose, Shield, valid_setpoint
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
@@ -57,15 +68,44 @@ class FlightConfig(ServiceConfig):
     """How long each action's velocity reference is held."""
     setpoint_hz: float = 20.0
     """Setpoint stream rate (PX4 needs > 2 Hz)."""
+    shield: str = "on"
+    """on: every setpoint is limited so the drone can stop short of what the depth camera saw and stays in the geofence
+    (services.shield); off: setpoints as the actions ask, the paper's setup. Malformed input gets a hover either way."""
+    shield_margin_m: float = BODY_CLEARANCE_M
+    """Closest the body's centre may come to an obstacle: its 0.12 m radius and 3 cm."""
+    shield_max_age_s: float = 0.5
+    """Obstacle data older than this is none: no horizontal motion until fresh data comes (PX4's CP_GO_NO_DATA = 0)."""
+    fence: str = ""
+    """Geofence north_min,north_max,east_min,east_max,alt_min,alt_max (m, LOCAL_NED, altitude above the floor);
+    '' takes the scene's bounds the simulator publishes."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.shield not in ("on", "off"):
+            raise ValueError(f"shield {self.shield!r} unknown; valid: ['off', 'on']")
+        if not 0.0 <= self.shield_margin_m <= 2.0 or not 0.0 < self.shield_max_age_s <= 5.0:
+            raise ValueError(f"shield_margin_m={self.shield_margin_m} must be in [0, 2] m and shield_max_age_s={self.shield_max_age_s} in (0, 5] s")
+        parse_fence(self.fence)
         if self.backend not in ("pymavlink", "mavsdk"):
             raise ValueError(f"backend {self.backend!r} unknown; valid: ['mavsdk', 'pymavlink']")
         if not self.mavlink_url.startswith("udpin://"):
             raise ValueError(f"mavlink_url {self.mavlink_url!r} must look like udpin://127.0.0.1:14540")
         if self.setpoint_hz <= 2.0:
             raise ValueError(f"setpoint_hz={self.setpoint_hz} must exceed 2 (PX4 leaves OFFBOARD below that)")
+
+
+def parse_fence(text: str) -> Geofence | None:
+    """--fence as a Geofence (None for ''); a ValueError naming the field otherwise."""
+    if not text:
+        return None
+    try:
+        v = [float(x) for x in text.split(",")]
+        if len(v) != 6:
+            raise ValueError
+        return Geofence(Header(0, 0, "config"), 0, *v)
+    except Exception as e:  # float() or the message's own check
+        raise ValueError(f"fence={text!r} must be north_min,north_max,east_min,east_max,alt_min,alt_max (m), each min below its max"
+                         f"{': ' + str(e) if str(e) else ''}") from None
 
 
 class PymavlinkLink:
@@ -81,6 +121,8 @@ class PymavlinkLink:
         self.t0_ns = now_ns()
         self.pose_ned: tuple[float, float, float, float] | None = None
         """North, east, down (m) of the latest LOCAL_POSITION_NED and the latest ATTITUDE yaw (rad, clockwise from north)."""
+        self.velocity_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        """North, east, down (m/s) of the latest LOCAL_POSITION_NED."""
         self.pose_count = 0
         self._yaw_rad: float | None = None
 
@@ -101,6 +143,7 @@ class PymavlinkLink:
                 self.offboard = (msg.custom_mode >> 16) & 0xFF == PX4_OFFBOARD
             elif kind == "LOCAL_POSITION_NED":
                 position = (float(msg.x), float(msg.y), float(msg.z))
+                self.velocity_ned = (float(msg.vx), float(msg.vy), float(msg.vz))
             elif kind == "ATTITUDE":
                 self._yaw_rad = float(msg.yaw)
         if position is not None and self._yaw_rad is not None:  # PX4 sends both each cycle: pair the newest of each
@@ -117,6 +160,12 @@ class PymavlinkLink:
         self.conn.mav.set_position_target_local_ned_send(
             ms, *self.target, mavlink.MAV_FRAME_BODY_NED, 1479, 0, 0, 0, forward_m_s, -left_m_s, -up_m_s, 0, 0, 0, 0, -yaw_rate_rad_s
         )
+
+    def send_obstacle_distance(self, scan: ObstacleDistance) -> None:
+        """OBSTACLE_DISTANCE, as a companion computer sends its depth camera's view to PX4."""
+        self.conn.mav.obstacle_distance_send(
+            scan.frame_stamp_ns // 1000, mavlink.MAV_DISTANCE_SENSOR_UNKNOWN, [int(d) for d in scan.distances_cm], 0,
+            scan.min_distance_cm, scan.max_distance_cm, scan.increment_deg, scan.angle_offset_deg, mavlink.MAV_FRAME_BODY_FRD)
 
     def arm(self) -> None:
         self.conn.mav.command_long_send(*self.target, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
@@ -154,6 +203,13 @@ class FlightControl:
         self._lead_from_ns: int | None = None
         self.others = node.subscribe(K.setpoints(cfg.ns), VelocitySetpoint, latest=False)
         self._other_sp_ns = -(1 << 62)
+        self.shield = Shield(cfg.shield_margin_m, cfg.shield_max_age_s, cfg.action_hold_s, parse_fence(cfg.fence)) if cfg.shield == "on" else None
+        self.scans = node.subscribe(K.obstacles(cfg.ns), ObstacleDistance, latest=True)
+        self.fences = node.subscribe(K.geofence(cfg.ns), Geofence, latest=True)
+        self._bad_actions = 0
+        self._intervened: tuple[object, set[str]] = (None, set())
+        for kind in KINDS:
+            node.counters[f"shield_{kind}"] += 0  # in Health from the start: zero is a figure too
 
     def _leading(self, t_ns: int) -> bool:
         """Whether this instance streams: the newest live one, after HANDOVER_GAP_S and QUIET_S when it takes over."""
@@ -197,11 +253,51 @@ class FlightControl:
         fwd, up, yaw_rate = action_velocity(a.action)
         return (fwd, 0.0, up, yaw_rate), a
 
+    def _take_inputs(self, leading: bool) -> None:
+        """Obstacle scans (forwarded to the vehicle as OBSTACLE_DISTANCE), the geofence, and malformed Actions: one
+        that could not be decoded drops the action being held, so the drone hovers."""
+        scan = self.scans.latest_msg()
+        if scan is not None:
+            if self.shield is not None:
+                self.shield.on_scan(scan)
+            if leading:
+                self.link.send_obstacle_distance(scan)
+        fence = self.fences.latest_msg()
+        if fence is not None and self.shield is not None:
+            self.shield.on_geofence(fence)
+        bad = self.node.counters[f"decode_errors/{K.actions(self.cfg.ns)}"]
+        if bad != self._bad_actions:
+            self._bad_actions = bad
+            self.current = None
+            self.node.counters["shield_bad_input"] += 1
+
+    def _guard(self, ref: tuple[float, float, float, float], held: Action | None, t_ns: int) -> tuple[float, float, float, float]:
+        """The shield's setpoint (or, with it off, the asked one unless malformed); each intervention counted once per
+        kind per action, each limited setpoint once."""
+        kind: str | None
+        if self.shield is not None:
+            ref, kind = self.shield.limit(ref, t_ns)
+        elif not valid_setpoint(ref):
+            ref, kind = (0.0, 0.0, 0.0, 0.0), "bad_input"
+        else:
+            kind = None
+        if kind is None:
+            return ref
+        self.node.counters["shield_setpoints_limited"] += 1
+        key = (held.episode_id, held.frame_seq, held.header.seq) if held is not None else None
+        if key != self._intervened[0]:
+            self._intervened = (key, set())
+        if kind not in self._intervened[1]:
+            self._intervened[1].add(kind)
+            self.node.counters[f"shield_{kind}"] += 1
+        return ref
+
     def step(self, t_ns: int) -> None:
         self._refresh_leader()
         for r in self.results.poll():
             self.finished.add(r.episode_id)
         leading = self._leading(t_ns)
+        self._take_inputs(leading)
         if not leading:
             self.stream_start_ns = None
         fresh = False
@@ -226,6 +322,7 @@ class FlightControl:
         if self.episode_id in self.finished:
             self.current = None  # the judge has spoken: hover until the next episode's first action
         ref, held = self.reference(t_ns)
+        ref = self._guard(ref, held, t_ns)
         self.link.send_velocity_body(*ref)
         self.node.tick("setpoints_out")
         if held is not None:
@@ -243,6 +340,8 @@ class FlightControl:
             return
         self._pose_count = self.link.pose_count
         n, e, d, yaw = self.link.pose_ned
+        if self.shield is not None:
+            self.shield.on_pose(Pose(self.node.now_ns(), n, e, d, yaw, self.link.velocity_ned))
         self.node.publish(K.odometry(self.cfg.ns), Odometry(self.node.header("odometry"), n, e, d, yaw))
 
     def _watch_mode(self, t_ns: int) -> None:
@@ -290,7 +389,8 @@ def main(cfg: FlightConfig) -> None:
         link = PymavlinkLink(cfg.mavlink_url)
     with Node("flight_control", cfg) as node:
         fc = FlightControl(cfg, node, link)
-        log.info("flight control up: %s on %s, hold %.2f s, %g Hz", cfg.backend, cfg.mavlink_url, cfg.action_hold_s, cfg.setpoint_hz)
+        log.info("flight control up: %s on %s, hold %.2f s, %g Hz, shield %s", cfg.backend, cfg.mavlink_url, cfg.action_hold_s, cfg.setpoint_hz,
+                 f"on (margin {cfg.shield_margin_m:.2f} m, data <= {cfg.shield_max_age_s:.2f} s old)" if fc.shield else "off")
         try:
             for t in node.run(POLL_S):
                 fc.step(t)

@@ -8,6 +8,7 @@ with run_coroutine_threadsafe and never blocks on it.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
 import threading
@@ -15,8 +16,11 @@ from typing import Any
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action.action import ActionAsync
+from mavsdk.asyncio.plugins.mavlink_direct.mavlink_direct import MavlinkDirectAsync, MavlinkMessage
 from mavsdk.asyncio.plugins.offboard.offboard import OffboardAsync, VelocityBodyYawspeed
 from mavsdk.asyncio.plugins.telemetry.telemetry import FlightMode, TelemetryAsync
+
+from aion_msgs import ObstacleDistance
 
 log = logging.getLogger("aion.flight.mavsdk")
 
@@ -30,6 +34,7 @@ class MavsdkLink:
         self._have_setpoint = False
         self.pose_ned: tuple[float, float, float, float] | None = None
         """As PymavlinkLink.pose_ned: north, east, down (m), yaw (rad, clockwise from north)."""
+        self.velocity_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.pose_count = 0
         self._yaw_rad: float | None = None
         self._busy: set[str] = set()
@@ -63,6 +68,7 @@ class MavsdkLink:
         self.action = ActionAsync(system)
         self.offb = OffboardAsync(system)
         self.telemetry = TelemetryAsync(system)
+        self.direct = MavlinkDirectAsync(system)
         self.connected = True
         log.info("MAVSDK found an autopilot on %s", self.url)
         self._tasks = [asyncio.ensure_future(w()) for w in (self._watch_armed, self._watch_mode, self._watch_yaw, self._watch_position)]
@@ -82,8 +88,9 @@ class MavsdkLink:
     async def _watch_position(self) -> None:
         async for pv in self.telemetry.subscribe_position_velocity_ned():
             if self._yaw_rad is not None:
-                p = pv.position
+                p, v = pv.position, pv.velocity
                 self.pose_ned = (p.north_m, p.east_m, p.down_m, self._yaw_rad)
+                self.velocity_ned = (v.north_m_s, v.east_m_s, v.down_m_s)
                 self.pose_count += 1
 
     def poll(self) -> None:
@@ -95,6 +102,17 @@ class MavsdkLink:
         sp = VelocityBodyYawspeed(forward_m_s, -left_m_s, -up_m_s, -math.degrees(yaw_rate_rad_s))
         self._have_setpoint = True
         self._submit(self.offb.set_velocity_body(sp))
+
+    def send_obstacle_distance(self, scan: ObstacleDistance) -> None:
+        """OBSTACLE_DISTANCE through MAVSDK's MavlinkDirect plugin (MAVSDK has no typed sender for it)."""
+        if not self.connected:
+            return
+        fields = {"time_usec": scan.frame_stamp_ns // 1000, "sensor_type": 4, "distances": [int(d) for d in scan.distances_cm], "increment": 0,
+                  "min_distance": scan.min_distance_cm, "max_distance": scan.max_distance_cm, "increment_f": scan.increment_deg,
+                  "angle_offset": scan.angle_offset_deg, "frame": 12}  # MAV_DISTANCE_SENSOR_UNKNOWN, MAV_FRAME_BODY_FRD
+        msg = MavlinkMessage(message_name="OBSTACLE_DISTANCE", system_id=0, component_id=0, target_system_id=1, target_component_id=1,
+                             fields_json=json.dumps(fields))
+        self._submit(self.direct.send_message(msg), "obstacle_distance")
 
     def arm(self) -> None:
         if self.connected:

@@ -4,7 +4,8 @@
 
 Hops, joined by the frame's sequence number: capture -> features published,
 capture -> action published, capture -> first setpoint of that action on the
-MAVLink wire (end to end). Writes JSON (percentiles) and CSV (samples).
+MAVLink wire (end to end). Writes JSON (percentiles) and CSV (samples), with
+flight control's shield interventions by kind (from its Health).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.files import write_text
-from aion_msgs import Action, Features, VelocitySetpoint
+from aion_msgs import Action, Features, Health, VelocitySetpoint
 from aion_msgs import keys as K
 
 from .common import Node, ServiceConfig, run_main
@@ -46,8 +47,23 @@ class LatencyMonitor:
         self.features = self.node.subscribe(K.features(ns), Features, latest=False)
         self.action_in = self.node.subscribe(K.actions(ns), Action, latest=False)
         self.setpoints = self.node.subscribe(K.setpoints(ns), VelocitySetpoint, latest=False)
+        self.flight_health = self.node.subscribe(K.health("flight_control", "*", ns), Health, latest=False)
+        self.flight_counters: dict[str, dict[str, int]] = {}
+        """Per flight-control instance, the counters of its latest Health."""
+
+    def shield(self) -> dict[str, int]:
+        """Interventions by kind (services.shield.KINDS, one per kind per action) and limited setpoints, over every
+        flight-control instance heard."""
+        out: dict[str, int] = {}
+        for counters in self.flight_counters.values():
+            for k, v in counters.items():
+                if k.startswith("shield_"):
+                    out[k.removeprefix("shield_")] = out.get(k.removeprefix("shield_"), 0) + v
+        return out
 
     def poll(self) -> None:
+        for h in self.flight_health.poll():
+            self.flight_counters[h.instance] = dict(h.counters)
         for f in self.features.poll():
             self.samples["frame_to_features"].append((f.frame_seq, (f.header.stamp_ns - f.frame_stamp_ns) / 1e6))
         for a in self.action_in.poll():
@@ -67,6 +83,7 @@ class LatencyMonitor:
     def summary(self) -> dict[str, dict[str, float]]:
         out = {h: percentiles([v for _, v in self.samples[h]]) for h in HOPS}
         out["drops"] = {k: float(v) for k, v in self.node.counters.items() if "drop" in k or "superseded" in k}
+        out["shield"] = {k: float(v) for k, v in self.shield().items()}
         return out
 
     def write(self, out_dir: Path, stem: str = "latency") -> tuple[Path, Path]:

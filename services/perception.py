@@ -19,11 +19,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.features import DepthGeometry
+from agents.features import (
+    OBSTACLE_INCREMENT_DEG,
+    OBSTACLE_MAX_CM,
+    OBSTACLE_MIN_CM,
+    DepthGeometry,
+    ObstacleScan,
+)
 from agents.memory import LAYERS, MAP_CELLS, EgoMap
 from agents.perception import BACKENDS, DetectorNoise, FeatureExtractor, make_backend
 from agents.text import TextEncoder
-from aion_msgs import Features, Odometry, RgbdFrame
+from aion_msgs import Features, ObstacleDistance, Odometry, RgbdFrame
 from aion_msgs import keys as K
 from sim import catalog
 from sim.drone import ACTION_HOLD_S
@@ -109,6 +115,7 @@ class PerceptionService:
         self.encoder = TextEncoder()
         self.frames = node.subscribe(K.frames(cfg.ns), RgbdFrame, latest=True)
         self.extractor: FeatureExtractor | None = None
+        self.scan: ObstacleScan | None = None
         self._geo_key: tuple | None = None
         self.episode_id = -1
         self._lut: np.ndarray | None = None
@@ -130,6 +137,7 @@ class PerceptionService:
                 kwargs["noise"] = DetectorNoise(self.cfg.miss_rate, self.cfg.box_jitter, self.cfg.false_positive_rate)
             self.extractor = FeatureExtractor(geo, make_backend(self.cfg.backend, **kwargs), self.encoder, self.cfg.rgb_size, objects=True)
             self._map = OdometryMap(geo, self.cfg.map_every_s) if self.cfg.memory else None
+            self.scan = ObstacleScan(geo)
             self._geo_key = key
             self.episode_id = self._map_episode = -1
         return self.extractor
@@ -142,6 +150,7 @@ class PerceptionService:
             return None
         if frame is not None:
             self.node.tick("frames_in")
+            self.node.publish(K.obstacles(self.cfg.ns), self.obstacles(frame))  # at once: flight control's shield waits on it
             if self._waiting is not None:
                 self.node.counters["frames_unplaced"] += 1  # a newer frame came before odometry for this one
             self._waiting, self._waiting_since_ns = frame, self.node.now_ns()
@@ -155,6 +164,13 @@ class PerceptionService:
                 return None
         frame, self._waiting = self._waiting, None
         return self.handle(frame, odom)
+
+    def obstacles(self, frame: RgbdFrame) -> ObstacleDistance:
+        """The frame's depth as OBSTACLE_DISTANCE sectors (agents.features.ObstacleScan)."""
+        self._extractor_for(frame)
+        assert self.scan is not None
+        return ObstacleDistance(self.node.header("obstacles"), frame.episode_id, frame.header.seq, frame.header.stamp_ns,
+                                self.scan(frame.depth_m, frame.altitude_m), OBSTACLE_INCREMENT_DEG, 0.0, OBSTACLE_MIN_CM, OBSTACLE_MAX_CM)
 
     def _odometry_for(self, stamp_ns: int) -> Odometry | None:
         """The first odometry received at or after the capture: never one from before an episode's start teleport."""

@@ -8,7 +8,8 @@ then goal-reaches. ``--impl aion`` flies AION-e then AION-g from their
 checkpoints; ``--impl mjo`` (or basemodel, sceneprior, ssnet) puts that
 Table 2 baseline in the goal-reaching seat (checkpoints/<impl>.pt) behind
 AION-e; ``--impl scripted`` is the hand-written pilot of agents.scripted (no
-learning). Each action carries the sequence number and capture stamp of the
+learning); ``--impl reckless`` never looks (always Forward, or seeded random moves with
+``--reckless-mode random``), to test flight control's shield. Each action carries the sequence number and capture stamp of the
 frame it answers. Decisions are paced by the inference rate and by the action
 hold: the next one answers the first frame captured a hold (0.5 s) after the
 last decided frame, so each action is flown whole and judged from a fresh view.
@@ -29,7 +30,7 @@ from agents.baselines import ARCHS
 from agents.dual import SWITCH_AFTER_DETECTIONS, SWITCH_WINDOW_DECISIONS, DualPolicy
 from agents.memory import reads_map
 from agents.paths import CHECKPOINTS, display_path
-from agents.scripted import ScriptedPolicy
+from agents.scripted import RECKLESS_MODES, RecklessPolicy, ScriptedPolicy
 from agents.text import TextEncoder
 from aion_msgs import Action, EpisodeResult, Features
 from aion_msgs import keys as K
@@ -38,7 +39,9 @@ from sim.drone import ACTION_HOLD_S
 from .common import FRAME_JITTER_NS, Node, ServiceConfig, Succession, run_main
 
 log = logging.getLogger("aion.policy")
-IMPLS = ("scripted", "aion", *ARCHS)
+IMPLS = ("scripted", "aion", *ARCHS, "reckless")
+HAND_WRITTEN = ("scripted", "reckless")
+"""The impls that fly without checkpoints."""
 AION_G_STACK = str(CHECKPOINTS / "aion-g-seat.pt")
 """The stack flies the dynamic mode and hands the goal seat a target first seen 2-8 m away, so its AION-g is
 checkpoints/aion-g-dynamic.pt (A3C in the dynamic mode from checkpoints/aion-g.pt, Table 2's) taught that task by
@@ -68,7 +71,12 @@ def default_g_checkpoint(impl: str) -> str:
 class PolicyConfig(ServiceConfig):
     impl: str = "scripted"
     """scripted: the hand-written pilot; aion: trained AION-e then AION-g from the checkpoints below;
-    basemodel, sceneprior, mjo, ssnet: that baseline (checkpoints/<impl>.pt) reaches the goal after AION-e."""
+    basemodel, sceneprior, mjo, ssnet: that baseline (checkpoints/<impl>.pt) reaches the goal after AION-e;
+    reckless: a pilot that never looks (agents.scripted.RecklessPolicy), to test flight control's shield."""
+    reckless_mode: str = "forward"
+    """--impl reckless: forward (always Forward) or random (seeded random moves and turns, never Done)."""
+    reckless_seed: int = 0
+    """--impl reckless --reckless-mode random: the seed; episode k draws from (seed, k)."""
     g_checkpoint: str = ""
     """Goal-reaching checkpoint (default checkpoints/aion-g-seat.pt for aion, checkpoints/<impl>.pt for a baseline)."""
     e_checkpoint: str = E_CHECKPOINT
@@ -108,16 +116,23 @@ class PolicyConfig(ServiceConfig):
             raise ValueError(f"guard_m={self.guard_m} must be >= 0 (0 = off)")
         if self.action_hold_s < 0:
             raise ValueError(f"action_hold_s={self.action_hold_s} must be >= 0")
-        if not self.g_checkpoint and self.impl != "scripted":
+        if self.reckless_mode not in RECKLESS_MODES:
+            raise ValueError(f"reckless_mode {self.reckless_mode!r} unknown; valid: {list(RECKLESS_MODES)}")
+        if self.reckless_seed < 0:
+            raise ValueError(f"reckless_seed={self.reckless_seed} must be >= 0")
+        if not self.g_checkpoint and self.impl not in HAND_WRITTEN:
             self.g_checkpoint = default_g_checkpoint(self.impl)
-        if self.impl != "scripted" and not Path(self.g_checkpoint).is_file():
+        if self.impl not in HAND_WRITTEN and not Path(self.g_checkpoint).is_file():
             raise ValueError(f"g_checkpoint={self.g_checkpoint!r}: no such file (the goal seat's weights for --impl {self.impl})")
         if self.e_checkpoint and not Path(self.e_checkpoint).is_file() and self.e_checkpoint != E_CHECKPOINT:
             raise ValueError(f"e_checkpoint={self.e_checkpoint!r}: no such file ('' seats the scripted explorer)")
 
 
 def make_policy(impl: str, g_checkpoint: str = "", e_checkpoint: str = "", done_gate: bool = False,
-                switch_window: int = SWITCH_WINDOW_DECISIONS, range_stop_m: float = 0.0, guard_m: float = 0.0) -> DualPolicy:
+                switch_window: int = SWITCH_WINDOW_DECISIONS, range_stop_m: float = 0.0, guard_m: float = 0.0,
+                reckless_mode: str = "forward", reckless_seed: int = 0) -> DualPolicy:
+    if impl == "reckless":
+        return DualPolicy(RecklessPolicy(reckless_mode, reckless_seed), RecklessPolicy(reckless_mode, reckless_seed), switch_window=switch_window)
     if impl == "scripted":
         return DualPolicy(ScriptedPolicy(allow_done=False), ScriptedPolicy(allow_done=True), switch_window=switch_window)
     from agents.aion_policy import AionPolicy
@@ -149,7 +164,7 @@ class PolicyService:
         self.cfg = cfg
         self.node = node
         self.policy = make_policy(cfg.impl, cfg.g_checkpoint, cfg.e_checkpoint, cfg.done_gate, cfg.switch_window, cfg.range_stop_m,
-                                  cfg.guard_m)
+                                  cfg.guard_m, cfg.reckless_mode, cfg.reckless_seed)
         self.features = node.subscribe(K.features(cfg.ns), Features, latest=True)
         self.episode_id = -1
         self.last_seq = -1

@@ -1,6 +1,7 @@
 """Start the four services, fly a few dual-policy episodes, print the metrics, stop everything.
 
     python -m services.run_stack [--episodes 3] [--scene Beechwood] [--max-steps 150] [--map-explorer] [--guard]
+                                 [--impl reckless [--reckless-mode random]] [--shield on|off]
 
 Episodes run in a held-out house with unseen targets (18/4 split) in the
 dynamic mode, through real Zenoh sessions between real processes and real
@@ -10,6 +11,8 @@ Ctrl-C, SIGTERM and SIGHUP stop every service and keep what was flown (exit
 130); a service that dies or goes silent is reported by name with the end of
 its log, and the run exits 3, unless ``--restart on-failure`` started it again
 and the new instance went live (the episode flies on; its line names the restart).
+Flight control's shield is on by default (``--shield off``: the paper's setup); the
+summary counts its interventions by kind and the collisions.
 """
 
 from __future__ import annotations
@@ -32,12 +35,14 @@ from agents.cli import float_in, int_in
 from agents.files import write_text
 from agents.parallel import raise_interrupt
 from agents.paths import display_path
+from agents.scripted import RECKLESS_MODES
 from sim import catalog, houses
 from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
 
 from .monitor import LatencyMonitor
-from .policy import AION_G_STACK, E_MAP_CHECKPOINT, default_g_checkpoint, resolve_impl
+from .policy import AION_G_STACK, E_MAP_CHECKPOINT, HAND_WRITTEN, default_g_checkpoint, resolve_impl
+from .shield import KINDS
 from .stack import ServiceDied, Stack, StackSpec, add_stack_args, spec_args
 
 ZENOH_PORT, MAVLINK_PORT = 17447, 14640
@@ -62,8 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
     ap.add_argument("--inference-hz", type=float_in(0.0, 100.0, "Hz"), default=2.7, help="policy rate cap; decisions are also at least one 0.5 s action hold apart (default %(default)s)")
     ap.add_argument("--flight-backend", default="pymavlink", choices=["pymavlink", "mavsdk"], help="MAVLink library of flight control")
-    ap.add_argument("--impl", default="auto", choices=["auto", "aion", "scripted", *ARCHS],
+    ap.add_argument("--impl", default="auto", choices=["auto", "aion", "scripted", *ARCHS, "reckless"],
                     help="policies: aion (shipped checkpoints), scripted, a baseline (checkpoints/<name>.pt reaches the goal after AION-e), "
+                         "reckless (never looks: always Forward, or random with --reckless-mode random; to test the shield), "
                          f"or auto = aion, which fails naming the file when {display_path(AION_G_STACK)} is missing (default %(default)s)")
     ap.add_argument("--map-explorer", action="store_true",
                     help=f"seat the explorer that reads f_map ({display_path(E_MAP_CHECKPOINT)}, not in the paper); perception builds the map "
@@ -71,6 +77,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--guard", action="store_true",
                     help=f"forward guard on both trained seats: Forward masked while f_dist shows a return in the body's corridor "
                          f"within {GUARD_AHEAD_M:.2f} m, a Forward's stopping distance (policy --guard-m; not in the paper)")
+    ap.add_argument("--reckless-mode", default="forward", choices=list(RECKLESS_MODES), help="with --impl reckless: always Forward, or "
+                    "seeded random moves and turns (default %(default)s)")
+    ap.add_argument("--shield", default="on", choices=["on", "off"],
+                    help="flight control's shield (services.shield): setpoints limited so the drone can stop short of what the depth "
+                         "camera saw and stays in the scene's geofence; off = the paper's setup (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/stack"), help="logs, latency JSON/CSV and results (default %(default)s)")
     ap.add_argument("--ns", default="aion", help="Zenoh key namespace (default %(default)s)")
     add_stack_args(ap, ZENOH_PORT, MAVLINK_PORT)
@@ -84,14 +95,15 @@ def main(argv: list[str] | None = None) -> int:
         impl = resolve_impl(args.impl)
     except ValueError as e:
         ap.error(str(e))
-    if (args.map_explorer or args.guard) and impl == "scripted":
+    if (args.map_explorer or args.guard) and impl in HAND_WRITTEN:
         ap.error("--map-explorer and --guard act on trained seats: use them with --impl aion or a baseline")
     explorer = ["--e-checkpoint", E_MAP_CHECKPOINT] if args.map_explorer else []
     explorer += ["--guard-m", str(GUARD_AHEAD_M)] if args.guard else []
     spec = StackSpec(
         ns=args.ns,
         **spec_args(ap, args),
-        extra={"policy": ["--inference-hz", str(args.inference_hz), "--impl", impl, *explorer], "flight_control": ["--backend", args.flight_backend],
+        extra={"policy": ["--inference-hz", str(args.inference_hz), "--impl", impl, *explorer, "--reckless-mode", args.reckless_mode, "--reckless-seed", str(args.seed)],
+               "flight_control": ["--backend", args.flight_backend, "--shield", args.shield],
                "perception": ["--memory"] if args.map_explorer else []},
         log_dir=args.out / "logs",
     )
@@ -105,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     lat: dict = {}
     rate, ending, died = 0.0, "done", None
     restarts: list[dict] = []
+    vehicle: dict[str, int] = {}
     written: list[Path] = []
     t0 = time.monotonic()
     previous = {sig: signal.signal(sig, raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}  # stop as Ctrl-C does
@@ -122,8 +135,12 @@ def main(argv: list[str] | None = None) -> int:
                 ending, died, ep_time = "service died", e, 0.0
                 print(f"\n{e} during an episode, at {e.when}; the last lines of its log:\n{e.log_tail}", flush=True)
             restarts = stack.restarts
-            mon.poll()
+            settle_until = time.monotonic() + 1.2  # flight control's next 1 Hz Health carries the last episode's interventions
+            while time.monotonic() < settle_until:
+                mon.poll()
+                time.sleep(0.05)
             lat = mon.summary()
+            vehicle = {k.removeprefix("vehicle_"): v for k, v in stack.sim_counters().items() if k.startswith("vehicle_")}
             rate = mon.actions / ep_time if ep_time > 0 else 0.0
             written += mon.write(args.out)
     except KeyboardInterrupt:  # during start-up or shut-down
@@ -139,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     write_text(args.out / "summary.json", json.dumps({"episodes": len(rows), "asked": len(episodes), "ending": ending,
                                                        **({"died": died.name, "exit_code": died.returncode, "why": str(died), "at": died.when} if died else {}),
                                                        "restarts": [{k: r[k] for k in ("service", "why", "as")} for r in restarts],
+                                                       "shield": args.shield, "interventions": {k: int(v) for k, v in lat.get("shield", {}).items()},
+                                                       "vehicle": vehicle,
                                                        **summarize([_record(r) for r in rows])}, indent=2))
     print("  wrote " + ", ".join(map(str, [journal, args.out / "summary.json", args.out / "episodes.json", *written])))
     if ending == "interrupted":
@@ -191,16 +210,26 @@ def report(rows: list[dict], lat: dict, rate: float, impl: str, args: argparse.N
     s = summarize([_record(r) for r in rows])
     goal = f"{'AION-g' if impl == 'aion' else LABELS.get(impl, impl)} from {display_path(default_g_checkpoint(impl))}"
     seat = f"AION-e with f_map from {display_path(E_MAP_CHECKPOINT)}" if args.map_explorer else "AION-e from checkpoints/aion-e.pt, else the scripted explorer"
-    who = "scripted pilot (no learned policy)" if impl == "scripted" else f"{goal} ({seat}){', forward guard' if args.guard else ''}"
+    who = {"scripted": "scripted pilot (no learned policy)", "reckless": f"reckless pilot ({args.reckless_mode}; never looks)"}.get(
+        impl, f"{goal} ({seat}){', forward guard' if args.guard else ''}")
     flown = f"{len(rows)} episodes" + ("" if ending == "done" else f" ({ending})")
     print(f"\n{flown} in {args.scene} (held-out), unseen targets, dual policy: {who}")
     print(f"  SR {s['sr']:.1f} %  SPL {s['spl']:.1f} %  CR {s['cr']:.1f} %  FCR {s.get('fcr', float('nan')):.1f} %")
+    print(f"  collisions {sum(r['collisions'] for r in rows)} in {len(rows)} episode(s); {shield_line(args.shield, lat.get('shield', {}))}")
     print(f"  decision rate {rate:.2f} Hz (cap {args.inference_hz} Hz, and one decision per 0.5 s action hold)")
     for hop in ("frame_to_features", "frame_to_action", "frame_to_setpoint"):
         if hop in lat:
             h = lat[hop]
             print(f"  latency {hop:18s} p50 {h['p50']:7.1f}  p90 {h['p90']:7.1f}  p99 {h['p99']:7.1f}  max {h['max']:7.1f} ms  (n={h['n']})")
     print(f"  {CR_DEFINITION}\n  {SPL_DEFINITION}\n  {FCR_DEFINITION}")
+
+
+def shield_line(mode: str, counts: dict[str, float]) -> str:
+    """The shield's interventions as one line (services.shield.KINDS, counted once per kind per action)."""
+    if mode == "off":
+        return "shield off (the paper's setup)"
+    kinds = ", ".join(f"{k.replace('_', ' ')} {int(counts.get(k, 0))}" for k in KINDS)
+    return f"shield on: interventions {kinds}; {int(counts.get('setpoints_limited', 0))} setpoints limited"
 
 
 def _reset(stack: Stack, scene: str, target: str, seed: int, max_steps: int):  # noqa: ANN202

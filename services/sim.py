@@ -24,6 +24,7 @@ from aion_msgs import (
     ClockAck,
     EpisodeCommand,
     EpisodeResult,
+    Geofence,
     MessageError,
     Pose,
     RgbdFrame,
@@ -35,7 +36,7 @@ from sim import catalog
 from sim.drone import ACTION_HOLD_S, DynamicMotion
 from sim.envs import check_scene_id, judge_done, load_scene
 from sim.metrics import CoverageMap
-from sim.navgrid import NavGrid
+from sim.navgrid import CEILING_MARGIN_M, MIN_ALT_M, NavGrid
 from sim.world import CameraConfig, World
 
 from .common import DEFAULT_ENDPOINT, Node, ServiceConfig, run_main
@@ -44,6 +45,8 @@ from .vehicle import Px4Vehicle, parse_target
 log = logging.getLogger("aion.sim")
 EPISODE_ALIGN_S = 10.0
 COVERAGE_DEFER_S = 0.03  # a frame's coverage is applied this long after it is published
+GEOFENCE_EVERY_S = 1.0
+"""The scene's geofence is published at each episode's start and this often after, for a flight control that joins late."""
 
 
 @dataclass
@@ -132,6 +135,7 @@ class SimService:
         self.queries = node.session.declare_queryable(K.episode_control(ns), zenoh.handlers.FifoChannel(64))
         self.setpoints = node.subscribe(K.setpoints(ns), VelocitySetpoint, latest=False)
         self._last_frame_t = -math.inf
+        self._last_fence_t = -math.inf
 
     def _load(self, scene_id: str) -> None:
         if hasattr(self, "world"):
@@ -196,11 +200,22 @@ class SimService:
         ep.t0_s = self.t_s
         self.episode = ep
         self._last_frame_t = -math.inf
+        self._publish_geofence(ep)
         log.info("episode %d: %s target %s seed %d", ep.id, cmd.scene_id, cmd.target_class, cmd.seed)
         return EpisodeCommand(
             header=self.node.header("episode"), command="reset", scene_id=cmd.scene_id, target_class=cmd.target_class,
             seed=cmd.seed, max_steps=cmd.max_steps, motion_mode=cmd.motion_mode, episode_id=ep.id,
         )
+
+    def geofence(self, ep: Episode) -> Geofence:
+        """The scene's floor-plan bounding box and the altitude band the navigation grid spans (MIN_ALT_M up to
+        CEILING_MARGIN_M under the ceiling), in the vehicle's LOCAL_NED (north = x, east = -y)."""
+        x0, y0, x1, y1 = self.world.spec.bounds_xy
+        return Geofence(self.node.header("geofence"), ep.id, x0, x1, -y1, -y0, MIN_ALT_M, self.world.spec.ceiling_m - CEILING_MARGIN_M)
+
+    def _publish_geofence(self, ep: Episode) -> None:
+        self.node.publish(K.geofence(self.cfg.ns), self.geofence(ep))
+        self._last_fence_t = self.t_s
 
     def _judge(self) -> bool:
         ep = self.episode
@@ -246,6 +261,8 @@ class SimService:
         if ep.elapsed_s(self.t_s) >= ep.cmd.max_steps * ep.hold_s:
             self._finish(success=False, reason="timeout")
             return
+        if self.t_s - self._last_fence_t >= GEOFENCE_EVERY_S:
+            self._publish_geofence(ep)
         since_frame_s = self.t_s - self._last_frame_t
         frame_due = since_frame_s >= 1.0 / self.cfg.frame_hz - 1e-9
         if frame_due or since_frame_s >= COVERAGE_DEFER_S:  # at the latest before the next view replaces it
@@ -283,6 +300,7 @@ def _count(node: Node, svc: SimService) -> None:
     node.counters["vehicle_setpoints"] = svc.vehicle.stats.setpoints
     node.counters["vehicle_failsafes"] = svc.vehicle.stats.failsafes
     node.counters["vehicle_stream_overlaps"] = svc.vehicle.stats.stream_overlaps
+    node.counters["vehicle_obstacle_distances"] = svc.vehicle.stats.obstacle_distances
     node.counters["vehicle_armed"] = int(svc.vehicle.armed)
     node.counters["vehicle_offboard"] = int(svc.vehicle.offboard)
 

@@ -71,13 +71,13 @@ def fly_episodes(st: Stack, episodes: list[tuple[str, str, int]], max_steps: int
 
 
 def run_point(delay_ms: float, jitter_ms: float, hz: float, episodes: list[tuple[str, str, int]], max_steps: int, out: Path, bar: tqdm,
-              impl: str = "scripted", ports: dict | None = None) -> dict:
+              impl: str = "scripted", ports: dict | None = None, shield: str = "off") -> dict:
     spec = StackSpec(
         **(ports or {}),
         clock="sim",
         log_dir=out / "logs" / f"d{int(delay_ms)}_hz{hz:g}",
         extra={"policy": ["--impl", impl, "--inference-hz", str(hz), "--inject-delay-ms", str(delay_ms), "--inject-jitter-ms", str(jitter_ms),
-                          "--inject-seed", "0"]},
+                          "--inject-seed", "0"], "flight_control": ["--shield", shield]},
     )
     t0 = time.monotonic()
     with Stack(spec) as st:
@@ -136,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
     ap.add_argument("--impl", default="auto", choices=["auto", *IMPLS],
                     help=f"policy service --impl; auto = aion, which fails naming the file when {display_path(AION_G_STACK)} is missing (default %(default)s)")
+    ap.add_argument("--shield", default="off", choices=["on", "off"],
+                    help="flight control's shield (services.shield); off, the paper's setup, by default so points compare with it")
     ap.add_argument("--out", type=Path, default=Path("runs/sweep"), help="output folder (default %(default)s)")
     add_stack_args(ap)
     args = ap.parse_args(argv)
@@ -149,14 +151,14 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         ap.error(str(e))
     who = "scripted pilot, no learning" if impl == "scripted" else f"AION-e + {'AION-g' if impl == 'aion' else impl}"
-    print(f"sweep: policy {who}; each point's stack on {StackSpec(**ports).describe()}")
+    print(f"sweep: policy {who}, shield {args.shield}; each point's stack on {StackSpec(**ports).describe()}")
     rows = []
     t0 = time.monotonic()
     try:
         with tqdm(total=len(delays) * len(rates) * len(episodes), desc="sweep", unit="ep") as bar:
             for hz in rates:
                 for d in delays:
-                    rows.append(run_point(d, args.jitter_ms, hz, episodes, args.max_steps, args.out, bar, impl, ports))
+                    rows.append(run_point(d, args.jitter_ms, hz, episodes, args.max_steps, args.out, bar, impl, ports, args.shield))
     except ServiceDied as e:
         return exit_died(e)
     keys = [k for k in rows[0] if not k.startswith("_")]

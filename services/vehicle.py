@@ -84,6 +84,9 @@ class VehicleStats:
     failsafes: int = 0
     rejected_offboard: int = 0
     stream_overlaps: int = 0
+    obstacle_distances: int = 0
+    """OBSTACLE_DISTANCE messages received: a companion's depth view. PX4 feeds them to collision prevention, which
+    acts in Position mode only (src/lib/collision_prevention), so in OFFBOARD they change nothing; kept for the count."""
 
 
 def parse_target(target: str) -> list[tuple[str, int]]:
@@ -174,11 +177,12 @@ class Px4Vehicle:
         self.setpoint = Setpoint()
 
     def rebase(self, t_s: float) -> None:
-        """The sim clock jumped forward (lockstep episode alignment): carry the stream over."""
+        """The sim clock jumped forward (lockstep episode alignment): carry the setpoint stream over, and restart
+        telemetry and heartbeat on the new time, so their phase (which pose flight control's shield reads at an
+        action) does not depend on when the reset arrived."""
         shift = t_s - self.t_s
         self._last_sp += shift
-        self._last_hb += shift
-        self._last_tel += shift
+        self._last_hb = self._last_tel = -math.inf  # due at once: ``t - (t - period)`` may round below the period
         self._last_sp_link = {i: t + shift for i, t in self._last_sp_link.items()}
         self.t_s = t_s
 
@@ -192,6 +196,8 @@ class Px4Vehicle:
             self._on_command(msg)
         elif kind == "SET_MODE":
             self._set_mode(msg.custom_mode >> 16 & 0xFF, msg.custom_mode >> 24 & 0xFF)
+        elif kind == "OBSTACLE_DISTANCE":
+            self.stats.obstacle_distances += 1
 
     def _on_setpoint(self, msg, link: int = 0) -> None:  # noqa: ANN001
         """Take position and/or velocity with yaw or yaw rate, as mavlink_receiver.cpp does (the type_mask's ignore bits);

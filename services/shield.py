@@ -1,0 +1,220 @@
+"""Flight control's safety shield: every setpoint is limited so the drone can stop short of what the depth camera
+saw, stays inside the geofence, and is never malformed, whatever the policy asks.
+
+PX4's own collision prevention (CP_DIST, src/lib/collision_prevention/CollisionPrevention.cpp) acts in Position
+mode only, never in Offboard, so an offboard policy is protected here, between it and MAVLink, or not at all.
+As PX4 does there, it keeps a body-frame obstacle map from OBSTACLE_DISTANCE sectors, treats data older than
+a timeout as none, and refuses motion toward space it has no data for (CP_GO_NO_DATA = 0). Unlike PX4, which
+slows by ``MPC_XY_P * distance`` and adds ``v * (CP_DELAY + data age)``, it moves the scan by the vehicle's own
+odometry since the capture and asks the vehicle's velocity-tracking model (sim.clearance) where the body can
+go if the setpoint is held for a whole action hold and then dropped: the largest fraction of the commanded
+velocity whose sweep keeps ``margin_m`` from every obstacle point and stays inside the fence is flown.
+
+The camera sees 90 degrees ahead at the body's height; above and below the body it sees nothing, so climb and
+descent are held inside the geofence's altitude band (the scene's floor and ceiling margins) instead.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from aion_msgs import OBSTACLE_UNKNOWN_CM, Geofence, ObstacleDistance
+from sim.clearance import BODY_CLEARANCE_M, stop_distance_m, sweep_distance_m
+from sim.drone import ACTION_HOLD_S, FORWARD_M_S, TAU_XY_S, TAU_Z_S, VERTICAL_M_S, YAW_RATE_RAD_S
+
+log = logging.getLogger("aion.shield")
+
+KINDS = ("clamped", "stopped", "fenced", "stale", "bad_input")
+"""Interventions, most severe last: a slower setpoint, none of the commanded motion, held by the geofence,
+no fresh obstacle data, a malformed input."""
+LIMITS = (FORWARD_M_S, FORWARD_M_S, VERTICAL_M_S, YAW_RATE_RAD_S)
+"""The largest |forward|, |left|, |up| (m/s) and |yaw rate| (rad/s) an action asks for (sim.drone, paper Sec. V)."""
+SEARCH_STEPS = 8
+"""Bisection steps on the fraction of the commanded horizontal velocity: 1/256 of it, 1.6 mm of a Forward's hold."""
+MIN_SPEED_M_S = 0.02
+"""A horizontal setpoint slower than this is none: the search's last steps only creep."""
+FLOOR_ALT_M = BODY_CLEARANCE_M
+"""Without a geofence, descent stops this far above the floor."""
+
+
+@dataclass
+class Pose:
+    """The vehicle's odometry as flight control received it (stack clock)."""
+
+    t_ns: int
+    north_m: float
+    east_m: float
+    down_m: float
+    yaw_rad: float
+    """Clockwise from north."""
+    velocity_ned_m_s: tuple[float, float, float]
+
+
+def valid_setpoint(ref: tuple[float, float, float, float]) -> bool:
+    """Finite and within what an action asks for (LIMITS)."""
+    return len(ref) == 4 and all(math.isfinite(v) and abs(v) <= lim * (1 + 1e-6) for v, lim in zip(ref, LIMITS, strict=True))
+
+
+def body_to_ned(forward_m_s: float, left_m_s: float, yaw_rad: float) -> np.ndarray:
+    """Body FLU (forward, left) -> (north, east) for a NED yaw (clockwise from north)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([forward_m_s * c + left_m_s * s, forward_m_s * s - left_m_s * c])
+
+
+def scan_points_ned(scan: ObstacleDistance, at: Pose) -> np.ndarray:
+    """The scan's obstacles as (north, east) points: each sector with a return, at its range, on its two edges
+    and its centre (5 deg apart at 3 m is 0.13 m, under the body's width), seen from the capture pose."""
+    d = scan.distances_cm.astype(np.float64)
+    hit = (d < scan.max_distance_cm + 1) & (d != OBSTACLE_UNKNOWN_CM)
+    idx = np.nonzero(hit)[0]
+    if not len(idx):
+        return np.zeros((0, 2))
+    centre = np.radians(scan.angle_offset_deg + idx * scan.increment_deg)
+    half = math.radians(scan.increment_deg) / 2
+    angles = np.concatenate([centre - half, centre, centre + half]) + at.yaw_rad
+    r = np.tile(d[idx] / 100.0, 3)
+    return np.stack([at.north_m + r * np.cos(angles), at.east_m + r * np.sin(angles)], axis=1)
+
+
+def seen(scan: ObstacleDistance, at: Pose, points_ned: np.ndarray) -> bool:
+    """Whether every point lies in a sector the scan has data for, seen from the capture pose."""
+    rel = points_ned - np.array([at.north_m, at.east_m])
+    bearing_deg = np.degrees(np.arctan2(rel[:, 1], rel[:, 0]) - at.yaw_rad) - scan.angle_offset_deg
+    idx = np.mod(np.rint(bearing_deg / scan.increment_deg).astype(np.int64), len(scan.distances_cm))
+    return bool(np.all(scan.distances_cm[idx] != OBSTACLE_UNKNOWN_CM))
+
+
+def largest_fraction(ok: Callable[[float], bool]) -> float:
+    """The largest fraction in [0, 1] of the commanded velocity that ``ok`` accepts (ok grows monotonically
+    safer as the fraction falls); 0 when even none of it is (the momentum alone is too much)."""
+    if ok(1.0):
+        return 1.0
+    if not ok(0.0):
+        return 0.0
+    lo, hi = 0.0, 1.0
+    for _ in range(SEARCH_STEPS):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return lo
+
+
+class Shield:
+    """Limits each setpoint (forward, left, up, yaw rate; body FLU, m/s and rad/s) and says which kind of
+    intervention, if any, it made."""
+
+    def __init__(self, margin_m: float = BODY_CLEARANCE_M, max_age_s: float = 0.5, hold_s: float = ACTION_HOLD_S,
+                 fence: Geofence | None = None) -> None:
+        self.margin_m, self.max_age_ns, self.hold_s = margin_m, int(max_age_s * 1e9), hold_s
+        self.configured_fence = fence
+        self.fence: Geofence | None = fence
+        self.scan: ObstacleDistance | None = None
+        self.poses: deque[Pose] = deque(maxlen=256)
+        self._logged: set[str] = set()
+
+    def on_scan(self, scan: ObstacleDistance) -> None:
+        if self.scan is None or scan.frame_stamp_ns >= self.scan.frame_stamp_ns:
+            self.scan = scan
+
+    def on_geofence(self, fence: Geofence) -> None:
+        """The scene's fence, unless one was configured."""
+        if self.configured_fence is None:
+            self.fence = fence
+
+    def on_pose(self, pose: Pose) -> None:
+        self.poses.append(pose)
+
+    def _pose_at(self, t_ns: int) -> Pose | None:
+        return min(self.poses, key=lambda p: abs(p.t_ns - t_ns), default=None)
+
+    def limit(self, ref: tuple[float, float, float, float], t_ns: int) -> tuple[tuple[float, float, float, float], str | None]:
+        """The setpoint to fly and the intervention made (None: flown as asked)."""
+        if not valid_setpoint(ref):
+            self._log_once("bad_input", f"setpoint {ref} is not finite or exceeds {LIMITS}: hovering")
+            return (0.0, 0.0, 0.0, 0.0), "bad_input"
+        fwd, left, up, yaw_rate = ref
+        now = self.poses[-1] if self.poses else None
+        if now is None:
+            return ((0.0, 0.0, 0.0, yaw_rate), "stale") if (fwd, left, up) != (0.0, 0.0, 0.0) else (ref, None)
+        if self._breached(now):
+            self._log_once("fenced", f"outside the geofence at north {now.north_m:.2f} east {now.east_m:.2f} altitude {-now.down_m:.2f} m: holding")
+            return (0.0, 0.0, 0.0, 0.0), "fenced"
+        up_ok, up_kind = self._vertical(up, now)
+        (fwd_ok, left_ok), xy_kind = self._horizontal(fwd, left, now, t_ns)
+        kinds = [k for k in (up_kind, xy_kind) if k]
+        kind = max(kinds, key=KINDS.index) if kinds else None
+        return (fwd_ok, left_ok, up_ok, yaw_rate), kind
+
+    def _breached(self, now: Pose) -> bool:
+        f = self.fence
+        return f is not None and not (f.north_min_m <= now.north_m <= f.north_max_m and f.east_min_m <= now.east_m <= f.east_max_m
+                                      and f.alt_min_m - 0.05 <= -now.down_m <= f.alt_max_m + 0.05)
+
+    def _vertical(self, up_m_s: float, now: Pose) -> tuple[float, str | None]:
+        """Climb or descent such that, held for the hold and then dropped, the body stays in the altitude band."""
+        if up_m_s == 0.0:
+            return 0.0, None
+        alt = -now.down_m
+        lo, hi = (self.fence.alt_min_m, self.fence.alt_max_m) if self.fence else (FLOOR_ALT_M, math.inf)
+        coast = -now.velocity_ned_m_s[2] * TAU_Z_S  # + up
+        room = (hi - alt - coast) if up_m_s > 0 else (alt - lo + coast)
+        allowed = max(0.0, room / self.hold_s)
+        if allowed >= abs(up_m_s):
+            return up_m_s, None
+        return math.copysign(allowed, up_m_s), "fenced"
+
+    def _horizontal(self, fwd: float, left: float, now: Pose, t_ns: int) -> tuple[tuple[float, float], str | None]:
+        if fwd == 0.0 and left == 0.0:
+            return (0.0, 0.0), None
+        scan = self.scan
+        at = self._pose_at(scan.frame_stamp_ns) if scan is not None else None
+        if scan is None or at is None or t_ns - scan.frame_stamp_ns > self.max_age_ns or abs(at.t_ns - scan.frame_stamp_ns) > self.max_age_ns:
+            return (0.0, 0.0), "stale"
+        v0 = np.array(now.velocity_ned_m_s[:2])
+        speed0 = float(np.linalg.norm(v0))
+        momentum = v0 / speed0 * stop_distance_m(speed0) if speed0 > 1e-6 else np.zeros(2)
+        v_cmd = body_to_ned(fwd, left, now.yaw_rad)
+        speed = float(np.linalg.norm(v_cmd))
+        reach = v_cmd * (self.hold_s + (stop_distance_m(speed) - speed * TAU_XY_S) / speed)
+        here = np.array([now.north_m, now.east_m])
+        obstacles = scan_points_ned(scan, at) - here
+        reachable = float(np.linalg.norm(momentum) + np.linalg.norm(reach)) + self.margin_m
+        obstacles = obstacles[np.linalg.norm(obstacles, axis=1) < reachable]  # no fraction of the command gets near the rest
+
+        def clear(fraction: float) -> bool:
+            command = reach * fraction
+            if len(obstacles) and float(sweep_distance_m(obstacles, momentum, command).min()) < self.margin_m:
+                return False
+            corners = here + np.array([momentum, command, momentum + command])
+            moved = np.linalg.norm(corners - here, axis=1) > 1e-3  # a zero momentum or command goes nowhere
+            return not moved.any() or seen(scan, at, corners[moved])
+
+        def fenced_in(fraction: float) -> bool:
+            command = reach * fraction
+            return self._inside_box(here + np.array([momentum, command, momentum + command]))
+
+        by_obstacles, by_fence = largest_fraction(clear), largest_fraction(fenced_in)
+        fraction = min(by_obstacles, by_fence)
+        if fraction * speed < MIN_SPEED_M_S:
+            fraction = 0.0
+        if fraction >= 1.0:
+            return (fwd, left), None
+        kind = "fenced" if by_fence <= by_obstacles else ("clamped" if fraction > 0 else "stopped")
+        return (fwd * fraction, left * fraction), kind
+
+    def _inside_box(self, points_ned: np.ndarray) -> bool:
+        f = self.fence
+        if f is None:
+            return True
+        n, e = points_ned[:, 0], points_ned[:, 1]
+        return bool(np.all((n >= f.north_min_m) & (n <= f.north_max_m) & (e >= f.east_min_m) & (e <= f.east_max_m)))
+
+    def _log_once(self, kind: str, text: str) -> None:
+        if kind not in self._logged:
+            self._logged.add(kind)
+            log.warning("shield: %s (further ones of this kind are only counted)", text)

@@ -1,0 +1,206 @@
+"""The stopping distance, the sector maths and flight control's shield against hand-worked cases, then through the stack."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.features import DepthGeometry, ObstacleScan, forward_blocked
+from aion_msgs import OBSTACLE_UNKNOWN_CM, Geofence, Header, ObstacleDistance
+from services.shield import Pose, Shield
+from sim.clearance import FORWARD_REACH_M, corridor_clearance_m, stop_distance_m, sweep_distance_m, travel_m
+from sim.drone import MAX_ACCEL_XY_M_S2, TAU_XY_S
+
+H = Header(0, 0, "test")
+
+
+def lag_travel(v_cmd: float, v0: float, hold_s: float, dt: float = 1 / 2400) -> float:
+    """The lag of sim.drone integrated step by step: v_cmd held, then zero until at rest."""
+    v, x, t = v0, 0.0, 0.0
+    while t < hold_s + 20 * TAU_XY_S:
+        target = v_cmd if t < hold_s else 0.0
+        dv = (target - v) * dt / TAU_XY_S
+        dv = max(-MAX_ACCEL_XY_M_S2 * dt, min(MAX_ACCEL_XY_M_S2 * dt, dv))
+        v += dv
+        x += v * dt
+        t += dt
+    return x
+
+
+def test_stopping_distance_by_hand():
+    assert stop_distance_m(0.8) == pytest.approx(0.8 * 0.67)
+    # above a * tau = 2.01 m/s the first part is flown at 3 m/s^2: (9 - 2.01^2) / 6 + 3 * 0.67^2
+    assert stop_distance_m(3.0) == pytest.approx((9 - 2.01 ** 2) / 6 + 3 * 0.67 ** 2)
+    assert travel_m(0.8, 0.8, 0.5) == pytest.approx(0.4 + 0.536)
+    assert FORWARD_REACH_M == pytest.approx(1.056)
+
+
+@pytest.mark.parametrize("v_cmd,v0", [(0.8, 0.0), (0.8, 0.8), (0.4, 0.8), (0.0, 0.8), (3.0, 0.0), (3.0, 3.0)])
+def test_travel_matches_the_integrated_lag(v_cmd, v0):
+    # the acceleration-limited cases are bounded from above (the shield must never under-estimate)
+    exact = lag_travel(v_cmd, v0, 0.5)
+    assert travel_m(v_cmd, v0, 0.5) == pytest.approx(exact, rel=0.01) if max(v_cmd, v0) < 2 else travel_m(v_cmd, v0, 0.5) >= exact * 0.99
+
+
+def test_corridor_and_the_forward_guard_agree():
+    assert corridor_clearance_m(np.array([1.0, 0.5]), np.array([0.1, 0.2])) == pytest.approx(1.0)  # 0.2 m aside is outside 0.15
+    assert corridor_clearance_m(np.array([0.5]), np.array([0.2])) == math.inf
+    wall = np.full(30, 1.0 / 3.0)  # a wall 1 m ahead in every sector (f_dist scaled by 3 m)
+    assert forward_blocked(wall, 0.15, 1.06) and not forward_blocked(wall, 0.15, 0.9)
+
+
+def test_sweep_distance_by_hand():
+    pts = np.array([[0.5, 0.5], [2.0, 0.0], [-1.0, 0.0], [0.5, 1.5]])
+    d = sweep_distance_m(pts, np.array([1.0, 0.0]), np.array([0.0, 1.0]))  # the unit square
+    assert d == pytest.approx([0.0, 1.0, 1.0, 0.5])
+    d = sweep_distance_m(np.array([[0.5, 0.3]]), np.zeros(2), np.array([0.0, 1.0]))  # no momentum: a segment
+    assert d == pytest.approx([0.5])
+
+
+def test_obstacle_scan_from_depth():
+    geo = DepthGeometry(128, 128, 64.0, 64.0, 63.5, 63.5, 0.0)
+    scan = ObstacleScan(geo)(np.full((128, 128), 2.0, np.float32), altitude_m=1.0)  # a wall 2 m ahead
+    assert scan[0] == 200 and scan[1] == 200 and scan[2] == 201  # 2 / cos(2.5 deg) = 2.0019 m
+    assert scan[9] == OBSTACLE_UNKNOWN_CM and scan[36] == OBSTACLE_UNKNOWN_CM  # 45 deg half-seen; behind unseen
+    floor = ObstacleScan(geo)(np.full((128, 128), 2.0, np.float32), altitude_m=0.2)
+    assert floor[0] == 200  # the slice keeps the wall at the body's height, not only the floor
+    pitched = ObstacleScan(DepthGeometry(128, 128, 64.0, 64.0, 63.5, 63.5, math.radians(30)))
+    assert pitched.known.sum() == 15  # at the body's height a 30 deg pitch narrows 90 deg to 81.8
+
+
+def scan_at(distance_cm: int, stamp_ns: int = 0) -> ObstacleDistance:
+    d = np.full(72, OBSTACLE_UNKNOWN_CM, np.uint16)
+    d[list(range(0, 9)) + list(range(64, 72))] = distance_cm
+    return ObstacleDistance(H, 1, 0, stamp_ns, d, 5.0, 0.0, 5, 1000)
+
+
+def shield_with(scan: ObstacleDistance | None, velocity=(0.0, 0.0, 0.0), yaw=0.0, down=-1.0, fence=None, t_ns=0) -> Shield:
+    s = Shield(fence=fence)
+    s.on_pose(Pose(t_ns, 0.0, 0.0, down, yaw, velocity))
+    if scan is not None:
+        s.on_scan(scan)
+    return s
+
+
+def test_shield_slows_to_stop_short_of_a_wall():
+    # wall 0.5 m ahead, at rest: the hold flies 0.4 * f m; keep 0.15 m from the nearest point (0.4995 m, 2.5 deg off)
+    ref, kind = shield_with(scan_at(50)).limit((0.8, 0.0, 0.0, 0.0), 0)
+    assert kind == "clamped" and ref[0] == pytest.approx(0.8 * (0.4995 - 0.15) / 0.4, abs=0.01)
+    assert shield_with(scan_at(300)).limit((0.8, 0.0, 0.0, 0.0), 0) == ((0.8, 0.0, 0.0, 0.0), None)
+    ref, kind = shield_with(scan_at(12)).limit((0.8, 0.0, 0.0, 0.1), 0)
+    assert kind == "stopped" and ref == (0.0, 0.0, 0.0, 0.1)  # turning stays allowed
+
+
+def test_shield_counts_momentum():
+    # 0.8 m/s already: coasting alone flies 0.536 m, so a wall at 0.6 m leaves no room for any forward command
+    ref, kind = shield_with(scan_at(60), velocity=(0.8, 0.0, 0.0)).limit((0.8, 0.0, 0.0, 0.0), 0)
+    assert kind == "stopped" and ref[0] == 0.0
+
+
+def test_shield_refuses_stale_and_unseen():
+    assert shield_with(scan_at(300, stamp_ns=0), t_ns=int(0.6e9)).limit((0.8, 0, 0, 0), int(0.6e9))[1] == "stale"
+    assert shield_with(None).limit((0.8, 0, 0, 0), 0) == ((0.0, 0.0, 0.0, 0.0), "stale")
+    # the drone turned 90 deg since the capture: its nose points where the camera never looked
+    s = Shield()
+    s.on_pose(Pose(0, 0.0, 0.0, -1.0, 0.0, (0.0, 0.0, 0.0)))
+    s.on_scan(scan_at(300))
+    s.on_pose(Pose(int(0.1e9), 0.0, 0.0, -1.0, math.pi / 2, (0.0, 0.0, 0.0)))
+    assert s.limit((0.8, 0, 0, 0), int(0.1e9)) == ((0.0, 0.0, 0.0, 0.0), "stopped")
+
+
+def test_geofence_box_and_band():
+    fence = Geofence(H, 1, -1.0, 0.3, -5.0, 5.0, 0.3, 2.1)
+    ref, kind = shield_with(scan_at(1001), fence=fence).limit((0.8, 0, 0, 0), 0)  # nothing seen; the fence 0.3 m ahead
+    assert kind == "fenced" and ref[0] == pytest.approx(0.8 * 0.3 / 0.4, abs=0.01)
+    assert shield_with(scan_at(1001), down=-2.0, fence=fence).limit((0, 0, 0.15, 0), 0) == ((0, 0, 0.15, 0), None)
+    ref, kind = shield_with(scan_at(1001), down=-2.05, fence=fence).limit((0, 0, 0.15, 0), 0)
+    assert kind == "fenced" and ref[2] == pytest.approx(0.05 / 0.5)
+    outside = Shield(fence=fence)
+    outside.on_pose(Pose(0, 3.0, 0.0, -1.0, 0.0, (0.0, 0.0, 0.0)))
+    assert outside.limit((0.8, 0, 0.15, 0.4), 0) == ((0.0, 0.0, 0.0, 0.0), "fenced")
+
+
+@pytest.mark.parametrize("ref", [(math.nan, 0, 0, 0), (0, 0, math.inf, 0), (5.0, 0, 0, 0), (0, 0, 0, -3.0)])
+def test_bad_setpoints_get_a_hover(ref):
+    assert shield_with(scan_at(300)).limit(ref, 0) == ((0.0, 0.0, 0.0, 0.0), "bad_input")
+
+
+# -- through the running stack ------------------------------------------------------------------------------------
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def run_stack(tmp_path, *args):
+    from services.common import free_port
+
+    out = subprocess.run([sys.executable, "-m", "services.run_stack", "--impl", "reckless", "--episodes", "1", "--out", str(tmp_path),
+                          "--ns", f"shield{os.getpid()}", "--zenoh-port", str(free_port()), "--mavlink-port", str(free_port()), *args],
+                         capture_output=True, text=True, timeout=400, cwd=ROOT)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    return out.stdout, json.loads((tmp_path / "summary.json").read_text()), json.loads((tmp_path / "episodes.json").read_text())["episodes"]
+
+
+@pytest.mark.parametrize("backend", ["pymavlink", pytest.param("mavsdk", marks=pytest.mark.slow)])
+def test_reckless_forward_never_touches_a_wall_with_the_shield(tmp_path, backend):
+    """Always Forward for 12 s (up to 9.6 m in a house a few metres across): the shield stops it short, on either backend."""
+    stdout, summary, rows = run_stack(tmp_path, "--max-steps", "24", "--flight-backend", backend)
+    assert "shield on: interventions" in stdout
+    assert rows[0]["collisions"] == 0 and rows[0]["path_m"] > 0.3, rows  # it flew, and stopped short
+    hits = summary["interventions"]
+    assert hits["clamped"] + hits["stopped"] > 0 and hits["bad_input"] == 0, hits
+    assert summary["vehicle"]["obstacle_distances"] > 0  # OBSTACLE_DISTANCE reached the vehicle over MAVLink
+
+
+@pytest.mark.slow
+def test_reckless_forward_collides_without_the_shield(tmp_path):
+    stdout, summary, rows = run_stack(tmp_path, "--max-steps", "24", "--shield", "off")
+    assert "shield off" in stdout and rows[0]["collisions"] > 0, rows
+
+
+@pytest.mark.parametrize("backend", ["pymavlink", pytest.param("mavsdk", marks=pytest.mark.slow)])
+def test_geofence_holds_a_policy_that_climbs_and_flies_on(tmp_path, backend):
+    """Forward and Ascend in turn toward a configured fence 1.5 m around the start and 0.3 m above it (Ihlen, seed 7:
+    5.9 m clear ahead, so the fence, not a wall, is what stops it)."""
+    from aion_msgs import Action, EpisodeCommand, Health, Telemetry
+    from aion_msgs import keys as K
+    from services.common import Node, ServiceConfig
+    from services.stack import Stack, StackSpec
+    from sim.drone import ASCEND, FORWARD
+    from sim.envs import load_scene
+    from sim.navgrid import NavGrid
+
+    grid = NavGrid.build(load_scene("Ihlen"))
+    nodes = grid.start_nodes()
+    x, y, z = grid.node_xyz(np.array([nodes[np.random.default_rng(7).integers(len(nodes))]]))[0]  # as services.sim draws it
+    n0, e0 = float(x), float(-y)
+    fence = f"{n0 - 1.5},{n0 + 1.5},{e0 - 1.5},{e0 + 1.5},0.3,{z + 0.3}"
+    spec = StackSpec(log_dir=tmp_path / "logs", extra={"flight_control": ["--backend", backend, "--fence", fence]})
+    with Stack(spec) as st:
+        pilot = Node("policy", ServiceConfig(instance="policy-fence", ns=spec.ns, connect=spec.endpoint, log_level="WARNING"))
+        try:
+            pilot.ready()
+            time.sleep(1.0)
+            ack = st.command(EpisodeCommand(header=st.node.header("cmd"), command="reset", scene_id="Ihlen", target_class="Laptop", seed=7, max_steps=200))
+            tel = st.node.subscribe(K.telemetry(spec.ns), Telemetry, latest=False)
+            health = st.node.subscribe(K.health("flight_control", "*", spec.ns), Health, latest=False)
+            t_end, seen, last, i = time.monotonic() + 10.0, [], None, 0
+            while time.monotonic() < t_end:
+                i += 1
+                pilot.publish(K.actions(spec.ns), Action(header=pilot.header("action"), episode_id=ack.episode_id, action=FORWARD if i % 10 < 5 else ASCEND,
+                                                         policy="fence", frame_seq=i, frame_stamp_ns=0))
+                time.sleep(0.1)
+                seen += tel.poll()
+                last = (health.poll() or [last])[-1]
+        finally:
+            pilot.close()
+    assert seen and last is not None
+    assert max(abs(t.north_m - n0) for t in seen) <= 1.5 + 0.02 and max(abs(t.east_m - e0) for t in seen) <= 1.5 + 0.02
+    assert max(float(np.hypot(t.north_m - n0, t.east_m - e0)) for t in seen) > 1.2  # it flew up to the fence
+    assert max(t.altitude_m for t in seen) <= z + 0.3 + 0.02 and max(t.altitude_m for t in seen) > z + 0.15
+    assert last.counters["shield_fenced"] > 0 and min(t.collisions for t in seen) == 0
