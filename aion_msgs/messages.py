@@ -162,6 +162,11 @@ class Action(Message):
         return ACTION_NAMES[self.action]
 
 
+SHIELD_KINDS = ("clamped", "stopped", "fenced", "stale", "bad_input")
+"""Flight control's interventions, most severe last: a slower setpoint, none of the commanded motion, held by the
+geofence, no fresh obstacle data, a malformed input (services.shield)."""
+
+
 @dataclass(frozen=True)
 class VelocitySetpoint(Message):
     """Body-frame (FLU) velocity reference; positive yaw rate turns left."""
@@ -174,6 +179,11 @@ class VelocitySetpoint(Message):
     yaw_rate_rad_s: float = field(float_spec(-10.0, 10.0))
     frame_seq: int = field(int_spec(0, _U64), doc="frame behind the action behind this setpoint")
     frame_stamp_ns: int = field(int_spec(0, _U64))
+    shield: str = field(str_spec(16, ("", *SHIELD_KINDS)), default="", doc="the shield's intervention on it ('' none)")
+    asked_forward_m_s: float = field(float_spec(-20.0, 20.0), default=0.0, doc="what the action asked for, before the shield")
+    asked_left_m_s: float = field(float_spec(-20.0, 20.0), default=0.0)
+    asked_up_m_s: float = field(float_spec(-10.0, 10.0), default=0.0)
+    asked_yaw_rate_rad_s: float = field(float_spec(-10.0, 10.0), default=0.0)
 
 
 @dataclass(frozen=True)

@@ -271,9 +271,9 @@ class FlightControl:
             self.current = None
             self.node.counters["shield_bad_input"] += 1
 
-    def _guard(self, ref: tuple[float, float, float, float], held: Action | None, t_ns: int) -> tuple[float, float, float, float]:
-        """The shield's setpoint (or, with it off, the asked one unless malformed); each intervention counted once per
-        kind per action, each limited setpoint once."""
+    def _guard(self, ref: tuple[float, float, float, float], held: Action | None, t_ns: int) -> tuple[tuple[float, float, float, float], str | None]:
+        """The shield's setpoint (or, with it off, the asked one unless malformed) and its intervention; each
+        intervention counted once per kind per action, each limited setpoint once."""
         kind: str | None
         if self.shield is not None:
             ref, kind = self.shield.limit(ref, t_ns)
@@ -282,7 +282,7 @@ class FlightControl:
         else:
             kind = None
         if kind is None:
-            return ref
+            return ref, None
         self.node.counters["shield_setpoints_limited"] += 1
         key = (held.episode_id, held.frame_seq, held.header.seq) if held is not None else None
         if key != self._intervened[0]:
@@ -290,7 +290,7 @@ class FlightControl:
         if kind not in self._intervened[1]:
             self._intervened[1].add(kind)
             self.node.counters[f"shield_{kind}"] += 1
-        return ref
+        return ref, kind
 
     def step(self, t_ns: int) -> None:
         self._refresh_leader()
@@ -321,14 +321,16 @@ class FlightControl:
         self._last_sp_ns = t_ns
         if self.episode_id in self.finished:
             self.current = None  # the judge has spoken: hover until the next episode's first action
-        ref, held = self.reference(t_ns)
-        ref = self._guard(ref, held, t_ns)
+        asked, held = self.reference(t_ns)
+        ref, kind = self._guard(asked, held, t_ns)
         self.link.send_velocity_body(*ref)
         self.node.tick("setpoints_out")
         if held is not None:
+            asked = asked if valid_setpoint(asked) else ref  # a malformed ask cannot go on the wire
             self.node.publish(K.setpoints(self.cfg.ns), VelocitySetpoint(
                 header=self.node.header("setpoint"), forward_m_s=ref[0], left_m_s=ref[1], up_m_s=ref[2], yaw_rate_rad_s=ref[3],
-                frame_seq=held.frame_seq, frame_stamp_ns=held.frame_stamp_ns,
+                frame_seq=held.frame_seq, frame_stamp_ns=held.frame_stamp_ns, shield=kind or "",
+                asked_forward_m_s=asked[0], asked_left_m_s=asked[1], asked_up_m_s=asked[2], asked_yaw_rate_rad_s=asked[3],
             ))
         self._read_vehicle()
         self._manage_mode(t_ns)

@@ -140,7 +140,9 @@ def main(argv: list[str] | None = None) -> int:
                 mon.poll()
                 time.sleep(0.05)
             lat = mon.summary()
-            vehicle = {k.removeprefix("vehicle_"): v for k, v in stack.sim_counters().items() if k.startswith("vehicle_")}
+            sim_counters = stack.sim_counters()
+            vehicle = {k.removeprefix("vehicle_"): v for k, v in sim_counters.items() if k.startswith("vehicle_")}
+            lat.setdefault("shield", {}).update({k.removeprefix("shield_"): v for k, v in sim_counters.items() if k.startswith("shield_")})
             rate = mon.actions / ep_time if ep_time > 0 else 0.0
             written += mon.write(args.out)
     except KeyboardInterrupt:  # during start-up or shut-down
@@ -229,7 +231,9 @@ def shield_line(mode: str, counts: dict[str, float]) -> str:
     if mode == "off":
         return "shield off (the paper's setup)"
     kinds = ", ".join(f"{k.replace('_', ' ')} {int(counts.get(k, 0))}" for k in KINDS)
-    return f"shield on: interventions {kinds}; {int(counts.get('setpoints_limited', 0))} setpoints limited"
+    vetoes, false = int(counts.get("vetoes", 0)), int(counts.get("false_vetoes", 0))
+    judged = f"; false vetoes {false} of {vetoes} ({100 * false / vetoes:.1f} %: the asked setpoint, held a whole hold, would have touched nothing)" if vetoes else ""
+    return f"shield on: interventions {kinds}; {int(counts.get('setpoints_limited', 0))} setpoints limited{judged}"
 
 
 def _reset(stack: Stack, scene: str, target: str, seed: int, max_steps: int):  # noqa: ANN202

@@ -24,15 +24,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aion_msgs import OBSTACLE_UNKNOWN_CM, Geofence, ObstacleDistance
+from aion_msgs import OBSTACLE_UNKNOWN_CM, SHIELD_KINDS, Geofence, ObstacleDistance
 from sim.clearance import BODY_CLEARANCE_M, stop_distance_m, sweep_distance_m
 from sim.drone import ACTION_HOLD_S, FORWARD_M_S, TAU_XY_S, TAU_Z_S, VERTICAL_M_S, YAW_RATE_RAD_S
 
 log = logging.getLogger("aion.shield")
 
-KINDS = ("clamped", "stopped", "fenced", "stale", "bad_input")
-"""Interventions, most severe last: a slower setpoint, none of the commanded motion, held by the geofence,
-no fresh obstacle data, a malformed input."""
+KINDS = SHIELD_KINDS
+"""Interventions, most severe last (aion_msgs.SHIELD_KINDS)."""
 LIMITS = (FORWARD_M_S, FORWARD_M_S, VERTICAL_M_S, YAW_RATE_RAD_S)
 """The largest |forward|, |left|, |up| (m/s) and |yaw rate| (rad/s) an action asks for (sim.drone, paper Sec. V)."""
 SEARCH_STEPS = 8

@@ -88,6 +88,10 @@ class SimConfig(ServiceConfig):
             raise ValueError(f"idle_scene: {e}") from None
 
 
+OBSTACLE_VETOES = ("clamped", "stopped")
+"""The shield's interventions for an obstacle (aion_msgs.SHIELD_KINDS), whose false ones the sim counts."""
+
+
 class Episode:
     """Book-keeping of one episode in the dynamic mode."""
 
@@ -102,6 +106,7 @@ class Episode:
         self.path_m = 0.0
         self.last_pos = motion.position_m
         self.move_frames: set[int] = set()
+        self.vetoed_frames: set[int] = set()
         self.coverage = CoverageMap(grid, world.camera)
         self.pending_view: tuple[np.ndarray, float, np.ndarray] | None = None
         self.shortest_m = 0.0
@@ -253,6 +258,8 @@ class SimService:
         for sp in self.setpoints.poll():
             if ep is not None and (abs(sp.forward_m_s) > 1e-6 or abs(sp.up_m_s) > 1e-6 or abs(sp.left_m_s) > 1e-6):
                 ep.move_frames.add(sp.frame_seq)
+            if ep is not None and sp.shield in OBSTACLE_VETOES and sp.frame_seq not in ep.vetoed_frames:
+                self._judge_veto(ep, sp)
         if ep is None:
             return
         pos = self.motion.position_m
@@ -270,6 +277,15 @@ class SimService:
         if frame_due:
             self._last_frame_t = self.t_s
             self._publish_frame(ep)
+
+    def _judge_veto(self, ep: Episode, sp: VelocitySetpoint) -> None:
+        """The first time flight control's shield held back an action's motion for an obstacle: would the asked
+        setpoint, held a whole hold from here, have touched anything? If not, the veto was false."""
+        ep.vetoed_frames.add(sp.frame_seq)
+        self.node.counters["shield_vetoes"] += 1
+        asked = (sp.asked_forward_m_s, sp.asked_left_m_s, sp.asked_up_m_s, sp.asked_yaw_rate_rad_s)
+        if not self.motion.would_collide(asked, ep.hold_s):
+            self.node.counters["shield_false_vetoes"] += 1
 
     def _publish_frame(self, ep: Episode) -> None:
         hdr = self.node.header("frame")  # stamped at capture, before rendering

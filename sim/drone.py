@@ -154,22 +154,38 @@ class DynamicMotion:
             self._substep()
         return self.collisions - before
 
-    def _substep(self) -> None:
-        fwd, left, up, yaw_rate = self.setpoint
-        yaw = self.yaw_rad
+    def _track(self, setpoint: tuple[float, float, float, float], pos: np.ndarray, v: np.ndarray, yaw: float,
+               yaw_rate: float) -> tuple[np.ndarray, float]:
+        """One substep of the velocity-tracking law: the new world velocity and yaw rate."""
+        fwd, left, up, yaw_rate_sp = setpoint
         c, s = math.cos(yaw), math.sin(yaw)
         target = np.array([c * fwd - s * left, s * fwd + c * left, up])
-        v = self.velocity_m_s
         dv_xy = (target[:2] - v[:2]) * (self.dt_s / TAU_XY_S)
         limit = MAX_ACCEL_XY_M_S2 * self.dt_s
         n = float(np.linalg.norm(dv_xy))
         if n > limit:
             dv_xy *= limit / n
         v = np.array([v[0] + dv_xy[0], v[1] + dv_xy[1], v[2] + (target[2] - v[2]) * (self.dt_s / TAU_Z_S)])
-        pos = self.position_m
         if pos[2] >= self.z_max and v[2] > 0:  # the autopilot's altitude ceiling
             v[2] = 0.0
-        self.yaw_rate_rad_s += (yaw_rate - self.yaw_rate_rad_s) * (self.dt_s / TAU_YAW_S)
+        return v, yaw_rate + (yaw_rate_sp - yaw_rate) * (self.dt_s / TAU_YAW_S)
+
+    def would_collide(self, setpoint: tuple[float, float, float, float], duration_s: float, probe_every: int = 4) -> bool:
+        """Whether holding ``setpoint`` from the present state for ``duration_s`` would touch a solid: the tracking
+        law integrated without moving the body, a probe every few substeps (at 60 Hz, 5 mm apart at 0.3 m/s).
+        What the shield's false vetoes are measured by."""
+        pos, v, yaw, yaw_rate = self.position_m, self.velocity_m_s.copy(), self.yaw_rad, self.yaw_rate_rad_s
+        n = max(1, int(round(duration_s / self.dt_s)))
+        for i in range(1, n + 1):
+            v, yaw_rate = self._track(setpoint, pos, v, yaw, yaw_rate)
+            pos, yaw = pos + v * self.dt_s, yaw + yaw_rate * self.dt_s
+            if (i % probe_every == 0 or i == n) and self.world.sphere_collides(pos):
+                return True
+        return False
+
+    def _substep(self) -> None:
+        yaw, pos = self.yaw_rad, self.position_m
+        v, self.yaw_rate_rad_s = self._track(self.setpoint, pos, self.velocity_m_s, yaw, self.yaw_rate_rad_s)
         self.bc.resetBasePositionAndOrientation(self.body, pos.tolist(), yaw_quat(yaw))
         self.bc.resetBaseVelocity(self.body, v.tolist(), [0.0, 0.0, self.yaw_rate_rad_s])
         self.bc.stepSimulation()

@@ -74,6 +74,32 @@ def test_obstacle_scan_from_depth():
     assert pitched.known.sum() == 15  # at the body's height a 30 deg pitch narrows 90 deg to 81.8
 
 
+def test_would_collide_resimulates_without_moving_the_body():
+    """0.1 m short of a wall: a held Forward (0.8 m/s for 0.5 s) reaches it, a turn in place or a short hold does not."""
+    from sim.drone import DynamicMotion
+    from sim.envs import load_scene
+    from sim.navgrid import NavGrid
+    from sim.world import World
+
+    scene = load_scene("Beechwood")
+    world = World(scene)
+    try:
+        motion = DynamicMotion(world)
+        grid = NavGrid.build(scene)
+        start = grid.node_xyz(np.array([grid.start_nodes()[0]]))[0]
+        for _ in range(3000):  # walk along +x until a wall is 0.1 m ahead (a house is less than 30 m across)
+            if world.sphere_collides(start + [0.1, 0.0, 0.0]):
+                break
+            start = start + [0.01, 0.0, 0.0]
+        motion.reset(start, 0.0)  # nose along +x
+        assert motion.would_collide((0.8, 0.0, 0.0, 0.0), 0.5)
+        assert not motion.would_collide((0.0, 0.0, 0.0, 0.5), 0.5)
+        assert not motion.would_collide((0.8, 0.0, 0.0, 0.0), 0.05)
+        assert np.allclose(motion.position_m, start) and motion.collisions == 0
+    finally:
+        world.close()
+
+
 def scan_at(distance_cm: int, stamp_ns: int = 0) -> ObstacleDistance:
     d = np.full(72, OBSTACLE_UNKNOWN_CM, np.uint16)
     d[list(range(0, 9)) + list(range(64, 72))] = distance_cm
@@ -155,6 +181,8 @@ def test_reckless_forward_never_touches_a_wall_with_the_shield(tmp_path, backend
     hits = summary["interventions"]
     assert hits["clamped"] + hits["stopped"] > 0 and hits["bad_input"] == 0, hits
     assert summary["vehicle"]["obstacle_distances"] > 0  # OBSTACLE_DISTANCE reached the vehicle over MAVLink
+    assert 0 < hits["vetoes"] <= hits["clamped"] + hits["stopped"] and 0 <= hits["false_vetoes"] <= hits["vetoes"], hits
+    assert "false vetoes" in stdout  # the sim re-simulated each veto's asked setpoint
 
 
 @pytest.mark.slow
