@@ -121,8 +121,9 @@ def seats_id(pairing: str, g_checkpoint: str = "") -> str:
 
 
 def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, logs: Path, g_checkpoint: str = "",
-        ports: dict | None = None) -> list[dict]:
-    rows = []
+        ports: dict | None = None) -> tuple[list[dict], dict[str, dict[str, int]]]:
+    """Table 5's rows, and per shielded pairing the judge's count of the shield's obstacle vetoes and of the false ones."""
+    rows, shield = [], {}
     flown = episodes_sha256([{"scene_id": h, "target_class": t, "seed": s, "max_steps": max_steps} for h, t, s in episodes])
     with tqdm(total=len(impls) * len(episodes), desc="dual policy (stack)", unit="ep") as bar:
         for impl in impls:
@@ -133,11 +134,14 @@ def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, 
             with Stack(spec) as st:
                 assert st.node is not None
                 results = fly_episodes(st, episodes, max_steps, LatencyMonitor(st.node), bar, impl)
+                counters = st.sim_counters()
+            if SHIELD in mods:
+                shield[label(impl, g_checkpoint)] = {k: int(counters.get(f"shield_{k}", 0)) for k in ("vetoes", "false_vetoes")}
             seats = seats_id(impl, g_checkpoint)
             for (house, target, _), r in zip(episodes, results, strict=True):
                 rows.append(stamp({"pairing": label(impl, g_checkpoint), "impl": impl, "house": house, "target": target, "success": bool(r.success),
                                    "collisions": r.collisions, "move_steps": r.move_steps, "steps": r.steps}, seats, flown))
-    return rows
+    return rows, shield
 
 
 def merge_earlier(rows: list[dict], earlier: Path, flown: dict) -> list[dict]:
@@ -156,7 +160,7 @@ def merge_earlier(rows: list[dict], earlier: Path, flown: dict) -> list[dict]:
     return out + [r for rr in fresh.values() for r in rr]
 
 
-def write(rows: list[dict], out: Path, flown: dict, g_checkpoint: str = "") -> dict[str, float]:
+def write(rows: list[dict], out: Path, flown: dict, g_checkpoint: str = "", shield: dict[str, dict[str, int]] | None = None) -> dict[str, float]:
     """Table 5 from ``rows``; ``flown`` (per_target, max_steps, seed, houses) names the episode list and goes into the JSON."""
     out.mkdir(parents=True, exist_ok=True)
     pairings = list(dict.fromkeys(r["pairing"] for r in rows))
@@ -189,8 +193,12 @@ def write(rows: list[dict], out: Path, flown: dict, g_checkpoint: str = "") -> d
               f"Hand-over: the target detected in {SWITCH_AFTER_DETECTIONS} of any {SWITCH_WINDOW_DECISIONS} consecutive decisions "
               "(agents.dual; not the paper's any two), unless the pairing says otherwise.", "",
               markdown(list({r["pairing"]: r for r in rows}.values()), name_key="pairing")]
+    shield = {p: v for p, v in (shield or {}).items() if p in pairings}
+    lines += [""] + [f"Shield vetoes ({p}): {v['vetoes']} obstacle vetoes (clamped or stopped, first per action), {v['false_vetoes']} false "
+                     f"({100 * v['false_vetoes'] / max(v['vetoes'], 1):.1f} %: the asked setpoint, re-simulated for a whole hold, touched nothing)"
+                     for p, v in shield.items()] if shield else []
     write_text(out / "table5.md", "\n".join(lines))
-    write_text(out / "table5.json", json.dumps({"rows": rows, "overall_sr": overall, **flown}, indent=1))
+    write_text(out / "table5.json", json.dumps({"rows": rows, "overall_sr": overall, **flown, "shield": shield}, indent=1))
     write_csv(out / "table5.csv", rows)
     print("\n".join(lines))
     return overall
@@ -241,13 +249,15 @@ def main(argv: list[str] | None = None) -> int:
     begin_run()
     t0 = time.monotonic()
     try:
-        rows = run(impls, episode_list(args.episodes, args.seed, house_ids), args.max_steps, args.logs, args.g_checkpoint, ports)
+        rows, shield = run(impls, episode_list(args.episodes, args.seed, house_ids), args.max_steps, args.logs, args.g_checkpoint, ports)
     except ServiceDied as e:
         return exit_died(e)
     flown = {"per_target": args.episodes, "max_steps": args.max_steps, "seed": args.seed, "houses": list(house_ids)}
     if args.keep_others:
         rows = merge_earlier(rows, args.out / "table5.json", flown)
-    overall = write(rows, args.out, flown, args.g_checkpoint)
+        earlier = args.out / "table5.json"
+        shield = {**(json.loads(earlier.read_text()).get("shield", {}) if earlier.is_file() else {}), **shield}
+    overall = write(rows, args.out, flown, args.g_checkpoint, shield)
     print(f"dual_eval took {time.monotonic() - t0:.0f} s: " + ", ".join(f"{k} SR {v:.1f} %" for k, v in overall.items()))
     return 0
 

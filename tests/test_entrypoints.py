@@ -236,12 +236,14 @@ def test_sweep_tiny(tmp_path):
 
 def test_dual_eval_tiny(tmp_path):
     """Table 5 through the stack: the shipped AION-g behind the AION-e seat, one house, a few actions per episode."""
-    out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--impls", "aion,aion+scripted-explorer", "--episodes", "1", "--max-steps", "3", "--houses", "Ihlen",
+    out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--impls", "aion,aion+scripted-explorer,aion+shield", "--episodes", "1", "--max-steps", "3", "--houses", "Ihlen",
                           "--out", str(tmp_path), "--logs", str(tmp_path / "logs")], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     data = json.loads((tmp_path / "table5.json").read_text())
     assert {r["house"] for r in data["rows"]} == {"Ihlen"} and len(data["rows"]) >= 1
-    assert "scripted explorer & AION-g" in data["overall_sr"] and len(data["overall_sr"]) == 2 and "CR (collision rate)" in (tmp_path / "table5.md").read_text()
+    assert "scripted explorer & AION-g" in data["overall_sr"] and len(data["overall_sr"]) == 3 and "CR (collision rate)" in (tmp_path / "table5.md").read_text()
+    (shielded,) = data["shield"].values()  # the judge's veto counts, for the shielded pairing alone
+    assert set(shielded) == {"vetoes", "false_vetoes"} and 0 <= shielded["false_vetoes"] <= shielded["vetoes"]
     log = (tmp_path / "logs" / "aion+scripted-explorer" / "policy-1.log").read_text()
     assert "scripted explorer stands in" in log
     from agents.provenance import sha256_file
