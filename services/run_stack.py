@@ -231,8 +231,9 @@ def shield_line(mode: str, counts: dict[str, float]) -> str:
     if mode == "off":
         return "shield off (the paper's setup)"
     kinds = ", ".join(f"{k.replace('_', ' ')} {int(counts.get(k, 0))}" for k in KINDS)
-    vetoes, false = int(counts.get("vetoes", 0)), int(counts.get("false_vetoes", 0))
-    judged = f"; false vetoes {false} of {vetoes} ({100 * false / vetoes:.1f} %: the asked setpoint, held a whole hold, would have touched nothing)" if vetoes else ""
+    vetoes, false, needless = (int(counts.get(k, 0)) for k in ("vetoes", "false_vetoes", "needless_vetoes"))
+    judged = (f"; false vetoes {false} of {vetoes} ({100 * false / vetoes:.1f} %: the asked setpoint, held a whole hold, would have touched "
+              f"nothing), needless {needless} ({100 * needless / vetoes:.1f} %: nor would the stop after it)") if vetoes else ""
     return f"shield on: interventions {kinds}; {int(counts.get('setpoints_limited', 0))} setpoints limited{judged}"
 
 

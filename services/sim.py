@@ -33,7 +33,7 @@ from aion_msgs import (
 )
 from aion_msgs import keys as K
 from sim import catalog
-from sim.drone import ACTION_HOLD_S, DynamicMotion
+from sim.drone import ACTION_HOLD_S, TAU_XY_S, DynamicMotion
 from sim.envs import check_scene_id, judge_done, load_scene
 from sim.metrics import CoverageMap
 from sim.navgrid import CEILING_MARGIN_M, MIN_ALT_M, NavGrid
@@ -90,6 +90,8 @@ class SimConfig(ServiceConfig):
 
 OBSTACLE_VETOES = ("clamped", "stopped")
 """The shield's interventions for an obstacle (aion_msgs.SHIELD_KINDS), whose false ones the sim counts."""
+STOP_S = 4 * TAU_XY_S
+"""The hover after a judged hold: the velocity lag leaves 2 % of the speed (1.6 cm/s of a Forward)."""
 
 
 class Episode:
@@ -280,12 +282,15 @@ class SimService:
 
     def _judge_veto(self, ep: Episode, sp: VelocitySetpoint) -> None:
         """The first time flight control's shield held back an action's motion for an obstacle: would the asked
-        setpoint, held a whole hold from here, have touched anything? If not, the veto was false."""
+        setpoint, held a whole hold from here, have touched anything? If not, the veto was false; and needless if
+        the stop after that hold (a hover for STOP_S) would have touched nothing either."""
         ep.vetoed_frames.add(sp.frame_seq)
         self.node.counters["shield_vetoes"] += 1
         asked = (sp.asked_forward_m_s, sp.asked_left_m_s, sp.asked_up_m_s, sp.asked_yaw_rate_rad_s)
         if not self.motion.would_collide(asked, ep.hold_s):
             self.node.counters["shield_false_vetoes"] += 1
+            if not self.motion.would_collide(asked, ep.hold_s, coast_s=STOP_S):
+                self.node.counters["shield_needless_vetoes"] += 1
 
     def _publish_frame(self, ep: Episode) -> None:
         hdr = self.node.header("frame")  # stamped at capture, before rendering

@@ -170,16 +170,17 @@ class DynamicMotion:
             v[2] = 0.0
         return v, yaw_rate + (yaw_rate_sp - yaw_rate) * (self.dt_s / TAU_YAW_S)
 
-    def would_collide(self, setpoint: tuple[float, float, float, float], duration_s: float, probe_every: int = 4) -> bool:
-        """Whether holding ``setpoint`` from the present state for ``duration_s`` would touch a solid: the tracking
-        law integrated without moving the body, a probe every few substeps (at 60 Hz, 5 mm apart at 0.3 m/s).
-        What the shield's false vetoes are measured by."""
+    def would_collide(self, setpoint: tuple[float, float, float, float], duration_s: float, probe_every: int = 4,
+                      coast_s: float = 0.0) -> bool:
+        """Whether holding ``setpoint`` from the present state for ``duration_s`` (then, for ``coast_s``, a hover:
+        the stop after the hold) would touch a solid: the tracking law integrated without moving the body, a probe
+        every few substeps (at 60 Hz, 5 mm apart at 0.3 m/s). What the shield's false vetoes are measured by."""
         pos, v, yaw, yaw_rate = self.position_m, self.velocity_m_s.copy(), self.yaw_rad, self.yaw_rate_rad_s
-        n = max(1, int(round(duration_s / self.dt_s)))
-        for i in range(1, n + 1):
-            v, yaw_rate = self._track(setpoint, pos, v, yaw, yaw_rate)
+        n, m = max(1, int(round(duration_s / self.dt_s))), int(round(coast_s / self.dt_s))
+        for i in range(1, n + m + 1):
+            v, yaw_rate = self._track(setpoint if i <= n else (0.0, 0.0, 0.0, 0.0), pos, v, yaw, yaw_rate)
             pos, yaw = pos + v * self.dt_s, yaw + yaw_rate * self.dt_s
-            if (i % probe_every == 0 or i == n) and self.world.sphere_collides(pos):
+            if (i % probe_every == 0 or i == n + m) and self.world.sphere_collides(pos):
                 return True
         return False
 

@@ -243,7 +243,7 @@ def test_dual_eval_tiny(tmp_path):
     assert {r["house"] for r in data["rows"]} == {"Ihlen"} and len(data["rows"]) >= 1
     assert "scripted explorer & AION-g" in data["overall_sr"] and len(data["overall_sr"]) == 3 and "CR (collision rate)" in (tmp_path / "table5.md").read_text()
     (shielded,) = data["shield"].values()  # the judge's veto counts, for the shielded pairing alone
-    assert set(shielded) == {"vetoes", "false_vetoes"} and 0 <= shielded["false_vetoes"] <= shielded["vetoes"]
+    assert set(shielded) == {"vetoes", "false_vetoes", "needless_vetoes"} and 0 <= shielded["needless_vetoes"] <= shielded["false_vetoes"] <= shielded["vetoes"]
     log = (tmp_path / "logs" / "aion+scripted-explorer" / "policy-1.log").read_text()
     assert "scripted explorer stands in" in log
     from agents.provenance import sha256_file

@@ -75,8 +75,9 @@ def test_obstacle_scan_from_depth():
 
 
 def test_would_collide_resimulates_without_moving_the_body():
-    """0.1 m short of a wall: a held Forward (0.8 m/s for 0.5 s) reaches it, a turn in place or a short hold does not."""
-    from sim.drone import DynamicMotion
+    """0.1 m short of a wall: a held Forward (0.8 m/s for 0.5 s) reaches it, a turn in place or a short hold does not;
+    0.25 m short, the hold does not, the stop after it does."""
+    from sim.drone import TAU_XY_S, DynamicMotion
     from sim.envs import load_scene
     from sim.navgrid import NavGrid
     from sim.world import World
@@ -96,6 +97,13 @@ def test_would_collide_resimulates_without_moving_the_body():
         assert not motion.would_collide((0.0, 0.0, 0.0, 0.5), 0.5)
         assert not motion.would_collide((0.8, 0.0, 0.0, 0.0), 0.05)
         assert np.allclose(motion.position_m, start) and motion.collisions == 0
+        for _ in range(30):  # back off until the wall is 0.25 m ahead: from rest a hold flies 0.12 m, the stop after it 0.28 m more
+            start = start - [0.01, 0.0, 0.0]
+            if not world.sphere_collides(start + [0.25, 0.0, 0.0]):
+                break
+        motion.reset(start, 0.0)
+        assert not motion.would_collide((0.8, 0.0, 0.0, 0.0), 0.5)
+        assert motion.would_collide((0.8, 0.0, 0.0, 0.0), 0.5, coast_s=4 * TAU_XY_S)
     finally:
         world.close()
 
@@ -181,7 +189,7 @@ def test_reckless_forward_never_touches_a_wall_with_the_shield(tmp_path, backend
     hits = summary["interventions"]
     assert hits["clamped"] + hits["stopped"] > 0 and hits["bad_input"] == 0, hits
     assert summary["vehicle"]["obstacle_distances"] > 0  # OBSTACLE_DISTANCE reached the vehicle over MAVLink
-    assert 0 < hits["vetoes"] <= hits["clamped"] + hits["stopped"] and 0 <= hits["false_vetoes"] <= hits["vetoes"], hits
+    assert 0 < hits["vetoes"] <= hits["clamped"] + hits["stopped"] and 0 <= hits["needless_vetoes"] <= hits["false_vetoes"] <= hits["vetoes"], hits
     assert "false vetoes" in stdout  # the sim re-simulated each veto's asked setpoint
 
 
