@@ -32,7 +32,7 @@ from sim import catalog, houses
 from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION
 
-from .monitor import LatencyMonitor
+from .monitor import VETO_COUNTS, LatencyMonitor, veto_shares
 from .policy import AION_G_STACK, E_MAP_CHECKPOINT, IMPLS, default_g_checkpoint
 from .policy import E_CHECKPOINT as POLICY_E_CHECKPOINT
 from .stack import ServiceDied, Stack, StackSpec, add_stack_args, exit_died, spec_args
@@ -136,7 +136,7 @@ def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, 
                 results = fly_episodes(st, episodes, max_steps, LatencyMonitor(st.node), bar, impl)
                 counters = st.sim_counters()
             if SHIELD in mods:
-                shield[label(impl, g_checkpoint)] = {k: int(counters.get(f"shield_{k}", 0)) for k in ("vetoes", "false_vetoes", "needless_vetoes")}
+                shield[label(impl, g_checkpoint)] = {k: int(counters.get(f"shield_{k}", 0)) for k in VETO_COUNTS}
             seats = seats_id(impl, g_checkpoint)
             for (house, target, _), r in zip(episodes, results, strict=True):
                 rows.append(stamp({"pairing": label(impl, g_checkpoint), "impl": impl, "house": house, "target": target, "success": bool(r.success),
@@ -194,9 +194,7 @@ def write(rows: list[dict], out: Path, flown: dict, g_checkpoint: str = "", shie
               "(agents.dual; not the paper's any two), unless the pairing says otherwise.", "",
               markdown(list({r["pairing"]: r for r in rows}.values()), name_key="pairing")]
     shield = {p: v for p, v in (shield or {}).items() if p in pairings}
-    lines += [""] + [f"Shield vetoes ({p}): {v['vetoes']} obstacle vetoes (clamped or stopped, first per action), {v['false_vetoes']} false "
-                     f"({100 * v['false_vetoes'] / max(v['vetoes'], 1):.1f} %: the asked setpoint, re-simulated for a whole hold, touched nothing), "
-                     f"{v.get('needless_vetoes', 0)} needless ({100 * v.get('needless_vetoes', 0) / max(v['vetoes'], 1):.1f} %: nor did the stop after it)"
+    lines += [""] + [f"Shield vetoes ({p}, obstacle vetoes: clamped or stopped, first per action): {veto_shares(v)}"
                      for p, v in shield.items()] if shield else []
     write_text(out / "table5.md", "\n".join(lines))
     write_text(out / "table5.json", json.dumps({"rows": rows, "overall_sr": overall, **flown, "shield": shield}, indent=1))

@@ -33,6 +33,18 @@ def percentiles(xs: list[float]) -> dict[str, float]:
     return {"n": len(xs), "p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
+VETO_COUNTS = ("vetoes", "false_vetoes", "needless_vetoes")
+"""The sim judge's shield counters (services.sim._judge_veto), without their ``shield_`` prefix."""
+
+
+def veto_shares(counts: dict) -> str:
+    """The judge's veto counts as one phrase: how many, and the false and needless shares."""
+    vetoes, false, needless = (int(counts.get(k, 0)) for k in VETO_COUNTS)
+    share = 100 / max(vetoes, 1)
+    return (f"false vetoes {false} of {vetoes} ({false * share:.1f} %: the asked setpoint, held a whole hold, would have touched "
+            f"nothing), needless {needless} ({needless * share:.1f} %: nor would the stop after it)")
+
+
 @dataclass
 class LatencyMonitor:
     """Subscribes to features, actions and setpoints; call :meth:`poll` often."""

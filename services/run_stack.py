@@ -40,7 +40,7 @@ from sim import catalog, houses
 from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
 
-from .monitor import LatencyMonitor
+from .monitor import LatencyMonitor, veto_shares
 from .policy import AION_G_STACK, E_MAP_CHECKPOINT, HAND_WRITTEN, default_g_checkpoint, resolve_impl
 from .shield import KINDS
 from .stack import ServiceDied, Stack, StackSpec, add_stack_args, spec_args
@@ -231,9 +231,7 @@ def shield_line(mode: str, counts: dict[str, float]) -> str:
     if mode == "off":
         return "shield off (the paper's setup)"
     kinds = ", ".join(f"{k.replace('_', ' ')} {int(counts.get(k, 0))}" for k in KINDS)
-    vetoes, false, needless = (int(counts.get(k, 0)) for k in ("vetoes", "false_vetoes", "needless_vetoes"))
-    judged = (f"; false vetoes {false} of {vetoes} ({100 * false / vetoes:.1f} %: the asked setpoint, held a whole hold, would have touched "
-              f"nothing), needless {needless} ({100 * needless / vetoes:.1f} %: nor would the stop after it)") if vetoes else ""
+    judged = f"; {veto_shares(counts)}" if counts.get("vetoes") else ""
     return f"shield on: interventions {kinds}; {int(counts.get('setpoints_limited', 0))} setpoints limited{judged}"
 
 
