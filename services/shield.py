@@ -3,8 +3,11 @@ saw, stays inside the geofence, and is never malformed, whatever the policy asks
 
 PX4's own collision prevention (CP_DIST, src/lib/collision_prevention/CollisionPrevention.cpp) acts in Position
 mode only, never in Offboard, so an offboard policy is protected here, between it and MAVLink, or not at all.
-As PX4 does there, it keeps a body-frame obstacle map from OBSTACLE_DISTANCE sectors, treats data older than
-a timeout as none, and refuses motion toward space it has no data for (CP_GO_NO_DATA = 0). Unlike PX4, which
+As PX4 does there, it keeps an obstacle map from OBSTACLE_DISTANCE sectors, each sector's data kept until it is
+older than a timeout (``_data_timestamps`` against RANGE_STREAM_TIMEOUT_US, 0.5 s), and refuses motion toward
+space it has no data for (CP_GO_NO_DATA = 0). PX4's map is body-frame, so a turn carries old sectors round with
+the nose; here each scan in the timeout stays where it was captured (the vehicle's odometry places it), so a
+corner seen ahead is still known once it is beside the body and out of the camera's view. Unlike PX4, which
 slows by ``MPC_XY_P * distance`` and adds ``v * (CP_DELAY + data age)``, it moves the scan by the vehicle's own
 odometry since the capture and asks the vehicle's velocity-tracking model (sim.clearance) where the body can
 go if the setpoint is held for a whole action hold and then dropped: the largest fraction of the commanded
@@ -38,6 +41,8 @@ SEARCH_STEPS = 8
 """Bisection steps on the fraction of the commanded horizontal velocity: 1/256 of it, 1.6 mm of a Forward's hold."""
 MIN_SPEED_M_S = 0.02
 """A horizontal setpoint slower than this is none: the search's last steps only creep."""
+TELEPORT_M = 1.0
+"""A jump between two odometry samples longer than this is a reset, not flight (0.8 m/s at 50 Hz is 1.6 cm)."""
 FLOOR_ALT_M = BODY_CLEARANCE_M
 """Without a geofence, descent stops this far above the floor."""
 
@@ -81,12 +86,20 @@ def scan_points_ned(scan: ObstacleDistance, at: Pose) -> np.ndarray:
     return np.stack([at.north_m + r * np.cos(angles), at.east_m + r * np.sin(angles)], axis=1)
 
 
-def seen(scan: ObstacleDistance, at: Pose, points_ned: np.ndarray) -> bool:
-    """Whether every point lies in a sector the scan has data for, seen from the capture pose."""
+def sector_known(scan: ObstacleDistance, at: Pose, points_ned: np.ndarray) -> np.ndarray:
+    """For each point, whether it lies in a sector the scan has data for, seen from the capture pose."""
     rel = points_ned - np.array([at.north_m, at.east_m])
     bearing_deg = np.degrees(np.arctan2(rel[:, 1], rel[:, 0]) - at.yaw_rad) - scan.angle_offset_deg
     idx = np.mod(np.rint(bearing_deg / scan.increment_deg).astype(np.int64), len(scan.distances_cm))
-    return bool(np.all(scan.distances_cm[idx] != OBSTACLE_UNKNOWN_CM))
+    return scan.distances_cm[idx] != OBSTACLE_UNKNOWN_CM
+
+
+def seen_in_any(scans: list[tuple[ObstacleDistance, Pose]], points_ned: np.ndarray) -> bool:
+    """Whether every point lies in a sector that at least one of the scans has data for."""
+    unseen = np.ones(len(points_ned), bool)
+    for scan, at in scans:
+        unseen &= ~sector_known(scan, at, points_ned)
+    return not unseen.any()
 
 
 def largest_fraction(ok: Callable[[float], bool]) -> float:
@@ -112,13 +125,23 @@ class Shield:
         self.margin_m, self.max_age_ns, self.hold_s = margin_m, int(max_age_s * 1e9), hold_s
         self.configured_fence = fence
         self.fence: Geofence | None = fence
-        self.scan: ObstacleDistance | None = None
+        self.scans: deque[ObstacleDistance] = deque(maxlen=64)
+        """Recent scans, oldest first; those within ``max_age_s`` of the setpoint form the obstacle map."""
         self.poses: deque[Pose] = deque(maxlen=256)
         self._logged: set[str] = set()
 
     def on_scan(self, scan: ObstacleDistance) -> None:
-        if self.scan is None or scan.frame_stamp_ns >= self.scan.frame_stamp_ns:
-            self.scan = scan
+        if not self.scans or scan.frame_stamp_ns > self.scans[-1].frame_stamp_ns:
+            self.scans.append(scan)
+
+    def _map(self, t_ns: int) -> list[tuple[ObstacleDistance, Pose]]:
+        """The scans no older than ``max_age_s`` at ``t_ns``, each with the odometry nearest its capture."""
+        fresh = []
+        for scan in self.scans:
+            at = self._pose_at(scan.frame_stamp_ns)
+            if t_ns - scan.frame_stamp_ns <= self.max_age_ns and at is not None and abs(at.t_ns - scan.frame_stamp_ns) <= self.max_age_ns:
+                fresh.append((scan, at))
+        return fresh
 
     def on_geofence(self, fence: Geofence) -> None:
         """The scene's fence, unless one was configured."""
@@ -126,6 +149,10 @@ class Shield:
             self.fence = fence
 
     def on_pose(self, pose: Pose) -> None:
+        last = self.poses[-1] if self.poses else None
+        if last is not None and math.hypot(pose.north_m - last.north_m, pose.east_m - last.east_m) > TELEPORT_M:
+            self.scans.clear()  # an episode reset moved the vehicle: the map belongs to another place
+            self.poses.clear()
         self.poses.append(pose)
 
     def _pose_at(self, t_ns: int) -> Pose | None:
@@ -170,9 +197,8 @@ class Shield:
     def _horizontal(self, fwd: float, left: float, now: Pose, t_ns: int) -> tuple[tuple[float, float], str | None]:
         if fwd == 0.0 and left == 0.0:
             return (0.0, 0.0), None
-        scan = self.scan
-        at = self._pose_at(scan.frame_stamp_ns) if scan is not None else None
-        if scan is None or at is None or t_ns - scan.frame_stamp_ns > self.max_age_ns or abs(at.t_ns - scan.frame_stamp_ns) > self.max_age_ns:
+        scans = self._map(t_ns)
+        if not scans:
             return (0.0, 0.0), "stale"
         v0 = np.array(now.velocity_ned_m_s[:2])
         speed0 = float(np.linalg.norm(v0))
@@ -181,7 +207,7 @@ class Shield:
         speed = float(np.linalg.norm(v_cmd))
         reach = v_cmd * (self.hold_s + (stop_distance_m(speed) - speed * TAU_XY_S) / speed)
         here = np.array([now.north_m, now.east_m])
-        obstacles = scan_points_ned(scan, at) - here
+        obstacles = np.concatenate([scan_points_ned(scan, at) for scan, at in scans]) - here
         reachable = float(np.linalg.norm(momentum) + np.linalg.norm(reach)) + self.margin_m
         obstacles = obstacles[np.linalg.norm(obstacles, axis=1) < reachable]  # no fraction of the command gets near the rest
 
@@ -191,7 +217,7 @@ class Shield:
                 return False
             corners = here + np.array([momentum, command, momentum + command])
             moved = np.linalg.norm(corners - here, axis=1) > 1e-3  # a zero momentum or command goes nowhere
-            return not moved.any() or seen(scan, at, corners[moved])
+            return not moved.any() or seen_in_any(scans, corners[moved])
 
         def fenced_in(fraction: float) -> bool:
             command = reach * fraction

@@ -148,6 +148,21 @@ def test_shield_refuses_stale_and_unseen():
     assert s.limit((0.8, 0, 0, 0), int(0.1e9)) == ((0.0, 0.0, 0.0, 0.0), "stopped")
 
 
+def test_shield_remembers_what_it_saw_before_a_turn():
+    # a wall 0.5 m north seen at t=0; turned to face east, the camera sees open space; sliding left (north) is
+    # still limited by the remembered wall rather than refused as unseen, until that scan is 0.5 s old
+    s = Shield()
+    s.on_pose(Pose(0, 0.0, 0.0, -1.0, 0.0, (0.0, 0.0, 0.0)))
+    s.on_scan(scan_at(50, stamp_ns=0))
+    s.on_pose(Pose(int(0.1e9), 0.0, 0.0, -1.0, math.pi / 2, (0.0, 0.0, 0.0)))
+    s.on_scan(scan_at(300, stamp_ns=int(0.1e9)))
+    ref, kind = s.limit((0.0, 0.8, 0.0, 0.0), int(0.1e9))
+    assert kind == "clamped" and ref[1] == pytest.approx(0.8 * (0.4995 - 0.15) / 0.4, abs=0.01)
+    assert s.limit((0.0, 0.8, 0.0, 0.0), int(0.55e9)) == ((0.0, 0.0, 0.0, 0.0), "stopped")  # forgotten: north unseen
+    s.on_pose(Pose(int(0.56e9), 5.0, 0.0, -1.0, math.pi / 2, (0.0, 0.0, 0.0)))  # a reset: the map is another place's
+    assert s.limit((0.8, 0.0, 0.0, 0.0), int(0.56e9)) == ((0.0, 0.0, 0.0, 0.0), "stale")
+
+
 def test_geofence_box_and_band():
     fence = Geofence(H, 1, -1.0, 0.3, -5.0, 5.0, 0.3, 2.1)
     ref, kind = shield_with(scan_at(1001), fence=fence).limit((0.8, 0, 0, 0), 0)  # nothing seen; the fence 0.3 m ahead
