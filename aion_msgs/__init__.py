@@ -4,6 +4,7 @@ from .codec import SCHEMA_VERSION, Message, MessageError
 from .messages import (
     ACTION_NAMES,
     ALL_MESSAGES,
+    BY_TYPE,
     OBSTACLE_BINS,
     OBSTACLE_UNKNOWN_CM,
     SHIELD_KINDS,
@@ -23,11 +24,13 @@ from .messages import (
     RgbdFrame,
     Telemetry,
     VelocitySetpoint,
+    decode_any,
 )
 
 __all__ = [
     "ACTION_NAMES",
     "ALL_MESSAGES",
+    "BY_TYPE",
     "OBSTACLE_BINS",
     "OBSTACLE_UNKNOWN_CM",
     "SHIELD_KINDS",
@@ -50,4 +53,5 @@ __all__ = [
     "RgbdFrame",
     "Telemetry",
     "VelocitySetpoint",
+    "decode_any",
 ]

@@ -364,3 +364,19 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     Clock,
     ClockAck,
 )
+
+BY_TYPE: dict[str, type[Message]] = {m.TYPE: m for m in ALL_MESSAGES}
+"""Each message class by its wire ``_type``."""
+
+
+def decode_any(data: bytes | bytearray | memoryview) -> Message:
+    """The message a payload holds, whatever its type (a recorder hears every key): MessageError if none."""
+    import msgpack
+
+    try:
+        kind = msgpack.unpackb(bytes(data), raw=False, strict_map_key=False, max_bin_len=64 << 20).get("_type")
+    except Exception as e:  # msgpack raises many types, and a non-map has no .get; all mean "not a message"
+        raise MessageError("payload", f"not a msgpack map ({type(e).__name__}: {e})") from None
+    if kind not in BY_TYPE:
+        raise MessageError("_type", f"message type {kind!r} unknown; valid: {sorted(BY_TYPE)}")
+    return BY_TYPE[kind].from_bytes(data)

@@ -135,6 +135,8 @@ def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, 
                 assert st.node is not None
                 results = fly_episodes(st, episodes, max_steps, LatencyMonitor(st.node), bar, impl)
                 counters = st.sim_counters()
+            if spec.record:
+                tqdm.write(f"  {impl}: recorded {spec.record_path}")
             if SHIELD in mods:
                 shield[label(impl, g_checkpoint)] = {k: int(counters.get(f"shield_{k}", 0)) for k in VETO_COUNTS}
             seats = seats_id(impl, g_checkpoint)

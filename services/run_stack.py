@@ -35,6 +35,7 @@ from agents.cli import float_in, int_in
 from agents.files import write_text
 from agents.parallel import raise_interrupt
 from agents.paths import display_path
+from agents.provenance import begin_run
 from agents.scripted import RECKLESS_MODES
 from sim import catalog, houses
 from sim.envs import load_scene
@@ -87,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     add_stack_args(ap, ZENOH_PORT, MAVLINK_PORT)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
+    begin_run()  # the recorder's metadata names this command
     try:
         episodes = episode_list(args.scene, args.episodes, args.seed)
     except ValueError as e:
@@ -162,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
                                                        "vehicle": vehicle,
                                                        **summarize([_record(r) for r in rows])}, indent=2))
     print("  wrote " + ", ".join(map(str, [journal, args.out / "summary.json", args.out / "episodes.json", *written])))
+    if spec.record and spec.record_path.is_file():
+        print(f"  recorded {spec.record_path} ({spec.record_path.stat().st_size / 2**20:.1f} MiB): open it in Foxglove, or "
+              f"python -m services.replay {spec.record_path} --compare")
     if ending == "interrupted":
         print(f"interrupted after {len(rows)} of {len(episodes)} episode(s): every service stopped, the episodes flown are kept")
         return 130

@@ -8,6 +8,7 @@ a Zenoh session exists) on free loopback ports, in their own namespace.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import signal
@@ -59,12 +60,22 @@ class StackSpec:
     """Comma-separated Zenoh endpoints every service and the driver also connect to (a zenohd router, another host)."""
     restart: str = "no"
     """on-failure: a service (not the sim, which holds the episode) that dies or goes silent is started again, MAX_RESTARTS per role."""
+    record: bool = False
+    """Start the recorder (services.recorder): every key of the namespace into ``record_path``."""
+    record_compress: bool = False
+    """The recording's camera RGB as PNG."""
+    started_utc: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H-%M-%SZ", time.gmtime()))
 
     def __post_init__(self) -> None:
         if self.restart not in RESTART_CHOICES:
             raise ValueError(f"restart={self.restart!r} unknown; valid: {list(RESTART_CHOICES)}")
         if self.listen:
             self.zenoh_port = parse_tcp_endpoint(self.listen)[1]
+
+    @property
+    def record_path(self) -> Path:
+        """Where the recording goes: beside the services' logs, named by the stack's start (UTC)."""
+        return (self.log_dir or Path("runs/recordings")) / f"recording-{self.started_utc}.mcap"
 
     @property
     def endpoint(self) -> str:
@@ -87,6 +98,11 @@ class StackSpec:
             base += ["--connect", self.connects()]
         if role == "flight_control":
             base += ["--mavlink-url", f"udpin://127.0.0.1:{mavlink_port or self.mavlink_port}"]
+        if role == "recorder":
+            n = (instance or "recorder-1").rsplit("-", 1)[1]
+            out = self.record_path if n == "1" else self.record_path.with_name(f"{self.record_path.stem}-{n}.mcap")  # a restart's own file
+            services = json.dumps({r: self.extra.get(r, []) for r in ROLES})
+            base += ["--out", str(out), "--overwrite", "--meta", json.dumps({"services": services}), *(["--compress"] if self.record_compress else [])]
         return base + list(self.extra.get(role, []))
 
     def describe(self) -> str:
@@ -131,6 +147,9 @@ def add_stack_args(ap: argparse.ArgumentParser, zenoh_port: int | None = None, m
     ap.add_argument("--connect", default="", help="comma-separated Zenoh endpoints every service also connects to (a zenohd router)")
     ap.add_argument("--mavlink-port", type=int_in(1, 65535), default=mavlink_port, help="loopback UDP port of the vehicle's MAVLink link "
                     f"(default {mavlink_port or free}; PX4 SITL's own 14540 is left alone); the next port is its second link, for a swap")
+    ap.add_argument("--record", action="store_true", help="record every key into an MCAP file beside the logs (services.recorder; "
+                    "open it in Foxglove, replay it with services.replay)")
+    ap.add_argument("--compress", action="store_true", help="with --record: the camera's RGB as PNG")
     ap.add_argument("--restart", default="no", choices=RESTART_CHOICES, help="on-failure: start a service that died or went silent "
                     f"again (not the sim; at most {MAX_RESTARTS} per role); default %(default)s")
 
@@ -150,7 +169,7 @@ def spec_args(ap: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str
             ap.error(f"--mavlink-port {mavlink_port}: udp {port} must be free and at most 65535 (the vehicle's links are this port and "
                      "the next; a PX4 SITL or another stack?); pick another")
     return {"zenoh_port": zenoh_port, "mavlink_port": mavlink_port, "mavlink_swap_port": mavlink_port + 1, "listen": args.listen,
-            "connect": args.connect, "restart": args.restart}
+            "connect": args.connect, "restart": args.restart, "record": args.record, "record_compress": args.compress}
 
 
 def port_free(port: int, kind: int = socket.SOCK_STREAM) -> bool:
@@ -216,9 +235,13 @@ class Stack:
         _wait_port(self.spec.zenoh_port, timeout_s, self.procs["sim-1"])
         self.node = Node("driver", ServiceConfig(instance="driver", ns=self.spec.ns, connect=self.spec.connects(), log_level="WARNING"))
         self._health = self.node.session.declare_subscriber(K.health("*", "*", self.spec.ns), zenoh.handlers.RingChannel(256))
+        roles = (*ROLES, "recorder") if self.spec.record else ROLES
+        if self.spec.record:  # first, so that it hears every service from its first message
+            self.start_role("recorder")
+            self.wait_alive(["recorder"], timeout_s)
         for role in ROLES[1:]:
             self.start_role(role)
-        self.wait_alive(ROLES, timeout_s)
+        self.wait_alive(roles, timeout_s)
         self.wait_offboard(timeout_s)
 
     def wait_offboard(self, timeout_s: float) -> None:
@@ -326,7 +349,7 @@ class Stack:
             if lapses := c.get("lockstep_left", 0) + c.get("lockstep_timeouts", 0):
                 log.warning("lockstep: the sim went on without a service %d times (logs: %s); those episodes may not replay",
                             lapses, self.spec.log_dir)
-        for name in list(self.procs):
+        for name in sorted(self.procs, key=lambda n: n.startswith("recorder")):  # the recorder last: it hears the others end
             self.stop_role(name)
         if self.node is not None:
             self.node.close()

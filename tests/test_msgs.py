@@ -1,4 +1,5 @@
 import dataclasses
+import json
 
 import msgpack
 import numpy as np
@@ -213,3 +214,33 @@ def test_map_must_be_three_uint8_layers_and_odometry_finite():
         dataclasses.replace(good, f_map=np.zeros((3, 48, 48), np.float32))
     with pytest.raises(MessageError, match="Odometry.yaw_rad.*not finite"):
         Odometry(hdr(), 1.0, 2.0, -1.0, float("inf"))
+
+
+# -- JSON (recordings) -------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("msg", samples(), ids=lambda m: type(m).__name__)
+def test_json_round_trip_is_exact_and_matches_its_schema(msg):
+    import jsonschema
+
+    from aion_msgs.jsonio import from_json, json_schema, to_json
+
+    obj = json.loads(json.dumps(to_json(msg)))
+    jsonschema.Draft202012Validator(json_schema(type(msg))).validate(obj)
+    assert from_json(obj).to_bytes() == msg.to_bytes()
+    assert from_json(obj, type(msg)).to_bytes() == msg.to_bytes()
+
+
+def test_json_errors_name_the_field():
+    from aion_msgs.jsonio import from_json, to_json
+
+    obj = to_json(samples()[3])
+    with pytest.raises(MessageError, match="RgbdFrame.rgb.data"):
+        from_json({**obj, "rgb": {**obj["rgb"], "data": "not base64!"}})
+    with pytest.raises(MessageError, match="_type"):
+        from_json(obj, Features)
+
+
+def test_committed_schemas_are_the_generated_ones():
+    from aion_msgs.jsonio import SCHEMAS_FILE, all_schemas
+
+    assert json.loads(SCHEMAS_FILE.read_text()) == all_schemas(), "a message changed: run python -m aion_msgs.jsonio --write"

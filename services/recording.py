@@ -1,0 +1,240 @@
+"""What a recording holds and how it is read back: the MCAP layout shared by the recorder, the replay and reports.
+
+Every Zenoh key of the namespace is one JSON channel, its topic the key below the namespace (``/sim/frame``), its
+schema generated from aion_msgs (aion_msgs.jsonio): the record a replay reads, bit for bit. Beside them, typed
+Foxglove channels (protobuf schemas from foxglove-sdk) that Foxglove and other MCAP tools draw without this
+package: the camera, depth, the target's detections, the drone's pose, transform and trajectory.
+
+Times: a message's log time is when the recorder received it (wall clock), its publish time the stamp it carries
+(``header.stamp_ns``: the stack clock, the simulator's in lockstep). Chunks are ZSTD-compressed with CRCs and
+closed at least once a second, so a recorder killed outright leaves a file readable up to its last second.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import cv2
+import foxglove.messages as fg
+import numpy as np
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel, Header, Metadata
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+from scipy.spatial.transform import Rotation
+
+from aion_msgs import SCHEMA_VERSION, Features, Message, RgbdFrame, Telemetry
+from aion_msgs.jsonio import from_json, json_schema, to_json
+
+PROFILE = "aion"
+"""The MCAP profile: channels as laid out here."""
+METADATA = "aion"
+"""The metadata record with the run's provenance, the namespace and the wire schema version."""
+CAMERA_FRAME, BODY_FRAME, WORLD_FRAME = "camera", "base_link", "world"
+"""Foxglove frames: the camera's optical frame, the body (FLU), and the world (x north, y west, z up: LOCAL_NED turned
+so that z is up, as Foxglove's 3D panel expects)."""
+TRAJECTORY_PERIOD_NS = 1_000_000_000
+"""The trajectory channel repeats the episode's path once a second (each message holds it all)."""
+TRAJECTORY_STEP_M = 0.02
+"""A pose joins the trajectory once the drone moved this far from the last one kept."""
+RESET_JUMP_M = 1.0
+"""A jump in telemetry longer than this is an episode reset: the trajectory starts again."""
+
+
+class RecordingError(RuntimeError):
+    """A recording that cannot be read as one (another version, not MCAP, not ours)."""
+
+
+@dataclass
+class TypedChannels:
+    """Turns aion messages into Foxglove messages: (topic, schema class, message) triples."""
+
+    compress: bool = False
+    """Camera RGB as PNG (foxglove.CompressedImage) instead of raw."""
+    _size: tuple[int, int] = (0, 0)
+    _path: list[tuple[float, float, float, float]] = field(default_factory=list)
+    _last_path_ns: int | None = None
+
+    def convert(self, topic: str, msg: Message) -> list[tuple[str, Any]]:
+        if isinstance(msg, RgbdFrame):
+            return self._frame(msg)
+        if isinstance(msg, Telemetry):
+            return self._telemetry(msg)
+        if isinstance(msg, Features):
+            return self._detections(msg)
+        return []
+
+    def _frame(self, f: RgbdFrame) -> list[tuple[str, Any]]:
+        t = stamp(f.header.stamp_ns)
+        h, w = f.rgb.shape[:2]
+        self._size = (w, h)
+        if self.compress:
+            ok, png = cv2.imencode(".png", cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR))
+            rgb: Any = fg.CompressedImage(timestamp=t, frame_id=CAMERA_FRAME, data=png.tobytes(), format="png")
+        else:
+            rgb = fg.RawImage(timestamp=t, frame_id=CAMERA_FRAME, width=w, height=h, encoding="rgb8", step=w * 3, data=f.rgb.tobytes())
+        depth = fg.RawImage(timestamp=t, frame_id=CAMERA_FRAME, width=w, height=h, encoding="32FC1", step=w * 4,
+                            data=np.ascontiguousarray(f.depth_m, np.float32).tobytes())
+        k = f.intrinsics
+        calib = fg.CameraCalibration(timestamp=t, frame_id=CAMERA_FRAME, width=w, height=h, distortion_model="plumb_bob",
+                                     D=[0.0] * 5, K=[k.fx_px, 0, k.cx_px, 0, k.fy_px, k.cy_px, 0, 0, 1],
+                                     R=[1, 0, 0, 0, 1, 0, 0, 0, 1], P=[k.fx_px, 0, k.cx_px, 0, 0, k.fy_px, k.cy_px, 0, 0, 0, 1, 0])
+        mount = fg.FrameTransform(timestamp=t, parent_frame_id=BODY_FRAME, child_frame_id=CAMERA_FRAME,
+                                  translation=fg.Vector3(x=0.0, y=0.0, z=0.0), rotation=quaternion(camera_in_body(f.camera_pitch_rad)))
+        return [("/camera/rgb", rgb), ("/camera/depth", depth), ("/camera/calibration", calib), ("/tf", mount)]
+
+    def _telemetry(self, m: Telemetry) -> list[tuple[str, Any]]:
+        t = stamp(m.header.stamp_ns)
+        x, y, z, yaw = m.north_m, -m.east_m, -m.down_m, -m.yaw_rad  # NED -> x north, y west, z up; yaw CCW
+        position, orientation = fg.Vector3(x=x, y=y, z=z), quaternion(Rotation.from_euler("z", yaw))
+        pose = fg.Pose(position=position, orientation=orientation)
+        out: list[tuple[str, Any]] = [
+            ("/tf", fg.FrameTransform(timestamp=t, parent_frame_id=WORLD_FRAME, child_frame_id=BODY_FRAME,
+                                      translation=position, rotation=orientation)),
+            ("/drone/pose", fg.PoseInFrame(timestamp=t, frame_id=WORLD_FRAME, pose=pose))]
+        last = self._path[-1] if self._path else None
+        if last is not None and math.dist(last[:3], (x, y, z)) > RESET_JUMP_M:
+            self._path.clear()
+        if not self._path or math.dist(self._path[-1][:3], (x, y, z)) >= TRAJECTORY_STEP_M:
+            self._path.append((x, y, z, yaw))
+        if self._last_path_ns is None or m.header.stamp_ns - self._last_path_ns >= TRAJECTORY_PERIOD_NS:
+            self._last_path_ns = m.header.stamp_ns
+            poses = [fg.Pose(position=fg.Vector3(x=a, y=b, z=c), orientation=quaternion(Rotation.from_euler("z", d)))
+                     for a, b, c, d in self._path]
+            out.append(("/drone/trajectory", fg.PosesInFrame(timestamp=t, frame_id=WORLD_FRAME, poses=poses)))
+        return out
+
+    def _detections(self, f: Features) -> list[tuple[str, Any]]:
+        """The target's box on the camera image, stamped with the frame's capture so Foxglove draws it on that image."""
+        w, h = self._size
+        t = stamp(f.frame_stamp_ns)
+        if not f.target_detected or not w:
+            return [("/camera/detections", fg.ImageAnnotations())]
+        cx, cy, bw, bh = (float(v) for v in f.f_bbox[:4])
+        x0, y0, x1, y1 = (cx - bw / 2) * w, (cy - bh / 2) * h, (cx + bw / 2) * w, (cy + bh / 2) * h
+        green = fg.Color(r=0.1, g=0.9, b=0.2, a=1.0)
+        box = fg.PointsAnnotation(timestamp=t, type=fg.PointsAnnotationType.LineLoop, thickness=2.0, outline_color=green,
+                                  points=[fg.Point2(x=x0, y=y0), fg.Point2(x=x1, y=y0), fg.Point2(x=x1, y=y1), fg.Point2(x=x0, y=y1)])
+        label = fg.TextAnnotation(timestamp=t, position=fg.Point2(x=x0, y=max(y0 - 2, 0)), font_size=10.0, text_color=green,
+                                  text=f"{f.target_class} ({f.detection_count})", background_color=fg.Color(r=0, g=0, b=0, a=0.6))
+        return [("/camera/detections", fg.ImageAnnotations(points=[box], texts=[label]))]
+
+
+def stamp(t_ns: int) -> fg.Timestamp:
+    return fg.Timestamp(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000)
+
+
+def quaternion(r: Rotation) -> fg.Quaternion:
+    x, y, z, w = r.as_quat()
+    return fg.Quaternion(x=float(x), y=float(y), z=float(z), w=float(w))
+
+
+def camera_in_body(pitch_rad: float) -> Rotation:
+    """The optical frame (x right, y down, z along the axis) in the body (FLU), the axis pitched ``pitch_rad`` down."""
+    c, s = math.cos(pitch_rad), math.sin(pitch_rad)
+    z = np.array([c, 0.0, -s])
+    x = np.array([0.0, -1.0, 0.0])
+    return Rotation.from_matrix(np.stack([x, np.cross(z, x), z], axis=1))
+
+
+class McapSink:
+    """One MCAP file: JSON channels per key, typed Foxglove channels beside them, provenance as metadata."""
+
+    def __init__(self, stream: IO[bytes], metadata: dict[str, str], compress: bool = False) -> None:
+        self.writer = Writer(stream, compression=CompressionType.ZSTD, enable_crcs=True, enable_data_crcs=True)
+        self.writer.start(profile=PROFILE, library="aion services.recorder")
+        self.writer.add_metadata(METADATA, {**metadata, "schema_version": str(SCHEMA_VERSION)})
+        self.writer.flush()
+        self.stream = stream
+        self.typed = TypedChannels(compress=compress)
+        self._channels: dict[tuple[str, str], int] = {}
+        self._schemas: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+        self.bytes_in = 0
+
+    def _channel(self, topic: str, schema_name: str, encoding: str, schema: bytes, schema_encoding: str) -> int:
+        key = (topic, schema_name)
+        if key not in self._channels:
+            if schema_name not in self._schemas:
+                self._schemas[schema_name] = self.writer.register_schema(schema_name, schema_encoding, schema)
+            self._channels[key] = self.writer.register_channel(topic, encoding, self._schemas[schema_name])
+        return self._channels[key]
+
+    def add(self, topic: str, msg: Message, log_ns: int) -> None:
+        """The message on its key's JSON channel, and what the typed channels make of it."""
+        publish_ns = msg.header.stamp_ns if hasattr(msg, "header") else log_ns
+        data = json.dumps(to_json(msg), separators=(",", ":")).encode()
+        schema = json.dumps(json_schema(type(msg))).encode() if f"aion.{msg.TYPE}" not in self._schemas else b""
+        cid = self._channel(topic, f"aion.{msg.TYPE}", "json", schema, "jsonschema")
+        self.writer.add_message(cid, log_time=log_ns, publish_time=publish_ns, data=data)
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+        for typed_topic, fmsg in self.typed.convert(topic, msg):
+            s = type(fmsg).get_schema()
+            cid = self._channel(typed_topic, s.name, "protobuf", s.data, s.encoding)
+            self.writer.add_message(cid, log_time=log_ns, publish_time=publish_ns, data=fmsg.encode())
+
+    def flush(self) -> None:
+        """Close the chunk in progress and push it to disk: what a kill cannot take back."""
+        self.writer.flush()
+
+    def finish(self) -> None:
+        self.writer.finish()
+
+
+@dataclass(frozen=True)
+class Recorded:
+    """One message of a recording's JSON channels, decoded."""
+
+    topic: str
+    log_ns: int
+    publish_ns: int
+    msg: Message
+
+
+def _records(path: Path) -> Iterator[Any]:
+    """Every record in file order, chunks opened and CRCs checked, up to the last complete one: a recorder killed
+    mid-chunk leaves a file that ends there, and reads as far as it goes."""
+    with open(path, "rb") as f:
+        try:
+            yield from StreamReader(f, validate_crcs=True).records
+        except (EndOfFile, struct.error):  # the file ends inside a record (struct: inside its length fields)
+            return
+        except McapError as e:
+            raise RecordingError(f"{path}: not a readable MCAP file ({type(e).__name__}: {e})") from None
+
+
+def metadata(path: Path) -> dict[str, str]:
+    """The recording's aion metadata; RecordingError if it is not one of ours or of another schema version."""
+    header, meta = None, None
+    for r in _records(path):
+        if isinstance(r, Header):
+            header = r
+        elif isinstance(r, Metadata) and r.name == METADATA:
+            meta = dict(r.metadata)
+            break
+    if header is None or header.profile != PROFILE or meta is None:
+        raise RecordingError(f"{path}: profile {header.profile if header else None!r} without aion metadata: not an aion recording")
+    if meta.get("schema_version") != str(SCHEMA_VERSION):
+        raise RecordingError(f"{path}: recorded with wire schema version {meta.get('schema_version')}; this build reads "
+                             f"version {SCHEMA_VERSION} only (replay it with the release that recorded it)")
+    return meta
+
+
+def messages(path: Path, topics: set[str] | None = None) -> Iterator[Recorded]:
+    """The JSON channels' messages in file order (``topics``: only those), as far as the file goes."""
+    metadata(path)
+    channels: dict[int, tuple[str, str]] = {}
+    for r in _records(path):
+        if isinstance(r, Channel):
+            channels[r.id] = (r.topic, r.message_encoding)
+        elif isinstance(r, McapMessage):
+            topic, encoding = channels[r.channel_id]
+            if encoding == "json" and (topics is None or topic in topics):
+                yield Recorded(topic, r.log_time, r.publish_time, from_json(json.loads(r.data)))

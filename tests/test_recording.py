@@ -1,0 +1,155 @@
+"""Recordings: the MCAP layout read back, a killed recorder's file, clear errors, and a recorded flight replayed."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from aion_msgs import Action, Telemetry
+from aion_msgs import keys as K
+from services.recorder import check_output
+from services.recording import McapSink, RecordingError, messages, metadata
+from tests.test_msgs import hdr, samples
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def write(path: Path, msgs, meta=None, **kw) -> None:
+    with open(path, "wb") as f:
+        sink = McapSink(f, meta or {"run_command": "test"}, **kw)
+        for i, m in enumerate(msgs):
+            sink.add(f"/t/{type(m).__name__}", m, 1_000 + i)
+        sink.finish()
+
+
+def test_every_message_reads_back_exactly_with_foxglove_channels_beside(tmp_path):
+    path = tmp_path / "r.mcap"
+    msgs = samples()
+    write(path, msgs)
+    back = list(messages(path))
+    assert [r.msg.to_bytes() for r in back] == [m.to_bytes() for m in msgs]
+    assert [r.log_ns for r in back] == [1_000 + i for i in range(len(msgs))]
+    assert all(r.publish_ns == m.header.stamp_ns for r, m in zip(back, msgs, strict=True) if hasattr(m, "header"))
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    schemas = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
+    assert schemas["/camera/rgb"] == "foxglove.RawImage" and schemas["/camera/depth"] == "foxglove.RawImage"
+    assert schemas["/tf"] == "foxglove.FrameTransform" and schemas["/drone/pose"] == "foxglove.PoseInFrame"
+    assert schemas["/drone/trajectory"] == "foxglove.PosesInFrame" and schemas["/camera/detections"] == "foxglove.ImageAnnotations"
+    assert schemas["/t/Features"] == "aion.Features"
+    assert summary.chunk_indexes and all(c.compression == "zstd" for c in summary.chunk_indexes)
+
+
+def test_compressed_camera_decodes_to_the_published_pixels(tmp_path):
+    import cv2
+    import foxglove.messages as fg  # noqa: F401 - the schema names come from it
+
+    frame = samples()[3]
+    path = tmp_path / "c.mcap"
+    write(path, [frame], compress=True)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        got = {ch.topic: (sch.name, m.data) for sch, ch, m in reader.iter_messages()}
+    assert got["/camera/rgb"][0] == "foxglove.CompressedImage"
+    # protobuf: the PNG is the one bytes field that starts with PNG's magic
+    data = got["/camera/rgb"][1]
+    png = data[data.index(b"\x89PNG"):]
+    assert np.array_equal(cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB), frame.rgb)
+    depth = got["/camera/depth"][1]
+    assert frame.depth_m.tobytes() in depth  # 32FC1, the array's bytes as they were
+
+
+def test_truncated_file_reads_to_its_last_complete_chunk(tmp_path):
+    path = tmp_path / "t.mcap"
+    with open(path, "wb") as f:
+        sink = McapSink(f, {})
+        for i in range(30):
+            sink.add("/flight/odometry", Telemetry(hdr(i), 1.0, 2.0, -1.0, 0, 0, 0, 0.1, 1.0, True, "OFFBOARD", 0), 10 + i)
+            if i % 10 == 9:
+                sink.flush()  # a chunk per 10, as the recorder closes one a second
+        data = f.tell()
+    raw = path.read_bytes()[:data - 5]  # killed mid-way through whatever came next: no summary, no footer
+    path.write_bytes(raw)
+    assert len(list(messages(path))) == 30
+    path.write_bytes(raw[: len(raw) // 2])
+    n = len(list(messages(path)))
+    assert 0 < n < 30 and n % 10 == 0
+
+
+def test_clear_errors_for_other_versions_and_files(tmp_path, monkeypatch):
+    import services.recording
+
+    path = tmp_path / "v.mcap"
+    write(path, [samples()[5]])
+    assert metadata(path)["schema_version"] == "3"
+    monkeypatch.setattr(services.recording, "SCHEMA_VERSION", 2)  # as an older build wrote it
+    write(path, [samples()[5]])
+    monkeypatch.undo()
+    with pytest.raises(RecordingError, match="version 2; this build reads version 3"):
+        metadata(path)
+    (tmp_path / "x.mcap").write_bytes(b"not an mcap file at all")
+    with pytest.raises(RecordingError, match="not a readable MCAP"):
+        metadata(tmp_path / "x.mcap")
+    with pytest.raises(ValueError, match="must end in .mcap"):
+        check_output(tmp_path / "r.txt")
+    with pytest.raises(ValueError, match="exists; pass --overwrite"):
+        check_output(tmp_path / "x.mcap")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        if not os.access(ro, os.W_OK):  # root writes anywhere
+            with pytest.raises(ValueError, match="not writable"):
+                check_output(ro / "r.mcap")
+    finally:
+        ro.chmod(0o700)
+
+
+def test_recorder_killed_outright_leaves_a_readable_file(tmp_path):
+    from services.common import Node, ServiceConfig, free_port
+
+    port = free_port()
+    ns = f"rec{os.getpid()}"
+    out = tmp_path / "k.mcap"
+    with Node("pub", ServiceConfig(instance="pub", ns=ns, connect="", listen=f"tcp/127.0.0.1:{port}", log_level="WARNING")) as node:
+        proc = subprocess.Popen([sys.executable, "-m", "services.recorder", "--ns", ns, "--connect", f"tcp/127.0.0.1:{port}",
+                                 "--out", str(out), "--flush-s", "0.2"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        try:
+            watch = node.watch("recorder")
+            t_end = time.monotonic() + 60
+            while not watch.poll() and time.monotonic() < t_end:
+                time.sleep(0.1)
+            assert watch.poll(), "recorder never went live"
+            for i in range(40):
+                node.publish(K.actions(ns), Action(node.header("action"), 1, i % 5, "test", i, i))
+                time.sleep(0.02)
+            node.session.put(K.actions(ns), b"\x93garbage")  # counted and left out, never fatal
+            time.sleep(1.0)  # > flush_s: the chunk with them is on disk
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(10)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    got = [r.msg for r in messages(out) if isinstance(r.msg, Action)]
+    assert [a.action for a in got] == [i % 5 for i in range(40)]
+
+
+@pytest.mark.slow
+def test_recorded_flight_replays_into_the_same_services_exactly(tmp_path):
+    """The default tier's run-stack test records (tests/test_entrypoints.py); this one also replays."""
+    out = tmp_path / "stack"
+    subprocess.run([sys.executable, "-m", "services.run_stack", "--record", "--episodes", "1", "--max-steps", "12", "--out", str(out)],
+                   cwd=ROOT, check=True, timeout=400, capture_output=True)
+    rec = next(out.glob("*.mcap"))
+    r = subprocess.run([sys.executable, "-m", "services.replay", str(rec), "--compare", "--out", str(tmp_path / "replay")],
+                       cwd=ROOT, check=True, timeout=400, capture_output=True, text=True)
+    result = json.loads((tmp_path / "replay" / "compare.json").read_text())
+    assert result["matched"] >= 10 and result["agreement"] == 1.0, r.stdout[-2000:]
+    assert result["features_differ"] == 0 and result["features_same"] >= 40, r.stdout[-2000:]
