@@ -42,24 +42,29 @@ def plot_tracks(tracks: list[Track], path: Path, cols: int = 4, suptitle: str = 
     return save_figure(fig, path, dpi=80, drawn_from=drawn_from)
 
 
-def _draw(ax, tr: Track):  # noqa: ANN001, ANN202
-    for s in tr.spec.structure:
+def draw_plan(ax, spec: SceneSpec, target: str) -> None:  # noqa: ANN001
+    """The house from above in world x, y: walls black, furniture grey, the target's instances red."""
+    for s in spec.structure:
         if s.kind == "wall":
             (cx, cy, _), (hx, hy, _) = s.center_m, s.half_m
             ax.add_patch(plt.Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, color="0.15"))
-    for o in tr.spec.objects:
+    for o in spec.objects:
         lo, hi = o.aabb()
-        is_target = o.class_name == tr.target
+        is_target = o.class_name == target
         ax.add_patch(plt.Rectangle((float(lo[0]), float(lo[1])), float(hi[0] - lo[0]), float(hi[1] - lo[1]), color="crimson" if is_target else "0.65", alpha=0.9 if is_target else 0.45, lw=0))
+    x0, y0, x1, y1 = spec.bounds_xy
+    ax.set_xlim(x0 - 0.3, x1 + 0.3)
+    ax.set_ylim(y0 - 0.3, y1 + 0.3)
+    ax.set_aspect("equal")
+
+
+def _draw(ax, tr: Track):  # noqa: ANN001, ANN202
+    draw_plan(ax, tr.spec, tr.target)
     p = tr.poses
     ax.plot(p[:, 0], p[:, 1], "-", color="tab:blue", lw=0.8, alpha=0.6)
     sc = ax.scatter(p[:, 0], p[:, 1], c=p[:, 2], cmap="viridis", s=6, vmin=0.2, vmax=2.4, zorder=3)
     ax.plot(p[0, 0], p[0, 1], "o", color="lime", mec="k", ms=7, zorder=4)
     ax.plot(p[-1, 0], p[-1, 1], "X", color="orange", mec="k", ms=8, zorder=4)
-    x0, y0, x1, y1 = tr.spec.bounds_xy
-    ax.set_xlim(x0 - 0.3, x1 + 0.3)
-    ax.set_ylim(y0 - 0.3, y1 + 0.3)
-    ax.set_aspect("equal")
     ax.set_title(tr.title, fontsize=8)
     ax.tick_params(labelsize=6)
     return sc

@@ -12,7 +12,9 @@ backend (masks + detector noise, MiniLM patch similarities) and the policy
 `--impl` flies (default aion: the shipped AION-e and AION-g, as make run-stack
 does). Also the unthrottled closed-loop decision rate of that policy (frames at 60 Hz),
 the scripted pilot's beside it for reference, and the four processes' resident
-memory. The last line is machine-readable.
+memory, and what recording costs (services.recorder on every key): the 4-process e2e p50 with the
+recorder beside it over the one without (paired in each repeat), and the file's size per minute of flight,
+raw and with --compress. The last line is machine-readable.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ from sim.world import CameraConfig, World  # noqa: E402
 
 SCENE, TARGET = "Beechwood", "Laptop"
 FRAME_HZ = 10.0  # camera rate for the latency phases, on both paths
-REF_P50_RATIO, REF_P99_OVER_P50, REF_HZ, REF_RSS_MB = 1.2, 2.0, 30.0, 2048.0
+REF_P50_RATIO, REF_P99_OVER_P50, REF_HZ, REF_RSS_MB, REF_RECORD_RATIO = 1.2, 2.0, 30.0, 2048.0, 1.05
 EMBEDDING = TextEncoder()(TARGET)
 Pose = tuple[float, float, float, float]  # x, y, z (m), yaw (rad) in the sim's frame
 
@@ -189,10 +191,20 @@ def rss_mb(pids: list[int]) -> float:
     return total / 1024.0
 
 
-def across_processes(seconds: float, frame_hz: float, log_dir: Path, impl: str) -> tuple[dict, float, float, list[Pose]]:
+def recording_mib_per_min(path: Path) -> float:
+    """The recording's size over the span of its messages, per minute."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        st = make_reader(f).get_summary().statistics
+    return path.stat().st_size / 2**20 / max((st.message_end_time - st.message_start_time) / 60e9, 1e-9)
+
+
+def across_processes(seconds: float, frame_hz: float, log_dir: Path, impl: str, record: bool = False,
+                     compress: bool = False) -> tuple[dict, float, float, list[Pose]]:
     """Latency, action rate, RSS, and the camera poses of the frames (from the telemetry sent with each)."""
     spec = StackSpec(log_dir=log_dir, extra={"policy": ["--impl", impl, "--inference-hz", "0", "--action-hold-s", "0"],
-                                             "sim": ["--frame-hz", str(frame_hz)]})
+                                             "sim": ["--frame-hz", str(frame_hz)]}, record=record, record_compress=compress)
     with Stack(spec) as st:
         assert st.node is not None
         mon = LatencyMonitor(st.node)
@@ -212,7 +224,10 @@ def across_processes(seconds: float, frame_hz: float, log_dir: Path, impl: str) 
         rate = mon.actions / (time.monotonic() - t0)
         mem = rss_mb([p.pid for p in st.procs.values()])
         st.command(EpisodeCommand(header=st.node.header("c"), command="stop"))
-    return mon.summary(), rate, mem, poses
+    summary = mon.summary()
+    if record:
+        summary["record_mib_per_min"] = {"value": recording_mib_per_min(spec.record_path)}
+    return summary, rate, mem, poses
 
 
 def main() -> None:
@@ -238,14 +253,16 @@ def main() -> None:
         _, rate, _, _ = across_processes(args.seconds / 2, 60.0, args.out / f"logs_60hz_{i}", args.impl)
         _, scripted_rate, _, _ = (0.0, rate, 0.0, []) if args.impl == "scripted" else across_processes(
             args.seconds / 2, 60.0, args.out / f"logs_60hz_scripted_{i}", "scripted")
+        rec, _, _, _ = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_rec_{i}", args.impl, record=True, compress=i == 1)
         e2e = lat["frame_to_setpoint"]
-        reps.append({"inproc_p50": inproc["p50"], "inproc_p99": inproc["p99"], "e2e_p50": e2e["p50"], "e2e_p99": e2e["p99"], "n": e2e["n"],
+        reps.append({"record_p50": rec["frame_to_setpoint"]["p50"], "record_ratio": rec["frame_to_setpoint"]["p50"] / e2e["p50"],
+                     f"record_mib_min_{'png' if i == 1 else 'raw'}": rec["record_mib_per_min"]["value"],"inproc_p50": inproc["p50"], "inproc_p99": inproc["p99"], "e2e_p50": e2e["p50"], "e2e_p99": e2e["p99"], "n": e2e["n"],
                      "features_p50": lat["frame_to_features"]["p50"], "action_p50": lat["frame_to_action"]["p50"], "ratio": e2e["p50"] / inproc["p50"],
                      "p99_over": e2e["p99"] / e2e["p50"], "rate": rate, "scripted_rate": scripted_rate, "mem": mem})
         r = reps[-1]
         print(f"repeat {i + 1}/{args.repeats}: in-process p50 {r['inproc_p50']:.1f} ms, 4 processes p50 {r['e2e_p50']:.1f} / p99 {r['e2e_p99']:.1f} ms, "
-              f"ratio {r['ratio']:.2f}, unthrottled {r['rate']:.1f} Hz", flush=True)
-    m = {k: float(np.median([r[k] for r in reps])) for k in reps[0]}
+              f"ratio {r['ratio']:.2f}, unthrottled {r['rate']:.1f} Hz; recorded p50 {r['record_p50']:.1f} ms", flush=True)
+    m = {k: float(np.median([r[k] for r in reps if k in r])) for k in {k for r in reps for k in r}}
     floor = transport_floor()
     print(f"\nmedians over {args.repeats} repeats{'':4s}{'measured':>10s}{'reference':>11s}")
     print(f"{'in-process p50 / p99 (ms)':34s}{m['inproc_p50']:10.1f} / {m['inproc_p99']:.1f}")
@@ -259,12 +276,16 @@ def main() -> None:
           "(closed loop, frames at 60 Hz; paper: 2.7 Hz on a GPU with YOLO/CLIP/DINOv2)")
     print(f"{'  the same, scripted pilot (Hz)':34s}{m['scripted_rate']:10.1f}   (no network: the stack's own ceiling)")
     print(f"{'RSS of the 4 processes (MB)':34s}{m['mem']:10.0f}{'< ' + str(int(REF_RSS_MB)):>11s}")
+    print(f"{'e2e p50 recording / not':34s}{m['record_ratio']:10.3f}{'<= ' + str(REF_RECORD_RATIO):>11s}   (recorder on every key, paired per repeat)")
+    png = f" / {m['record_mib_min_png']:.0f} with --compress" if "record_mib_min_png" in m else ""
+    print(f"{'recording size (MiB per minute)':34s}{m['record_mib_min_raw']:10.0f}{png}   (frames at {FRAME_HZ:g} Hz, 128 x 128 RGB-D)")
     print(f"backends: perception=sim (masks + detector noise, MiniLM patch similarities), policy={args.impl}, flight=pymavlink; "
           f"render of the {SCENE} house at the same flown poses on both paths (capture stamp before rendering)")
     print(
         f"stack_latency: e2e_p50_ms={m['e2e_p50']:.2f} e2e_p99_ms={m['e2e_p99']:.2f} inproc_p50_ms={m['inproc_p50']:.2f} "
         f"p50_ratio={m['ratio']:.3f} p99_over_p50={m['p99_over']:.3f} unthrottled_hz={m['rate']:.1f} "
-        f"scripted_unthrottled_hz={m['scripted_rate']:.1f} policy={args.impl} rss_mb={m['mem']:.0f}"
+        f"scripted_unthrottled_hz={m['scripted_rate']:.1f} policy={args.impl} rss_mb={m['mem']:.0f} "
+        f"record_p50_ratio={m['record_ratio']:.3f} record_mib_per_min={m['record_mib_min_raw']:.1f}"
     )
 
 

@@ -1,8 +1,11 @@
-"""Recorder: every key of a stack's namespace into one MCAP file that Foxglove opens (layout: services.recording).
+"""Recorder: every key of a stack's namespace into one MCAP file that Foxglove opens (layout: services.recording),
+and the same channels served live to Foxglove over its WebSocket protocol.
 
     python -m services.recorder --ns aion --connect tcp/127.0.0.1:17447 --out runs/flight.mcap [--compress]
+    python -m services.recorder --ns aion --connect tcp/127.0.0.1:17447 --foxglove-port 8765   (live only)
 
-Or ``--record`` on run_stack, sweep and dual_eval. It takes no part in lockstep (it never acks a tick) and sends
+Or ``--record`` / ``--foxglove [PORT]`` on run_stack, sweep and dual_eval. The live view binds to loopback unless
+``--foxglove-host`` says otherwise (it has no access control: keep it off shared networks). It takes no part in lockstep (it never acks a tick) and sends
 nothing but its Health; a malformed message is counted, logged once per key and left out. On SIGINT or SIGTERM the
 file is finished with its summary and index; killed outright, it stays readable up to the last second's chunk.
 """
@@ -24,7 +27,7 @@ from agents.provenance import run as run_provenance
 from aion_msgs import MessageError, decode_any
 
 from .common import Node, ServiceConfig, run_main
-from .recording import McapSink
+from .recording import Layout, LiveSink, McapSink
 
 log = logging.getLogger("aion.recorder")
 MIN_FREE_MB = 64
@@ -33,8 +36,12 @@ MIN_FREE_MB = 64
 
 @dataclass
 class RecorderConfig(ServiceConfig):
-    out: str = "runs/recording.mcap"
-    """The MCAP file to write (its folder is made; an existing file is not overwritten)."""
+    out: str = ""
+    """The MCAP file to write (its folder is made; an existing file is not overwritten); '' writes none."""
+    foxglove_port: int = -1
+    """Serve the channels live to Foxglove (ws://<host>:<port>); 0: a free port; -1: no live view."""
+    foxglove_host: str = "127.0.0.1"
+    """Where the live view listens."""
     compress: bool = False
     """Camera RGB as PNG (foxglove.CompressedImage) rather than raw; the JSON channels keep every message exactly."""
     flush_s: float = 1.0
@@ -48,7 +55,12 @@ class RecorderConfig(ServiceConfig):
         super().__post_init__()
         if not 0.05 <= self.flush_s <= 60.0:
             raise ValueError(f"flush_s={self.flush_s} must be in [0.05, 60] s")
-        check_output(Path(self.out), self.overwrite)
+        if not self.out and self.foxglove_port < 0:
+            raise ValueError("out='' and foxglove_port=-1: nothing to do; give --out FILE.mcap and/or --foxglove-port")
+        if not -1 <= self.foxglove_port <= 65535:
+            raise ValueError(f"foxglove_port={self.foxglove_port} must be -1 (off), 0 (a free port) or 1..65535")
+        if self.out:
+            check_output(Path(self.out), self.overwrite)
         try:
             extra = json.loads(self.meta) if self.meta else {}
         except json.JSONDecodeError as e:
@@ -77,8 +89,9 @@ def check_output(path: Path, overwrite: bool = False) -> None:
 class Recorder:
     """Subscribes to ``<ns>/**``; its callback only stamps the receive time and queues the payload."""
 
-    def __init__(self, node: Node, sink: McapSink) -> None:
-        self.node, self.sink = node, sink
+    def __init__(self, node: Node, sink: McapSink | None, live: LiveSink | None, layout: Layout) -> None:
+        self.node, self.sink, self.live, self.layout = node, sink, live, layout
+        self.counts: dict[str, int] = {}
         self.prefix = f"{node.cfg.ns}/"
         self.queue: deque[tuple[int, str, bytes]] = deque()
         self._bad_logged: set[str] = set()
@@ -103,34 +116,47 @@ class Recorder:
                     self._bad_logged.add(topic)
                     log.warning("not recording a malformed message on %s: %s (further ones there are only counted)", key, e)
                 continue
-            self.sink.add(topic, msg, log_ns)
+            for r in self.layout.encode(topic, msg, log_ns):
+                if self.sink is not None:
+                    self.sink.write(r)
+                if self.live is not None:
+                    self.live.write(r)
+            self.counts[topic] = self.counts.get(topic, 0) + 1
             self.node.counters["recorded"] += 1
             n += 1
         return n
 
 
 def main(cfg: RecorderConfig) -> None:
-    stream = open(cfg.out, "wb")  # noqa: SIM115 - closed below, after the summary is written
+    layout = Layout(cfg.compress)
+    stream = open(cfg.out, "wb") if cfg.out else None  # noqa: SIM115 - closed below, after the summary is written
     meta = {**run_provenance(), "ns": cfg.ns, "clock": cfg.clock, "recorder": cfg.instance or f"recorder-{os.getpid()}",
             "compress": str(cfg.compress).lower(), **(json.loads(cfg.meta) if cfg.meta else {})}
-    sink = McapSink(stream, meta, compress=cfg.compress)
+    sink = McapSink(stream, meta, layout=layout) if stream is not None else None
+    live = LiveSink(layout, cfg.foxglove_host, cfg.foxglove_port) if cfg.foxglove_port >= 0 else None
+    rec: Recorder | None = None
     try:
         with Node("recorder", cfg) as node:
-            rec = Recorder(node, sink)
-            log.info("recording %s/** into %s", cfg.ns, cfg.out)
+            rec = Recorder(node, sink, live, layout)
+            log.info("recording %s/**%s%s", cfg.ns, f" into {cfg.out}" if cfg.out else "",
+                     f"; Foxglove live view on ws://{cfg.foxglove_host}:{live.port}" if live else "")
             last_flush = time.monotonic()
             for _ in node.loop(0.05):
                 rec.drain()
-                if time.monotonic() - last_flush >= cfg.flush_s:
+                if sink is not None and time.monotonic() - last_flush >= cfg.flush_s:
                     sink.flush()
                     last_flush = time.monotonic()
             rec.sub.undeclare()
             rec.drain()
     finally:
-        sink.finish()
-        stream.close()
-    total = sum(sink.counts.values())
-    log.info("recorded %d messages on %d keys into %s (%.1f MiB)", total, len(sink.counts), cfg.out, os.path.getsize(cfg.out) / 2**20)
+        if sink is not None and stream is not None:
+            sink.finish()
+            stream.close()
+        if live is not None:
+            live.close()
+    if cfg.out and rec is not None:
+        log.info("recorded %d messages on %d keys into %s (%.1f MiB)", sum(rec.counts.values()), len(rec.counts), cfg.out,
+                 os.path.getsize(cfg.out) / 2**20)
 
 
 if __name__ == "__main__":

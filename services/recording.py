@@ -30,7 +30,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from scipy.spatial.transform import Rotation
 
-from aion_msgs import SCHEMA_VERSION, Features, Message, RgbdFrame, Telemetry
+from aion_msgs import SCHEMA_VERSION, EpisodeResult, Features, Message, RgbdFrame, Telemetry
 from aion_msgs.jsonio import from_json, json_schema, to_json
 
 PROFILE = "aion"
@@ -127,6 +127,28 @@ class TypedChannels:
         return [("/camera/detections", fg.ImageAnnotations(points=[box], texts=[label]))]
 
 
+def scene_update(scene_id: str, target: str, t_ns: int) -> fg.SceneUpdate:
+    """The house as boxes in the world frame (the simulator's: x north, y west, z up): walls grey, furniture pale,
+    every instance of the target red. Floors and ceilings are left out so the 3D panel looks in from above."""
+    from sim.envs import load_scene
+
+    spec = load_scene(scene_id)
+    t = stamp(t_ns)
+
+    def cube(centre: Any, half: Any, yaw: float, rgba: tuple[float, float, float, float]) -> fg.CubePrimitive:
+        return fg.CubePrimitive(pose=fg.Pose(position=fg.Vector3(x=float(centre[0]), y=float(centre[1]), z=float(centre[2])),
+                                             orientation=quaternion(Rotation.from_euler("z", yaw))),
+                                size=fg.Vector3(x=2 * float(half[0]), y=2 * float(half[1]), z=2 * float(half[2])),
+                                color=fg.Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3]))
+
+    walls = [cube(b.center_m, b.half_m, 0.0, (0.35, 0.35, 0.38, 0.35)) for b in spec.structure if b.kind == "wall"]
+    furniture = [cube(c, h, yaw, (0.9, 0.1, 0.1, 0.9) if o.class_name == target else (0.7, 0.7, 0.65, 0.5))
+                 for o in spec.objects for c, h, yaw in o.world_boxes()]
+    return fg.SceneUpdate(entities=[
+        fg.SceneEntity(timestamp=t, frame_id=WORLD_FRAME, id="house", cubes=walls + furniture,
+                       metadata=[fg.KeyValuePair(key="scene_id", value=scene_id), fg.KeyValuePair(key="target", value=target)])])
+
+
 def stamp(t_ns: int) -> fg.Timestamp:
     return fg.Timestamp(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000)
 
@@ -144,41 +166,81 @@ def camera_in_body(pitch_rad: float) -> Rotation:
     return Rotation.from_matrix(np.stack([x, np.cross(z, x), z], axis=1))
 
 
-class McapSink:
-    """One MCAP file: JSON channels per key, typed Foxglove channels beside them, provenance as metadata."""
+@dataclass(frozen=True)
+class Record:
+    """One message on one channel, encoded: what both sinks, the file and the live view, take."""
 
-    def __init__(self, stream: IO[bytes], metadata: dict[str, str], compress: bool = False) -> None:
+    topic: str
+    schema_name: str
+    schema_encoding: str
+    message_encoding: str
+    data: bytes
+    log_ns: int
+    publish_ns: int
+
+
+class Layout:
+    """Turns each aion message into the records of every channel it feeds: its key's JSON channel, the typed
+    Foxglove channels, and at an episode's end the house it flew in."""
+
+    def __init__(self, compress: bool = False) -> None:
+        self.typed = TypedChannels(compress=compress)
+        self._episode_start: dict[int, tuple[int, int]] = {}
+        """Per episode id, the log time and stamp of its first frame: where its house's SceneUpdate goes."""
+        self.schemas: dict[str, tuple[str, bytes]] = {}
+        """Schema name -> (encoding, data), as first met."""
+
+    def encode(self, topic: str, msg: Message, log_ns: int) -> list[Record]:
+        publish_ns = msg.header.stamp_ns if hasattr(msg, "header") else log_ns
+        name = f"aion.{msg.TYPE}"
+        if name not in self.schemas:
+            self.schemas[name] = ("jsonschema", json.dumps(json_schema(type(msg))).encode())
+        out = [Record(topic, name, "jsonschema", "json", json.dumps(to_json(msg), separators=(",", ":")).encode(), log_ns, publish_ns)]
+        out += [self._typed(t, fmsg, log_ns, publish_ns) for t, fmsg in self.typed.convert(topic, msg)]
+        if isinstance(msg, RgbdFrame):
+            self._episode_start.setdefault(msg.episode_id, (log_ns, publish_ns))
+        elif isinstance(msg, EpisodeResult) and msg.episode_id in self._episode_start:
+            # the judge names the house only at the end; the boxes go in at the episode's first frame (MCAP's index
+            # orders by log time, so a reader sees them from the start)
+            start_log, start_stamp = self._episode_start.pop(msg.episode_id)
+            out.append(self._typed("/scene", scene_update(msg.scene_id, msg.target_class, start_stamp), start_log, start_stamp))
+        return out
+
+    def _typed(self, topic: str, fmsg: Any, log_ns: int, publish_ns: int) -> Record:
+        s = type(fmsg).get_schema()
+        self.schemas.setdefault(s.name, (s.encoding, s.data))
+        return Record(topic, s.name, s.encoding, "protobuf", fmsg.encode(), log_ns, publish_ns)
+
+
+class McapSink:
+    """One MCAP file: the layout's channels, provenance as metadata."""
+
+    def __init__(self, stream: IO[bytes], metadata: dict[str, str], compress: bool = False, layout: Layout | None = None) -> None:
         self.writer = Writer(stream, compression=CompressionType.ZSTD, enable_crcs=True, enable_data_crcs=True)
         self.writer.start(profile=PROFILE, library="aion services.recorder")
         self.writer.add_metadata(METADATA, {**metadata, "schema_version": str(SCHEMA_VERSION)})
         self.writer.flush()
-        self.stream = stream
-        self.typed = TypedChannels(compress=compress)
+        self.layout = layout or Layout(compress)
         self._channels: dict[tuple[str, str], int] = {}
         self._schemas: dict[str, int] = {}
         self.counts: dict[str, int] = {}
-        self.bytes_in = 0
 
-    def _channel(self, topic: str, schema_name: str, encoding: str, schema: bytes, schema_encoding: str) -> int:
-        key = (topic, schema_name)
-        if key not in self._channels:
-            if schema_name not in self._schemas:
-                self._schemas[schema_name] = self.writer.register_schema(schema_name, schema_encoding, schema)
-            self._channels[key] = self.writer.register_channel(topic, encoding, self._schemas[schema_name])
-        return self._channels[key]
-
-    def add(self, topic: str, msg: Message, log_ns: int) -> None:
-        """The message on its key's JSON channel, and what the typed channels make of it."""
-        publish_ns = msg.header.stamp_ns if hasattr(msg, "header") else log_ns
-        data = json.dumps(to_json(msg), separators=(",", ":")).encode()
-        schema = json.dumps(json_schema(type(msg))).encode() if f"aion.{msg.TYPE}" not in self._schemas else b""
-        cid = self._channel(topic, f"aion.{msg.TYPE}", "json", schema, "jsonschema")
-        self.writer.add_message(cid, log_time=log_ns, publish_time=publish_ns, data=data)
+    def add(self, topic: str, msg: Message, log_ns: int) -> list[Record]:
+        """The message on its key's JSON channel and what the typed channels make of it; returns those records."""
+        records = self.layout.encode(topic, msg, log_ns)
+        for r in records:
+            self.write(r)
         self.counts[topic] = self.counts.get(topic, 0) + 1
-        for typed_topic, fmsg in self.typed.convert(topic, msg):
-            s = type(fmsg).get_schema()
-            cid = self._channel(typed_topic, s.name, "protobuf", s.data, s.encoding)
-            self.writer.add_message(cid, log_time=log_ns, publish_time=publish_ns, data=fmsg.encode())
+        return records
+
+    def write(self, r: Record) -> None:
+        key = (r.topic, r.schema_name)
+        if key not in self._channels:
+            if r.schema_name not in self._schemas:
+                encoding, data = self.layout.schemas[r.schema_name]
+                self._schemas[r.schema_name] = self.writer.register_schema(r.schema_name, encoding, data)
+            self._channels[key] = self.writer.register_channel(r.topic, r.message_encoding, self._schemas[r.schema_name])
+        self.writer.add_message(self._channels[key], log_time=r.log_ns, publish_time=r.publish_ns, data=r.data)
 
     def flush(self) -> None:
         """Close the chunk in progress and push it to disk: what a kill cannot take back."""
@@ -186,6 +248,33 @@ class McapSink:
 
     def finish(self) -> None:
         self.writer.finish()
+
+
+class LiveSink:
+    """The same channels served live over the Foxglove WebSocket protocol (foxglove-sdk), loopback by default."""
+
+    def __init__(self, layout: Layout, host: str = "127.0.0.1", port: int = 8765) -> None:
+        import foxglove
+
+        self.foxglove, self.layout = foxglove, layout
+        self.context = foxglove.Context()
+        self.server = foxglove.start_server(name="aion", host=host, port=port, context=self.context)
+        self._channels: dict[tuple[str, str], Any] = {}
+
+    @property
+    def port(self) -> int:
+        return int(self.server.port)
+
+    def write(self, r: Record) -> None:
+        key = (r.topic, r.schema_name)
+        if key not in self._channels:
+            encoding, data = self.layout.schemas[r.schema_name]
+            schema = self.foxglove.Schema(name=r.schema_name, encoding=encoding, data=data)
+            self._channels[key] = self.foxglove.Channel(r.topic, schema=schema, message_encoding=r.message_encoding, context=self.context)
+        self._channels[key].log(r.data, log_time=r.log_ns)
+
+    def close(self) -> None:
+        self.server.stop()
 
 
 @dataclass(frozen=True)

@@ -41,6 +41,7 @@ from sim import catalog, houses
 from sim.envs import load_scene
 from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRecord, summarize
 
+from .episode_report import write_reports
 from .monitor import LatencyMonitor, veto_shares
 from .policy import AION_G_STACK, E_MAP_CHECKPOINT, HAND_WRITTEN, default_g_checkpoint, resolve_impl
 from .shield import KINDS
@@ -110,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
         log_dir=args.out / "logs",
     )
     print(f"starting sim, perception, policy, flight_control on {spec.describe()} (logs in {spec.log_dir}) ...", flush=True)
+    if spec.foxglove_port is not None:
+        print(f"live view: open Foxglove, Open connection -> Foxglove WebSocket, ws://127.0.0.1:{spec.foxglove_port}", flush=True)
     print(f"to swap a service while it flies, in another terminal: make swap SERVICE=policy|perception|flight_control NS={spec.ns} "
           f"ZENOH={spec.endpoint} MAVLINK={spec.mavlink_swap_port}", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -167,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     if spec.record and spec.record_path.is_file():
         print(f"  recorded {spec.record_path} ({spec.record_path.stat().st_size / 2**20:.1f} MiB): open it in Foxglove, or "
               f"python -m services.replay {spec.record_path} --compare")
+        if reports := write_reports(spec.record_path):
+            print(f"  episode reports: {reports[0].parent}/ ({', '.join(p.name for p in reports)})")
     if ending == "interrupted":
         print(f"interrupted after {len(rows)} of {len(episodes)} episode(s): every service stopped, the episodes flown are kept")
         return 130

@@ -64,6 +64,8 @@ class StackSpec:
     """Start the recorder (services.recorder): every key of the namespace into ``record_path``."""
     record_compress: bool = False
     """The recording's camera RGB as PNG."""
+    foxglove_port: int | None = None
+    """Serve the recorder's channels live to Foxglove on this loopback port (None: no live view)."""
     started_utc: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H-%M-%SZ", time.gmtime()))
 
     def __post_init__(self) -> None:
@@ -102,7 +104,9 @@ class StackSpec:
             n = (instance or "recorder-1").rsplit("-", 1)[1]
             out = self.record_path if n == "1" else self.record_path.with_name(f"{self.record_path.stem}-{n}.mcap")  # a restart's own file
             services = json.dumps({r: self.extra.get(r, []) for r in ROLES})
-            base += ["--out", str(out), "--overwrite", "--meta", json.dumps({"services": services}), *(["--compress"] if self.record_compress else [])]
+            base += ["--meta", json.dumps({"services": services}), *(["--compress"] if self.record_compress else [])]
+            base += ["--out", str(out), "--overwrite"] if self.record else []
+            base += ["--foxglove-port", str(self.foxglove_port)] if self.foxglove_port is not None else []
         return base + list(self.extra.get(role, []))
 
     def describe(self) -> str:
@@ -149,7 +153,9 @@ def add_stack_args(ap: argparse.ArgumentParser, zenoh_port: int | None = None, m
                     f"(default {mavlink_port or free}; PX4 SITL's own 14540 is left alone); the next port is its second link, for a swap")
     ap.add_argument("--record", action="store_true", help="record every key into an MCAP file beside the logs (services.recorder; "
                     "open it in Foxglove, replay it with services.replay)")
-    ap.add_argument("--compress", action="store_true", help="with --record: the camera's RGB as PNG")
+    ap.add_argument("--compress", action="store_true", help="with --record or --foxglove: the camera's RGB as PNG")
+    ap.add_argument("--foxglove", type=int_in(0, 65535), nargs="?", const=8765, default=None, metavar="PORT",
+                    help="serve the recording's channels live to Foxglove on ws://127.0.0.1:PORT (default port 8765; loopback only)")
     ap.add_argument("--restart", default="no", choices=RESTART_CHOICES, help="on-failure: start a service that died or went silent "
                     f"again (not the sim; at most {MAX_RESTARTS} per role); default %(default)s")
 
@@ -169,7 +175,8 @@ def spec_args(ap: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str
             ap.error(f"--mavlink-port {mavlink_port}: udp {port} must be free and at most 65535 (the vehicle's links are this port and "
                      "the next; a PX4 SITL or another stack?); pick another")
     return {"zenoh_port": zenoh_port, "mavlink_port": mavlink_port, "mavlink_swap_port": mavlink_port + 1, "listen": args.listen,
-            "connect": args.connect, "restart": args.restart, "record": args.record, "record_compress": args.compress}
+            "connect": args.connect, "restart": args.restart, "record": args.record, "record_compress": args.compress,
+            "foxglove_port": args.foxglove}
 
 
 def port_free(port: int, kind: int = socket.SOCK_STREAM) -> bool:
@@ -235,8 +242,9 @@ class Stack:
         _wait_port(self.spec.zenoh_port, timeout_s, self.procs["sim-1"])
         self.node = Node("driver", ServiceConfig(instance="driver", ns=self.spec.ns, connect=self.spec.connects(), log_level="WARNING"))
         self._health = self.node.session.declare_subscriber(K.health("*", "*", self.spec.ns), zenoh.handlers.RingChannel(256))
-        roles = (*ROLES, "recorder") if self.spec.record else ROLES
-        if self.spec.record:  # first, so that it hears every service from its first message
+        recording = self.spec.record or self.spec.foxglove_port is not None
+        roles = (*ROLES, "recorder") if recording else ROLES
+        if recording:  # first, so that it hears every service from its first message
             self.start_role("recorder")
             self.wait_alive(["recorder"], timeout_s)
         for role in ROLES[1:]:

@@ -14,7 +14,8 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 MODULES = ["services.sim", "services.perception", "services.policy", "services.flight_control", "services.monitor",
-           "services.run_stack", "services.sweep", "services.dual_eval", "sim.stats", "agents.demo", "agents.train", "agents.imitate", "agents.evaluate"]
+           "services.run_stack", "services.sweep", "services.dual_eval", "services.recorder", "services.replay", "services.episode_report",
+           "aion_msgs.jsonio", "sim.stats", "agents.demo", "agents.train", "agents.imitate", "agents.evaluate"]
 
 
 SCRIPTS = sorted(str(p.relative_to(ROOT)) for d in ("scripts", "bench") for p in (ROOT / d).glob("*.py"))
@@ -133,8 +134,8 @@ def test_defaults_resolve_from_the_package_not_the_working_directory(tmp_path, m
 
 
 def test_run_stack_tiny(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "services.run_stack", "--episodes", "1", "--max-steps", "4", "--out", str(tmp_path), "--ns", "aiontest"],
-                         capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, "-m", "services.run_stack", "--episodes", "1", "--max-steps", "4", "--out", str(tmp_path), "--ns", "aiontest",
+                          "--record"], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert "SR" in out.stdout and "latency frame_to_setpoint" in out.stdout
     assert "Zenoh tcp/127.0.0.1:17447; MAVLink udp 127.0.0.1:14640 (a swapped-in flight control: 14641)" in out.stdout  # beside zenohd's and PX4 SITL's ports
@@ -143,6 +144,25 @@ def test_run_stack_tiny(tmp_path):
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 1 and json.loads(lines[0])["target"] == data["episodes"][0]["target"]
     assert json.loads((tmp_path / "summary.json").read_text())["ending"] == "done"
+    # --record: every key in the MCAP, Foxglove's channels beside, counts as the monitor heard them, a report per episode
+    from mcap.reader import make_reader
+
+    from services.recording import messages
+
+    rec = next((tmp_path / "logs").glob("recording-*.mcap"))
+    with open(rec, "rb") as f:
+        summary = make_reader(f).get_summary()
+    names = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
+    assert {names[t] for t in ("/camera/rgb", "/camera/depth", "/tf", "/drone/pose", "/drone/trajectory", "/camera/detections", "/scene")} == {
+        "foxglove.RawImage", "foxglove.FrameTransform", "foxglove.PoseInFrame", "foxglove.PosesInFrame", "foxglove.ImageAnnotations",
+        "foxglove.SceneUpdate"}
+    counts = {}
+    for r in messages(rec):
+        counts[r.topic] = counts.get(r.topic, 0) + 1
+    latency = json.loads((tmp_path / "latency.json").read_text())
+    assert counts["/policy/action"] == latency["frame_to_action"]["n"] == 4
+    assert counts["/perception/features"] >= latency["frame_to_features"]["n"] > 0 and counts["/sim/result"] == 1
+    assert "episode reports:" in out.stdout and (tmp_path / "logs" / f"{rec.stem}-episodes" / "episode-1.png").is_file()
 
 
 def start_run_stack(tmp_path, *args):

@@ -43,7 +43,7 @@ def test_every_message_reads_back_exactly_with_foxglove_channels_beside(tmp_path
     assert schemas["/camera/rgb"] == "foxglove.RawImage" and schemas["/camera/depth"] == "foxglove.RawImage"
     assert schemas["/tf"] == "foxglove.FrameTransform" and schemas["/drone/pose"] == "foxglove.PoseInFrame"
     assert schemas["/drone/trajectory"] == "foxglove.PosesInFrame" and schemas["/camera/detections"] == "foxglove.ImageAnnotations"
-    assert schemas["/t/Features"] == "aion.Features"
+    assert schemas["/t/Features"] == "aion.Features" and schemas["/scene"] == "foxglove.SceneUpdate"  # Beechwood, from the result
     assert summary.chunk_indexes and all(c.compression == "zstd" for c in summary.chunk_indexes)
 
 
@@ -153,3 +153,53 @@ def test_recorded_flight_replays_into_the_same_services_exactly(tmp_path):
     result = json.loads((tmp_path / "replay" / "compare.json").read_text())
     assert result["matched"] >= 10 and result["agreement"] == 1.0, r.stdout[-2000:]
     assert result["features_differ"] == 0 and result["features_same"] >= 40, r.stdout[-2000:]
+
+
+def test_live_view_serves_camera_and_pose_to_a_foxglove_client(tmp_path):
+    """The recorder's --foxglove-port speaks Foxglove's WebSocket protocol: channels advertised, an image and a
+    pose received after subscribing."""
+    import struct
+
+    from websockets.sync.client import connect
+
+    from services.common import Node, ServiceConfig, free_port
+
+    zport, wport, ns = free_port(), free_port(), f"live{os.getpid()}"
+    frame, telemetry = samples()[3], samples()[7]
+    assert isinstance(telemetry, Telemetry)
+    with Node("pub", ServiceConfig(instance="pub", ns=ns, connect="", listen=f"tcp/127.0.0.1:{zport}", log_level="WARNING")) as node:
+        proc = subprocess.Popen([sys.executable, "-m", "services.recorder", "--ns", ns, "--connect", f"tcp/127.0.0.1:{zport}",
+                                 "--foxglove-port", str(wport)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        try:
+            watch = node.watch("recorder")
+            t_end = time.monotonic() + 60
+            while not watch.poll() and time.monotonic() < t_end:
+                time.sleep(0.1)
+            assert watch.poll(), "recorder never went live"
+            channels: dict[str, int] = {}
+            got: set[str] = set()
+            with connect(f"ws://127.0.0.1:{wport}", subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
+                t_end = time.monotonic() + 30
+                while time.monotonic() < t_end and got != {"/camera/rgb", "/drone/pose"}:
+                    node.publish(K.frames(ns), frame, large=True)
+                    node.publish(K.telemetry(ns), telemetry)
+                    try:
+                        m = ws.recv(timeout=0.2)
+                    except TimeoutError:
+                        continue
+                    if isinstance(m, str):
+                        msg = json.loads(m)
+                        if msg["op"] == "advertise":
+                            new = {c["topic"]: c["id"] for c in msg["channels"] if c["topic"] in ("/camera/rgb", "/drone/pose")}
+                            assert all(c["schemaName"].startswith("foxglove.") for c in msg["channels"] if c["topic"] in new)
+                            ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": cid, "channelId": cid} for cid in new.values()]}))
+                            channels.update(new)
+                    elif m[0] == 1:  # message data: opcode, subscription id, log time, payload
+                        sub = struct.unpack("<I", m[1:5])[0]
+                        got |= {t for t, cid in channels.items() if cid == sub}
+                        if sub == channels.get("/camera/rgb"):
+                            assert frame.rgb.tobytes() in m  # the published pixels, rgb8
+            assert got == {"/camera/rgb", "/drone/pose"}
+        finally:
+            proc.terminate()
+            proc.wait(20)
