@@ -39,6 +39,11 @@ def odometry(ns: str = DEFAULT_NS) -> str:
     return f"{ns}/flight/odometry"
 
 
+def mavlink(ns: str = DEFAULT_NS) -> str:
+    """MavlinkPacket, each MAVLink frame of flight control's link in both directions (flight control --tap-mavlink)."""
+    return f"{ns}/flight/mavlink"
+
+
 def telemetry(ns: str = DEFAULT_NS) -> str:
     """Telemetry, published by the simulator's vehicle."""
     return f"{ns}/sim/telemetry"
@@ -79,4 +84,4 @@ def liveliness(role: str, instance: str, ns: str = DEFAULT_NS) -> str:
     return f"{ns}/alive/{role}/{instance}"
 
 
-ALL_TOPICS = (frames, features, obstacles, actions, setpoints, odometry, telemetry, geofence, episode_results)
+ALL_TOPICS = (frames, features, obstacles, actions, setpoints, odometry, mavlink, telemetry, geofence, episode_results)

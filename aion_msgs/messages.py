@@ -346,6 +346,21 @@ class ClockAck(Message):
     published: dict[str, int] = field(dict_spec(str_spec(256), int_spec(0, _U64)))
 
 
+MAVLINK_DIRECTIONS = ("tx", "rx")
+"""tx: flight control to the vehicle; rx: the vehicle to flight control."""
+
+
+@dataclass(frozen=True)
+class MavlinkPacket(Message):
+    """One MAVLink frame as it crossed flight control's link, for recordings (flight control --tap-mavlink)."""
+
+    TYPE = "MavlinkPacket"
+    header: Header = field(header_spec())
+    direction: str = field(str_spec(2, MAVLINK_DIRECTIONS), doc="tx: to the vehicle; rx: from it")
+    name: str = field(str_spec(64), doc="the MAVLink message name, e.g. SET_POSITION_TARGET_LOCAL_NED")
+    data: np.ndarray = field(array_spec("uint8", (None,), max_elems=280), doc="the frame's bytes, header and checksum included")
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     Header,
     CameraIntrinsics,
@@ -363,6 +378,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     Health,
     Clock,
     ClockAck,
+    MavlinkPacket,
 )
 
 BY_TYPE: dict[str, type[Message]] = {m.TYPE: m for m in ALL_MESSAGES}

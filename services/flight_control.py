@@ -21,9 +21,11 @@ from __future__ import annotations
 
 import logging
 import os
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from aion_msgs import (
@@ -32,6 +34,7 @@ from aion_msgs import (
     EpisodeResult,
     Geofence,
     Header,
+    MavlinkPacket,
     ObstacleDistance,
     Odometry,
     VelocitySetpoint,
@@ -75,9 +78,15 @@ class FlightConfig(ServiceConfig):
     """Closest the body's centre may come to an obstacle: its 0.12 m radius and 3 cm."""
     shield_max_age_s: float = 0.5
     """Obstacle data older than this is none: no horizontal motion until fresh data comes (PX4's CP_GO_NO_DATA = 0)."""
+    shield_memory_s: float = 3.0
+    """How long each scan stays in the shield's map, placed by odometry (the camera sees +-37.5 deg: what it passed
+    is still beside the body)."""
     fence: str = ""
     """Geofence north_min,north_max,east_min,east_max,alt_min,alt_max (m, LOCAL_NED, altitude above the floor);
     '' takes the scene's bounds the simulator publishes."""
+    tap_mavlink: bool = False
+    """Publish every MAVLink frame of the link, both ways, as MavlinkPacket (what a recording decodes); pymavlink
+    backend only (MAVSDK's traffic stays inside mavsdk_server)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -85,6 +94,8 @@ class FlightConfig(ServiceConfig):
             raise ValueError(f"shield {self.shield!r} unknown; valid: ['off', 'on']")
         if not 0.0 <= self.shield_margin_m <= 2.0 or not 0.0 < self.shield_max_age_s <= 5.0:
             raise ValueError(f"shield_margin_m={self.shield_margin_m} must be in [0, 2] m and shield_max_age_s={self.shield_max_age_s} in (0, 5] s")
+        if not 0.0 <= self.shield_memory_s <= 20.0:
+            raise ValueError(f"shield_memory_s={self.shield_memory_s} must be in [0, 20] s")
         parse_fence(self.fence)
         if self.backend not in ("pymavlink", "mavsdk"):
             raise ValueError(f"backend {self.backend!r} unknown; valid: ['mavsdk', 'pymavlink']")
@@ -125,6 +136,16 @@ class PymavlinkLink:
         """North, east, down (m/s) of the latest LOCAL_POSITION_NED."""
         self.pose_count = 0
         self._yaw_rad: float | None = None
+        self.tapped: deque[tuple[str, str, bytes]] | None = None
+        """With tap(): (direction, name, frame bytes) of each MAVLink frame sent or received since the last drain."""
+
+    def tap(self) -> None:
+        self.tapped = deque(maxlen=4096)
+        self.conn.mav.set_send_callback(self._sent)
+
+    def _sent(self, msg: Any) -> None:
+        if self.tapped is not None:
+            self.tapped.append(("tx", msg.get_type(), bytes(msg.get_msgbuf())))
 
     def poll(self) -> None:
         position = None
@@ -136,6 +157,8 @@ class PymavlinkLink:
             if msg is None:
                 break
             kind = msg.get_type()
+            if self.tapped is not None and kind != "BAD_DATA":
+                self.tapped.append(("rx", kind, bytes(msg.get_msgbuf())))
             if kind == "HEARTBEAT" and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
                 self.target = (msg.get_srcSystem(), msg.get_srcComponent())
                 self.heartbeat_ns = now_ns()
@@ -203,7 +226,8 @@ class FlightControl:
         self._lead_from_ns: int | None = None
         self.others = node.subscribe(K.setpoints(cfg.ns), VelocitySetpoint, latest=False)
         self._other_sp_ns = -(1 << 62)
-        self.shield = Shield(cfg.shield_margin_m, cfg.shield_max_age_s, cfg.action_hold_s, parse_fence(cfg.fence)) if cfg.shield == "on" else None
+        self.shield = Shield(cfg.shield_margin_m, cfg.shield_max_age_s, cfg.action_hold_s, parse_fence(cfg.fence),
+                             cfg.shield_memory_s) if cfg.shield == "on" else None
         self.scans = node.subscribe(K.obstacles(cfg.ns), ObstacleDistance, latest=True)
         self.fences = node.subscribe(K.geofence(cfg.ns), Geofence, latest=True)
         self._bad_actions = 0
@@ -346,6 +370,13 @@ class FlightControl:
             self.shield.on_pose(Pose(self.node.now_ns(), n, e, d, yaw, self.link.velocity_ned))
         self.node.publish(K.odometry(self.cfg.ns), Odometry(self.node.header("odometry"), n, e, d, yaw))
 
+    def publish_tapped(self) -> None:
+        """The MAVLink frames the link saw since the last call (--tap-mavlink), one MavlinkPacket each."""
+        tapped = getattr(self.link, "tapped", None)
+        while tapped:
+            direction, name, data = tapped.popleft()
+            self.node.publish(K.mavlink(self.cfg.ns), MavlinkPacket(self.node.header("mavlink"), direction, name, np.frombuffer(data, np.uint8)))
+
     def _watch_mode(self, t_ns: int) -> None:
         """Log and count every way in and out of OFFBOARD once it was reached: a failsafe and its recovery are never silent."""
         now = self.link.connected and self.link.armed and self.link.offboard
@@ -391,11 +422,17 @@ def main(cfg: FlightConfig) -> None:
         link = PymavlinkLink(cfg.mavlink_url)
     with Node("flight_control", cfg) as node:
         fc = FlightControl(cfg, node, link)
+        if cfg.tap_mavlink:
+            if isinstance(link, PymavlinkLink):
+                link.tap()
+            else:
+                log.warning("--tap-mavlink: the mavsdk backend's MAVLink stays inside mavsdk_server; nothing is tapped")
         log.info("flight control up: %s on %s, hold %.2f s, %g Hz, shield %s", cfg.backend, cfg.mavlink_url, cfg.action_hold_s, cfg.setpoint_hz,
-                 f"on (margin {cfg.shield_margin_m:.2f} m, data <= {cfg.shield_max_age_s:.2f} s old)" if fc.shield else "off")
+                 f"on (margin {cfg.shield_margin_m:.2f} m, data <= {cfg.shield_max_age_s:.2f} s old, scans kept {cfg.shield_memory_s:g} s)" if fc.shield else "off")
         try:
             for t in node.run(POLL_S):
                 fc.step(t)
+                fc.publish_tapped()
                 node.counters["armed"] = int(link.armed)
                 node.counters["offboard"] = int(link.offboard)
         finally:

@@ -24,13 +24,13 @@ import cv2
 import foxglove.messages as fg
 import numpy as np
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Channel, Header, Metadata
+from mcap.records import Channel, Header, Metadata, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from scipy.spatial.transform import Rotation
 
-from aion_msgs import SCHEMA_VERSION, EpisodeResult, Features, Message, RgbdFrame, Telemetry
+from aion_msgs import SCHEMA_VERSION, EpisodeResult, Features, MavlinkPacket, Message, RgbdFrame, Telemetry
 from aion_msgs.jsonio import from_json, json_schema, to_json
 
 PROFILE = "aion"
@@ -189,6 +189,11 @@ class Layout:
         """Per episode id, the log time and stamp of its first frame: where its house's SceneUpdate goes."""
         self.schemas: dict[str, tuple[str, bytes]] = {}
         """Schema name -> (encoding, data), as first met."""
+        from pymavlink.dialects.v20 import common as mavlink2
+
+        self._mavlink = mavlink2.MAVLink(None)
+        self._mavlink.robust_parsing = True
+        """Decodes flight control's tapped frames (MavlinkPacket) into each message's fields, as pymavlink names them."""
 
     def encode(self, topic: str, msg: Message, log_ns: int) -> list[Record]:
         publish_ns = msg.header.stamp_ns if hasattr(msg, "header") else log_ns
@@ -197,6 +202,9 @@ class Layout:
             self.schemas[name] = ("jsonschema", json.dumps(json_schema(type(msg))).encode())
         out = [Record(topic, name, "jsonschema", "json", json.dumps(to_json(msg), separators=(",", ":")).encode(), log_ns, publish_ns)]
         out += [self._typed(t, fmsg, log_ns, publish_ns) for t, fmsg in self.typed.convert(topic, msg)]
+        if isinstance(msg, MavlinkPacket):
+            out += [Record(f"/mavlink/{msg.direction}/{m.get_type()}", "", "", "json", json.dumps(m.to_dict(), default=str).encode(),
+                           log_ns, publish_ns) for m in self._mavlink.parse_buffer(msg.data.tobytes()) or []]
         if isinstance(msg, RgbdFrame):
             self._episode_start.setdefault(msg.episode_id, (log_ns, publish_ns))
         elif isinstance(msg, EpisodeResult) and msg.episode_id in self._episode_start:
@@ -236,7 +244,9 @@ class McapSink:
     def write(self, r: Record) -> None:
         key = (r.topic, r.schema_name)
         if key not in self._channels:
-            if r.schema_name not in self._schemas:
+            if not r.schema_name:  # self-describing JSON (decoded MAVLink)
+                self._schemas[""] = 0
+            elif r.schema_name not in self._schemas:
                 encoding, data = self.layout.schemas[r.schema_name]
                 self._schemas[r.schema_name] = self.writer.register_schema(r.schema_name, encoding, data)
             self._channels[key] = self.writer.register_channel(r.topic, r.message_encoding, self._schemas[r.schema_name])
@@ -268,8 +278,8 @@ class LiveSink:
     def write(self, r: Record) -> None:
         key = (r.topic, r.schema_name)
         if key not in self._channels:
-            encoding, data = self.layout.schemas[r.schema_name]
-            schema = self.foxglove.Schema(name=r.schema_name, encoding=encoding, data=data)
+            encoding, data = self.layout.schemas.get(r.schema_name, ("", b""))
+            schema = self.foxglove.Schema(name=r.schema_name, encoding=encoding, data=data) if r.schema_name else None
             self._channels[key] = self.foxglove.Channel(r.topic, schema=schema, message_encoding=r.message_encoding, context=self.context)
         self._channels[key].log(r.data, log_time=r.log_ns)
 
@@ -317,13 +327,17 @@ def metadata(path: Path) -> dict[str, str]:
 
 
 def messages(path: Path, topics: set[str] | None = None) -> Iterator[Recorded]:
-    """The JSON channels' messages in file order (``topics``: only those), as far as the file goes."""
+    """The messages of the keys' JSON channels (schema ``aion.*``) in file order (``topics``: only those), as far as
+    the file goes."""
     metadata(path)
-    channels: dict[int, tuple[str, str]] = {}
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, bool]] = {}
     for r in _records(path):
-        if isinstance(r, Channel):
-            channels[r.id] = (r.topic, r.message_encoding)
+        if isinstance(r, Schema):
+            schemas[r.id] = r.name
+        elif isinstance(r, Channel):
+            channels[r.id] = (r.topic, r.message_encoding == "json" and schemas.get(r.schema_id, "").startswith("aion."))
         elif isinstance(r, McapMessage):
-            topic, encoding = channels[r.channel_id]
-            if encoding == "json" and (topics is None or topic in topics):
+            topic, ours = channels[r.channel_id]
+            if ours and (topics is None or topic in topics):
                 yield Recorded(topic, r.log_time, r.publish_time, from_json(json.loads(r.data)))

@@ -3,11 +3,13 @@ saw, stays inside the geofence, and is never malformed, whatever the policy asks
 
 PX4's own collision prevention (CP_DIST, src/lib/collision_prevention/CollisionPrevention.cpp) acts in Position
 mode only, never in Offboard, so an offboard policy is protected here, between it and MAVLink, or not at all.
-As PX4 does there, it keeps an obstacle map from OBSTACLE_DISTANCE sectors, each sector's data kept until it is
-older than a timeout (``_data_timestamps`` against RANGE_STREAM_TIMEOUT_US, 0.5 s), and refuses motion toward
-space it has no data for (CP_GO_NO_DATA = 0). PX4's map is body-frame, so a turn carries old sectors round with
-the nose; here each scan in the timeout stays where it was captured (the vehicle's odometry places it), so a
-corner seen ahead is still known once it is beside the body and out of the camera's view. Unlike PX4, which
+As PX4 does there, it keeps an obstacle map from OBSTACLE_DISTANCE sectors, allows no motion when the newest data
+is older than a timeout (RANGE_STREAM_TIMEOUT_US, 0.5 s: ``max_age_s``), and refuses motion toward space it has no
+data for (CP_GO_NO_DATA = 0). PX4's map is body-frame and each sector expires after that timeout, which suits a
+360 deg sensor; the camera here sees +-37.5 deg, so a corner passed within half a second would be forgotten while
+still beside the body (a contact in Chemistry did exactly that: seen 0.19 m away at 35 deg, out of view as the
+drone crept on, forgotten 0.5 s later, met at 77 deg). So each scan stays for ``memory_s`` where it was captured,
+placed by the vehicle's own odometry, and the map is every scan of that window. Unlike PX4, which
 slows by ``MPC_XY_P * distance`` and adds ``v * (CP_DELAY + data age)``, it moves the scan by the vehicle's own
 odometry since the capture and asks the vehicle's velocity-tracking model (sim.clearance) where the body can
 go if the setpoint is held for a whole action hold and then dropped: the largest fraction of the commanded
@@ -121,13 +123,14 @@ class Shield:
     intervention, if any, it made."""
 
     def __init__(self, margin_m: float = BODY_CLEARANCE_M, max_age_s: float = 0.5, hold_s: float = ACTION_HOLD_S,
-                 fence: Geofence | None = None) -> None:
+                 fence: Geofence | None = None, memory_s: float = 3.0) -> None:
         self.margin_m, self.max_age_ns, self.hold_s = margin_m, int(max_age_s * 1e9), hold_s
+        self.memory_ns = int(max(memory_s, max_age_s) * 1e9)
         self.configured_fence = fence
         self.fence: Geofence | None = fence
-        self.scans: deque[ObstacleDistance] = deque(maxlen=64)
-        """Recent scans, oldest first; those within ``max_age_s`` of the setpoint form the obstacle map."""
-        self.poses: deque[Pose] = deque(maxlen=256)
+        self.scans: deque[ObstacleDistance] = deque(maxlen=256)
+        """Recent scans, oldest first; those within ``memory_s`` of the setpoint form the obstacle map."""
+        self.poses: deque[Pose] = deque(maxlen=1024)
         self._logged: set[str] = set()
 
     def on_scan(self, scan: ObstacleDistance) -> None:
@@ -135,13 +138,16 @@ class Shield:
             self.scans.append(scan)
 
     def _map(self, t_ns: int) -> list[tuple[ObstacleDistance, Pose]]:
-        """The scans no older than ``max_age_s`` at ``t_ns``, each with the odometry nearest its capture."""
-        fresh = []
+        """The scans no older than ``memory_s`` at ``t_ns``, each with the odometry nearest its capture; none at all
+        when the newest is older than ``max_age_s`` (stale: no horizontal motion)."""
+        if not self.scans or t_ns - self.scans[-1].frame_stamp_ns > self.max_age_ns:
+            return []
+        kept = []
         for scan in self.scans:
             at = self._pose_at(scan.frame_stamp_ns)
-            if t_ns - scan.frame_stamp_ns <= self.max_age_ns and at is not None and abs(at.t_ns - scan.frame_stamp_ns) <= self.max_age_ns:
-                fresh.append((scan, at))
-        return fresh
+            if t_ns - scan.frame_stamp_ns <= self.memory_ns and at is not None and abs(at.t_ns - scan.frame_stamp_ns) <= self.max_age_ns:
+                kept.append((scan, at))
+        return kept if kept and kept[-1][0] is self.scans[-1] else []
 
     def on_geofence(self, fence: Geofence) -> None:
         """The scene's fence, unless one was configured."""

@@ -100,6 +100,7 @@ class StackSpec:
             base += ["--connect", self.connects()]
         if role == "flight_control":
             base += ["--mavlink-url", f"udpin://127.0.0.1:{mavlink_port or self.mavlink_port}"]
+            base += ["--tap-mavlink"] if self.record or self.foxglove_port is not None else []  # the recording's MAVLink channels
         if role == "recorder":
             n = (instance or "recorder-1").rsplit("-", 1)[1]
             out = self.record_path if n == "1" else self.record_path.with_name(f"{self.record_path.stem}-{n}.mcap")  # a restart's own file

@@ -152,7 +152,7 @@ def test_run_stack_tiny(tmp_path):
     rec = next((tmp_path / "logs").glob("recording-*.mcap"))
     with open(rec, "rb") as f:
         summary = make_reader(f).get_summary()
-    names = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
+    names = {ch.topic: (summary.schemas[ch.schema_id].name if ch.schema_id else '') for ch in summary.channels.values()}
     assert {names[t] for t in ("/camera/rgb", "/camera/depth", "/tf", "/drone/pose", "/drone/trajectory", "/camera/detections", "/scene")} == {
         "foxglove.RawImage", "foxglove.FrameTransform", "foxglove.PoseInFrame", "foxglove.PosesInFrame", "foxglove.ImageAnnotations",
         "foxglove.SceneUpdate"}

@@ -19,6 +19,7 @@ from aion_msgs import (
     Geofence,
     Header,
     Health,
+    MavlinkPacket,
     MessageError,
     ObstacleDistance,
     Odometry,
@@ -84,7 +85,15 @@ def samples():
         Health(hdr(), "policy", "policy-1", {"actions_out": 2.7}, {"decode_errors/aion/perception/features": 3}),
         Clock(hdr(), 7, 175_000_000, {"aion/sim/frame|sim-1": 3}),
         ClockAck(hdr(), 7, {"aion/perception/features|perception-1": 3}),
+        MavlinkPacket(hdr(), "tx", "HEARTBEAT", np.frombuffer(_heartbeat(), np.uint8)),
     ]
+
+
+def _heartbeat() -> bytes:
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=191)
+    return bytes(mav.heartbeat_encode(18, 8, 0, 0, 4).pack(mav))
 
 
 def _eq(a, b):

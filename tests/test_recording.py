@@ -39,12 +39,16 @@ def test_every_message_reads_back_exactly_with_foxglove_channels_beside(tmp_path
     assert all(r.publish_ns == m.header.stamp_ns for r, m in zip(back, msgs, strict=True) if hasattr(m, "header"))
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
-    schemas = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
+    schemas = {ch.topic: (summary.schemas[ch.schema_id].name if ch.schema_id else '') for ch in summary.channels.values()}
     assert schemas["/camera/rgb"] == "foxglove.RawImage" and schemas["/camera/depth"] == "foxglove.RawImage"
     assert schemas["/tf"] == "foxglove.FrameTransform" and schemas["/drone/pose"] == "foxglove.PoseInFrame"
     assert schemas["/drone/trajectory"] == "foxglove.PosesInFrame" and schemas["/camera/detections"] == "foxglove.ImageAnnotations"
     assert schemas["/t/Features"] == "aion.Features" and schemas["/scene"] == "foxglove.SceneUpdate"  # Beechwood, from the result
     assert summary.chunk_indexes and all(c.compression == "zstd" for c in summary.chunk_indexes)
+    assert schemas["/mavlink/tx/HEARTBEAT"] == ""  # flight control's tapped frame, decoded by pymavlink: self-describing JSON
+    with open(path, "rb") as f:
+        beat = next(json.loads(m.data) for _, ch, m in make_reader(f).iter_messages(topics=["/mavlink/tx/HEARTBEAT"]))
+    assert beat["mavpackettype"] == "HEARTBEAT" and beat["type"] == 18 and beat["system_status"] == 4
 
 
 def test_compressed_camera_decodes_to_the_published_pixels(tmp_path):

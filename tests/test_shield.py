@@ -150,8 +150,8 @@ def test_shield_refuses_stale_and_unseen():
 
 def test_shield_remembers_what_it_saw_before_a_turn():
     # a wall 0.5 m north seen at t=0; turned to face east, the camera sees open space; sliding left (north) is
-    # still limited by the remembered wall rather than refused as unseen, until that scan is 0.5 s old
-    s = Shield()
+    # still limited by the remembered wall rather than refused as unseen, until that scan is memory_s old
+    s = Shield(memory_s=0.5)
     s.on_pose(Pose(0, 0.0, 0.0, -1.0, 0.0, (0.0, 0.0, 0.0)))
     s.on_scan(scan_at(50, stamp_ns=0))
     s.on_pose(Pose(int(0.1e9), 0.0, 0.0, -1.0, math.pi / 2, (0.0, 0.0, 0.0)))
@@ -159,8 +159,30 @@ def test_shield_remembers_what_it_saw_before_a_turn():
     ref, kind = s.limit((0.0, 0.8, 0.0, 0.0), int(0.1e9))
     assert kind == "clamped" and ref[1] == pytest.approx(0.8 * (0.4995 - 0.15) / 0.4, abs=0.01)
     assert s.limit((0.0, 0.8, 0.0, 0.0), int(0.55e9)) == ((0.0, 0.0, 0.0, 0.0), "stopped")  # forgotten: north unseen
+    assert s.limit((0.8, 0.0, 0.0, 0.0), int(0.61e9))[1] == "stale"  # the newest scan is over 0.5 s old
     s.on_pose(Pose(int(0.56e9), 5.0, 0.0, -1.0, math.pi / 2, (0.0, 0.0, 0.0)))  # a reset: the map is another place's
     assert s.limit((0.8, 0.0, 0.0, 0.0), int(0.56e9)) == ((0.0, 0.0, 0.0, 0.0), "stale")
+
+
+def test_a_corner_out_of_view_is_still_avoided():
+    # the Chemistry contact: a corner 0.19 m away 35 deg right of the nose, then out of the camera's view; 0.6 s
+    # later a full Forward would sweep the body past it
+    def scan(stamp_ns: int, corner: bool) -> ObstacleDistance:
+        d = scan_at(300, stamp_ns).distances_cm.copy()
+        d[7] = 19 if corner else 301
+        return ObstacleDistance(H, 1, 0, stamp_ns, d, 5.0, 0.0, 5, 1000)
+
+    def flown(memory_s: float) -> tuple:
+        s = Shield(memory_s=memory_s)
+        s.on_pose(Pose(0, 0.0, 0.0, -1.0, 0.0, (0.0, 0.0, 0.0)))
+        s.on_scan(scan(0, True))
+        s.on_pose(Pose(int(0.6e9), 0.0, 0.0, -1.0, 0.0, (0.0, 0.0, 0.0)))
+        s.on_scan(scan(int(0.6e9), False))
+        return s.limit((0.8, 0.0, 0.0, 0.0), int(0.6e9))
+
+    assert flown(0.5) == ((0.8, 0.0, 0.0, 0.0), None)  # forgotten after PX4's 0.5 s: flown as asked, into the corner
+    ref, kind = flown(3.0)
+    assert kind == "clamped" and ref[0] < 0.2  # creeps no closer than the margin
 
 
 def test_geofence_box_and_band():
