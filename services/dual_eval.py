@@ -130,7 +130,8 @@ def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, 
             mods = parse_pairing(impl)[1]
             spec = StackSpec(**(ports or {}), clock="sim", log_dir=logs / impl, extra={
                 "policy": policy_args(impl, g_checkpoint), "perception": ["--memory"] if MAP_EXPLORER in mods else [],
-                "flight_control": ["--shield", "on" if SHIELD in mods else "off"]})
+                "flight_control": ["--shield", "on" if SHIELD in mods else "off"]},
+                record_meta={"pairing": impl, "episodes": json.dumps(episodes), "checkpoints": seats_id(impl, g_checkpoint)})
             with Stack(spec) as st:
                 assert st.node is not None
                 results = fly_episodes(st, episodes, max_steps, LatencyMonitor(st.node), bar, impl)

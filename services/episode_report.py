@@ -23,7 +23,7 @@ from agents.files import save_figure  # noqa: E402
 from aion_msgs import Action, EpisodeResult, Features, RgbdFrame, Telemetry, VelocitySetpoint  # noqa: E402
 from sim.envs import load_scene  # noqa: E402
 
-from .recording import RecordingError, messages  # noqa: E402
+from .recording import RecordingError, messages, metadata  # noqa: E402
 
 
 @dataclass
@@ -75,7 +75,7 @@ def _box(ax, f: Features, w: int, h: int) -> None:  # noqa: ANN001
     ax.add_patch(plt.Rectangle(((cx - bw / 2) * w - 0.5, (cy - bh / 2) * h - 0.5), bw * w, bh * h, fill=False, color="lime", lw=1.5))
 
 
-def report(path: Path, ep: Episode, telemetry: list[Telemetry], setpoint_ns: dict[int, int], out: Path) -> Path:
+def report(path: Path, ep: Episode, telemetry: list[Telemetry], setpoint_ns: dict[int, int], out: Path, clock: str = "wall") -> Path:
     assert ep.result is not None
     res = ep.result
     end_ns = res.header.stamp_ns
@@ -136,7 +136,7 @@ def report(path: Path, ep: Episode, telemetry: list[Telemetry], setpoint_ns: dic
         ax.plot(*zip(*sps, strict=True), "^", ms=3, color="tab:red", label="capture -> setpoint (e2e)")
     ax.set_xlabel("time in episode (s, stack clock)", fontsize=7)
     ax.set_ylabel("latency (ms)", fontsize=7)
-    ax.set_title("latency of every decision", fontsize=8)
+    ax.set_title("latency of every decision" + (" (lockstep: the sim clock's modelled delays)" if clock == "sim" else ""), fontsize=8)
     ax.legend(fontsize=6)
     ax.tick_params(labelsize=6)
     fig.suptitle(f"episode {ep.episode_id}: find {res.target_class} (seed {res.seed})", fontsize=10)
@@ -144,22 +144,28 @@ def report(path: Path, ep: Episode, telemetry: list[Telemetry], setpoint_ns: dic
     return save_figure(fig, out / f"episode-{ep.episode_id}.png", dpi=80, drawn_from={"recording": str(path)})
 
 
-def write_reports(path: Path, out: Path | None = None) -> list[Path]:
-    """A PNG per finished episode, into ``out`` (default: beside the recording, in <stem>-episodes/)."""
+def write_reports(path: Path, out: Path | None = None, only: set[int] | None = None) -> list[Path]:
+    """A PNG per finished episode (``only``: those ids), into ``out`` (default: beside the recording, in <stem>-episodes/)."""
     out = out or path.with_name(f"{path.stem}-episodes")
+    clock = metadata(path).get("clock", "wall")
     episodes, telemetry, setpoint_ns = collect(path)
-    return [report(path, ep, telemetry, setpoint_ns, out) for ep in episodes]
+    return [report(path, ep, telemetry, setpoint_ns, out, clock) for ep in episodes if only is None or ep.episode_id in only]
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.episode_report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("file", type=Path, help="an MCAP recording (services.recorder)")
     ap.add_argument("--out", type=Path, default=None, help="folder for the PNGs (default: <recording stem>-episodes/ beside it)")
+    ap.add_argument("--episodes", default="", help="comma-separated episode ids (default: every finished episode)")
     args = ap.parse_args(argv)
     if not args.file.is_file():
         ap.error(f"file {str(args.file)!r}: no such file")
     try:
-        paths = write_reports(args.file, args.out)
+        only = {int(e) for e in args.episodes.split(",") if e} or None
+    except ValueError:
+        ap.error(f"--episodes {args.episodes!r} must be comma-separated integers")
+    try:
+        paths = write_reports(args.file, args.out, only)
     except RecordingError as e:
         ap.error(str(e))
     print("\n".join(f"wrote {p}" for p in paths) or "no finished episode in the recording")

@@ -78,9 +78,9 @@ class FlightConfig(ServiceConfig):
     """Closest the body's centre may come to an obstacle: its 0.12 m radius and 3 cm."""
     shield_max_age_s: float = 0.5
     """Obstacle data older than this is none: no horizontal motion until fresh data comes (PX4's CP_GO_NO_DATA = 0)."""
-    shield_memory_s: float = 3.0
-    """How long each scan stays in the shield's map, placed by odometry (the camera sees +-37.5 deg: what it passed
-    is still beside the body)."""
+    shield_memory_s: float = 0.5
+    """How long each scan stays in the shield's map, placed by odometry where it was taken (default: PX4's sector
+    timeout, RANGE_STREAM_TIMEOUT_US; longer keeps a corner the +-37.5 deg camera passed, at the cost of more vetoes)."""
     fence: str = ""
     """Geofence north_min,north_max,east_min,east_max,alt_min,alt_max (m, LOCAL_NED, altitude above the floor);
     '' takes the scene's bounds the simulator publishes."""

@@ -35,7 +35,7 @@ from agents.cli import float_in, int_in
 from agents.files import write_text
 from agents.parallel import raise_interrupt
 from agents.paths import display_path
-from agents.provenance import begin_run
+from agents.provenance import begin_run, checkpoints_id
 from agents.scripted import RECKLESS_MODES
 from sim import catalog, houses
 from sim.envs import load_scene
@@ -43,7 +43,14 @@ from sim.metrics import CR_DEFINITION, FCR_DEFINITION, SPL_DEFINITION, EpisodeRe
 
 from .episode_report import write_reports
 from .monitor import LatencyMonitor, veto_shares
-from .policy import AION_G_STACK, E_MAP_CHECKPOINT, HAND_WRITTEN, default_g_checkpoint, resolve_impl
+from .policy import (
+    AION_G_STACK,
+    E_CHECKPOINT,
+    E_MAP_CHECKPOINT,
+    HAND_WRITTEN,
+    default_g_checkpoint,
+    resolve_impl,
+)
 from .shield import KINDS
 from .stack import ServiceDied, Stack, StackSpec, add_stack_args, spec_args
 
@@ -109,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
                "flight_control": ["--backend", args.flight_backend, "--shield", args.shield],
                "perception": ["--memory"] if args.map_explorer else []},
         log_dir=args.out / "logs",
+        record_meta={"scene": args.scene, "episodes": json.dumps(episodes), "checkpoints": checkpoints_id(
+            *((E_MAP_CHECKPOINT if args.map_explorer else E_CHECKPOINT, default_g_checkpoint(impl)) if impl not in HAND_WRITTEN else ()))},
     )
     print(f"starting sim, perception, policy, flight_control on {spec.describe()} (logs in {spec.log_dir}) ...", flush=True)
     if spec.foxglove_port is not None:

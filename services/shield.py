@@ -6,10 +6,10 @@ mode only, never in Offboard, so an offboard policy is protected here, between i
 As PX4 does there, it keeps an obstacle map from OBSTACLE_DISTANCE sectors, allows no motion when the newest data
 is older than a timeout (RANGE_STREAM_TIMEOUT_US, 0.5 s: ``max_age_s``), and refuses motion toward space it has no
 data for (CP_GO_NO_DATA = 0). PX4's map is body-frame and each sector expires after that timeout, which suits a
-360 deg sensor; the camera here sees +-37.5 deg, so a corner passed within half a second would be forgotten while
+360 deg sensor; the camera here sees +-37.5 deg, so a corner passed within half a second is forgotten while
 still beside the body (a contact in Chemistry did exactly that: seen 0.19 m away at 35 deg, out of view as the
-drone crept on, forgotten 0.5 s later, met at 77 deg). So each scan stays for ``memory_s`` where it was captured,
-placed by the vehicle's own odometry, and the map is every scan of that window. Unlike PX4, which
+drone crept on, forgotten 0.5 s later, met at 77 deg). Each scan stays for ``memory_s`` (PX4's 0.5 s by
+default) where it was captured, placed by the vehicle's own odometry, and the map is every scan of that window. Unlike PX4, which
 slows by ``MPC_XY_P * distance`` and adds ``v * (CP_DELAY + data age)``, it moves the scan by the vehicle's own
 odometry since the capture and asks the vehicle's velocity-tracking model (sim.clearance) where the body can
 go if the setpoint is held for a whole action hold and then dropped: the largest fraction of the commanded
@@ -123,7 +123,7 @@ class Shield:
     intervention, if any, it made."""
 
     def __init__(self, margin_m: float = BODY_CLEARANCE_M, max_age_s: float = 0.5, hold_s: float = ACTION_HOLD_S,
-                 fence: Geofence | None = None, memory_s: float = 3.0) -> None:
+                 fence: Geofence | None = None, memory_s: float = 0.5) -> None:
         self.margin_m, self.max_age_ns, self.hold_s = margin_m, int(max_age_s * 1e9), hold_s
         self.memory_ns = int(max(memory_s, max_age_s) * 1e9)
         self.configured_fence = fence

@@ -66,6 +66,8 @@ class StackSpec:
     """The recording's camera RGB as PNG."""
     foxglove_port: int | None = None
     """Serve the recorder's channels live to Foxglove on this loopback port (None: no live view)."""
+    record_meta: dict[str, str] = field(default_factory=dict)
+    """What the driver adds to the recording's metadata: the scene, the episodes and their seeds, the checkpoints."""
     started_utc: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H-%M-%SZ", time.gmtime()))
 
     def __post_init__(self) -> None:
@@ -105,7 +107,7 @@ class StackSpec:
             n = (instance or "recorder-1").rsplit("-", 1)[1]
             out = self.record_path if n == "1" else self.record_path.with_name(f"{self.record_path.stem}-{n}.mcap")  # a restart's own file
             services = json.dumps({r: self.extra.get(r, []) for r in ROLES})
-            base += ["--meta", json.dumps({"services": services}), *(["--compress"] if self.record_compress else [])]
+            base += ["--meta", json.dumps({"services": services, **self.record_meta}), *(["--compress"] if self.record_compress else [])]
             base += ["--out", str(out), "--overwrite"] if self.record else []
             base += ["--foxglove-port", str(self.foxglove_port)] if self.foxglove_port is not None else []
         return base + list(self.extra.get(role, []))

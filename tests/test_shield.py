@@ -151,7 +151,7 @@ def test_shield_refuses_stale_and_unseen():
 def test_shield_remembers_what_it_saw_before_a_turn():
     # a wall 0.5 m north seen at t=0; turned to face east, the camera sees open space; sliding left (north) is
     # still limited by the remembered wall rather than refused as unseen, until that scan is memory_s old
-    s = Shield(memory_s=0.5)
+    s = Shield()
     s.on_pose(Pose(0, 0.0, 0.0, -1.0, 0.0, (0.0, 0.0, 0.0)))
     s.on_scan(scan_at(50, stamp_ns=0))
     s.on_pose(Pose(int(0.1e9), 0.0, 0.0, -1.0, math.pi / 2, (0.0, 0.0, 0.0)))
