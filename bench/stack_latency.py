@@ -31,6 +31,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
+import services.perception as perception_module  # noqa: E402
 from agents.text import TextEncoder  # noqa: E402
 from aion_msgs import Action, CameraIntrinsics, EpisodeCommand, Features, Header, RgbdFrame, Telemetry  # noqa: E402
 from aion_msgs import keys as K  # noqa: E402
@@ -68,6 +69,16 @@ class _FakeNode:
         return None
 
 
+class _Alone:
+    """In one process there is no other perception instance to hand over to: it always leads."""
+
+    def __init__(self, node: object) -> None:
+        pass
+
+    def leading(self) -> bool:
+        return True
+
+
 def in_process(poses: list[Pose], frame_hz: float, impl: str) -> list[float]:
     """The pipeline at the poses the 4-process run flew (render cost depends on the view), one frame
     every 1/frame_hz s as there (back to back, caches stay warm and the figure is flattered)."""
@@ -75,6 +86,7 @@ def in_process(poses: list[Pose], frame_hz: float, impl: str) -> list[float]:
     cam = CameraConfig()
     world = World(spec, cam)
     node = _FakeNode()
+    perception_module.Succession = _Alone  # type: ignore[assignment,misc]
     perception = PerceptionService(PerceptionConfig(), node)  # type: ignore[arg-type]
     policy = make_policy(impl, default_g_checkpoint(impl) if impl != "scripted" else "", E_CHECKPOINT)
     port = free_port()

@@ -50,6 +50,8 @@ class RecorderConfig(ServiceConfig):
     """Replace an existing file at --out."""
     meta: str = ""
     """A JSON object of strings the driver adds to the recording's metadata (the services' flags, the episodes)."""
+    nice: int = 10
+    """Scheduling niceness added to the recorder: on a busy machine the flight's services go first (it only lags)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -57,6 +59,8 @@ class RecorderConfig(ServiceConfig):
             raise ValueError(f"flush_s={self.flush_s} must be in [0.05, 60] s")
         if not self.out and self.foxglove_port < 0:
             raise ValueError("out='' and foxglove_port=-1: nothing to do; give --out FILE.mcap and/or --foxglove-port")
+        if not 0 <= self.nice <= 19:
+            raise ValueError(f"nice={self.nice} must be in [0, 19]")
         if not -1 <= self.foxglove_port <= 65535:
             raise ValueError(f"foxglove_port={self.foxglove_port} must be -1 (off), 0 (a free port) or 1..65535")
         if self.out:
@@ -128,6 +132,8 @@ class Recorder:
 
 
 def main(cfg: RecorderConfig) -> None:
+    if cfg.nice:
+        os.nice(cfg.nice)
     layout = Layout(cfg.compress)
     stream = open(cfg.out, "wb") if cfg.out else None  # noqa: SIM115 - closed below, after the summary is written
     meta = {**run_provenance(), "ns": cfg.ns, "clock": cfg.clock, "recorder": cfg.instance or f"recorder-{os.getpid()}",
