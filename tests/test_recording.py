@@ -145,13 +145,13 @@ def test_recorder_killed_outright_leaves_a_readable_file(tmp_path):
     assert [a.action for a in got] == [i % 5 for i in range(40)]
 
 
-@pytest.mark.slow
 def test_recorded_flight_replays_into_the_same_services_exactly(tmp_path):
-    """The default tier's run-stack test records (tests/test_entrypoints.py); this one also replays."""
+    """A flight recorded by run_stack --record, replayed into the perception and policy it names: every decision
+    and every feature vector as recorded."""
     out = tmp_path / "stack"
     subprocess.run([sys.executable, "-m", "services.run_stack", "--record", "--episodes", "1", "--max-steps", "12", "--out", str(out)],
                    cwd=ROOT, check=True, timeout=400, capture_output=True)
-    rec = next(out.glob("*.mcap"))
+    rec = next((out / "logs").glob("recording-*.mcap"))
     r = subprocess.run([sys.executable, "-m", "services.replay", str(rec), "--compare", "--out", str(tmp_path / "replay")],
                        cwd=ROOT, check=True, timeout=400, capture_output=True, text=True)
     result = json.loads((tmp_path / "replay" / "compare.json").read_text())
