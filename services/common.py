@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import gc
 import heapq
-import json
 import logging
 import os
 import signal
@@ -32,15 +31,12 @@ from agents.cli import parse_dataclass
 from aion_msgs import Clock, ClockAck, Header, Health, Message, MessageError
 from aion_msgs import keys as K
 
+from .zenoh_config import DEFAULT_ENDPOINT, MODES, session_config
+
 GIL_SWITCH_S = 0.0005
 log = logging.getLogger("aion")
 
 M = TypeVar("M", bound=Message)
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-"""The sim service listens here by default and the other services connect to it; peers then
-find each other through it (gossip) with multicast scouting off. Loopback only."""
-
-
 FRAME_JITTER_NS = 20_000_000
 """A frame captured this much less than one hold after the last one taken still counts as a hold later: the policy's
 decisions and perception's f_map views pick the same frames."""
@@ -65,6 +61,8 @@ class ServiceConfig:
     """Comma-separated Zenoh endpoints to listen on (default: an ephemeral loopback port)."""
     zenoh_config: str = ""
     """A Zenoh JSON5 config file; --connect/--listen are applied on top."""
+    zenoh_mode: str = "peer"
+    """peer (one host: loopback peers), client (of its host's router, a topology's hosts) or router."""
     inject_delay_ms: float = 0.0
     """Delay added to every message this service receives."""
     inject_jitter_ms: float = 0.0
@@ -82,6 +80,10 @@ class ServiceConfig:
     log_level: str = "INFO"
 
     def __post_init__(self) -> None:
+        if self.zenoh_mode not in MODES:
+            raise ValueError(f"zenoh_mode {self.zenoh_mode!r} unknown; valid: {list(MODES)}")
+        if self.zenoh_mode == "client" and self.listen:
+            raise ValueError(f"listen={self.listen!r} with zenoh_mode client: a client does not listen (pass --listen '')")
         if self.clock not in ("wall", "sim"):
             raise ValueError(f"clock {self.clock!r} unknown; valid: ['sim', 'wall']")
         if self.inject_stall_ms < 0 or self.inject_stall_every_s <= 0:
@@ -93,20 +95,8 @@ class ServiceConfig:
 
 
 def zenoh_config(cfg: ServiceConfig) -> zenoh.Config:
-    """Peer mode on loopback, multicast scouting off, unless told otherwise."""
-    conf = zenoh.Config.from_file(cfg.zenoh_config) if cfg.zenoh_config else zenoh.Config()
-    if not cfg.zenoh_config:
-        conf.insert_json5("mode", json.dumps("peer"))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-    connect = [e for e in cfg.connect.split(",") if e]
-    listen = [e for e in cfg.listen.split(",") if e]
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(connect))
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(listen))
-    elif not cfg.zenoh_config:
-        conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
-    return conf
+    """The service's session configuration (services.zenoh_config builds every one)."""
+    return session_config(cfg.zenoh_mode, cfg.connect, cfg.listen, cfg.zenoh_config)
 
 
 def free_port() -> int:

@@ -122,8 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"starting sim, perception, policy, flight_control on {spec.describe()} (logs in {spec.log_dir}) ...", flush=True)
     if spec.foxglove_port is not None:
         print(f"live view: open Foxglove, Open connection -> Foxglove WebSocket, ws://127.0.0.1:{spec.foxglove_port}", flush=True)
-    print(f"to swap a service while it flies, in another terminal: make swap SERVICE=policy|perception|flight_control NS={spec.ns} "
-          f"ZENOH={spec.endpoint} MAVLINK={spec.mavlink_swap_port}", flush=True)
+    if spec.topology is None:
+        print(f"to swap a service while it flies, in another terminal: make swap SERVICE=policy|perception|flight_control NS={spec.ns} "
+              f"ZENOH={spec.endpoint} MAVLINK={spec.mavlink_swap_port}", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     journal = args.out / "episodes.jsonl"
     journal.write_text("")  # this run's episodes, one line each the moment it ends

@@ -28,6 +28,7 @@ from aion_msgs import EpisodeCommand, EpisodeResult, Health
 from aion_msgs import keys as K
 
 from .common import Node, ServiceConfig, free_port
+from .topology import ROUTER_PORT, Hosts, Topology, TopologyError, can_make_hosts, load
 
 log = logging.getLogger("aion.stack")
 ROLES = ("sim", "perception", "policy", "flight_control")
@@ -68,6 +69,11 @@ class StackSpec:
     """Serve the recorder's channels live to Foxglove on this loopback port (None: no live view)."""
     record_meta: dict[str, str] = field(default_factory=dict)
     """What the driver adds to the recording's metadata: the scene, the episodes and their seeds, the checkpoints."""
+    topology: Topology | None = None
+    """Hosts as network namespaces, a router each, the services as their routers' clients (services.topology);
+    None: every process a loopback peer on this host."""
+    hosts: Hosts | None = None
+    """The topology's namespaces while the stack is up (Stack makes and removes them)."""
     started_utc: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H-%M-%SZ", time.gmtime()))
 
     def __post_init__(self) -> None:
@@ -94,6 +100,8 @@ class StackSpec:
 
     def argv(self, role: str, instance: str | None = None, mavlink_port: int | None = None) -> list[str]:
         base = [sys.executable, "-m", f"services.{role}", "--ns", self.ns, "--instance", instance or f"{role}-1", "--clock", self.clock]
+        if self.topology is not None:
+            return self._host_argv(role, instance, mavlink_port, base)
         if role == "sim":
             base += ["--listen", self.listen or self.endpoint, "--mavlink-target",
                      f"127.0.0.1:{self.mavlink_port},127.0.0.1:{self.mavlink_swap_port}"]
@@ -102,18 +110,48 @@ class StackSpec:
             base += ["--connect", self.connects()]
         if role == "flight_control":
             base += ["--mavlink-url", f"udpin://127.0.0.1:{mavlink_port or self.mavlink_port}"]
-            base += ["--tap-mavlink"] if self.record or self.foxglove_port is not None else []  # the recording's MAVLink channels
+        return base + self._loopback_argv(role, instance)
+
+    def _host_argv(self, role: str, instance: str | None, mavlink_port: int | None, base: list[str]) -> list[str]:
+        """A service (or router) inside its host's namespace, a client of that host's router."""
+        assert self.topology is not None and self.hosts is not None
+        t = self.topology
+        if role == "router":
+            host = t.hosts[int((instance or "router-1").rsplit("-", 1)[1]) - 1]
+            others = [t.router_endpoint(h) for h in t.hosts if h is not host]
+            return [*self.hosts.exec_prefix(host), *base, "--listen", t.router_endpoint(host), "--connect", ",".join(others)]
+        host = t.host_of("sim" if role == "recorder" else role)
+        companion = t.host_of("flight_control").address
+        base += ["--zenoh-mode", "client", "--connect", t.router_endpoint(host)]
+        if role == "recorder":  # where the user is: the root namespace, over the bridge (its live view on this loopback)
+            return [*base, *self._loopback_argv(role, instance)]
+        if role == "sim":
+            base += ["--listen", "", "--mavlink-target", f"{companion}:{self.mavlink_port},{companion}:{self.mavlink_swap_port}"]
+        if role == "flight_control":
+            base += ["--mavlink-url", f"udpin://{companion}:{mavlink_port or self.mavlink_port}"]
+        loopback = self._loopback_argv(role, instance)
+        return [*self.hosts.exec_prefix(host), *base, *loopback]
+
+    def _loopback_argv(self, role: str, instance: str | None) -> list[str]:
+        """The flags that do not depend on where the service runs: the recorder's, the tap, the driver's extras."""
+        out: list[str] = []
+        if role == "flight_control" and (self.record or self.foxglove_port is not None):
+            out += ["--tap-mavlink"]
         if role == "recorder":
             n = (instance or "recorder-1").rsplit("-", 1)[1]
-            out = self.record_path if n == "1" else self.record_path.with_name(f"{self.record_path.stem}-{n}.mcap")  # a restart's own file
+            path = self.record_path if n == "1" else self.record_path.with_name(f"{self.record_path.stem}-{n}.mcap")  # a restart's own file
             services = json.dumps({r: self.extra.get(r, []) for r in ROLES})
-            base += ["--meta", json.dumps({"services": services, **self.record_meta}), *(["--compress"] if self.record_compress else [])]
-            base += ["--out", str(out), "--overwrite"] if self.record else []
-            base += ["--foxglove-port", str(self.foxglove_port)] if self.foxglove_port is not None else []
-        return base + list(self.extra.get(role, []))
+            out += ["--meta", json.dumps({"services": services, **self.record_meta}), *(["--compress"] if self.record_compress else [])]
+            out += ["--out", str(path.resolve()), "--overwrite"] if self.record else []
+            out += ["--foxglove-port", str(self.foxglove_port)] if self.foxglove_port is not None else []
+        return out + list(self.extra.get(role, []))
 
     def describe(self) -> str:
         """The ports and endpoints a run uses, as it prints them."""
+        if self.topology is not None:
+            return (f"topology {self.topology.source}: {self.topology.describe()}; a Zenoh router on each (port {ROUTER_PORT}), "
+                    f"the driver on the bridge {self.topology.bridge_address}; MAVLink udp {self.topology.host_of('flight_control').address}:"
+                    f"{self.mavlink_port}")
         extra = f", also connected to {self.connect}" if self.connect else ""
         return (f"Zenoh {self.listen or self.endpoint}{extra}; MAVLink udp 127.0.0.1:{self.mavlink_port} "
                 f"(a swapped-in flight control: {self.mavlink_swap_port})")
@@ -159,6 +197,9 @@ def add_stack_args(ap: argparse.ArgumentParser, zenoh_port: int | None = None, m
     ap.add_argument("--compress", action="store_true", help="with --record or --foxglove: the camera's RGB as PNG")
     ap.add_argument("--foxglove", type=int_in(0, 65535), nargs="?", const=8765, default=None, metavar="PORT",
                     help="serve the recording's channels live to Foxglove on ws://127.0.0.1:PORT (default port 8765; loopback only)")
+    ap.add_argument("--topology", type=Path, default=None, help="a topology file (topologies/*.toml): each host a network namespace "
+                    "with its own Zenoh router, the services as clients of their host's router (root only; default: one host, "
+                    "loopback peers)")
     ap.add_argument("--restart", default="no", choices=RESTART_CHOICES, help="on-failure: start a service that died or went silent "
                     f"again (not the sim; at most {MAX_RESTARTS} per role); default %(default)s")
 
@@ -177,7 +218,15 @@ def spec_args(ap: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str
         if port > 65535 or not port_free(port, socket.SOCK_DGRAM):
             ap.error(f"--mavlink-port {mavlink_port}: udp {port} must be free and at most 65535 (the vehicle's links are this port and "
                      "the next; a PX4 SITL or another stack?); pick another")
-    return {"zenoh_port": zenoh_port, "mavlink_port": mavlink_port, "mavlink_swap_port": mavlink_port + 1, "listen": args.listen,
+    topology = None
+    if args.topology is not None:
+        try:
+            topology = load(args.topology)
+        except TopologyError as e:
+            ap.error(str(e))
+        if why := can_make_hosts():
+            ap.error(why)
+    return {"topology": topology, "zenoh_port": zenoh_port, "mavlink_port": mavlink_port, "mavlink_swap_port": mavlink_port + 1, "listen": args.listen,
             "connect": args.connect, "restart": args.restart, "record": args.record, "record_compress": args.compress,
             "foxglove_port": args.foxglove}
 
@@ -241,9 +290,17 @@ class Stack:
         return proc
 
     def start(self, timeout_s: float = 60.0) -> None:
-        self.start_role("sim")
-        _wait_port(self.spec.zenoh_port, timeout_s, self.procs["sim-1"])
-        self.node = Node("driver", ServiceConfig(instance="driver", ns=self.spec.ns, connect=self.spec.connects(), log_level="WARNING"))
+        if self.spec.topology is not None:
+            self._start_hosts(timeout_s)
+            sim_host = self.spec.topology.host_of("sim")
+            driver = ServiceConfig(instance="driver", ns=self.spec.ns, zenoh_mode="client", connect=self.spec.topology.router_endpoint(sim_host),
+                                   log_level="WARNING")
+            self.start_role("sim")
+        else:
+            self.start_role("sim")
+            _wait_port(self.spec.zenoh_port, timeout_s, self.procs["sim-1"])
+            driver = ServiceConfig(instance="driver", ns=self.spec.ns, connect=self.spec.connects(), log_level="WARNING")
+        self.node = Node("driver", driver)
         self._health = self.node.session.declare_subscriber(K.health("*", "*", self.spec.ns), zenoh.handlers.RingChannel(256))
         recording = self.spec.record or self.spec.foxglove_port is not None
         roles = (*ROLES, "recorder") if recording else ROLES
@@ -254,6 +311,15 @@ class Stack:
             self.start_role(role)
         self.wait_alive(roles, timeout_s)
         self.wait_offboard(timeout_s)
+
+    def _start_hosts(self, timeout_s: float) -> None:
+        """The topology's namespaces, then a router in each, each listening before any service starts."""
+        assert self.spec.topology is not None
+        self.spec.hosts = Hosts(self.spec.topology).up()
+        for i, host in enumerate(self.spec.topology.hosts):
+            name = f"router-{i + 1}"
+            self.start_role("router", name)
+            _wait_port(ROUTER_PORT, timeout_s, self.procs[name], host.address, f"{name} (host {host.name})")
 
     def wait_offboard(self, timeout_s: float) -> None:
         """Until the vehicle reports armed and OFFBOARD (flight control's handshake takes ~2 s)."""
@@ -360,11 +426,14 @@ class Stack:
             if lapses := c.get("lockstep_left", 0) + c.get("lockstep_timeouts", 0):
                 log.warning("lockstep: the sim went on without a service %d times (logs: %s); those episodes may not replay",
                             lapses, self.spec.log_dir)
-        for name in sorted(self.procs, key=lambda n: n.startswith("recorder")):  # the recorder last: it hears the others end
-            self.stop_role(name)
+        for name in sorted(self.procs, key=lambda n: (n.startswith("router"), n.startswith("recorder"))):  # the recorder last
+            self.stop_role(name)  # but before the routers it hears the others through
         if self.node is not None:
             self.node.close()
             self.node = None
+        if self.spec.hosts is not None:
+            self.spec.hosts.down()
+            self.spec.hosts = None
 
     def __enter__(self) -> Stack:
         try:
@@ -419,16 +488,16 @@ class ResultWaiter:
         raise TimeoutError(f"episode {episode_id} gave no result within {timeout_s} s")
 
 
-def _wait_port(port: int, timeout_s: float, proc: subprocess.Popen) -> None:
+def _wait_port(port: int, timeout_s: float, proc: subprocess.Popen, host: str = "127.0.0.1", name: str = "sim") -> None:
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         if proc.poll() is not None:
-            raise RuntimeError(f"sim exited with code {proc.returncode} during start-up")
+            raise RuntimeError(f"{name} exited with code {proc.returncode} during start-up")
         with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
+            if s.connect_ex((host, port)) == 0:
                 return
         time.sleep(0.1)
-    raise TimeoutError(f"sim did not listen on {port} within {timeout_s} s")
+    raise TimeoutError(f"{name} did not listen on {host}:{port} within {timeout_s} s")
 
 
 def raw_put(node: Node, key: str, payload: bytes) -> None:

@@ -1,0 +1,242 @@
+"""Hosts as data: a topology file names the hosts and the services on each; on Linux as root each host becomes a
+network namespace on one bridge, with its own address and its own Zenoh router.
+
+    python -m services.topology topologies/three-hosts.toml          # check a file and print its plan
+    python -m services.topology --clean                              # remove what a killed run left behind
+
+A topology file (TOML)::
+
+    [hosts.simhost]
+    services = ["sim"]                      # the sim and its PX4-compatible vehicle
+    [hosts.compute]
+    services = ["perception", "policy"]
+    [hosts.companion]
+    services = ["flight_control"]           # MAVLink crosses companion -> simhost as UDP
+
+The hosts' addresses (``subnet``, default 10.213.0.0/24: .1, .2, ... in file order; the bridge .254, for the
+driver in the root namespace) live on that bridge alone, with no route beyond it, so nothing a run sends leaves
+the machine. ``services.stack`` brings the hosts up, starts a router per host (services.router, linked to the
+others by static endpoints) and each service as a client of its host's router, and takes everything down again,
+namespaces included, on exit, Ctrl-C or an error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import logging
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+log = logging.getLogger("aion.topology")
+SERVICES = ("sim", "perception", "policy", "flight_control")
+"""What a host may run (each exactly once across the hosts); the recorder, when asked for, runs in the root
+namespace, a client of the sim host's router over the bridge."""
+ROUTER_PORT = 7447
+PREFIX = "aion"
+"""Namespaces are <PREFIX><pid>-<host>; the bridge and veths <PREFIX>b<pid> and <PREFIX>v<pid>x<i>."""
+HOST_NAME = re.compile(r"^[a-z][a-z0-9]{0,11}$")
+LINK_KEYS = ("delay_ms", "jitter_ms", "loss", "bandwidth_mbit")
+
+
+class TopologyError(ValueError):
+    """A topology file that cannot be flown, or a machine that cannot make its hosts: one line, naming the field."""
+
+
+@dataclass(frozen=True)
+class Host:
+    name: str
+    services: tuple[str, ...]
+    address: str
+
+
+@dataclass(frozen=True)
+class Topology:
+    hosts: tuple[Host, ...]
+    subnet: ipaddress.IPv4Network
+    source: str = ""
+
+    @property
+    def bridge_address(self) -> str:
+        return str(self.subnet.network_address + 254)
+
+    def host_of(self, role: str) -> Host:
+        return next(h for h in self.hosts if role in h.services)
+
+    def router_endpoint(self, host: Host) -> str:
+        return f"tcp/{host.address}:{ROUTER_PORT}"
+
+    def describe(self) -> str:
+        return "; ".join(f"{h.name} {h.address} ({', '.join(h.services)})" for h in self.hosts)
+
+
+def load(path: Path) -> Topology:
+    """The topology a file describes; TopologyError naming the field, the value and what is allowed."""
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as e:
+        raise TopologyError(f"topology {str(path)!r}: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise TopologyError(f"topology {str(path)!r} is not TOML: {e}") from None
+    if unknown := sorted(set(data) - {"hosts", "subnet", "link"}):
+        raise TopologyError(f"topology {path.name}: unknown table {unknown[0]!r}; valid: ['hosts', 'link', 'subnet']")
+    try:
+        subnet = ipaddress.IPv4Network(data.get("subnet", "10.213.0.0/24"))
+    except ValueError as e:
+        raise TopologyError(f"subnet={data.get('subnet')!r}: {e}; e.g. '10.213.0.0/24'") from None
+    if subnet.prefixlen != 24 or not subnet.is_private:
+        raise TopologyError(f"subnet={str(subnet)!r} must be a private /24 (the hosts' addresses live on the bridge alone)")
+    link = data.get("link", {})
+    if bad := [k for k in link if k not in LINK_KEYS]:
+        raise TopologyError(f"link.{bad[0]}: unknown; valid: {list(LINK_KEYS)}")
+    if applied := {k: v for k, v in link.items() if v}:
+        k, v = next(iter(applied.items()))
+        raise TopologyError(f"link.{k}={v}: link conditions are not applied yet (this kernel has no netem and the userspace "
+                            "relay is not built); use the services' --inject-delay-ms meanwhile, or 0")
+    hosts_data = data.get("hosts")
+    if not isinstance(hosts_data, dict) or not hosts_data:
+        raise TopologyError(f"topology {path.name}: no [hosts.<name>] tables")
+    if len(hosts_data) > 8:
+        raise TopologyError(f"hosts: {len(hosts_data)} hosts; at most 8")
+    hosts: list[Host] = []
+    seen: dict[str, str] = {}
+    for i, (name, h) in enumerate(hosts_data.items()):
+        if not HOST_NAME.match(name):
+            raise TopologyError(f"hosts.{name}: a host name is 1-12 lowercase letters and digits, starting with a letter")
+        services = h.get("services") if isinstance(h, dict) else None
+        if not isinstance(services, list) or not all(isinstance(s, str) for s in services):
+            raise TopologyError(f"hosts.{name}.services must be a list of service names from {list(SERVICES)}")
+        for s in services:
+            if s not in SERVICES:
+                raise TopologyError(f"hosts.{name}.services: {s!r} unknown; valid: {list(SERVICES)}")
+            if s in seen:
+                raise TopologyError(f"hosts.{name}.services: {s!r} is on {seen[s]} already; each service runs on one host")
+            seen[s] = name
+        hosts.append(Host(name, tuple(services), str(subnet.network_address + i + 1)))
+    if missing := [s for s in SERVICES if s not in seen]:
+        raise TopologyError(f"topology {path.name}: no host runs {missing[0]!r}; every one of {list(SERVICES)} must run somewhere")
+    return Topology(tuple(hosts), subnet, str(path))
+
+
+def can_make_hosts() -> str:
+    """'' when network namespaces can be made here; otherwise why not, in one line."""
+    if sys.platform != "linux":
+        return f"--topology needs Linux network namespaces (this is {sys.platform}); leave it out for the loopback default"
+    if os.geteuid() != 0:
+        return "--topology needs root to make network namespaces; run as root, or leave it out for the loopback default"
+    if shutil.which("ip") is None:
+        return "--topology needs iproute2's 'ip' command; install it, or leave --topology out for the loopback default"
+    return ""
+
+
+def _ip(*args: str) -> None:
+    r = subprocess.run(["ip", *args], capture_output=True, text=True)
+    if r.returncode:
+        raise TopologyError(f"ip {' '.join(args)}: {r.stderr.strip() or r.returncode}")
+
+
+@dataclass
+class Hosts:
+    """The topology's hosts made real: one network namespace each, veth pairs into one bridge. A context manager."""
+
+    topology: Topology
+    tag: str = field(default_factory=lambda: str(os.getpid()))
+    made: list[str] = field(default_factory=list)
+    bridge: str = ""
+
+    def netns(self, host: Host) -> str:
+        return f"{PREFIX}{self.tag}-{host.name}"
+
+    def exec_prefix(self, host: Host) -> list[str]:
+        return ["ip", "netns", "exec", self.netns(host)]
+
+    def up(self) -> Hosts:
+        if why := can_make_hosts():
+            raise TopologyError(why)
+        taken = subprocess.run(["ip", "-o", "-4", "addr"], capture_output=True, text=True).stdout
+        if any(ipaddress.IPv4Address(a) in self.topology.subnet for a in re.findall(r"inet (\d+\.\d+\.\d+\.\d+)", taken)):
+            raise TopologyError(f"subnet={self.topology.subnet}: an interface here already has an address in it; choose another subnet")
+        try:
+            self.bridge = f"{PREFIX}b{self.tag}"[:15]
+            _ip("link", "add", self.bridge, "type", "bridge")
+            _ip("addr", "add", f"{self.topology.bridge_address}/24", "dev", self.bridge)
+            _ip("link", "set", self.bridge, "up")
+            for i, host in enumerate(self.topology.hosts):
+                ns, outer, inner = self.netns(host), f"{PREFIX}v{self.tag}x{i}"[:15], f"{PREFIX}p{self.tag}x{i}"[:15]
+                _ip("netns", "add", ns)
+                self.made.append(ns)
+                _ip("link", "add", outer, "type", "veth", "peer", "name", inner)
+                _ip("link", "set", inner, "netns", ns)
+                _ip("-n", ns, "link", "set", inner, "name", "eth0")
+                _ip("-n", ns, "addr", "add", f"{host.address}/24", "dev", "eth0")
+                _ip("-n", ns, "link", "set", "eth0", "up")
+                _ip("-n", ns, "link", "set", "lo", "up")
+                _ip("link", "set", outer, "master", self.bridge)
+                _ip("link", "set", outer, "up")
+        except BaseException:
+            self.down()
+            raise
+        log.info("hosts up: %s", self.topology.describe())
+        return self
+
+    def down(self) -> None:
+        """Remove the namespaces (their veths go with them) and the bridge; safe to call twice."""
+        for ns in self.made:
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        self.made.clear()
+        if self.bridge:
+            subprocess.run(["ip", "link", "del", self.bridge], capture_output=True)
+            self.bridge = ""
+
+    def __enter__(self) -> Hosts:
+        return self.up()
+
+    def __exit__(self, *exc: object) -> None:
+        self.down()
+
+
+def clean() -> list[str]:
+    """Namespaces and bridges of runs whose process is gone (killed outright): removed; returns their names."""
+    gone = []
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
+    for name in listed:
+        if (m := re.match(rf"^{PREFIX}(\d+)-[a-z0-9]+$", name)) and not Path(f"/proc/{m.group(1)}").exists():
+            subprocess.run(["ip", "netns", "del", name], capture_output=True)
+            gone.append(name)
+    links = subprocess.run(["ip", "-o", "link"], capture_output=True, text=True).stdout
+    for m in re.finditer(rf"\d+: ({PREFIX}b(\d+))[:@]", links):
+        if not Path(f"/proc/{m.group(2)}").exists():
+            subprocess.run(["ip", "link", "del", m.group(1)], capture_output=True)
+            gone.append(m.group(1))
+    return gone
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m services.topology", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("file", type=Path, nargs="?", help="a topology file to check")
+    ap.add_argument("--clean", action="store_true", help="remove namespaces and bridges left by runs that were killed")
+    args = ap.parse_args(argv)
+    if args.clean:
+        if why := can_make_hosts():
+            ap.error(why)
+        print("\n".join(f"removed {n}" for n in clean()) or "nothing left behind")
+        return 0
+    if args.file is None:
+        ap.error("give a topology file, or --clean")
+    try:
+        t = load(args.file)
+    except TopologyError as e:
+        ap.error(str(e))
+    print(f"{args.file}: {t.describe()}; routers on port {ROUTER_PORT}, bridge {t.bridge_address}")
+    print(can_make_hosts() or "this machine can make these hosts (root, ip netns)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

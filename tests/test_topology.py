@@ -1,0 +1,99 @@
+"""Hosts as data: topology files, hosts as network namespaces with a router each, and the stack flown across them.
+
+The namespace tests need root and iproute2 (CI runs as root); elsewhere they are skipped with the reason."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from services.topology import Hosts, TopologyError, can_make_hosts, load
+
+ROOT = Path(__file__).resolve().parent.parent
+THREE = ROOT / "topologies" / "three-hosts.toml"
+needs_netns = pytest.mark.skipif(bool(can_make_hosts()), reason=can_make_hosts() or "")
+
+
+def _netns() -> list[str]:
+    return subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
+
+
+def test_committed_topologies_load():
+    t = load(THREE)
+    assert [h.name for h in t.hosts] == ["simhost", "compute", "companion"]
+    assert t.host_of("flight_control").address == "10.213.0.3" and t.bridge_address == "10.213.0.254"
+    for path in (ROOT / "topologies").glob("*.toml"):
+        assert load(path).hosts
+
+
+@pytest.mark.parametrize("text, field", [
+    ('[hosts.a]\nservices = ["sim", "perception", "policy"]', "flight_control"),  # a service runs nowhere
+    ('[hosts.a]\nservices = ["sim", "sim", "perception", "policy", "flight_control"]', "hosts.a.services"),
+    ('[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control", "radar"]', "'radar' unknown"),
+    ('[hosts.A]\nservices = ["sim", "perception", "policy", "flight_control"]', "hosts.A"),
+    ('subnet = "8.8.8.0/24"\n[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]', "subnet"),
+    ('[link]\ndelay_ms = 50\n[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]', "link.delay_ms=50"),
+    ('[hosts.a\nservices = []', "not TOML"),
+])
+def test_bad_topologies_name_the_field(tmp_path, text, field):
+    path = tmp_path / "t.toml"
+    path.write_text(text)
+    with pytest.raises(TopologyError, match=field.replace("[", r"\[")):
+        load(path)
+
+
+def test_run_stack_refuses_a_bad_topology_in_one_line(tmp_path):
+    (tmp_path / "t.toml").write_text('[hosts.a]\nservices = ["sim"]')
+    out = subprocess.run([sys.executable, "-m", "services.run_stack", "--topology", str(tmp_path / "t.toml")], capture_output=True,
+                         text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 2 and "no host runs 'perception'" in out.stderr.strip().splitlines()[-1]
+
+
+@needs_netns
+def test_hosts_are_namespaces_with_no_route_beyond_the_bridge():
+    t = load(THREE)
+    with Hosts(t, tag=f"t{os.getpid() % 10000}") as hosts:
+        names = [hosts.netns(h) for h in t.hosts]
+        assert set(names) <= set(_netns())
+        for h in t.hosts:
+            routes = subprocess.run([*hosts.exec_prefix(h), "ip", "route"], capture_output=True, text=True).stdout.strip().splitlines()
+            assert routes and all(r.startswith("10.213.0.0/24") for r in routes), routes  # no default route: nowhere else to go
+        probe = "import socket,sys; s=socket.socket(); s.settimeout(1); sys.exit(0 if s.connect_ex(('10.213.0.1', 9)) in (111,) else 1)"
+        assert subprocess.run([*hosts.exec_prefix(t.hosts[2]), sys.executable, "-c", probe]).returncode == 0  # simhost answers (refused)
+    assert not set(names) & set(_netns())
+
+
+@needs_netns
+def test_stack_flies_across_three_hosts_and_cleans_up(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "services.run_stack", "--topology", str(THREE), "--episodes", "1", "--max-steps", "6",
+                          "--out", str(tmp_path), "--impl", "scripted"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["episodes"] == 1 and summary["ending"] == "done"
+    assert "router-3" in out.stdout and "simhost 10.213.0.1" in out.stdout
+    latency = json.loads((tmp_path / "latency.json").read_text())
+    assert latency["frame_to_setpoint"]["n"] == 6  # every action crossed compute -> companion, every setpoint companion -> simhost
+    assert not [n for n in _netns() if n.startswith("aion")]
+
+
+@needs_netns
+def test_ctrl_c_takes_the_hosts_down(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "services.run_stack", "--topology", str(THREE), "--episodes", "3", "--max-steps", "60",
+                             "--out", str(tmp_path), "--impl", "scripted"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    try:
+        assert proc.stdout is not None
+        t_end = time.monotonic() + 120
+        while time.monotonic() < t_end and "stack up" not in (proc.stdout.readline() or "stack up"):
+            pass
+        assert [n for n in _netns() if n.startswith(f"aion{proc.pid}-")], "no namespaces while the stack is up"
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(60) == 130
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not [n for n in _netns() if n.startswith(f"aion{proc.pid}-")]
