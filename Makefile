@@ -7,7 +7,7 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap train-g train-e imitate-e train-baseline eval validate episodes figures
+.PHONY: certs help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap train-g train-e imitate-e train-baseline eval validate episodes figures
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/' | expand -t 14
@@ -35,6 +35,9 @@ lint: $(STAMP)  ## ruff and mypy
 
 demo: $(STAMP)  ## in-process: a few ObjectNav episodes with the scripted policy in test rooms, unseen targets
 	$(PY) -m agents.demo
+
+certs: $(STAMP)  ## a CA and a certificate per host and service of TOPOLOGY (default topologies/three-hosts.toml) into certs/ (git-ignored)
+	$(PY) -m services.certs --topology $(or $(TOPOLOGY),topologies/three-hosts.toml) --out certs
 
 run-stack: $(STAMP)  ## start sim, perception, policy and flight control; fly episodes in a held-out house; print metrics
 	$(PY) -m services.run_stack $(ARGS)

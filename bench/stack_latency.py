@@ -14,7 +14,9 @@ does). Also the unthrottled closed-loop decision rate of that policy (frames at 
 the scripted pilot's beside it for reference, and the four processes' resident
 memory, and what recording costs (services.recorder on every key): the 4-process e2e p50 with the
 recorder beside it over the one without (paired in each repeat), and the file's size per minute of flight,
-raw and with --compress. The last line is machine-readable.
+raw and with --compress; and, where network namespaces can be made (root), the same 4-process run across
+topologies/three-hosts.toml (each host a namespace with its own Zenoh router, services as clients) against
+loopback peers. The last line is machine-readable.
 """
 
 from __future__ import annotations
@@ -40,11 +42,13 @@ from services.monitor import LatencyMonitor, percentiles  # noqa: E402
 from services.perception import PerceptionConfig, PerceptionService  # noqa: E402
 from services.policy import E_CHECKPOINT, IMPLS, default_g_checkpoint, make_policy, obs_of  # noqa: E402
 from services.stack import Stack, StackSpec  # noqa: E402
+from services.topology import Topology, can_make_hosts, load  # noqa: E402
 from sim.drone import action_velocity  # noqa: E402
 from sim.envs import load_scene  # noqa: E402
 from sim.world import CameraConfig, World  # noqa: E402
 
 SCENE, TARGET = "Beechwood", "Laptop"
+THREE_HOSTS = Path(__file__).resolve().parent.parent / "topologies" / "three-hosts.toml"
 FRAME_HZ = 10.0  # camera rate for the latency phases, on both paths
 REF_P50_RATIO, REF_P99_OVER_P50, REF_HZ, REF_RSS_MB, REF_RECORD_RATIO = 1.2, 2.0, 30.0, 2048.0, 1.05
 EMBEDDING = TextEncoder()(TARGET)
@@ -213,10 +217,10 @@ def recording_mib_per_min(path: Path) -> float:
 
 
 def across_processes(seconds: float, frame_hz: float, log_dir: Path, impl: str, record: bool = False,
-                     compress: bool = False) -> tuple[dict, float, float, list[Pose]]:
+                     compress: bool = False, topology: Topology | None = None) -> tuple[dict, float, float, list[Pose]]:
     """Latency, action rate, RSS, and the camera poses of the frames (from the telemetry sent with each)."""
     spec = StackSpec(log_dir=log_dir, extra={"policy": ["--impl", impl, "--inference-hz", "0", "--action-hold-s", "0"],
-                                             "sim": ["--frame-hz", str(frame_hz)]}, record=record, record_compress=compress)
+                                             "sim": ["--frame-hz", str(frame_hz)]}, record=record, record_compress=compress, topology=topology)
     with Stack(spec) as st:
         assert st.node is not None
         mon = LatencyMonitor(st.node)
@@ -256,6 +260,9 @@ def main() -> None:
     if args.echo_port:
         echo_peer(args.echo_port, args.echo_seconds)
         return
+    three = load(THREE_HOSTS) if not can_make_hosts() else None
+    if three is None:
+        print(f"three hosts: not measured ({can_make_hosts()})")
     # The machine is shared: each repeat pairs an in-process run with a 4-process run taken right
     # after it, and the figures are medians over repeats (a ratio in one run, as the reference asks).
     reps = []
@@ -266,9 +273,12 @@ def main() -> None:
         _, scripted_rate, _, _ = (0.0, rate, 0.0, []) if args.impl == "scripted" else across_processes(
             args.seconds / 2, 60.0, args.out / f"logs_60hz_scripted_{i}", "scripted")
         rec, _, _, _ = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_rec_{i}", args.impl, record=True, compress=i == 1)
+        hosts = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_hosts_{i}", args.impl, topology=three)[0] if three else None
         e2e = lat["frame_to_setpoint"]
         reps.append({"record_p50": rec["frame_to_setpoint"]["p50"], "record_ratio": rec["frame_to_setpoint"]["p50"] / e2e["p50"],
-                     f"record_mib_min_{'png' if i == 1 else 'raw'}": rec["record_mib_per_min"]["value"],"inproc_p50": inproc["p50"], "inproc_p99": inproc["p99"], "e2e_p50": e2e["p50"], "e2e_p99": e2e["p99"], "n": e2e["n"],
+                     f"record_mib_min_{'png' if i == 1 else 'raw'}": rec["record_mib_per_min"]["value"],
+                     **({"hosts_p50": hosts["frame_to_setpoint"]["p50"], "hosts_ratio": hosts["frame_to_setpoint"]["p50"] / e2e["p50"]}
+                        if hosts else {}),"inproc_p50": inproc["p50"], "inproc_p99": inproc["p99"], "e2e_p50": e2e["p50"], "e2e_p99": e2e["p99"], "n": e2e["n"],
                      "features_p50": lat["frame_to_features"]["p50"], "action_p50": lat["frame_to_action"]["p50"], "ratio": e2e["p50"] / inproc["p50"],
                      "p99_over": e2e["p99"] / e2e["p50"], "rate": rate, "scripted_rate": scripted_rate, "mem": mem})
         r = reps[-1]
@@ -290,6 +300,9 @@ def main() -> None:
     print(f"{'RSS of the 4 processes (MB)':34s}{m['mem']:10.0f}{'< ' + str(int(REF_RSS_MB)):>11s}")
     print(f"{'e2e p50 recording / not':34s}{m['record_ratio']:10.3f}{'<= ' + str(REF_RECORD_RATIO):>11s}   (recorder on every key, paired per repeat)")
     png = f" / {m['record_mib_min_png']:.0f} with --compress" if "record_mib_min_png" in m else ""
+    if "hosts_p50" in m:
+        print(f"{'3 hosts e2e p50 (ms), / loopback':34s}{m['hosts_p50']:10.1f} / {m['hosts_ratio']:.2f}   "
+              "(namespaces, a router each, services as clients; paired per repeat)")
     print(f"{'recording size (MiB per minute)':34s}{m['record_mib_min_raw']:10.0f}{png}   (frames at {FRAME_HZ:g} Hz, 128 x 128 RGB-D)")
     print(f"backends: perception=sim (masks + detector noise, MiniLM patch similarities), policy={args.impl}, flight=pymavlink; "
           f"render of the {SCENE} house at the same flown poses on both paths (capture stamp before rendering)")
@@ -298,6 +311,7 @@ def main() -> None:
         f"p50_ratio={m['ratio']:.3f} p99_over_p50={m['p99_over']:.3f} unthrottled_hz={m['rate']:.1f} "
         f"scripted_unthrottled_hz={m['scripted_rate']:.1f} policy={args.impl} rss_mb={m['mem']:.0f} "
         f"record_p50_ratio={m['record_ratio']:.3f} record_mib_per_min={m['record_mib_min_raw']:.1f}"
+        + (f" hosts_e2e_p50_ms={m['hosts_p50']:.2f} hosts_p50_ratio={m['hosts_ratio']:.3f}" if "hosts_p50" in m else "")
     )
 
 

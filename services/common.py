@@ -31,7 +31,7 @@ from agents.cli import parse_dataclass
 from aion_msgs import Clock, ClockAck, Header, Health, Message, MessageError
 from aion_msgs import keys as K
 
-from .zenoh_config import DEFAULT_ENDPOINT, MODES, session_config
+from .zenoh_config import DEFAULT_ENDPOINT, MODES, session_config, tls_settings
 
 GIL_SWITCH_S = 0.0005
 log = logging.getLogger("aion")
@@ -63,6 +63,10 @@ class ServiceConfig:
     """A Zenoh JSON5 config file; --connect/--listen are applied on top."""
     zenoh_mode: str = "peer"
     """peer (one host: loopback peers), client (of its host's router, a topology's hosts) or router."""
+    tls_dir: str = ""
+    """A services.certs folder: every link mutual TLS (tls/ endpoints), this instance presenting --tls-identity's certificate."""
+    tls_identity: str = ""
+    """The certificate this instance presents (default: its role), whose common name the routers' access control reads."""
     inject_delay_ms: float = 0.0
     """Delay added to every message this service receives."""
     inject_jitter_ms: float = 0.0
@@ -82,6 +86,8 @@ class ServiceConfig:
     def __post_init__(self) -> None:
         if self.zenoh_mode not in MODES:
             raise ValueError(f"zenoh_mode {self.zenoh_mode!r} unknown; valid: {list(MODES)}")
+        if self.tls_dir and not os.path.isfile(os.path.join(self.tls_dir, "ca.pem")):
+            raise ValueError(f"tls_dir={self.tls_dir!r} holds no ca.pem (python -m services.certs makes the folder)")
         if self.zenoh_mode == "client" and self.listen:
             raise ValueError(f"listen={self.listen!r} with zenoh_mode client: a client does not listen (pass --listen '')")
         if self.clock not in ("wall", "sim"):
@@ -94,9 +100,10 @@ class ServiceConfig:
             raise ValueError(f"inject_drop={self.inject_drop} must be a probability in [0, 1]")
 
 
-def zenoh_config(cfg: ServiceConfig) -> zenoh.Config:
+def zenoh_config(cfg: ServiceConfig, role: str = "", acl: dict[str, Any] | None = None) -> zenoh.Config:
     """The service's session configuration (services.zenoh_config builds every one)."""
-    return session_config(cfg.zenoh_mode, cfg.connect, cfg.listen, cfg.zenoh_config)
+    tls = tls_settings(cfg.tls_dir, cfg.tls_identity or role) if cfg.tls_dir else None
+    return session_config(cfg.zenoh_mode, cfg.connect, cfg.listen, cfg.zenoh_config, tls, acl)
 
 
 def free_port() -> int:
@@ -281,7 +288,7 @@ class Succession:
 class Node:
     """One service instance's Zenoh presence. Use as a context manager."""
 
-    def __init__(self, role: str, cfg: ServiceConfig) -> None:
+    def __init__(self, role: str, cfg: ServiceConfig, acl: dict[str, Any] | None = None) -> None:
         logging.basicConfig(level=getattr(logging, cfg.log_level.upper(), logging.INFO), format=f"%(asctime)s {role} %(levelname)s %(message)s")
         self.role = role
         self.cfg = cfg
@@ -302,7 +309,7 @@ class Node:
         self.published: dict[str, int] = {}  # "<key>|<instance>" -> last header.seq (lockstep)
         self.sim_time_ns = 0
         self.lockstep_timeouts = 0
-        self.session = zenoh.open(zenoh_config(cfg))
+        self.session = zenoh.open(zenoh_config(cfg, role, acl))
         self.token: Any = None
         self.ready_ns: int | None = None
         """Wall time this instance declared its liveliness token (Succession ranks instances by it)."""

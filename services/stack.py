@@ -11,10 +11,12 @@ import argparse
 import json
 import logging
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -27,6 +29,8 @@ from agents.cli import int_in
 from aion_msgs import EpisodeCommand, EpisodeResult, Health
 from aion_msgs import keys as K
 
+from .certs import ROLES as CERT_ROLES
+from .certs import make_pki, topology_identities
 from .common import Node, ServiceConfig, free_port
 from .topology import ROUTER_PORT, Hosts, Topology, TopologyError, can_make_hosts, load
 
@@ -74,6 +78,8 @@ class StackSpec:
     None: every process a loopback peer on this host."""
     hosts: Hosts | None = None
     """The topology's namespaces while the stack is up (Stack makes and removes them)."""
+    pki: Path | None = None
+    """The run's CA and certificates while a topology's stack is up (made at start, removed at close)."""
     started_utc: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H-%M-%SZ", time.gmtime()))
 
     def __post_init__(self) -> None:
@@ -116,13 +122,18 @@ class StackSpec:
         """A service (or router) inside its host's namespace, a client of that host's router."""
         assert self.topology is not None and self.hosts is not None
         t = self.topology
+        assert self.pki is not None
         if role == "router":
-            host = t.hosts[int((instance or "router-1").rsplit("-", 1)[1]) - 1]
+            name = instance or "router-1"
+            host = t.hosts[int(name.rsplit("-", 1)[1]) - 1]
             others = [t.router_endpoint(h) for h in t.hosts if h is not host]
-            return [*self.hosts.exec_prefix(host), *base, "--listen", t.router_endpoint(host), "--connect", ",".join(others)]
+            routers = [f"router-{i + 1}" for i in range(len(t.hosts)) if f"router-{i + 1}" != name]
+            return [*self.hosts.exec_prefix(host), *base, "--listen", t.router_endpoint(host), "--connect", ",".join(others),
+                    "--tls-dir", str(self.pki), "--tls-identity", name, "--acl-identities", ",".join(CERT_ROLES),
+                    "--acl-routers", ",".join(routers)]
         host = t.host_of("sim" if role == "recorder" else role)
         companion = t.host_of("flight_control").address
-        base += ["--zenoh-mode", "client", "--connect", t.router_endpoint(host)]
+        base += ["--zenoh-mode", "client", "--connect", t.router_endpoint(host), "--tls-dir", str(self.pki)]
         if role == "recorder":  # where the user is: the root namespace, over the bridge (its live view on this loopback)
             return [*base, *self._loopback_argv(role, instance)]
         if role == "sim":
@@ -294,7 +305,7 @@ class Stack:
             self._start_hosts(timeout_s)
             sim_host = self.spec.topology.host_of("sim")
             driver = ServiceConfig(instance="driver", ns=self.spec.ns, zenoh_mode="client", connect=self.spec.topology.router_endpoint(sim_host),
-                                   log_level="WARNING")
+                                   tls_dir=str(self.spec.pki), log_level="WARNING")
             self.start_role("sim")
         else:
             self.start_role("sim")
@@ -315,6 +326,7 @@ class Stack:
     def _start_hosts(self, timeout_s: float) -> None:
         """The topology's namespaces, then a router in each, each listening before any service starts."""
         assert self.spec.topology is not None
+        self.spec.pki = make_pki(Path(tempfile.mkdtemp(prefix="aion-pki-")), topology_identities(self.spec.topology))
         self.spec.hosts = Hosts(self.spec.topology).up()
         for i, host in enumerate(self.spec.topology.hosts):
             name = f"router-{i + 1}"
@@ -434,6 +446,9 @@ class Stack:
         if self.spec.hosts is not None:
             self.spec.hosts.down()
             self.spec.hosts = None
+        if self.spec.pki is not None:
+            shutil.rmtree(self.spec.pki, ignore_errors=True)  # the run's keys go with it
+            self.spec.pki = None
 
     def __enter__(self) -> Stack:
         try:

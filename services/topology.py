@@ -70,7 +70,7 @@ class Topology:
         return next(h for h in self.hosts if role in h.services)
 
     def router_endpoint(self, host: Host) -> str:
-        return f"tcp/{host.address}:{ROUTER_PORT}"
+        return f"tls/{host.address}:{ROUTER_PORT}"
 
     def describe(self) -> str:
         return "; ".join(f"{h.name} {h.address} ({', '.join(h.services)})" for h in self.hosts)
@@ -153,6 +153,10 @@ class Hosts:
     def netns(self, host: Host) -> str:
         return f"{PREFIX}{self.tag}-{host.name}"
 
+    def link(self, host: Host) -> str:
+        """The root-namespace end of the host's veth: where its traffic to the bridge can be watched."""
+        return f"{PREFIX}v{self.tag}x{self.topology.hosts.index(host)}"[:15]
+
     def exec_prefix(self, host: Host) -> list[str]:
         return ["ip", "netns", "exec", self.netns(host)]
 
@@ -168,7 +172,7 @@ class Hosts:
             _ip("addr", "add", f"{self.topology.bridge_address}/24", "dev", self.bridge)
             _ip("link", "set", self.bridge, "up")
             for i, host in enumerate(self.topology.hosts):
-                ns, outer, inner = self.netns(host), f"{PREFIX}v{self.tag}x{i}"[:15], f"{PREFIX}p{self.tag}x{i}"[:15]
+                ns, outer, inner = self.netns(host), self.link(host), f"{PREFIX}p{self.tag}x{i}"[:15]
                 _ip("netns", "add", ns)
                 self.made.append(ns)
                 _ip("link", "add", outer, "type", "veth", "peer", "name", inner)

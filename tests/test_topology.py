@@ -97,3 +97,69 @@ def test_ctrl_c_takes_the_hosts_down(tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert not [n for n in _netns() if n.startswith(f"aion{proc.pid}-")]
+
+
+def _client(endpoint: str, tls: dict | None):
+    """A Zenoh client session from the root namespace; raises when the router refuses it."""
+    import zenoh
+
+    from services.zenoh_config import session_config
+
+    return zenoh.open(session_config("client", endpoint, tls=tls))
+
+
+def _sniff(interface: str, seconds: float) -> list[bytes]:
+    """Every frame on ``interface`` for ``seconds`` (AF_PACKET, root): what an eavesdropper on the link sees."""
+    import socket
+
+    s = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.ntohs(0x0003))
+    s.bind((interface, 0))
+    s.settimeout(0.2)
+    frames, t_end = [], time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        try:
+            frames.append(s.recv(65535))
+        except TimeoutError:
+            pass
+    s.close()
+    return frames
+
+
+@needs_netns
+def test_links_are_mutual_tls_and_only_the_policy_may_send_actions(tmp_path):
+    """No certificate, another CA's, or a valid one of the wrong role: nothing gets through; and an eavesdropper on
+    the bridge sees no plaintext (the episode's target name never appears in a captured frame)."""
+    from aion_msgs import Action, EpisodeCommand
+    from aion_msgs import keys as K
+    from services.certs import make_pki
+    from services.stack import Stack, StackSpec
+    from services.zenoh_config import tls_settings
+
+    t = load(THREE)
+    spec = StackSpec(topology=t, log_dir=tmp_path / "logs", extra={"policy": ["--impl", "scripted"]})
+    with Stack(spec) as stack:
+        assert spec.pki is not None and stack.node is not None
+        router = t.router_endpoint(t.hosts[1])  # compute's, where the policy publishes
+        with pytest.raises(Exception, match="Unable to connect"):
+            _client(router, None)  # plain TCP/TLS without a certificate
+        other = make_pki(tmp_path / "other-ca", {"policy": ["10.213.0.2"]})
+        with pytest.raises(Exception, match="Unable to connect"):
+            _client(router, tls_settings(str(other), "policy"))  # a certificate from another CA
+        got: list[str] = []
+        sub = stack.node.session.declare_subscriber(K.actions(spec.ns), lambda s: got.append(Action.from_bytes(s.payload.to_bytes()).policy))
+        time.sleep(0.5)
+        for identity in ("perception", "policy"):  # a valid certificate of the wrong role, then the right one
+            c = _client(router, tls_settings(str(spec.pki), identity))
+            time.sleep(0.5)
+            c.put(K.actions(spec.ns), Action(stack.node.header("rogue"), 999, 2, f"test-{identity}", 0, 0).to_bytes())
+            time.sleep(0.5)
+            c.close()
+        sub.undeclare()
+        assert "test-policy" in got and "test-perception" not in got
+        assert spec.hosts is not None
+        link = spec.hosts.link(t.hosts[0])  # simhost's veth: its frames, telemetry and results leave there
+        stack.command(EpisodeCommand(header=stack.node.header("cmd"), command="reset", scene_id="Beechwood", target_class="Laptop",
+                                     seed=1, max_steps=8))
+        frames = _sniff(link, 3.0)
+    assert len(frames) > 100 and sum(len(f) for f in frames) > 100_000  # camera frames crossed simhost -> compute, encrypted
+    assert not [f for f in frames if b"Laptop" in f], "a plaintext payload crossed the bridge"
