@@ -401,7 +401,7 @@ class Stack:
             raise err
         self.stop_role(err.name, signal.SIGKILL)  # a silent one may be hung or stopped: SIGTERM could wait forever
         n = 1 + max(int(k.rsplit("-", 1)[1]) for k in [*self.procs, err.name, *(r["as"] for r in self.restarts)] if k.startswith(f"{role}-"))
-        new = f"{role}-{n}"
+        new = err.name if role == "router" else f"{role}-{n}"  # a router's name is its host's; its clients reconnect by themselves
         log.warning("%s; restarting it as %s", err, new)
         print(f"{err}; restarting it as {new} (the end of its log:)\n{err.log_tail}", flush=True)
         self.start_role(role, new)

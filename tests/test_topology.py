@@ -163,3 +163,37 @@ def test_links_are_mutual_tls_and_only_the_policy_may_send_actions(tmp_path):
         frames = _sniff(link, 3.0)
     assert len(frames) > 100 and sum(len(f) for f in frames) > 100_000  # camera frames crossed simhost -> compute, encrypted
     assert not [f for f in frames if b"Laptop" in f], "a plaintext payload crossed the bridge"
+
+
+@needs_netns
+def test_a_killed_router_is_restarted_and_its_clients_reconnect(tmp_path):
+    """compute's router killed mid-episode: the decisions stop (the drone hovers on stale actions), the stack starts
+    it again (--restart on-failure), perception and the policy reconnect by themselves and the episode flies on."""
+    from aion_msgs import EpisodeCommand
+    from services.monitor import LatencyMonitor
+    from services.stack import Stack, StackSpec
+
+    spec = StackSpec(topology=load(THREE), log_dir=tmp_path / "logs", restart="on-failure", extra={"policy": ["--impl", "scripted"]})
+    with Stack(spec) as stack:
+        assert stack.node is not None
+        mon = LatencyMonitor(stack.node)
+        ack = stack.command(EpisodeCommand(header=stack.node.header("cmd"), command="reset", scene_id="Beechwood", target_class="Laptop",
+                                           seed=1, max_steps=60))
+        waiter = stack.results()
+
+        def fly(seconds: float) -> int:
+            before, t_end = mon.actions, time.monotonic() + seconds
+            while time.monotonic() < t_end:
+                mon.poll()
+                stack.check_alive()
+                time.sleep(0.05)
+            return mon.actions - before
+
+        assert fly(3.0) >= 4
+        stack.procs["router-2"].send_signal(signal.SIGKILL)
+        stack.procs["router-2"].wait(10)
+        assert fly(1.0) <= 1  # check_alive restarts it within this second
+        assert [r["as"] for r in stack.restarts] == ["router-2"]
+        assert fly(5.0) >= 5, "no decisions after the router came back"
+        res = waiter.wait(ack.episode_id, 120, on_tick=mon.poll)
+        assert res.steps > 10 and res.reason == "timeout"
