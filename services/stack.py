@@ -32,7 +32,7 @@ from aion_msgs import keys as K
 from .certs import ROLES as CERT_ROLES
 from .certs import make_pki, topology_identities
 from .common import Node, ServiceConfig, free_port
-from .topology import ROUTER_PORT, Hosts, Topology, TopologyError, can_make_hosts, load
+from .topology import RELAY_PORT, ROUTER_PORT, Hosts, Topology, TopologyError, can_make_hosts, load
 
 log = logging.getLogger("aion.stack")
 ROLES = ("sim", "perception", "policy", "flight_control")
@@ -126,7 +126,7 @@ class StackSpec:
         if role == "router":
             name = instance or "router-1"
             host = t.hosts[int(name.rsplit("-", 1)[1]) - 1]
-            others = [t.router_endpoint(h) for h in t.hosts if h is not host]
+            others = t.router_connects(host)
             routers = [f"router-{i + 1}" for i in range(len(t.hosts)) if f"router-{i + 1}" != name]
             return [*self.hosts.exec_prefix(host), *base, "--listen", t.router_endpoint(host), "--connect", ",".join(others),
                     "--tls-dir", str(self.pki), "--tls-identity", name, "--acl-identities", ",".join(CERT_ROLES),
@@ -283,11 +283,6 @@ class Stack:
     def start_role(self, role: str, instance: str | None = None) -> subprocess.Popen:
         """Start one instance; a second flight control listens on the vehicle's other MAVLink link."""
         name = instance or f"{role}-1"
-        out: Any = subprocess.DEVNULL
-        if self.spec.log_dir is not None:
-            self.spec.log_dir.mkdir(parents=True, exist_ok=True)
-            out = open(self.spec.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - owned by the process
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
         port = None
         if role == "flight_control":
             held = {self._mavlink_ports[n] for n, p in self.procs.items() if n in self._mavlink_ports and p.poll() is None}
@@ -295,10 +290,18 @@ class Stack:
             if port is None:
                 raise RuntimeError(f"both MAVLink links are held by live flight controls; stop one before starting {name}")
             self._mavlink_ports[name] = port
-        proc = subprocess.Popen(self.spec.argv(role, instance, port), stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
-        self.procs[name] = proc
+        proc = self.procs[name] = self._spawn(name, self.spec.argv(role, instance, port))
         self._heard[name] = time.monotonic() + START_GRACE_S
         return proc
+
+    def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+        """A process of the stack, its output in <log_dir>/<name>.log; never forked from this one."""
+        out: Any = subprocess.DEVNULL
+        if self.spec.log_dir is not None:
+            self.spec.log_dir.mkdir(parents=True, exist_ok=True)
+            out = open(self.spec.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - owned by the process
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+        return subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
 
     def start(self, timeout_s: float = 60.0) -> None:
         if self.spec.topology is not None:
@@ -332,6 +335,12 @@ class Stack:
             name = f"router-{i + 1}"
             self.start_role("router", name)
             _wait_port(ROUTER_PORT, timeout_s, self.procs[name], host.address, f"{name} (host {host.name})")
+            if host.delayed:  # its relay, in front of the router in its namespace: what the other hosts reach
+                relay = f"relay-{i + 1}"
+                self.procs[relay] = self._spawn(relay, [*self.spec.hosts.exec_prefix(host), sys.executable, "-m", "services.relay",
+                                                        "--listen", f"{host.address}:{RELAY_PORT}", "--to", f"{host.address}:{ROUTER_PORT}",
+                                                        *[a for k, v in host.link for a in (f"--{k.replace('_', '-')}", f"{v:g}")]])
+                _wait_port(RELAY_PORT, timeout_s, self.procs[relay], host.address, f"{relay} (host {host.name})")
 
     def wait_offboard(self, timeout_s: float) -> None:
         """Until the vehicle reports armed and OFFBOARD (flight control's handshake takes ~2 s)."""
@@ -397,7 +406,7 @@ class Stack:
 
     def _failed(self, err: ServiceDied) -> None:
         role = err.name.rsplit("-", 1)[0]
-        if self.spec.restart != "on-failure" or role == "sim" or sum(r["role"] == role for r in self.restarts) >= MAX_RESTARTS:
+        if self.spec.restart != "on-failure" or role in ("sim", "relay") or sum(r["role"] == role for r in self.restarts) >= MAX_RESTARTS:
             raise err
         self.stop_role(err.name, signal.SIGKILL)  # a silent one may be hung or stopped: SIGTERM could wait forever
         n = 1 + max(int(k.rsplit("-", 1)[1]) for k in [*self.procs, err.name, *(r["as"] for r in self.restarts)] if k.startswith(f"{role}-"))

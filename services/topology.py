@@ -12,6 +12,7 @@ A topology file (TOML)::
     services = ["perception", "policy"]
     [hosts.companion]
     services = ["flight_control"]           # MAVLink crosses companion -> simhost as UDP
+    # link = {delay_ms = 50, jitter_ms = 5, bandwidth_mbit = 20}   # on one host at most, for now
 
 The hosts' addresses (``subnet``, default 10.213.0.0/24: .1, .2, ... in file order; the bridge .254, for the
 driver in the root namespace) live on that bridge alone, with no route beyond it, so nothing a run sends leaves
@@ -42,7 +43,10 @@ ROUTER_PORT = 7447
 PREFIX = "aion"
 """Namespaces are <PREFIX><pid>-<host>; the bridge and veths <PREFIX>b<pid> and <PREFIX>v<pid>x<i>."""
 HOST_NAME = re.compile(r"^[a-z][a-z0-9]{0,11}$")
-LINK_KEYS = ("delay_ms", "jitter_ms", "loss", "bandwidth_mbit")
+LINK_KEYS = ("delay_ms", "jitter_ms", "bandwidth_mbit")
+"""A host's link conditions, each way (services.relay): TCP only, so no loss (a lost segment is a retransmission)."""
+RELAY_PORT = 7448
+"""A delayed host's entry: its relay, in front of its router (ROUTER_PORT), in its own namespace."""
 
 
 class TopologyError(ValueError):
@@ -54,6 +58,12 @@ class Host:
     name: str
     services: tuple[str, ...]
     address: str
+    link: tuple[tuple[str, float], ...] = ()
+    """Its link's conditions (LINK_KEYS), non-zero ones only; () for a plain link."""
+
+    @property
+    def delayed(self) -> bool:
+        return bool(self.link)
 
 
 @dataclass(frozen=True)
@@ -72,6 +82,22 @@ class Topology:
     def router_endpoint(self, host: Host) -> str:
         return f"tls/{host.address}:{ROUTER_PORT}"
 
+    def entry_endpoint(self, host: Host) -> str:
+        """Where the other hosts' routers reach this one: its relay when its link has conditions."""
+        return f"tls/{host.address}:{RELAY_PORT}" if host.delayed else self.router_endpoint(host)
+
+    def router_connects(self, host: Host) -> list[str]:
+        """The routers this host's router connects to, one connection per pair of hosts: into the delayed host's
+        relay when one of the two has link conditions, else from the earlier host in the file to the later."""
+        out = []
+        i = self.hosts.index(host)
+        for j, other in enumerate(self.hosts):
+            if other is host:
+                continue
+            if other.delayed or (not host.delayed and j > i):
+                out.append(self.entry_endpoint(other))
+        return out
+
     def describe(self) -> str:
         return "; ".join(f"{h.name} {h.address} ({', '.join(h.services)})" for h in self.hosts)
 
@@ -85,20 +111,15 @@ def load(path: Path) -> Topology:
     except tomllib.TOMLDecodeError as e:
         raise TopologyError(f"topology {str(path)!r} is not TOML: {e}") from None
     if unknown := sorted(set(data) - {"hosts", "subnet", "link"}):
-        raise TopologyError(f"topology {path.name}: unknown table {unknown[0]!r}; valid: ['hosts', 'link', 'subnet']")
+        raise TopologyError(f"topology {path.name}: unknown table {unknown[0]!r}; valid: ['hosts', 'subnet']")
     try:
         subnet = ipaddress.IPv4Network(data.get("subnet", "10.213.0.0/24"))
     except ValueError as e:
         raise TopologyError(f"subnet={data.get('subnet')!r}: {e}; e.g. '10.213.0.0/24'") from None
     if subnet.prefixlen != 24 or not subnet.is_private:
         raise TopologyError(f"subnet={str(subnet)!r} must be a private /24 (the hosts' addresses live on the bridge alone)")
-    link = data.get("link", {})
-    if bad := [k for k in link if k not in LINK_KEYS]:
-        raise TopologyError(f"link.{bad[0]}: unknown; valid: {list(LINK_KEYS)}")
-    if applied := {k: v for k, v in link.items() if v}:
-        k, v = next(iter(applied.items()))
-        raise TopologyError(f"link.{k}={v}: link conditions are not applied yet (this kernel has no netem and the userspace "
-                            "relay is not built); use the services' --inject-delay-ms meanwhile, or 0")
+    if "link" in data:
+        raise TopologyError("link: give link conditions per host, as hosts.<name>.link = {delay_ms = 50}")
     hosts_data = data.get("hosts")
     if not isinstance(hosts_data, dict) or not hosts_data:
         raise TopologyError(f"topology {path.name}: no [hosts.<name>] tables")
@@ -118,10 +139,29 @@ def load(path: Path) -> Topology:
             if s in seen:
                 raise TopologyError(f"hosts.{name}.services: {s!r} is on {seen[s]} already; each service runs on one host")
             seen[s] = name
-        hosts.append(Host(name, tuple(services), str(subnet.network_address + i + 1)))
+        hosts.append(Host(name, tuple(services), str(subnet.network_address + i + 1), _link(name, h.get("link", {}))))
+    if len([h for h in hosts if h.delayed]) > 1:
+        raise TopologyError(f"hosts: link conditions on {[h.name for h in hosts if h.delayed]}; on one host at most for now")
     if missing := [s for s in SERVICES if s not in seen]:
         raise TopologyError(f"topology {path.name}: no host runs {missing[0]!r}; every one of {list(SERVICES)} must run somewhere")
     return Topology(tuple(hosts), subnet, str(path))
+
+
+def _link(host: str, link: object) -> tuple[tuple[str, float], ...]:
+    if not isinstance(link, dict):
+        raise TopologyError(f"hosts.{host}.link must be a table, e.g. {{delay_ms = 50}}")
+    if "loss" in link:
+        raise TopologyError(f"hosts.{host}.link.loss: not emulated (Zenoh runs over TCP, where a loss is a retransmission: "
+                            "give jitter_ms); valid: " + str(list(LINK_KEYS)))
+    out = []
+    for k, v in link.items():
+        if k not in LINK_KEYS:
+            raise TopologyError(f"hosts.{host}.link.{k}: unknown; valid: {list(LINK_KEYS)}")
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v <= (100_000 if k == "bandwidth_mbit" else 5000):
+            raise TopologyError(f"hosts.{host}.link.{k}={v!r} must be a number in [0, {100_000 if k == 'bandwidth_mbit' else 5000}]")
+        if v:
+            out.append((k, float(v)))
+    return tuple(out)
 
 
 def can_make_hosts() -> str:

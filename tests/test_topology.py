@@ -37,7 +37,9 @@ def test_committed_topologies_load():
     ('[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control", "radar"]', "'radar' unknown"),
     ('[hosts.A]\nservices = ["sim", "perception", "policy", "flight_control"]', "hosts.A"),
     ('subnet = "8.8.8.0/24"\n[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]', "subnet"),
-    ('[link]\ndelay_ms = 50\n[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]', "link.delay_ms=50"),
+    ('[link]\ndelay_ms = 50\n[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]', "per host"),
+    ('[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]\nlink = {loss = 0.1}', "hosts.a.link.loss"),
+    ('[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]\nlink = {delay_ms = -5}', "hosts.a.link.delay_ms=-5"),
     ('[hosts.a\nservices = []', "not TOML"),
 ])
 def test_bad_topologies_name_the_field(tmp_path, text, field):
@@ -197,3 +199,21 @@ def test_a_killed_router_is_restarted_and_its_clients_reconnect(tmp_path):
         assert fly(5.0) >= 5, "no decisions after the router came back"
         res = waiter.wait(ack.episode_id, 120, on_tick=mon.poll)
         assert res.steps > 10 and res.reason == "timeout"
+
+
+@needs_netns
+def test_a_delayed_link_shows_in_the_hops_that_cross_it(tmp_path):
+    """50 ms one-way on compute's link (services.relay in front of its router): the camera frame crosses it once
+    on its way to perception, so capture -> features gains 50 ms (within 10 %); the end to end crosses it twice."""
+    delayed = tmp_path / "delayed.toml"
+    delayed.write_text(THREE.read_text().replace('services = ["perception", "policy"]', 'services = ["perception", "policy"]\nlink = {delay_ms = 50}'))
+    p50 = {}
+    for name, topo in (("plain", THREE), ("delayed", delayed)):
+        out = subprocess.run([sys.executable, "-m", "services.run_stack", "--topology", str(topo), "--episodes", "1", "--max-steps", "12",
+                              "--out", str(tmp_path / name), "--impl", "scripted"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+        assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+        lat = json.loads((tmp_path / name / "latency.json").read_text())
+        p50[name] = {hop: lat[hop]["p50"] for hop in ("frame_to_features", "frame_to_setpoint")}
+    assert "relay-2" in out.stdout
+    assert 45.0 <= p50["delayed"]["frame_to_features"] - p50["plain"]["frame_to_features"] <= 55.0, p50
+    assert p50["delayed"]["frame_to_setpoint"] - p50["plain"]["frame_to_setpoint"] >= 90.0, p50
