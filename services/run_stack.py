@@ -35,7 +35,7 @@ from agents.cli import float_in, int_in
 from agents.files import write_text
 from agents.parallel import raise_interrupt
 from agents.paths import display_path
-from agents.provenance import begin_run, checkpoints_id
+from agents.provenance import checkpoints_id, command_line, git_commit
 from agents.scripted import RECKLESS_MODES
 from sim import catalog, houses
 from sim.envs import load_scene
@@ -96,7 +96,6 @@ def main(argv: list[str] | None = None) -> int:
     add_stack_args(ap, ZENOH_PORT, MAVLINK_PORT)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    begin_run()  # the recorder's metadata names this command
     try:
         episodes = episode_list(args.scene, args.episodes, args.seed)
     except ValueError as e:
@@ -116,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
                "flight_control": ["--backend", args.flight_backend, "--shield", args.shield],
                "perception": ["--memory"] if args.map_explorer else []},
         log_dir=args.out / "logs",
-        record_meta={"scene": args.scene, "episodes": json.dumps(episodes), "checkpoints": checkpoints_id(
+        record_meta={"run_command": command_line(), "run_commit": git_commit(), "scene": args.scene,  # the recorder's names this run
+                     "episodes": json.dumps(episodes), "checkpoints": checkpoints_id(
             *((E_MAP_CHECKPOINT if args.map_explorer else E_CHECKPOINT, default_g_checkpoint(impl)) if impl not in HAND_WRITTEN else ()))},
     )
     print(f"starting sim, perception, policy, flight_control on {spec.describe()} (logs in {spec.log_dir}) ...", flush=True)
