@@ -217,3 +217,38 @@ def test_a_delayed_link_shows_in_the_hops_that_cross_it(tmp_path):
     assert "relay-2" in out.stdout
     assert 45.0 <= p50["delayed"]["frame_to_features"] - p50["plain"]["frame_to_features"] <= 55.0, p50
     assert p50["delayed"]["frame_to_setpoint"] - p50["plain"]["frame_to_setpoint"] >= 90.0, p50
+
+
+@needs_netns
+def test_a_link_down_for_two_seconds_pauses_the_decisions_and_the_flight_resumes(tmp_path):
+    """compute's link down for 2 s (ip link set down on its veth): no frame reaches perception, so no decision; the
+    drone hovers on the stale action; with the link back the same sessions carry on (TCP retransmits) and nothing dies."""
+    from aion_msgs import EpisodeCommand
+    from services.monitor import LatencyMonitor
+    from services.stack import Stack, StackSpec
+
+    t = load(THREE)
+    spec = StackSpec(topology=t, log_dir=tmp_path / "logs", extra={"policy": ["--impl", "scripted"]})
+    with Stack(spec) as stack:
+        assert stack.node is not None and spec.hosts is not None
+        mon = LatencyMonitor(stack.node)
+        stack.command(EpisodeCommand(header=stack.node.header("cmd"), command="reset", scene_id="Beechwood", target_class="Laptop",
+                                     seed=1, max_steps=80))
+
+        def fly(seconds: float) -> int:
+            before, t_end = mon.actions, time.monotonic() + seconds
+            while time.monotonic() < t_end:
+                mon.poll()
+                stack.check_alive()
+                time.sleep(0.05)
+            return mon.actions - before
+
+        assert fly(3.0) >= 4
+        link = spec.hosts.link(t.hosts[1])
+        subprocess.run(["ip", "link", "set", link, "down"], check=True)
+        try:
+            assert fly(2.0) <= 2  # at most what was already on its way
+        finally:
+            subprocess.run(["ip", "link", "set", link, "up"], check=True)
+        assert fly(8.0) >= 5, "the decisions did not resume once the link was back"
+        assert all(p.poll() is None for p in stack.procs.values())
