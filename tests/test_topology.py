@@ -252,3 +252,30 @@ def test_a_link_down_for_two_seconds_pauses_the_decisions_and_the_flight_resumes
             subprocess.run(["ip", "link", "set", link, "up"], check=True)
         assert fly(8.0) >= 5, "the decisions did not resume once the link was back"
         assert all(p.poll() is None for p in stack.procs.values())
+
+
+@needs_netns
+def test_the_companion_cut_from_the_vehicle_sends_it_to_hold(tmp_path):
+    """companion's link down: the vehicle on simhost hears no setpoint for COM_OF_LOSS_T (1 s) and leaves OFFBOARD
+    for HOLD, as PX4 does (services/vehicle.py); its telemetry still reaches the driver over simhost's own link."""
+    from aion_msgs import EpisodeCommand, Telemetry
+    from aion_msgs import keys as K
+    from services.stack import Stack, StackSpec
+
+    t = load(THREE)
+    spec = StackSpec(topology=t, log_dir=tmp_path / "logs", extra={"policy": ["--impl", "scripted"]})
+    with Stack(spec) as stack:
+        assert stack.node is not None and spec.hosts is not None
+        stack.command(EpisodeCommand(header=stack.node.header("cmd"), command="reset", scene_id="Beechwood", target_class="Laptop",
+                                     seed=4, max_steps=80))
+        telemetry = stack.node.subscribe(K.telemetry(spec.ns), Telemetry, latest=False)
+        time.sleep(2.0)
+        assert telemetry.poll()[-1].mode == "OFFBOARD"
+        link = spec.hosts.link(t.hosts[2])
+        subprocess.run(["ip", "link", "set", link, "down"], check=True)
+        try:
+            time.sleep(2.5)
+            last = telemetry.poll()[-1]
+        finally:
+            subprocess.run(["ip", "link", "set", link, "up"], check=True)
+        assert last.mode == "HOLD" and (last.north_m_s ** 2 + last.east_m_s ** 2) ** 0.5 < 0.2
