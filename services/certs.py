@@ -15,6 +15,7 @@ import argparse
 import datetime as dt
 import ipaddress
 import os
+import secrets
 from pathlib import Path
 
 from cryptography import x509
@@ -39,9 +40,16 @@ def _write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
         f.write(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
 
 
+def _write_secret(path: Path, text: str) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+
+
 def make_pki(out: Path, identities: dict[str, list[str]]) -> Path:
     """A CA (``ca.pem``; its key ``ca.key``) and ``<identity>.pem`` / ``<identity>.key`` for each identity, with its
-    IP addresses as subject alternative names; returns ``out``."""
+    IP addresses as subject alternative names; and Zenoh's user/password layer on top: ``<identity>.password`` each
+    and ``users.txt`` (every identity's, the routers' dictionary). Returns ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     out.chmod(0o700)
     now = dt.datetime.now(dt.UTC)
@@ -64,6 +72,10 @@ def make_pki(out: Path, identities: dict[str, list[str]]) -> Path:
                 .sign(ca_key, hashes.SHA256()))
         _write_key(out / f"{cn}.key", key)
         (out / f"{cn}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    passwords = {cn: secrets.token_urlsafe(24) for cn in identities}
+    for cn, pw in passwords.items():
+        _write_secret(out / f"{cn}.password", pw + "\n")
+    _write_secret(out / "users.txt", "".join(f"{cn}:{pw}\n" for cn, pw in passwords.items()))
     return out
 
 
@@ -87,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(e))
     ids = topology_identities(topology)
     make_pki(args.out, ids)
-    print(f"wrote {args.out}/ca.pem and a key and certificate for each of {', '.join(ids)} (keys mode 0600; never commit them)")
+    print(f"wrote {args.out}/ca.pem and a key, certificate and password for each of {', '.join(ids)}, and users.txt (the routers' "
+          "dictionary); keys and passwords mode 0600: never commit them")
     return 0
 
 

@@ -31,7 +31,7 @@ from agents.cli import parse_dataclass
 from aion_msgs import Clock, ClockAck, Header, Health, Message, MessageError
 from aion_msgs import keys as K
 
-from .zenoh_config import DEFAULT_ENDPOINT, MODES, session_config, tls_settings
+from .zenoh_config import DEFAULT_ENDPOINT, MODES, auth_settings, session_config, tls_settings
 
 GIL_SWITCH_S = 0.0005
 log = logging.getLogger("aion")
@@ -102,8 +102,10 @@ class ServiceConfig:
 
 def zenoh_config(cfg: ServiceConfig, role: str = "", acl: dict[str, Any] | None = None) -> zenoh.Config:
     """The service's session configuration (services.zenoh_config builds every one)."""
-    tls = tls_settings(cfg.tls_dir, cfg.tls_identity or role) if cfg.tls_dir else None
-    return session_config(cfg.zenoh_mode, cfg.connect, cfg.listen, cfg.zenoh_config, tls, acl)
+    identity = cfg.tls_identity or role
+    tls = tls_settings(cfg.tls_dir, identity) if cfg.tls_dir else None
+    auth = auth_settings(cfg.tls_dir, identity, cfg.zenoh_mode == "router") if cfg.tls_dir else None
+    return session_config(cfg.zenoh_mode, cfg.connect, cfg.listen, cfg.zenoh_config, tls, acl, auth)
 
 
 def free_port() -> int:

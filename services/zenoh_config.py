@@ -8,8 +8,8 @@ Two layouts (docs/architecture.md):
   connected to each other by static endpoints; each service a **client** of its own host's router; multicast and
   gossip scouting off, so nothing is discovered that the topology does not name. Every link is TLS with mutual
   authentication (services.certs makes the CA and one certificate per identity: its common name is the service's
-  role, or ``router-<n>``), and the routers' access control admits only the stack's identities, and Actions only
-  from the policy's.
+  role, or ``router-<n>``) and a per-identity password on top, and the routers' access control admits only the
+  stack's identities, and Actions only from the policy's.
 """
 
 from __future__ import annotations
@@ -44,6 +44,18 @@ def tls_settings(tls_dir: str, identity: str) -> dict[str, Any]:
             "listen_certificate": cert, "listen_private_key": key, "connect_certificate": cert, "connect_private_key": key}
 
 
+def auth_settings(tls_dir: str, identity: str, router: bool) -> dict[str, Any]:
+    """Zenoh's user/password authentication on top of the certificates: each identity logs in with its own password
+    from the services.certs folder; a router also checks everyone's against the folder's ``users.txt``."""
+    d = Path(tls_dir)
+    if not (d / f"{identity}.password").is_file():
+        raise ValueError(f"tls_dir={tls_dir!r}: no {identity}.password (python -m services.certs makes it)")
+    out: dict[str, Any] = {"user": identity, "password": (d / f"{identity}.password").read_text().strip()}
+    if router:
+        out["dictionary_file"] = str(d / "users.txt")
+    return out
+
+
 def access_control(ns: str, identities: list[str], routers: list[str]) -> dict[str, Any]:
     """A router's access control: nothing for a certificate it does not know (deny by default); everything in the
     namespace for the stack's identities; no Action put from any but ACTION_PUBLISHERS (routers forward them, so they
@@ -60,7 +72,7 @@ def access_control(ns: str, identities: list[str], routers: list[str]) -> dict[s
 
 
 def session_config(mode: str = "peer", connect: str = "", listen: str = "", file: str = "", tls: dict[str, Any] | None = None,
-                   acl: dict[str, Any] | None = None) -> zenoh.Config:
+                   acl: dict[str, Any] | None = None, auth: dict[str, Any] | None = None) -> zenoh.Config:
     """A session's configuration: ``file`` (a Zenoh JSON5 file) if given, else the layout's defaults for ``mode``;
     ``connect`` and ``listen`` (comma-separated endpoints) on top, then ``tls`` (tls_settings) and a router's ``acl``
     (access_control). A peer with no listen endpoint listens on an ephemeral loopback port; a client never listens."""
@@ -86,4 +98,6 @@ def session_config(mode: str = "peer", connect: str = "", listen: str = "", file
         conf.insert_json5("transport/link/tls", json.dumps(tls))
     if acl is not None:
         conf.insert_json5("access_control", json.dumps(acl))
+    if auth is not None:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
     return conf

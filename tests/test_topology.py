@@ -101,13 +101,13 @@ def test_ctrl_c_takes_the_hosts_down(tmp_path):
     assert not [n for n in _netns() if n.startswith(f"aion{proc.pid}-")]
 
 
-def _client(endpoint: str, tls: dict | None):
+def _client(endpoint: str, tls: dict | None, auth: dict | None = None):
     """A Zenoh client session from the root namespace; raises when the router refuses it."""
     import zenoh
 
     from services.zenoh_config import session_config
 
-    return zenoh.open(session_config("client", endpoint, tls=tls))
+    return zenoh.open(session_config("client", endpoint, tls=tls, auth=auth))
 
 
 def _sniff(interface: str, seconds: float) -> list[bytes]:
@@ -129,13 +129,13 @@ def _sniff(interface: str, seconds: float) -> list[bytes]:
 
 @needs_netns
 def test_links_are_mutual_tls_and_only_the_policy_may_send_actions(tmp_path):
-    """No certificate, another CA's, or a valid one of the wrong role: nothing gets through; and an eavesdropper on
+    """No certificate, another CA's, no or a wrong password, or a valid identity of the wrong role: nothing gets through; and an eavesdropper on
     the bridge sees no plaintext (the episode's target name never appears in a captured frame)."""
     from aion_msgs import Action, EpisodeCommand
     from aion_msgs import keys as K
     from services.certs import make_pki
     from services.stack import Stack, StackSpec
-    from services.zenoh_config import tls_settings
+    from services.zenoh_config import auth_settings, tls_settings
 
     t = load(THREE)
     spec = StackSpec(topology=t, log_dir=tmp_path / "logs", extra={"policy": ["--impl", "scripted"]})
@@ -147,11 +147,15 @@ def test_links_are_mutual_tls_and_only_the_policy_may_send_actions(tmp_path):
         other = make_pki(tmp_path / "other-ca", {"policy": ["10.213.0.2"]})
         with pytest.raises(Exception, match="Unable to connect"):
             _client(router, tls_settings(str(other), "policy"))  # a certificate from another CA
+        with pytest.raises(Exception, match="Unable to connect"):
+            _client(router, tls_settings(str(spec.pki), "policy"))  # the right certificate, no password
+        with pytest.raises(Exception, match="Unable to connect"):
+            _client(router, tls_settings(str(spec.pki), "policy"), {"user": "policy", "password": "guess"})
         got: list[str] = []
         sub = stack.node.session.declare_subscriber(K.actions(spec.ns), lambda s: got.append(Action.from_bytes(s.payload.to_bytes()).policy))
         time.sleep(0.5)
         for identity in ("perception", "policy"):  # a valid certificate of the wrong role, then the right one
-            c = _client(router, tls_settings(str(spec.pki), identity))
+            c = _client(router, tls_settings(str(spec.pki), identity), auth_settings(str(spec.pki), identity, router=False))
             time.sleep(0.5)
             c.put(K.actions(spec.ns), Action(stack.node.header("rogue"), 999, 2, f"test-{identity}", 0, 0).to_bytes())
             time.sleep(0.5)
