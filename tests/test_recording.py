@@ -29,6 +29,14 @@ def write(path: Path, msgs, meta=None, **kw) -> None:
         sink.finish()
 
 
+def wait_live(node, role: str, timeout_s: float = 60.0) -> None:
+    watch = node.watch(role)
+    t_end = time.monotonic() + timeout_s
+    while not watch.poll() and time.monotonic() < t_end:
+        time.sleep(0.1)
+    assert watch.poll(), f"{role} never went live"
+
+
 def test_every_message_reads_back_exactly_with_foxglove_channels_beside(tmp_path):
     path = tmp_path / "r.mcap"
     msgs = samples()
@@ -126,11 +134,7 @@ def test_recorder_killed_outright_leaves_a_readable_file(tmp_path):
         proc = subprocess.Popen([sys.executable, "-m", "services.recorder", "--ns", ns, "--connect", f"tcp/127.0.0.1:{port}",
                                  "--out", str(out), "--flush-s", "0.2"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
         try:
-            watch = node.watch("recorder")
-            t_end = time.monotonic() + 60
-            while not watch.poll() and time.monotonic() < t_end:
-                time.sleep(0.1)
-            assert watch.poll(), "recorder never went live"
+            wait_live(node, "recorder")
             for i in range(40):
                 node.publish(K.actions(ns), Action(node.header("action"), 1, i % 5, "test", i, i))
                 time.sleep(0.02)
@@ -175,11 +179,7 @@ def test_live_view_serves_camera_and_pose_to_a_foxglove_client(tmp_path):
         proc = subprocess.Popen([sys.executable, "-m", "services.recorder", "--ns", ns, "--connect", f"tcp/127.0.0.1:{zport}",
                                  "--foxglove-port", str(wport)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
         try:
-            watch = node.watch("recorder")
-            t_end = time.monotonic() + 60
-            while not watch.poll() and time.monotonic() < t_end:
-                time.sleep(0.1)
-            assert watch.poll(), "recorder never went live"
+            wait_live(node, "recorder")
             channels: dict[str, int] = {}
             got: set[str] = set()
             with connect(f"ws://127.0.0.1:{wport}", subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:

@@ -101,6 +101,16 @@ def test_ctrl_c_takes_the_hosts_down(tmp_path):
     assert not [n for n in _netns() if n.startswith(f"aion{proc.pid}-")]
 
 
+def decisions(stack, mon, seconds: float) -> int:
+    """Actions the monitor hears in ``seconds`` while the stack is watched (a dead or silent service raises or restarts)."""
+    before, t_end = mon.actions, time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        mon.poll()
+        stack.check_alive()
+        time.sleep(0.05)
+    return mon.actions - before
+
+
 def _client(endpoint: str, tls: dict | None, auth: dict | None = None):
     """A Zenoh client session from the root namespace; raises when the router refuses it."""
     import zenoh
@@ -188,12 +198,7 @@ def test_a_killed_router_is_restarted_and_its_clients_reconnect(tmp_path):
         waiter = stack.results()
 
         def fly(seconds: float) -> int:
-            before, t_end = mon.actions, time.monotonic() + seconds
-            while time.monotonic() < t_end:
-                mon.poll()
-                stack.check_alive()
-                time.sleep(0.05)
-            return mon.actions - before
+            return decisions(stack, mon, seconds)
 
         assert fly(3.0) >= 4
         stack.procs["router-2"].send_signal(signal.SIGKILL)
@@ -240,12 +245,7 @@ def test_a_link_down_for_two_seconds_pauses_the_decisions_and_the_flight_resumes
                                      seed=1, max_steps=80))
 
         def fly(seconds: float) -> int:
-            before, t_end = mon.actions, time.monotonic() + seconds
-            while time.monotonic() < t_end:
-                mon.poll()
-                stack.check_alive()
-                time.sleep(0.05)
-            return mon.actions - before
+            return decisions(stack, mon, seconds)
 
         assert fly(3.0) >= 4
         link = spec.hosts.link(t.hosts[1])
