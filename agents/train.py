@@ -33,12 +33,12 @@ import torch.multiprocessing as mp
 from torch import nn
 from tqdm import tqdm
 
-from .aion_policy import gated_logits
 from .cli import parse_dataclass
 from .files import atomic_write, save_figure
-from .networks import NetConfig, PolicyNet, obs_keys, obs_to_tensors
+from .networks import NetConfig, PolicyNet, obs_keys
 from .registry import make_net
 from .rewards import ExploreRewardConfig, GoalRewardConfig
+from .rollout import EnvGroup, a3c_loss
 
 GOAL_SCENES = ("rooms", "houses", "mixed")
 
@@ -97,6 +97,9 @@ class TrainConfig:
     """Environment steps over all workers (paper: 1e7 for g, 4e6 for e; sized for 2 CPU cores here)."""
     workers: int = 2
     """A3C worker processes."""
+    envs_per_worker: int = 1
+    """Envs each worker steps in lockstep behind one batched forward and backward (agents.rollout); 1 is the
+    paper's A3C, whose rollouts stop at an episode's end. Not in the paper."""
     rollout: int = 32
     """Steps per update (the reference uses up to 128)."""
     lr: float = 1e-4
@@ -121,7 +124,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.policy not in ("g", "e"):
             raise ValueError(f"policy {self.policy!r} unknown; valid: ['e', 'g']")
-        for name in ("total_steps", "workers", "rollout", "max_episode_steps", "checkpoint_every"):
+        for name in ("total_steps", "workers", "envs_per_worker", "rollout", "max_episode_steps", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
         if not self.reward_scale > 0:
@@ -134,8 +137,9 @@ class TrainConfig:
         self.reward_config()
         if self.goal_scenes not in GOAL_SCENES:
             raise ValueError(f"goal_scenes {self.goal_scenes!r} unknown; valid: {list(GOAL_SCENES)}")
-        if self.goal_scenes == "mixed" and self.workers < 2:
-            raise ValueError(f"goal_scenes='mixed' with workers={self.workers}: needs >= 2 (even workers rooms, odd houses)")
+        if self.goal_scenes == "mixed" and self.workers * self.envs_per_worker < 2:
+            raise ValueError(f"goal_scenes='mixed' with workers={self.workers} x envs_per_worker={self.envs_per_worker}: "
+                             "needs >= 2 envs (even-numbered envs rooms, odd houses)")
         if self.policy != "g" and (self.goal_scenes != "rooms" or self.start_geodesic_m or self.start_in_view):
             raise ValueError(f"goal_scenes={self.goal_scenes!r}, start_geodesic_m={self.start_geodesic_m!r}, "
                              f"start_in_view={self.start_in_view}: AION-g (--policy g) options")
@@ -266,63 +270,27 @@ def worker(rank: int, cfg: TrainConfig, shared: PolicyNet, optim: SharedAdam, co
         signal.signal(sig, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the trainer decides when to stop
     torch.set_num_threads(1)
     torch.manual_seed(cfg.seed + rank)
-    env, unseen = make_env(cfg, rank)
+    env, unseen = make_env(cfg, rank * cfg.envs_per_worker)
     net_cfg = cfg.net_config()
     local = make_net(net_cfg)
     if (hide := getattr(local, "hide_objects", None)) is not None:
         hide(sorted(unseen))  # zero-shot baselines never see unseen classes in their object list
-    keys = obs_keys(net_cfg)
-    n_act = net_cfg.n_actions
-    obs, info = env.reset(seed=cfg.seed * 1000 + rank)
-    assert info["target_class"] not in unseen, "an unseen class became a training target"
-    state = local.initial_state()
-    prev_a = torch.tensor([n_act])
-    ep_ret, ep_len = 0.0, 0
+    k = cfg.envs_per_worker
+
+    def check(info: dict) -> None:
+        assert info["target_class"] not in unseen, "an unseen class became a training target"
+
+    group = EnvGroup([env, *(make_env(cfg, rank * k + j)[0] for j in range(1, k))], obs_keys(net_cfg), net_cfg.n_actions,
+                     local.initial_state(k), [cfg.seed * 1000 + rank + cfg.workers * j for j in range(k)], check)
     while counter.value < cfg.total_steps and not stop.is_set():
         if os.getppid() != parent:
             return  # the trainer died: do not train on as an orphan
         local.load_state_dict(shared.state_dict())
-        state = (state[0].detach(), state[1].detach())
-        logps, values, rewards, entropies = [], [], [], []
-        done = False
-        for _ in range(cfg.rollout):
-            logits, value, state = local(obs_to_tensors(obs, keys), prev_a, state)
-            logits = gated_logits(logits, obs.get("f_bbox"), cfg.done_gate)  # the masked policy is the one that acts and learns
-            dist = torch.distributions.Categorical(logits=logits)
-            a = dist.sample()
-            obs, r, term, trunc, info = env.step(int(a.item()))
-            logps.append(dist.log_prob(a))
-            values.append(value)
-            entropies.append(dist.entropy())
-            rewards.append(cfg.reward_scale * float(r))
-            prev_a = a.detach()
-            ep_ret += float(r)
-            ep_len += 1
-            done = term or trunc
-            if done:
-                stats.put((rank, ep_ret, ep_len, bool(info.get("success", False)), float(info.get("fcr", math.nan))))
-                obs, info = env.reset()
-                assert info["target_class"] not in unseen, "an unseen class became a training target"
-                state = local.initial_state()
-                prev_a = torch.tensor([n_act])
-                ep_ret, ep_len = 0.0, 0
-                break
-        with torch.no_grad():
-            boot = 0.0 if done else float(local(obs_to_tensors(obs, keys), prev_a, state)[1].item())
-        # GAE over the rollout, then the A3C loss, in plain sight
-        R = torch.tensor([boot])
-        gae = torch.zeros(1)
-        next_v = torch.tensor([boot])
-        policy_loss = torch.zeros(1)
-        value_loss = torch.zeros(1)
-        for t in reversed(range(len(rewards))):
-            R = cfg.gamma * R + rewards[t]
-            value_loss = value_loss + 0.5 * (R - values[t]).pow(2)
-            delta = rewards[t] + cfg.gamma * next_v - values[t].detach()
-            gae = gae * cfg.gamma * cfg.gae_tau + delta
-            policy_loss = policy_loss - logps[t] * gae - cfg.entropy_coef * entropies[t]
-            next_v = values[t].detach()
-        loss = policy_loss + cfg.value_coef * value_loss
+        group.detach()
+        batch = group.rollout(local, cfg.rollout, cfg.reward_scale, cfg.done_gate)
+        for ret, length, info in batch.episodes:
+            stats.put((rank, ret, length, bool(info.get("success", False)), float(info.get("fcr", math.nan))))
+        loss = a3c_loss(batch, cfg.gamma, cfg.gae_tau, cfg.entropy_coef, cfg.value_coef)
         local.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_(local.parameters(), cfg.max_grad_norm)
@@ -330,7 +298,7 @@ def worker(rank: int, cfg: TrainConfig, shared: PolicyNet, optim: SharedAdam, co
             for lp, sp in zip(local.parameters(), shared.parameters(), strict=True):
                 sp._grad = lp.grad.clone() if lp.grad is not None else None
             optim.step()
-            counter.value += len(rewards)
+            counter.value += batch.steps
 
 
 RECENT_EPISODES = 100

@@ -10,6 +10,7 @@ and the target's name. Ground truth for rewards and metrics goes in
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -28,10 +29,14 @@ from .world import CameraConfig, World
 
 WORLD_CACHE = 8
 GRID_CACHE = 128
+SCENE_CACHE = 256
 MOTIONS = ("discrete", "dynamic")
 """How actions fly: 0.15 m / turn_deg steps, or velocity references held 0.5 s."""
 """Scenes whose nav grid and geodesic fields are kept: all 80 training rooms fit, because rebuilding
-them (start nodes, success nodes, distance fields) cost ~45 ms of every ~75 ms reset."""
+them (start nodes, success nodes, distance fields) cost ~45 ms of every ~75 ms reset. One cache per
+process, shared by its envs (a training worker may step several, agents.rollout)."""
+_GRIDS: dict[str, NavGrid] = {}
+_FIELDS: dict[tuple[str, str, float, float], np.ndarray] = {}
 TARGET_CHARSET = "".join(sorted(set("".join(catalog.CLASS_NAMES)) | set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 _-")))
 
 
@@ -47,8 +52,10 @@ def check_scene_id(scene_id: str) -> None:
         ) from None
 
 
+@functools.lru_cache(maxsize=SCENE_CACHE)
 def load_scene(scene_id: str) -> SceneSpec:
-    """A room (``kitchen_7``) or a house (``house_12``, ``Beechwood``) from its id."""
+    """A room (``kitchen_7``) or a house (``house_12``, ``Beechwood``) from its id; kept (frozen), since a
+    room takes ~180 ms to generate and every reset names one."""
     check_scene_id(scene_id)
     return houses.make_house(scene_id) if houses.is_house_id(scene_id) else rooms.make_room(scene_id)
 
@@ -137,8 +144,8 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
         self.motion: DiscreteMotion | DynamicMotion
         self._worlds: OrderedDict[str, tuple[World, DiscreteMotion | DynamicMotion, NavGrid]] = OrderedDict()
         self.grid: NavGrid | None = None
-        self._grids: dict[str, NavGrid] = {}
-        self._dist_fields: dict[tuple[str, str], np.ndarray] = {}
+        self._grids = _GRIDS
+        self._dist_fields = _FIELDS
         self._last: dict[str, Any] = {}
 
     # -- scene handling ---------------------------------------------------------
@@ -167,9 +174,9 @@ class _DroneEnv(gym.Env[dict[str, Any], int]):
         self._worlds[scene_id] = (self.world, self.motion, self.grid)
 
     def geodesic_field(self, scene_id: str, target: str) -> np.ndarray:
-        key = (scene_id, target)
+        cam = self.config.camera
+        key = (scene_id, target, cam.pitch_rad, cam.fov_deg)  # success poses depend on what the camera sees
         if key not in self._dist_fields:
-            cam = self.config.camera
             vfov = math.radians(cam.fov_deg)
             assert self.grid is not None and self.world is not None and self.world.spec.scene_id == scene_id
             nodes = self.grid.success_nodes(target, cam.pitch_rad, vfov)

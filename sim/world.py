@@ -5,6 +5,7 @@ dynamic mode. One World owns one PyBullet client (DIRECT by default)."""
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import math
 import os
 import sys
@@ -180,9 +181,7 @@ class World:
         self.bc.setGravity(0, 0, 0)
         self._renderer = p.ER_TINY_RENDERER
         if renderer == "egl":
-            plugin = self.bc.loadPlugin("eglRendererPlugin", "_eglRendererPlugin")
-            if plugin < 0:
-                raise RuntimeError("EGL renderer plugin failed to load; use renderer='tiny'")
+            self._load_egl()
             self._renderer = p.ER_BULLET_HARDWARE_OPENGL
         self._textures: dict[str, int] = {}
         body_instance: dict[int, int] = {}
@@ -239,9 +238,21 @@ class World:
             bc.changeVisualShape(uid, -1, textureUniqueId=self._textures[texture])
         return uid
 
+    def _load_egl(self) -> None:
+        """PyBullet's EGL plugin is the ``eglRenderer`` extension module: it loads by its file path, not by
+        a bare name (which fails everywhere). Where no GPU exists, Mesa's llvmpipe serves EGL on the CPU."""
+        spec = importlib.util.find_spec("eglRenderer")
+        if spec is None or spec.origin is None:
+            raise RuntimeError("renderer='egl': this pybullet has no eglRenderer module; use renderer='tiny'")
+        with _quiet_stdout():  # the plugin prints the GL vendor on load and on unload
+            plugin = self.bc.loadPlugin(spec.origin, "_eglRendererPlugin")
+        if plugin < 0:
+            raise RuntimeError(f"renderer='egl': {spec.origin} failed to load (no EGL display?); use renderer='tiny'")
+
     def close(self) -> None:
         if self.bc is not None:
-            self.bc.disconnect()
+            with _quiet_stdout():  # the EGL plugin says goodbye on stdout
+                self.bc.disconnect()
             self.bc = None
 
     def __del__(self) -> None:

@@ -957,3 +957,67 @@ def test_forward_guard_keeps_a_forward_flying_drone_off_the_walls_in_the_dynamic
     env.close()
     (hits, _, _), (guarded_hits, guarded_forwards, vetoes) = flown[0.0], flown[GUARD_AHEAD_M]
     assert hits >= 3 and guarded_hits == 0 and vetoes > 0 and guarded_forwards >= 40, flown
+
+
+class _ConstCritic(torch.nn.Module):
+    """Two actions, uniform; the critic says 5.0 everywhere."""
+
+    def forward(self, obs, prev_a, state):  # noqa: ANN001, ANN201
+        return torch.zeros(len(prev_a), 2), torch.full((len(prev_a),), 5.0), state
+
+
+class _ScriptedEnv:
+    """Reward 1 a step; the episode ends after ``length`` steps, truncated or terminated."""
+
+    def __init__(self, length: int, terminated: bool) -> None:
+        self.length, self.terminated, self.t = length, terminated, 0
+
+    def reset(self, seed=None):  # noqa: ANN001, ANN201
+        self.t = 0
+        return {"x": np.zeros(1, np.float32)}, {}
+
+    def step(self, action):  # noqa: ANN001, ANN201
+        self.t += 1
+        end = self.t >= self.length
+        return {"x": np.zeros(1, np.float32)}, 1.0, end and self.terminated, end and not self.terminated, {"success": False}
+
+
+def _group(*envs):  # noqa: ANN002, ANN202
+    from agents.rollout import EnvGroup
+
+    return EnvGroup(list(envs), ("x",), 2, (torch.zeros(len(envs), 1), torch.zeros(len(envs), 1)), list(range(len(envs))))
+
+
+def _value_targets(batch, gamma):  # noqa: ANN001, ANN202
+    """d loss / d value at value 0 is -value_coef * R: the value target of every step, read off the gradient."""
+    from agents.rollout import a3c_loss
+
+    batch.value = torch.zeros_like(batch.reward, requires_grad=True)
+    batch.logp = torch.zeros_like(batch.reward)
+    a3c_loss(batch, gamma, 1.0, 0.0, 1.0).backward()
+    return -batch.value.grad
+
+
+@pytest.mark.parametrize("terminated", [False, True])
+def test_a_step_limit_is_bootstrapped_from_the_critic_and_a_terminal_state_is_not(terminated):
+    b = _group(_ScriptedEnv(2, terminated)).rollout(_ConstCritic(), 8)
+    assert b.steps == 2 and len(b.episodes) == 1  # one env: the rollout stops at the episode's end
+    end = 0.0 if terminated else 5.0
+    assert b.end_value[-1].item() == end and b.cont[-1].item() == 0
+    r1 = 1 + 0.5 * end  # hand-worked: R1 = 1 + gamma * bootstrap, R0 = 1 + gamma * R1
+    assert _value_targets(b, 0.5)[:, 0].tolist() == pytest.approx([1 + 0.5 * r1, r1])
+
+
+def test_a_rollout_cut_short_of_the_episode_end_is_bootstrapped():
+    b = _group(_ScriptedEnv(10, True)).rollout(_ConstCritic(), 3)
+    assert b.steps == 3 and not b.episodes and b.boot.tolist() == [5.0]
+    assert _value_targets(b, 0.5)[:, 0].tolist() == pytest.approx([1 + 0.5 * (1 + 0.5 * (1 + 0.5 * 5)), 1 + 0.5 * (1 + 0.5 * 5), 1 + 0.5 * 5])
+
+
+def test_batched_envs_run_on_across_episode_ends_and_returns_never_cross_them():
+    b = _group(_ScriptedEnv(2, True), _ScriptedEnv(3, False)).rollout(_ConstCritic(), 4)
+    assert b.steps == 8 and len(b.episodes) == 3  # env 0 ended twice, env 1 once (cut at its step limit)
+    assert b.cont[:, 0].tolist() == [1, 0, 1, 0] and b.cont[:, 1].tolist() == [1, 1, 0, 1]
+    v = _value_targets(b, 0.5)
+    assert v[:, 0].tolist() == pytest.approx([1.5, 1.0, 1.5, 1.0])  # terminal: nothing after the end
+    assert v[:, 1].tolist() == pytest.approx([1 + 0.5 * (1 + 0.5 * 3.5), 1 + 0.5 * 3.5, 3.5, 3.5])  # cut: 1 + 0.5 * 5, then boot

@@ -228,3 +228,25 @@ def test_stable_baselines3_ppo_trains_on_the_wrapped_env_unchanged():
     obs, _ = env.reset(seed=0)
     action, _ = model.predict(obs, deterministic=True)
     assert model.num_timesteps >= 256 and env.action_space.contains(int(action))
+
+
+@pytest.mark.skipif(__import__("ctypes.util").util.find_library("EGL") is None, reason="no libEGL on this machine")
+def test_the_egl_renderer_loads_and_sees_what_tinyrenderer_sees():
+    """World(renderer='egl') loads PyBullet's eglRenderer by path; its depth and segmentation match
+    TinyRenderer's, and the features made from them agree (scripts/renderer_agreement.py has the full check)."""
+    cfg = dict(scene_ids=("kitchen_1",), target_classes=("Toaster",), max_steps=20)
+    envs = {r: AionFeatures(ObjectNavEnv(EnvConfig(**cfg, renderer=r))) for r in ("tiny", "egl")}
+    obs = {r: e.reset(seed=3)[0] for r, e in envs.items()}
+    for a in (FORWARD, TURN_LEFT, FORWARD):
+        obs = {r: e.step(a)[0] for r, e in envs.items()}
+    base = {r: e.unwrapped for r, e in envs.items()}
+    raw = {r: b.world.render(b.motion.position_m, b.motion.yaw_rad) for r, b in base.items()}
+    assert np.abs(raw["tiny"][1] - raw["egl"][1]).mean() < 0.03  # depth, m
+    assert (raw["tiny"][2] == raw["egl"][2]).mean() > 0.97  # instance ids
+    assert raw["egl"][0].std() > 5  # a picture, not a blank
+    assert np.abs(obs["tiny"]["f_dist"] - obs["egl"]["f_dist"]).max() < 0.1
+    assert np.abs(obs["tiny"]["f_semantic"] - obs["egl"]["f_semantic"]).max() < 0.05
+    with pytest.raises(ValueError, match="renderer 'gl' unknown"):
+        World(base["tiny"].world.spec, renderer="gl")
+    for e in envs.values():
+        e.close()
