@@ -81,10 +81,11 @@ swap: $(STAMP)  ## start another instance into a running stack; it takes over (S
 	@echo "starting $(SERVICE) instance $(SERVICE)-$$PPID ($(strip $(SWAP_ARGS.$(SERVICE)))) into namespace $(or $(NS),aion) at $(or $(ZENOH),tcp/127.0.0.1:17447)"
 	$(PY) -m services.$(SERVICE) --instance $(SERVICE)-$$PPID $(SWAP_ARGS.$(SERVICE)) $(if $(NS),--ns $(NS)) --connect $(or $(ZENOH),tcp/127.0.0.1:17447)
 
-bench: $(STAMP)  ## simulator throughput, stack latency and lockstep speed against their references
+bench: $(STAMP)  ## simulator throughput, stack latency, lockstep speed and training throughput against their references
 	$(PY) bench/sim_throughput.py
 	$(PY) bench/stack_latency.py
 	$(PY) bench/lockstep_speed.py
+	$(PY) bench/train_throughput.py
 
 stats: $(STAMP)  ## difficulty statistics of the generated rooms and houses
 	$(PY) -m sim.stats

@@ -16,13 +16,17 @@ training targets.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import importlib.util
 import math
 import os
+import re
 import signal
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -117,6 +121,9 @@ class TrainConfig:
     """Steps between checkpoints."""
     out: str = ""
     """Output folder (default runs/train-<policy>)."""
+    ray: str = ""
+    """Run the rollout workers as Ray actors (agents.train_ray): auto starts a local cluster (or joins the one
+    `ray start --head` runs on this machine), an address (host:6379) joins that cluster; '' runs worker processes."""
     init_from: str = ""
     """A policy checkpoint (e.g. checkpoints/aion-g.pt) to start from when --out holds no training
     checkpoint: its weights and step count, with a fresh optimiser."""
@@ -144,6 +151,10 @@ class TrainConfig:
             raise ValueError(f"goal_scenes={self.goal_scenes!r}, start_geodesic_m={self.start_geodesic_m!r}, "
                              f"start_in_view={self.start_in_view}: AION-g (--policy g) options")
         self.start_range_m()
+        if self.ray and self.ray != "auto" and not re.fullmatch(r"[\w.-]+:\d+", self.ray):
+            raise ValueError(f"ray={self.ray!r}: 'auto' (a local cluster) or a head node's host:port, e.g. 10.0.0.5:6379")
+        if self.ray and importlib.util.find_spec("ray") is None:
+            raise ValueError(f"ray={self.ray!r}: Ray is not installed (pip install ray==2.60.0)")
         if self.done_gate and self.policy != "g":
             raise ValueError("done_gate masks the goal policy's Done; AION-e (--policy e) has no Done")
         if not self.out:
@@ -264,41 +275,58 @@ class SharedAdam(torch.optim.Adam):
                     v.share_memory_()
 
 
+class WorkerCore:
+    """One rollout worker's envs and network: what a worker process and a Ray actor (agents.train_ray) both run."""
+
+    def __init__(self, cfg: TrainConfig, rank: int, seed_offset: int = 0) -> None:
+        """``seed_offset``: a replacement worker (Ray) draws other episodes than the one it replaces."""
+        torch.set_num_threads(1)
+        torch.manual_seed(cfg.seed + rank + seed_offset)
+        self.cfg = cfg
+        k = cfg.envs_per_worker
+        env, unseen = make_env(cfg, rank * k)
+        net_cfg = cfg.net_config()
+        self.net = make_net(net_cfg)
+        if (hide := getattr(self.net, "hide_objects", None)) is not None:
+            hide(sorted(unseen))  # zero-shot baselines never see unseen classes in their object list
+
+        def check(info: dict) -> None:
+            assert info["target_class"] not in unseen, "an unseen class became a training target"
+
+        self.group = EnvGroup([env, *(make_env(cfg, rank * k + j)[0] for j in range(1, k))], obs_keys(net_cfg), net_cfg.n_actions,
+                              self.net.initial_state(k), [cfg.seed * 1000 + rank + seed_offset + cfg.workers * j for j in range(k)], check)
+
+    def gradients(self) -> tuple[int, list[tuple[float, int, bool, float]]]:
+        """One rollout from the weights now in ``self.net``; leaves the clipped gradients in its parameters.
+        Returns the steps taken and (return, length, success, fcr) of each episode that ended."""
+        cfg = self.cfg
+        self.group.detach()
+        batch = self.group.rollout(self.net, cfg.rollout, cfg.reward_scale, cfg.done_gate)
+        loss = a3c_loss(batch, cfg.gamma, cfg.gae_tau, cfg.entropy_coef, cfg.value_coef)
+        self.net.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.net.parameters(), cfg.max_grad_norm)
+        return batch.steps, [(ret, length, bool(info.get("success", False)), float(info.get("fcr", math.nan)))
+                             for ret, length, info in batch.episodes]
+
+
 def worker(rank: int, cfg: TrainConfig, shared: PolicyNet, optim: SharedAdam, counter: Any, lock: Any, stats: Any, stop: Any) -> None:
     parent = os.getppid()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the trainer decides when to stop
-    torch.set_num_threads(1)
-    torch.manual_seed(cfg.seed + rank)
-    env, unseen = make_env(cfg, rank * cfg.envs_per_worker)
-    net_cfg = cfg.net_config()
-    local = make_net(net_cfg)
-    if (hide := getattr(local, "hide_objects", None)) is not None:
-        hide(sorted(unseen))  # zero-shot baselines never see unseen classes in their object list
-    k = cfg.envs_per_worker
-
-    def check(info: dict) -> None:
-        assert info["target_class"] not in unseen, "an unseen class became a training target"
-
-    group = EnvGroup([env, *(make_env(cfg, rank * k + j)[0] for j in range(1, k))], obs_keys(net_cfg), net_cfg.n_actions,
-                     local.initial_state(k), [cfg.seed * 1000 + rank + cfg.workers * j for j in range(k)], check)
+    core = WorkerCore(cfg, rank)
     while counter.value < cfg.total_steps and not stop.is_set():
         if os.getppid() != parent:
             return  # the trainer died: do not train on as an orphan
-        local.load_state_dict(shared.state_dict())
-        group.detach()
-        batch = group.rollout(local, cfg.rollout, cfg.reward_scale, cfg.done_gate)
-        for ret, length, info in batch.episodes:
-            stats.put((rank, ret, length, bool(info.get("success", False)), float(info.get("fcr", math.nan))))
-        loss = a3c_loss(batch, cfg.gamma, cfg.gae_tau, cfg.entropy_coef, cfg.value_coef)
-        local.zero_grad()
-        loss.backward()
-        nn.utils.clip_grad_norm_(local.parameters(), cfg.max_grad_norm)
+        core.net.load_state_dict(shared.state_dict())
+        steps, episodes = core.gradients()
+        for ep in episodes:
+            stats.put((rank, *ep))
         with lock:
-            for lp, sp in zip(local.parameters(), shared.parameters(), strict=True):
+            for lp, sp in zip(core.net.parameters(), shared.parameters(), strict=True):
                 sp._grad = lp.grad.clone() if lp.grad is not None else None
             optim.step()
-            counter.value += batch.steps
+            counter.value += steps
 
 
 RECENT_EPISODES = 100
@@ -365,100 +393,135 @@ def resume_lr(optim: torch.optim.Optimizer, lr: float, source: Path) -> None:
         g["lr"] = lr
 
 
+class Run:
+    """One training run's state on the learner's side: the model and optimiser (resumed or initialised),
+    progress.csv, TensorBoard, the progress bar, checkpoint.pt and best.pt. Worker processes and Ray
+    actors feed it the same way: ``episode`` for each finished episode, ``tick`` with the step count."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.ckpt, self.best_ckpt = self.out / "checkpoint.pt", self.out / "best.pt"
+        self.model = make_net(cfg.net_config())
+        self.optim = SharedAdam(self.model.parameters(), cfg.lr)
+        self.start, self.imitation = 0, None
+        if self.ckpt.exists():
+            data = load_checkpoint(self.ckpt)
+            check_same_net(str(self.ckpt), NetConfig(**data["net"]), cfg)
+            self.model.load_state_dict(data["model"])
+            self.optim.load_state_dict(data["optim"])
+            resume_lr(self.optim, cfg.lr, self.ckpt)
+            self.start = int(data["steps"])
+            self.imitation = data.get("imitation")
+            print(f"resuming from {self.ckpt} at {self.start} steps")
+        elif cfg.init_from:
+            data = load_checkpoint(Path(cfg.init_from))
+            check_same_net(f"init_from {cfg.init_from!r}", NetConfig(**data["net"]), cfg)
+            self.model.load_state_dict(data["model"])
+            self.start = int(data["steps"])
+            self.imitation = data.get("imitation")
+            print(f"starting from the weights of {cfg.init_from} ({self.start} steps), fresh optimiser")
+        self.best_score = float(load_checkpoint(self.best_ckpt)["recent_score"]) if self.best_ckpt.exists() else -math.inf
+        self.recent: list[tuple] = []
+        self.episodes, self.last = 0, self.start
+        self.next_ckpt = self.start + cfg.checkpoint_every
+        self.t0 = time.monotonic()
+        self.log_path = self.out / "progress.csv"
+        new_log = not self.log_path.exists()
+        self._log = open(self.log_path, "a", newline="")  # noqa: SIM115 -- closed in close()
+        self._csv = csv.writer(self._log)
+        if new_log:
+            self._csv.writerow(["steps", "wall_s", "episodes", "recent_sr", "recent_return", "recent_len", "recent_fcr"])
+        from torch.utils.tensorboard import SummaryWriter
+
+        self._tb = SummaryWriter(log_dir=str(self.out / "tb"), purge_step=self.start)
+        self._bar = tqdm(total=cfg.total_steps, initial=self.start, desc=cfg.run_name(), unit="step")
+
+    def episode(self, stat: tuple) -> None:
+        """(worker, return, length, success, fcr in 0..1) of one finished episode."""
+        self.recent = [*self.recent[-(RECENT_EPISODES - 1):], stat]
+        self.episodes += 1
+
+    def tick(self, steps: int, lock: Any = None) -> None:
+        """A progress row when steps moved on; the checkpoints when one is due (under ``lock``, which keeps
+        workers from stepping the optimiser while it is saved)."""
+        if steps != self.last:  # one row per tick with progress; episode figures once some ended
+            m = recent_means(self.recent)
+            sr, ret, length = m["sr"], m["return"], m["length"]
+            fcr = m["fcr"] / 100 if self.cfg.policy == "e" else math.nan  # progress.csv keeps FCR in 0..1
+            self._bar.set_postfix(sr=f"{sr:.0f}%", ret=f"{ret:.2f}", eps=self.episodes)
+            self._csv.writerow([steps, round(time.monotonic() - self.t0, 1), self.episodes, round(sr, 2), round(ret, 4),
+                                round(length, 1), round(fcr, 4)])
+            self._log.flush()
+            for tag, v in (("recent/sr", sr), ("recent/return", ret), ("recent/episode_length", length), ("recent/fcr", fcr)):
+                if math.isfinite(v):
+                    self._tb.add_scalar(tag, v, steps)
+        self._bar.update(steps - self.last)
+        self.last = steps
+        if steps >= self.next_ckpt:
+            score = recent_score(self.recent, self.cfg.policy)
+            with lock or contextlib.nullcontext():
+                self.save(steps)
+                if score is not None and score > self.best_score:
+                    save_checkpoint(self.best_ckpt, self.model, self.optim, steps, self.cfg, self.imitation, score)
+                    self.best_score = score
+            self.next_ckpt += self.cfg.checkpoint_every
+
+    def save(self, steps: int) -> None:
+        save_checkpoint(self.ckpt, self.model, self.optim, steps, self.cfg, self.imitation)
+
+    def close(self, steps: int) -> Path:
+        """The last checkpoint (whatever happened, keep what was learned), the curve, a summary."""
+        self.save(steps)
+        self._bar.close()
+        self._log.close()
+        self._tb.close()
+        plot_curve(self.log_path, self.out / "learning_curve.png")
+        print(f"{steps} steps in {time.monotonic() - self.t0:.0f} s; checkpoint {self.ckpt}; log {self.log_path}")
+        if self.best_ckpt.exists():
+            print(f"best weights so far: {self.best_ckpt} (recent {'FCR' if self.cfg.policy == 'e' else 'SR'} {self.best_score:.1f} %)")
+        return self.ckpt
+
+
+def on_stop_signals(stop: Callable[[], None]) -> None:
+    """Ctrl-C and SIGTERM ask the run to stop: workers finish their rollout, then the checkpoint is written."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, frame: stop())
+
+
 def train(cfg: TrainConfig) -> Path:
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt, best_ckpt = out / "checkpoint.pt", out / "best.pt"
-    model = make_net(cfg.net_config())
-    optim = SharedAdam(model.parameters(), cfg.lr)
-    start, imitation = 0, None
-    if ckpt.exists():
-        data = load_checkpoint(ckpt)
-        check_same_net(str(ckpt), NetConfig(**data["net"]), cfg)
-        model.load_state_dict(data["model"])
-        optim.load_state_dict(data["optim"])
-        resume_lr(optim, cfg.lr, ckpt)
-        start = int(data["steps"])
-        imitation = data.get("imitation")
-        print(f"resuming from {ckpt} at {start} steps")
-    elif cfg.init_from:
-        data = load_checkpoint(Path(cfg.init_from))
-        check_same_net(f"init_from {cfg.init_from!r}", NetConfig(**data["net"]), cfg)
-        model.load_state_dict(data["model"])
-        start = int(data["steps"])
-        imitation = data.get("imitation")
-        print(f"starting from the weights of {cfg.init_from} ({start} steps), fresh optimiser")
-    best_score = float(load_checkpoint(best_ckpt)["recent_score"]) if best_ckpt.exists() else -math.inf
-    model.share_memory()
-    for st in optim.state.values():
+    if cfg.ray:
+        from .train_ray import train_on_ray
+
+        return train_on_ray(cfg, Run(cfg))
+    run = Run(cfg)
+    run.model.share_memory()
+    for st in run.optim.state.values():
         for v in st.values():
             if torch.is_tensor(v):
                 v.share_memory_()
     ctx = mp.get_context("spawn")
-    counter = ctx.Value("l", start)
+    counter = ctx.Value("l", run.start)
     lock = ctx.Lock()
     stats = ctx.Queue()
     stop = ctx.Event()
-    procs = [ctx.Process(target=worker, args=(r, cfg, model, optim, counter, lock, stats, stop), daemon=True) for r in range(cfg.workers)]
-
-    def on_signal(signum: int, frame: Any) -> None:
-        stop.set()  # workers finish their rollout; the checkpoint below is then written
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
+    procs = [ctx.Process(target=worker, args=(r, cfg, run.model, run.optim, counter, lock, stats, stop), daemon=True)
+             for r in range(cfg.workers)]
+    on_stop_signals(stop.set)
     for p in procs:
         p.start()
-    log_path = out / "progress.csv"
-    new_log = not log_path.exists()
-    from torch.utils.tensorboard import SummaryWriter
-
-    tb = SummaryWriter(log_dir=str(out / "tb"), purge_step=start)
-    recent: list[tuple] = []
-    t0 = time.monotonic()
-    next_ckpt = start + cfg.checkpoint_every
-    with open(log_path, "a", newline="") as f, tqdm(total=cfg.total_steps, initial=start, desc=cfg.run_name(), unit="step") as bar:
-        w = csv.writer(f)
-        if new_log:
-            w.writerow(["steps", "wall_s", "episodes", "recent_sr", "recent_return", "recent_len", "recent_fcr"])
-        episodes, last = 0, start
-        while any(p.is_alive() for p in procs):
-            time.sleep(0.5)
-            while not stats.empty():
-                recent.append(stats.get())
-                episodes += 1
-            recent = recent[-RECENT_EPISODES:]
-            steps = counter.value
-            if steps != last:  # one row per tick with progress; episode figures once some ended
-                m = recent_means(recent)
-                sr, ret, length = m["sr"], m["return"], m["length"]
-                fcr = m["fcr"] / 100 if cfg.policy == "e" else math.nan  # progress.csv keeps FCR in 0..1
-                bar.set_postfix(sr=f"{sr:.0f}%", ret=f"{ret:.2f}", eps=episodes)
-                w.writerow([steps, round(time.monotonic() - t0, 1), episodes, round(sr, 2), round(ret, 4), round(length, 1), round(fcr, 4)])
-                f.flush()
-                for tag, v in (("recent/sr", sr), ("recent/return", ret), ("recent/episode_length", length), ("recent/fcr", fcr)):
-                    if math.isfinite(v):
-                        tb.add_scalar(tag, v, steps)
-            bar.update(steps - last)
-            last = steps
-            if steps >= next_ckpt:
-                score = recent_score(recent, cfg.policy)
-                with lock:
-                    save_checkpoint(ckpt, model, optim, counter.value, cfg, imitation)
-                    if score is not None and score > best_score:
-                        save_checkpoint(best_ckpt, model, optim, counter.value, cfg, imitation, score)
-                        best_score = score
-                next_ckpt += cfg.checkpoint_every
-        for p in procs:
-            p.join()
-    save_checkpoint(ckpt, model, optim, counter.value, cfg, imitation)  # whatever happened, keep what was learned
+    while any(p.is_alive() for p in procs):
+        time.sleep(0.5)
+        while not stats.empty():
+            run.episode(stats.get())
+        run.tick(counter.value, lock)
+    for p in procs:
+        p.join()
     failed = [p.exitcode for p in procs if p.exitcode not in (0, None)]
+    ckpt = run.close(counter.value)
     if failed and not stop.is_set():
         raise RuntimeError(f"training workers exited with codes {failed}; checkpoint kept at {ckpt}")
-    tb.close()
-    plot_curve(log_path, out / "learning_curve.png")
-    print(f"{counter.value} steps in {time.monotonic() - t0:.0f} s; checkpoint {ckpt}; log {log_path}")
-    if best_ckpt.exists():
-        print(f"best weights so far: {best_ckpt} (recent {'FCR' if cfg.policy == 'e' else 'SR'} {best_score:.1f} %)")
     return ckpt
 
 

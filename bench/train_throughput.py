@@ -3,7 +3,7 @@
     python bench/train_throughput.py [--workers 2] [--envs-per-worker 8] [--steps 6000]
 
 Runs the real trainer (agents.train: rollouts and learning, features on, 128x128), continuing the shipped
-checkpoints with their own training settings, three times: today's A3C on AION-g (one env per worker), then the batched trainer (K envs per worker
+checkpoints with their own training settings, three times (four with ``--ray``, the batched AION-g run on Ray): today's A3C on AION-g (one env per worker), then the batched trainer (K envs per worker
 behind one batched forward and backward, agents.rollout) on AION-g in the training rooms and on
 AION-e in the training houses. Each rate is the trainer's steady state, read from its progress.csv
 past the first quarter of the run (start-up and scene generation left out). The render capacity
@@ -54,11 +54,11 @@ def shipped_config(policy: str, **override: object) -> tuple[TrainConfig, int]:
     return TrainConfig(**{**kept, **override, "init_from": SHIPPED[policy]}), int(data["steps"])
 
 
-def trainer_rate(policy: str, workers: int, envs: int, steps: int, root: Path) -> float:
-    out = root / f"{policy}-{envs}"
-    _, start = shipped_config(policy)
-    cfg, _ = shipped_config(policy, workers=workers, envs_per_worker=envs, total_steps=start + steps,
-                            checkpoint_every=10 * steps, out=str(out))
+def trainer_rate(policy: str, workers: int, envs: int, steps: int, root: Path, ray: str = "", rollout: int | None = None) -> float:
+    out = root / f"{policy}-{envs}{'-ray' if ray else ''}"
+    base, start = shipped_config(policy)
+    cfg, _ = shipped_config(policy, workers=workers, envs_per_worker=envs, total_steps=start + steps, rollout=rollout or base.rollout,
+                            checkpoint_every=10 * steps, out=str(out), ray=ray)
     train(cfg)
     return steady_rate(out / "progress.csv")
 
@@ -98,17 +98,22 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     ap.add_argument("--workers", type=int, default=2, help="worker processes, also the render processes (default %(default)s)")
     ap.add_argument("--envs-per-worker", type=int, default=8, help="the batched trainer's K (default %(default)s)")
+    ap.add_argument("--rollout", type=int, default=4, help="the batched trainer's rollout length; 4 keeps up with A3C's curve per "
+                    "step, 32 does not (docs/training.md) (default %(default)s)")
     ap.add_argument("--steps", type=int, default=6000, help="env steps per trainer run (default %(default)s)")
     ap.add_argument("--frames", type=int, default=600, help="frames per render process (default %(default)s)")
+    ap.add_argument("--ray", default="", help="also time the batched AION-g trainer on Ray: auto (a local cluster) or host:port")
     args = ap.parse_args(argv)
-    for name in ("workers", "envs_per_worker", "steps", "frames"):
+    for name in ("workers", "envs_per_worker", "rollout", "steps", "frames"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')}={getattr(args, name)}: must be >= 1")
     with tempfile.TemporaryDirectory(prefix="train-throughput-") as tmp:
         root = Path(tmp)
         a3c_g = trainer_rate("g", args.workers, 1, args.steps, root)
-        new_g = trainer_rate("g", args.workers, args.envs_per_worker, args.steps, root)
-        new_e = trainer_rate("e", args.workers, args.envs_per_worker, args.steps, root)
+        batched = dict(workers=args.workers, envs=args.envs_per_worker, steps=args.steps, root=root, rollout=args.rollout)
+        new_g = trainer_rate("g", **batched)
+        new_e = trainer_rate("e", **batched)
+        ray_g = trainer_rate("g", **batched, ray=args.ray) if args.ray else float("nan")
     render_g = render_capacity("g", args.workers, args.frames)
     render_e = render_capacity("e", args.workers, args.frames)
     ratio = new_g / render_g
@@ -116,8 +121,11 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{'A3C, AION-g (1 env/worker)':34s}{a3c_g:10.1f}{render_g:12.1f}{a3c_g / render_g:8.2f}{'':>8s}")
     print(f"{f'batched, AION-g ({args.envs_per_worker} envs/worker)':34s}{new_g:10.1f}{render_g:12.1f}{ratio:8.2f}{TARGET_RATIO:8.2f}")
     print(f"{f'batched, AION-e ({args.envs_per_worker} envs/worker)':34s}{new_e:10.1f}{render_e:12.1f}{new_e / render_e:8.2f}{'':>8s}")
-    print(f"train_throughput: a3c_g_steps_s={a3c_g:.1f} new_g_steps_s={new_g:.1f} new_e_steps_s={new_e:.1f} "
-          f"render_capacity_fps={render_g:.1f} ratio={ratio:.3f} workers={args.workers} envs_per_worker={args.envs_per_worker}")
+    if args.ray:
+        print(f"{f'batched on Ray, AION-g ({args.envs_per_worker} envs/actor)':34s}{ray_g:10.1f}{render_g:12.1f}{ray_g / render_g:8.2f}{'':>8s}")
+    print(f"train_throughput: a3c_g_steps_s={a3c_g:.1f} new_g_steps_s={new_g:.1f} new_e_steps_s={new_e:.1f} ray_g_steps_s={ray_g:.1f} "
+          f"render_capacity_fps={render_g:.1f} ratio={ratio:.3f} workers={args.workers} envs_per_worker={args.envs_per_worker} "
+          f"rollout={args.rollout}")
 
 
 if __name__ == "__main__":
