@@ -306,11 +306,11 @@ def goal_job(path: Path | None, episodes: list[dict], tracks_per_type: int, moti
 
 
 def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int, motion: str = "discrete", done_gate: bool = False,
-             stops_m: list[float] | None = None) -> list[Job]:
-    """Each policy's episodes in its own spawned process when jobs > 1 (results come back in order);
-    stops_m: each path's range stop (none by default)."""
+             stops_m: list[float] | None = None, ray: str = "") -> list[Job]:
+    """Each policy's episodes in its own spawned process when jobs > 1, or Ray task with ``ray`` (results come back
+    in order); stops_m: each path's range stop (none by default)."""
     stops_m = stops_m or [0.0] * len(paths)
-    return map_spawned(goal_job, [(p, episodes, 2, motion, done_gate, r) for p, r in zip(paths, stops_m, strict=True)], jobs)
+    return map_spawned(goal_job, [(p, episodes, 2, motion, done_gate, r) for p, r in zip(paths, stops_m, strict=True)], jobs, ray)
 
 
 def range_stop_for(path: Path, asked_m: float | None) -> float:
@@ -421,7 +421,7 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
                  ] if not args.done_gate else []
         stem = ("table2_quick" if quick else "table2") + MOTION_SUFFIX[args.goal_motion]
         for label, name, splits, res, tracks, ckpt in run_jobs([*paths, *(p for p, _ in stops)], episodes, args.jobs, args.goal_motion,
-                                                               args.done_gate, [0.0] * len(paths) + [r for _, r in stops]):
+                                                               args.done_gate, [0.0] * len(paths) + [r for _, r in stops], args.ray):
             rows += split_rows(label, res, splits, ckpt)
             if name == "aion-g" and "18/4" in splits and not args.done_gate:
                 g_results, g_ckpt = res, ckpt
@@ -447,7 +447,7 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
         ablations, with_g = [p for p in ablations if p.stem in args.only], with_g and "aion-g" in args.only
     if ablations or (merge3 and with_g):
         todo: list[Path | None] = [*([g_path] if g_results is None and with_g else []), *ablations]
-        done = run_jobs(todo, episodes, args.jobs, args.goal_motion)
+        done = run_jobs(todo, episodes, args.jobs, args.goal_motion, ray=args.ray)
         if g_results is not None:
             ablation_rows += split_rows(label_of(load_policy(g_path)), g_results, ("18/4",), g_ckpt)
         for path, (label, _, _, res, _, ckpt) in zip(todo, done, strict=True):
@@ -636,6 +636,8 @@ def main(argv: list[str] | None = None) -> int:
                          "written as table2_dynamic / table3_dynamic, left out of the eval line) (default %(default)s)")
     ap.add_argument("--dual-episodes", type=int_in(1, 100), default=None, help="Table 5 episodes per (house, target), 1-100 (default 5, quick 1)")
     ap.add_argument("--jobs", type=int_in(1, 64), default=min(2, os.cpu_count() or 1), help="Table 2 policies evaluated in parallel processes (default %(default)s)")
+    ap.add_argument("--ray", default="", help="Tables 2 and 3: each policy's episodes as a Ray task, on a local cluster (auto) or a "
+                    "running one (host:port; docs/training.md); Tables 4 and 5 stay on this machine")
     ap.add_argument("--dual-max-steps", type=int_in(1, 1000), default=150, help="Table 5 actions per episode (default %(default)s)")
     ap.add_argument("--dual-impls", default="", help="Table 5 pairings, as services.dual_eval --impls (default: its default, the four pairings; "
                     "dual_sr needs 'aion')")

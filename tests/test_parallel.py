@@ -46,3 +46,15 @@ def test_a_signal_ends_the_workers_with_the_parent(sig):
     alive = [w for w in workers if Path(f"/proc/{w}").exists() and "Z" not in (Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0])]
     assert not alive, f"workers {alive} outlived their parent"
     assert parent.returncode != 0 and "KeyboardInterrupt" in parent.stderr.read()
+
+
+def test_jobs_run_as_ray_tasks_in_order_with_the_runs_provenance(monkeypatch):
+    pytest.importorskip("ray")
+    import json
+
+    from agents.provenance import RUN_ENV, run
+
+    stamp = {"run_command": "python -m agents.evaluate --ray auto", "run_commit": "abc", "run_date": "2026-12-23T00:00:00Z"}
+    monkeypatch.setenv(RUN_ENV, json.dumps(stamp))
+    assert map_spawned(json.dumps, [(8,), ([9],), ({"a": 5},)], jobs=2, ray="auto") == ["8", "[9]", '{"a": 5}']
+    assert map_spawned(run, [(), ()], jobs=2, ray="auto") == [stamp, stamp]  # every task stamps the run that asked for it
