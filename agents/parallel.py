@@ -8,6 +8,7 @@ Ctrl-C waits for every running job; here either ends the workers at once.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import signal
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -43,8 +44,6 @@ def map_spawned(fn: Callable[..., Any], calls: Sequence[tuple[Any, ...]], jobs: 
 
 def map_on_ray(fn: Callable[..., Any], calls: Sequence[tuple[Any, ...]], jobs: int, address: str) -> list[Any]:
     """The calls as Ray tasks of one CPU each, with this run's provenance and one torch thread in every task."""
-    import os
-
     import ray
 
     from .provenance import RUN_ENV

@@ -126,8 +126,11 @@ class EnvGroup:
                 self._reset_ended(cont)
                 if k_envs == 1:
                     break
-        with torch.no_grad():
-            boot = net(stack_obs(self.obs, self.keys), self.prev_a, self.state)[1]
+        if k_envs == 1 and cols["cont"][-1].item() == 0:
+            boot = torch.zeros(1)  # the episode ended: a3c_loss bootstraps from end_value, never from boot
+        else:
+            with torch.no_grad():
+                boot = net(stack_obs(self.obs, self.keys), self.prev_a, self.state)[1]
         return Batch(**{k: torch.stack(v) for k, v in cols.items()}, boot=boot, episodes=episodes)
 
     def _reset_ended(self, cont: list[float]) -> None:

@@ -53,18 +53,16 @@ class RolloutActor:
         return grads, steps, episodes
 
 
-def connect(address: str, workers: int) -> bool:
-    """Join or start the cluster; True when this process started it (and so shuts it down)."""
+def connect(address: str, workers: int) -> None:
+    """Join or start the cluster (the caller's ray.shutdown() stops a local one, or leaves a joined one)."""
     import ray
 
     if address == "auto":
-        started = not ray.is_initialized()
         ray.init(num_cpus=max(workers, 1), include_dashboard=False, object_store_memory=OBJECT_STORE_BYTES,
                  _node_ip_address="127.0.0.1", log_to_driver=True, logging_level=logging.WARNING,
                  _system_config={"worker_niceness": 0})  # Ray's default, 15, starves the actors of the learner's cores
-        return started
+        return
     ray.init(address=address, log_to_driver=True, logging_level=logging.WARNING)
-    return False
 
 
 def weights_of(model: torch.nn.Module) -> dict[str, np.ndarray]:

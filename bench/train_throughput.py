@@ -57,8 +57,8 @@ def shipped_config(policy: str, **override: object) -> tuple[TrainConfig, int]:
 def trainer_rate(policy: str, workers: int, envs: int, steps: int, root: Path, ray: str = "", rollout: int | None = None) -> float:
     out = root / f"{policy}-{envs}{'-ray' if ray else ''}"
     base, start = shipped_config(policy)
-    cfg, _ = shipped_config(policy, workers=workers, envs_per_worker=envs, total_steps=start + steps, rollout=rollout or base.rollout,
-                            checkpoint_every=10 * steps, out=str(out), ray=ray)
+    cfg = dataclasses.replace(base, workers=workers, envs_per_worker=envs, total_steps=start + steps, rollout=rollout or base.rollout,
+                              checkpoint_every=10 * steps, out=str(out), ray=ray)
     train(cfg)
     return steady_rate(out / "progress.csv")
 
