@@ -7,7 +7,7 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export PYTHONUNBUFFERED := 1
 
-.PHONY: certs help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap train-g train-e imitate-e train-baseline eval validate episodes figures
+.PHONY: certs help venv test test-all lint demo bench stats embeddings clean run-stack sweep swap train-g train-e train-perception imitate-e train-baseline eval validate episodes figures
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/' | expand -t 14
@@ -48,6 +48,10 @@ train-g: $(STAMP)  ## A3C training of AION-g in the training rooms (resumes from
 train-e: $(STAMP)  ## A3C training of AION-e in the training houses (resumes from runs/train-e)
 	$(PY) -m agents.train --policy e $(ARGS)
 
+train-perception: $(STAMP)  ## the learned detectors, one per class split, on frames rendered from the training scenes (checkpoints/perception/)
+	$(PY) -m agents.train_perception --split 18/4 $(ARGS)
+	$(PY) -m agents.train_perception --split 14/8 $(ARGS)
+
 imitate-e: $(STAMP)  ## the shipped AION-e: DAgger from the oracle explorer (runs/imitate-e; ARGS="--teacher scripted" for the scripted one)
 	$(PY) -m agents.imitate $(ARGS)
 
@@ -64,8 +68,9 @@ figures: $(STAMP)  ## redraw every learning-curve PNG under results/ from the tr
 episodes: $(STAMP)  ## regenerate the committed test and validation episode lists (data/episodes/)
 	$(PY) scripts/make_episode_lists.py
 
-eval: $(STAMP)  ## Tables 2-5 and trajectory figures under results/ (QUICK=1: a small seeded subset)
+eval: $(STAMP)  ## Tables 2-5, trajectory figures and results/perception.md (QUICK=1: a small seeded subset)
 	$(PY) -m agents.evaluate $(if $(QUICK),--quick) $(ARGS)
+	$(PY) -m agents.eval_perception $(if $(QUICK),--frames-rooms 200 --frames-houses 90)
 
 sweep: $(STAMP)  ## episodes at 0-800 ms injected latency, lockstep on the sim clock; CSV/JSON and plots in runs/sweep
 	$(PY) -m services.sweep $(ARGS)

@@ -62,12 +62,13 @@ from . import paths
 from .aion_policy import GUARD_AHEAD_M, GUARD_HALF_WIDTH_M, RANGE_STOP_M, AionPolicy, selected_rule
 from .baselines import ARCHS, LABELS
 from .cli import float_in, int_in
+from .detector import detector_path
 from .figures import Track, plot_tracks
 from .files import write_csv, write_text
 from .memory import reads_map
 from .oracle import OracleExplorer
 from .parallel import map_spawned
-from .provenance import begin_run, checkpoint_id, episodes_sha256, markdown, stamp
+from .provenance import begin_run, checkpoint_id, checkpoints_id, episodes_sha256, markdown, stamp
 from .scripted import ScriptedPolicy
 from .wrappers import AionFeatures
 
@@ -76,6 +77,7 @@ if TYPE_CHECKING:
 
 EPISODES = paths.EPISODES / "objectnav_test.json"
 SUMMARY_KEYS = ("g_sr_seen", "g_sr_unseen", "g_spl_seen", "g_spl_unseen", "g_cr", "e_fcr_min", "e_cr_max", "g_fcr_max", "dual_sr",
+                "learned_g_sr_seen", "learned_g_sr_unseen", "learned_dual_sr",
                 "gs_sr_seen", "gs_sr_unseen", "gs_spl_seen", "gs_spl_unseen", "gs_cr", "eg_fcr_min", "eg_cr_max", "dual_sr_guard",
                 *(f"{a}_{m}" for a in ARCHS for m in ("sr_seen", "spl_seen", "cr")))
 NOTES = ("A trained policy is scored only on the split it was trained on (under the other split some of its 'unseen' classes "
@@ -132,6 +134,8 @@ GATE = " + Done gate"
 """Suffix of a row flown with the Done gate (agents.aion_policy.box_centred)."""
 STOP = " + range stop"
 """Suffix of a row flown with the range stop (agents.aion_policy.in_range)."""
+LEARNED = " + learned perception"
+"""Suffix of a row flown on the learned detector of its split (agents.detector) instead of the simulator's masks."""
 GUARD = " + forward guard"
 """Suffix of a row flown with the forward guard (agents.aion_policy.GUARD_AHEAD_M)."""
 
@@ -156,11 +160,17 @@ def policy_checkpoints(policy) -> str:  # noqa: ANN001
 
 
 def run_policy(policy, episodes: list[dict], desc: str, tracks_per_type: int = 0,  # noqa: ANN001
-               motion: str = "discrete", ends: list[dict] | None = None) -> tuple[list[tuple[dict, EpisodeRecord]], list[Track]]:
-    """Fly ``episodes`` greedily; ``ends``, when given, collects each episode's last step info and whether it ended by Done."""
+               motion: str = "discrete", ends: list[dict] | None = None, perception: str = "sim") -> tuple[list[tuple[dict, EpisodeRecord]], list[Track]]:
+    """Fly ``episodes`` greedily; ``ends``, when given, collects each episode's last step info and whether it ended by Done;
+    ``perception`` learned: features from the policy's split's detector on pixels alone (agents.detector)."""
     objects = getattr(policy, "cfg", None) is not None and policy.cfg.arch != "aion"
     scenes = tuple(sorted({e["scene_id"] for e in episodes}))
-    env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=scenes, max_steps=100, motion=motion)), objects=objects)
+    backend = None
+    if perception == "learned":
+        from .detector import LearnedPerception
+
+        backend = LearnedPerception(split=policy.train_split)
+    env = AionFeatures(ObjectNavEnv(EnvConfig(scene_ids=scenes, max_steps=100, motion=motion)), objects=objects, backend=backend)
     out, tracks, shown = [], [], dict.fromkeys(catalog.ROOM_TYPES, 0)
     for e in tqdm(episodes, desc=desc, unit="ep"):
         obs, info = env.reset(seed=e["seed"], options={"scene_id": e["scene_id"], "target_class": e["target_class"]})
@@ -289,12 +299,19 @@ Job = tuple[str, str, tuple[str, ...], list[tuple[dict, EpisodeRecord]], list[Tr
 
 
 def goal_job(path: Path | None, episodes: list[dict], tracks_per_type: int, motion: str = "discrete", done_gate: bool = False,
-             range_stop_m: float = 0.0) -> Job:
+             range_stop_m: float = 0.0, perception: str = "sim") -> Job:
     """One goal-reaching policy over the episodes (a checkpoint, or None for the scripted pilot):
     label, name, the splits it may be scored on, results, tracks, its checkpoint's provenance. A trained policy is scored only on
     the split it was trained on: under another split some of its 'unseen' classes were training targets.
     done_gate: the policy's Done masked unless the detected box is centred (AionPolicy), its own rows;
-    range_stop_m: Done called once the centred detection is that near (AionPolicy), its own rows, named '<name>+range-stop'."""
+    range_stop_m: Done called once the centred detection is that near (AionPolicy), its own rows, named '<name>+range-stop';
+    perception learned: on the split's learned detector, its own rows, named '<name>+learned'."""
+    if perception == "learned":
+        assert path is not None, "the scripted pilot has no learned-perception rows"
+        policy = load_policy(path)
+        res, _ = run_policy(policy, episodes, label_of(policy) + LEARNED, 0, motion, perception="learned")
+        return (label_of(policy).replace(" (", LEARNED + " (", 1), policy.name + "+learned", (policy.train_split,), res, [],
+                checkpoints_id(policy.checkpoint_path, detector_path(policy.train_split)))
     if path is None:
         res = run_policy(ScriptedPolicy(), episodes, "scripted", motion=motion)[0]
         return "scripted pilot (reference floor, no learning)", "scripted", tuple(catalog.SPLITS), res, [], "none (scripted)"
@@ -306,11 +323,24 @@ def goal_job(path: Path | None, episodes: list[dict], tracks_per_type: int, moti
 
 
 def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int, motion: str = "discrete", done_gate: bool = False,
-             stops_m: list[float] | None = None, ray: str = "") -> list[Job]:
+             stops_m: list[float] | None = None, ray: str = "", perceptions: list[str] | None = None) -> list[Job]:
     """Each policy's episodes in its own spawned process when jobs > 1, or Ray task with ``ray`` (results come back
-    in order); stops_m: each path's range stop (none by default)."""
+    in order); stops_m: each path's range stop (none by default); perceptions: each path's backend (sim by default)."""
     stops_m = stops_m or [0.0] * len(paths)
-    return map_spawned(goal_job, [(p, episodes, 2, motion, done_gate, r) for p, r in zip(paths, stops_m, strict=True)], jobs, ray)
+    perceptions = perceptions or ["sim"] * len(paths)
+    return map_spawned(goal_job, [(p, episodes, 2, motion, done_gate, r, q) for p, r, q in zip(paths, stops_m, perceptions, strict=True)],
+                       jobs, ray)
+
+
+def learned_paths(paths: list[Path | None], args: argparse.Namespace) -> list[Path]:
+    """AION-g checkpoints to fly again on learned perception: those of the splits with a detector in checkpoints/perception/."""
+    if "learned" not in args.perception or args.done_gate:
+        return []
+    out = [p for p in paths if p is not None and p.stem in ("aion-g", "aion-g-14-8")]
+    missing = sorted({load_policy(p).train_split for p in out} - {s for s in catalog.SPLITS if detector_path(s).is_file()})
+    if missing:
+        raise SystemExit(f"--perception learned: no detector for split(s) {', '.join(missing)} in checkpoints/perception/ (make train-perception)")
+    return out
 
 
 def range_stop_for(path: Path, asked_m: float | None) -> float:
@@ -394,17 +424,22 @@ def table2_summary(rows: list[dict]) -> dict[str, float]:
     """The eval line's Table 2 figures, from the 18/4 rows of AION-g and the baselines: each model's
     ungated row, or its gated one where it has none (a checkpoint trained with the gate); AION-g's
     range-stop row under gs_."""
-    keys = {model_label("aion-g"): "g", model_label("aion-g") + STOP: "gs", **{model_label(a): a for a in ARCHS}}
+    keys = {model_label("aion-g"): "g", model_label("aion-g") + STOP: "gs", model_label("aion-g") + LEARNED: "learned_g",
+            **{model_label(a): a for a in ARCHS}}
     picked: dict[str, dict] = {}
     for r in rows:
         model, split = model_key(r)
-        stop = STOP if model.endswith(STOP) else ""
-        base = model.removesuffix(STOP).removesuffix(GATE) + stop
+        learned = LEARNED if model.endswith(LEARNED) else ""
+        stop = STOP if model.removesuffix(LEARNED).endswith(STOP) else ""
+        base = model.removesuffix(LEARNED).removesuffix(STOP).removesuffix(GATE) + stop + learned
         if split == "18/4" and base in keys and (model == base or base not in picked):
             picked[base] = r
     out: dict[str, float] = {}
     for model, r in picked.items():
         key = keys[model]
+        if key == "learned_g":  # the eval line holds its success rates alone
+            out |= {"learned_g_sr_seen": r["seen_sr"], "learned_g_sr_unseen": r["unseen_sr"]}
+            continue
         out |= {f"{key}_sr_seen": r["seen_sr"], f"{key}_spl_seen": r["seen_spl"], f"{key}_cr": (r["seen_cr"] + r["unseen_cr"]) / 2}
         if key in ("g", "gs"):
             out |= {f"{key}_sr_unseen": r["unseen_sr"], f"{key}_spl_unseen": r["unseen_spl"]}
@@ -420,15 +455,20 @@ def tables_2_3(args: argparse.Namespace, summary: dict[str, float]) -> None:
         stops = [(p, r) for p in paths if p is not None and p.stem.startswith("aion-g") and (r := range_stop_for(p, args.range_stop_m))
                  ] if not args.done_gate else []
         stem = ("table2_quick" if quick else "table2") + MOTION_SUFFIX[args.goal_motion]
-        for label, name, splits, res, tracks, ckpt in run_jobs([*paths, *(p for p, _ in stops)], episodes, args.jobs, args.goal_motion,
-                                                               args.done_gate, [0.0] * len(paths) + [r for _, r in stops], args.ray):
+        learned = learned_paths(paths, args)
+        if "sim" not in args.perception:
+            paths, stops = [], []
+        flown = [*paths, *(p for p, _ in stops), *learned]
+        for label, name, splits, res, tracks, ckpt in run_jobs(flown, episodes, args.jobs, args.goal_motion, args.done_gate,
+                                                               [0.0] * len(paths) + [r for _, r in stops] + [0.0] * len(learned), args.ray,
+                                                               ["sim"] * (len(flown) - len(learned)) + ["learned"] * len(learned)):
             rows += split_rows(label, res, splits, ckpt)
             if name == "aion-g" and "18/4" in splits and not args.done_gate:
                 g_results, g_ckpt = res, ckpt
                 plot_tracks(tracks, args.out / f"trajectories_rooms{'_quick' if quick else ''}{MOTION_SUFFIX[args.goal_motion]}.png",
                             suptitle=f"{label} in the test rooms (green start, X end)",
                             drawn_from={"checkpoints": ckpt, "episodes_sha256": episodes_sha256(episodes)})
-        if args.only or args.done_gate:
+        if args.only or args.done_gate or "sim" not in args.perception:
             rows = merge_rows(read_rows(args.out / f"{stem}.csv"), rows, replaces=gate_replaces(rows, args.done_gate))
         if args.goal_motion == "discrete":  # the eval line holds the paper's protocol
             summary |= table2_summary(rows)
@@ -598,6 +638,7 @@ def finish_table_5(proc: subprocess.Popen, args: argparse.Namespace, summary: di
         return
     overall = json.loads((table5_out(args) / "table5.json").read_text())["overall_sr"]
     summary["dual_sr"] = overall.get("AION-e & AION-g", math.nan)
+    summary["learned_dual_sr"] = overall.get("AION-e & AION-g, learned perception", math.nan)  # services.dual_eval.label("aion+learned")
     summary["dual_sr_guard"] = overall.get("AION-e & AION-g, trained seats with the forward guard", math.nan)  # services.dual_eval.label("aion+guard")
 
 
@@ -627,6 +668,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--range-stop-m", type=float_in(0.0, 5.0, "m"), default=None, help="Table 2: AION-g also flown with Done called once the centred "
                     "detection's measured range is within this (not in the paper; agents.aion_policy.in_range), rows named '+ range stop'; "
                     f"0: not flown (default: each checkpoint's validation-selected threshold, checkpoints/selection.json, else {RANGE_STOP_M:.1f} m)")
+    ap.add_argument("--perception", default="sim,learned", help="Table 2: which perception AION-g flies on: sim (the simulator's masks "
+                    "through the detector-error model), learned (its split's detector of checkpoints/perception/ on pixels alone; rows "
+                    f"'{LEARNED.strip()}'), or both; learned alone merges its rows into the existing table (default %(default)s)")
     ap.add_argument("--explore-runs", type=int_in(1, 100), default=None, help="Table 4 runs per house, 1-100 (default 5, quick 2)")
     ap.add_argument("--explore-steps", type=int_in(1, 1000), default=EXPLORE_STEPS, help="Table 4 actions per run (default %(default)s, the paper's)")
     ap.add_argument("--explore-motion", choices=tuple(MOTION_NOTE), default="dynamic",
@@ -655,6 +699,9 @@ def main(argv: list[str] | None = None) -> int:
     if not args.tables or not args.tables <= {2, 3, 4, 5}:
         ap.error(f"--tables {sorted(args.tables)} must be a subset of [2, 3, 4, 5]")
     args.only = [n.strip().removesuffix(".pt") for n in args.only.split(",") if n.strip()]
+    args.perception = {p.strip() for p in args.perception.split(",") if p.strip()}
+    if not args.perception or not args.perception <= {"sim", "learned"}:
+        ap.error(f"--perception {','.join(sorted(args.perception))}: choose from sim, learned (comma-separated)")
     if args.done_gate and args.tables != {2}:
         ap.error(f"--done-gate is for Table 2 alone (--tables 2), not --tables {','.join(map(str, sorted(args.tables)))}")
     args.out.mkdir(parents=True, exist_ok=True)

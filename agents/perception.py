@@ -6,10 +6,12 @@ similarities. The default :class:`SimPerception` needs no downloads: boxes
 come from the simulator's masks through a seeded detector-error model, and
 patch similarities from sentence embeddings of the classes each patch shows.
 
-Seam for learned backends: a class with the same two methods
-(``detect_target`` and ``patch_similarity``) that loads YOLO / CLIP / DINOv2
-weights from a local file, registered in :data:`BACKENDS`. The target only
-ever enters as its text embedding, so unseen classes stay unseen.
+``learned`` (agents.detector.LearnedPerception) sees pixels alone: a small
+open-vocabulary detector trained on rendered frames (agents.train_perception).
+Any backend has the methods of :class:`PerceptionBackend` and is registered in
+:data:`BACKENDS`; the target only ever enters as its name or text embedding, so
+unseen classes stay unseen. ``semantic`` (the class map from the simulator's
+masks) is None wherever frames carry no ground truth.
 """
 
 from __future__ import annotations
@@ -69,16 +71,24 @@ def _patch_base(shape: tuple[int, int], n_cls: int) -> np.ndarray:
 
 
 class PerceptionBackend(Protocol):
-    def reset(self, seed: int | None) -> None: ...
+    def reset(self, seed: int | None, target: str = "") -> None:
+        """A new episode: its noise seed and the class it looks for."""
 
-    def detect_target(self, rgb: np.ndarray, semantic: np.ndarray, target: str) -> np.ndarray | None:
+    def detect_target(self, rgb: np.ndarray, semantic: np.ndarray | None, target: str) -> np.ndarray | None:
         """Pixel box (x0, y0, x1, y1) of the target or None."""
 
-    def patch_similarity(self, rgb: np.ndarray, semantic: np.ndarray, target_embedding: np.ndarray) -> np.ndarray:
+    def patch_similarity(self, rgb: np.ndarray, semantic: np.ndarray | None, target_embedding: np.ndarray) -> np.ndarray:
         """3x3 cosine similarities, row-major from the top-left patch."""
 
-    def detect_objects(self, rgb: np.ndarray, semantic: np.ndarray) -> np.ndarray:
+    def detect_objects(self, rgb: np.ndarray, semantic: np.ndarray | None) -> np.ndarray:
         """Per catalog class (N_OBJECTS rows): [detected, box cx, box cy, area ratio], image-normalised."""
+
+
+def needs_masks(semantic: np.ndarray | None) -> np.ndarray:
+    if semantic is None:
+        raise ValueError("the sim perception backend reads the simulator's instance masks and this frame has none; "
+                         "use --backend learned for frames without ground truth")
+    return semantic
 
 
 class SimPerception:
@@ -93,7 +103,7 @@ class SimPerception:
         self.rng = np.random.default_rng(seed)
         self.objects_rng = np.random.default_rng(seed)
 
-    def reset(self, seed: int | None) -> None:
+    def reset(self, seed: int | None, target: str = "") -> None:
         self.rng = np.random.default_rng(seed)
         # its own stream, so object states never shift the target detector's noise
         self.objects_rng = np.random.default_rng(None if seed is None else [seed, 1])
@@ -102,7 +112,8 @@ class SimPerception:
         n = self.noise
         return min(1.0, n.miss_rate * (n.dim_miss_factor if float(rgb.mean()) < n.dim_brightness else 1.0))
 
-    def detect_objects(self, rgb: np.ndarray, semantic: np.ndarray) -> np.ndarray:
+    def detect_objects(self, rgb: np.ndarray, semantic: np.ndarray | None) -> np.ndarray:
+        semantic = needs_masks(semantic)
         h, w = semantic.shape
         out = np.zeros((N_OBJECTS, 4), np.float32)
         counts = np.bincount(semantic[semantic >= 0].ravel(), minlength=N_OBJECTS)
@@ -116,7 +127,8 @@ class SimPerception:
             out[c] = (1.0, (xs.start + xs.stop) / (2 * w), (ys.start + ys.stop) / (2 * h), counts[c] / (h * w))
         return out
 
-    def detect_target(self, rgb: np.ndarray, semantic: np.ndarray, target: str) -> np.ndarray | None:
+    def detect_target(self, rgb: np.ndarray, semantic: np.ndarray | None, target: str) -> np.ndarray | None:
+        semantic = needs_masks(semantic)
         n = self.noise
         mask = semantic == catalog.CLASS_INDEX[target]
         h, w = semantic.shape
@@ -144,7 +156,8 @@ class SimPerception:
             return np.array([x0, y0, x0 + bw, y0 + bh])
         return None
 
-    def patch_similarity(self, rgb: np.ndarray, semantic: np.ndarray, target_embedding: np.ndarray) -> np.ndarray:
+    def patch_similarity(self, rgb: np.ndarray, semantic: np.ndarray | None, target_embedding: np.ndarray) -> np.ndarray:
+        semantic = needs_masks(semantic)
         n_cls = len(self._class_emb)
         codes = np.where(semantic >= 0, semantic, n_cls - 1)
         base = _patch_base(semantic.shape, n_cls)
@@ -156,8 +169,29 @@ class SimPerception:
         return (vec @ t).astype(np.float32)
 
 
-BACKENDS: dict[str, Callable[..., PerceptionBackend]] = {"sim": SimPerception}
-"""Perception backends by name. Learned ones (yolo+clip, dinov2) go here, built from local weight files."""
+def _learned(**kwargs: Any) -> PerceptionBackend:
+    from .detector import LearnedPerception  # torch only where it is used
+
+    return LearnedPerception(**kwargs)
+
+
+def _owlvit(**kwargs: Any) -> PerceptionBackend:
+    from .pretrained import OwlVitPerception  # transformers only where it is used
+
+    return OwlVitPerception(**kwargs)
+
+
+def _clip(**kwargs: Any) -> PerceptionBackend:
+    from .pretrained import ClipPerception
+
+    return ClipPerception(**kwargs)
+
+
+BACKENDS: dict[str, Callable[..., PerceptionBackend]] = {"sim": SimPerception, "learned": _learned, "owlvit": _owlvit, "clip": _clip}
+"""Perception backends by name: ``sim`` reads the simulator's masks; ``learned`` (our detector), ``owlvit`` and
+``clip`` (pretrained folders, agents.pretrained) read pixels alone."""
+PIXEL_BACKENDS = ("learned", "owlvit", "clip")
+"""The backends that never read ground truth; all but ``learned`` need --weights."""
 
 
 def make_backend(name: str, **kwargs: Any) -> PerceptionBackend:
@@ -185,13 +219,13 @@ class FeatureExtractor:
         self.detection_count = 0
         self._target = target
         self._target_emb = self.encoder(target)
-        self.backend.reset(seed)
+        self.backend.reset(seed, target)
 
     @property
     def target_embedding(self) -> np.ndarray:
         return self._target_emb
 
-    def __call__(self, rgb: np.ndarray, depth_m: np.ndarray, semantic: np.ndarray, altitude_m: float) -> dict[str, np.ndarray]:
+    def __call__(self, rgb: np.ndarray, depth_m: np.ndarray, semantic: np.ndarray | None, altitude_m: float) -> dict[str, np.ndarray]:
         h, w = depth_m.shape
         box = self.backend.detect_target(rgb, semantic, self._target)
         detected = box is not None

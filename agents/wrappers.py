@@ -13,7 +13,7 @@ from sim.world import CameraConfig
 
 from .features import MAX_RANGE_M, N_SECTORS, NO_RANGE_M, DepthGeometry
 from .memory import LAYERS, MAP_CELLS, EgoMap, Odometry
-from .perception import N_OBJECTS, DetectorNoise, FeatureExtractor, SimPerception
+from .perception import N_OBJECTS, DetectorNoise, FeatureExtractor, PerceptionBackend, SimPerception
 from .text import EMBED_DIM, TextEncoder
 
 
@@ -22,7 +22,8 @@ def geometry_of(camera: CameraConfig) -> DepthGeometry:
 
 
 class AionFeatures(gym.Wrapper):
-    """Adds nothing the drone could not sense: features from RGB-D, the class map and altitude.
+    """Adds nothing the drone could not sense: features from RGB-D, the class map and altitude (``backend``:
+    another perception backend than the sim's masks, e.g. agents.detector.LearnedPerception on pixels alone).
 
     The detector's noise is seeded from the episode seed (``noise_seed`` in
     reset options overrides it), so episodes stay reproducible. ``memory`` adds
@@ -31,11 +32,13 @@ class AionFeatures(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, noise: DetectorNoise | None = None, rgb_size: int = 64, objects: bool = False,
-                 memory: bool = False, odometry_drift: float = 0.0) -> None:
+                 memory: bool = False, odometry_drift: float = 0.0, backend: PerceptionBackend | None = None) -> None:
         super().__init__(env)
         camera: CameraConfig = env.unwrapped.config.camera  # type: ignore[attr-defined]
         encoder = TextEncoder()
-        self.extractor = FeatureExtractor(geometry_of(camera), SimPerception(noise, encoder), encoder, rgb_size, objects)
+        if backend is not None and noise is not None:
+            raise ValueError("noise is the sim backend's detector-error model; a given backend brings its own errors")
+        self.extractor = FeatureExtractor(geometry_of(camera), backend or SimPerception(noise, encoder), encoder, rgb_size, objects)
         f = np.float32
         obs: dict[str, spaces.Space] = {
             "f_dist": spaces.Box(0.0, 1.0, (N_SECTORS,), f),

@@ -90,30 +90,42 @@ class Pose(Message):
 
 @dataclass(frozen=True)
 class RgbdFrame(Message):
-    """One camera capture. ``gt_pose`` is for the simulator's judge and metrics only:
-    policies and perception must not read it."""
+    """One camera capture: RGB, depth, intrinsics and altitude are what any camera gives. The ground-truth
+    fields (``instance_seg`` with ``instance_classes``, ``gt_pose``) are optional: the simulator adds them for
+    its ``sim`` perception backend and its judge; a real camera, a SITL bridge or ``--ground-truth off``
+    leaves them out, and the ``learned`` backend never reads them."""
 
     TYPE = "RgbdFrame"
     header: Header = field(header_spec())
     episode_id: int = field(int_spec(0, _U64))
     rgb: np.ndarray = field(array_spec("uint8", (None, None, 3)), doc="HxWx3 RGB")
     depth_m: np.ndarray = field(array_spec("float32", (None, None)), doc="HxW metric depth along the optical axis; NaN/inf = invalid")
-    instance_seg: np.ndarray = field(array_spec("int32", (None, None)), doc="HxW instance ids, -1 = background")
-    instance_classes: dict[int, str] = field(dict_spec(int_spec(0, 1 << 31), str_spec(64)), doc="instance id -> class name")
     intrinsics: CameraIntrinsics = field(nested(CameraIntrinsics))
     camera_pitch_rad: float = field(float_spec(-1.6, 1.6), doc="> 0 looks down")
     altitude_m: float = field(float_spec(-100.0, 1000.0), doc="height of the camera above the floor")
     target_class: str = field(str_spec(64), doc="class the drone is looking for")
     gt_pose: Pose | None = field(optional(nested(Pose)), default=None)
     episode_seed: int = field(int_spec(0, _U64), default=0, doc="seed of the episode: perception noise derives from it")
+    instance_seg: np.ndarray | None = field(optional(array_spec("int32", (None, None))), default=None,
+                                           doc="HxW instance ids, -1 = background (simulator ground truth)")
+    instance_classes: dict[int, str] | None = field(optional(dict_spec(int_spec(0, 1 << 31), str_spec(64))), default=None,
+                                                    doc="instance id -> class name (with instance_seg)")
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return self.instance_seg is not None or self.gt_pose is not None
 
     def __post_init__(self) -> None:
         super().__post_init__()
         h, w = self.rgb.shape[:2]
         if self.depth_m.shape != (h, w):
             raise MessageError("RgbdFrame.depth_m", f"shape {self.depth_m.shape} differs from rgb {(h, w)}")
-        if self.instance_seg.shape != (h, w):
+        if h == 0 or w == 0:
+            raise MessageError("RgbdFrame.rgb", f"shape {self.rgb.shape}: the image is empty; need H, W >= 1")
+        if self.instance_seg is not None and self.instance_seg.shape != (h, w):
             raise MessageError("RgbdFrame.instance_seg", f"shape {self.instance_seg.shape} differs from rgb {(h, w)}")
+        if (self.instance_seg is None) != (self.instance_classes is None):
+            raise MessageError("RgbdFrame.instance_classes", "instance_seg and instance_classes come together or not at all")
         if (self.intrinsics.width_px, self.intrinsics.height_px) != (w, h):
             raise MessageError("RgbdFrame.intrinsics", f"size {(self.intrinsics.width_px, self.intrinsics.height_px)} differs from image {(w, h)}")
 

@@ -24,6 +24,7 @@ from tqdm import tqdm
 from agents.aion_policy import GUARD_AHEAD_M, RANGE_STOP_M
 from agents.baselines import LABELS
 from agents.cli import int_in
+from agents.detector import detector_path
 from agents.dual import SWITCH_AFTER_DETECTIONS, SWITCH_WINDOW_DECISIONS
 from agents.files import write_csv, write_text
 from agents.paths import RESULTS, display_path
@@ -65,7 +66,9 @@ GUARD = "guard"
 """Pairing suffix: both trained seats with the forward guard at GUARD_AHEAD_M (policy --guard-m)."""
 SHIELD = "shield"
 """Pairing suffix: flight control's shield on (services.shield); every other row flies with it off, the paper's setup."""
-SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER, RANGE_STOP, MAP_EXPLORER, GUARD, SHIELD)
+LEARNED = "learned"
+"""Pairing suffix: perception on the learned detector (agents.detector) from pixels alone; the sim sends no ground truth."""
+SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER, RANGE_STOP, MAP_EXPLORER, GUARD, SHIELD, LEARNED)
 
 
 def parse_pairing(pairing: str) -> tuple[str, set[str]]:
@@ -92,7 +95,7 @@ def label(pairing: str, g_checkpoint: str = "") -> str:
     else:
         explorer = "scripted explorer" if SCRIPTED_EXPLORER in mods else "AION-e"
     return (f"{explorer} & {goal}" + (", trained seats with the forward guard" if GUARD in mods else "")
-            + (", shield in flight control" if SHIELD in mods else ""))
+            + (", shield in flight control" if SHIELD in mods else "") + (", learned perception" if LEARNED in mods else ""))
 
 
 def policy_args(pairing: str, g_checkpoint: str = "") -> list[str]:
@@ -117,7 +120,7 @@ def seats_id(pairing: str, g_checkpoint: str = "") -> str:
     mods = parse_pairing(pairing)[1]
     e_seat = "scripted" if SCRIPTED_EXPLORER in mods or not E_CHECKPOINT.is_file() else (
         E_MAP_CHECKPOINT if MAP_EXPLORER in mods else E_CHECKPOINT)
-    return checkpoints_id(e_seat, g_path(pairing, g_checkpoint))
+    return checkpoints_id(e_seat, g_path(pairing, g_checkpoint), *([detector_path("18/4")] if LEARNED in mods else []))
 
 
 def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, logs: Path, g_checkpoint: str = "",
@@ -129,13 +132,16 @@ def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, 
         for impl in impls:
             mods = parse_pairing(impl)[1]
             spec = StackSpec(**(ports or {}), clock="sim", log_dir=logs / impl, extra={
-                "policy": policy_args(impl, g_checkpoint), "perception": ["--memory"] if MAP_EXPLORER in mods else [],
-                "flight_control": ["--shield", "on" if SHIELD in mods else "off"]},
+                "policy": policy_args(impl, g_checkpoint),
+                "perception": [*(["--memory"] if MAP_EXPLORER in mods else []), *(["--backend", "learned"] if LEARNED in mods else [])],
+                "flight_control": ["--shield", "on" if SHIELD in mods else "off"], **({"sim": ["--no-ground-truth"]} if LEARNED in mods else {})},
                 record_meta={"pairing": impl, "episodes": json.dumps(episodes), "checkpoints": seats_id(impl, g_checkpoint)})
             with Stack(spec) as st:
                 assert st.node is not None
                 results = fly_episodes(st, episodes, max_steps, LatencyMonitor(st.node), bar, impl)
-                counters = st.sim_counters()
+                counters = st.counters()
+                if LEARNED in mods and (leaked := st.counters("perception").get("frames_with_ground_truth", 0)):
+                    raise RuntimeError(f"{impl}: {leaked} frame(s) with ground truth reached learned perception")
             if spec.record:
                 tqdm.write(f"  {impl}: recorded {spec.record_path}")
             if SHIELD in mods:
@@ -208,14 +214,15 @@ def write(rows: list[dict], out: Path, flown: dict, g_checkpoint: str = "", shie
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.dual_eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--impls", default=f"aion,mjo,ssnet,aion+{SCRIPTED_EXPLORER},aion+{GUARD}",
+    ap.add_argument("--impls", default=f"aion,mjo,ssnet,aion+{SCRIPTED_EXPLORER},aion+{GUARD},aion+{LEARNED}",
                     help="goal-reaching policies paired with AION-e, as policy --impl; '+scripted-explorer' seats the scripted explorer "
                          "instead, '+done-gate' masks the goal policy's Done until the detected box is centred, '+paper-handover' hands over on "
                          "any two detections of the episode instead of two in a row, '+range-stop' has the goal policy say Done once the centred "
                          "detection is within the calibrated range, '+map-explorer' seats the explorer that reads f_map "
                          f"({display_path(E_MAP_CHECKPOINT)}, perception --memory), '+guard' masks both trained seats' Forward while f_dist shows "
                          f"a return in the body's corridor within {GUARD_AHEAD_M:.2f} m, '+shield' turns flight control's shield on (every other "
-                         "row flies without it, the paper's setup) (default %(default)s)")
+                         "row flies without it, the paper's setup), '+learned' flies perception on the learned detector "
+                         "(checkpoints/perception/) with no ground truth in the frames (default %(default)s)")
     ap.add_argument("--g-checkpoint", default="", help=f"AION-g checkpoint for the aion pairings (default {display_path(AION_G_STACK)}, the stack's; "
                     "another one is named in the pairing's label)")
     ap.add_argument("--episodes", type=int_in(1, 100), default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")
@@ -238,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
                  f"{' and/or '.join('+' + m for m in SUFFIXES)} (one explorer at most)")
     if args.g_checkpoint and not Path(args.g_checkpoint).is_file():
         ap.error(f"--g-checkpoint {args.g_checkpoint!r}: no such file")
-    if missing := [i for i in impls if not g_path(i, args.g_checkpoint).is_file()]:
+    if missing := [i for i in impls if not g_path(i, args.g_checkpoint).is_file()
+                   or (LEARNED in parse_pairing(i)[1] and not detector_path("18/4").is_file())]:
         print(f"no checkpoint for {missing}: left out (train them first)")
         impls = [i for i in impls if i not in missing]
     if not impls or args.episodes < 1 or args.max_steps < 1:

@@ -1,6 +1,8 @@
 """Perception service: latest camera frame in, AION features out.
 
     python -m services.perception --backend sim
+    python -m services.perception --backend learned      # pixels alone: no ground truth read
+
 
 Frames are taken from a latest-value channel, so a slow backend skips frames
 instead of queueing them. ``--memory`` adds f_map (agents.memory, not in the
@@ -14,6 +16,7 @@ one goes quiet; the new one's f_map starts empty.
 from __future__ import annotations
 
 import logging
+import os
 from collections import deque
 from dataclasses import dataclass
 
@@ -27,7 +30,7 @@ from agents.features import (
     ObstacleScan,
 )
 from agents.memory import LAYERS, MAP_CELLS, EgoMap
-from agents.perception import BACKENDS, DetectorNoise, FeatureExtractor, make_backend
+from agents.perception import BACKENDS, PIXEL_BACKENDS, DetectorNoise, FeatureExtractor, PerceptionBackend, make_backend
 from agents.text import TextEncoder
 from aion_msgs import Features, ObstacleDistance, Odometry, RgbdFrame
 from aion_msgs import keys as K
@@ -43,7 +46,12 @@ log = logging.getLogger("aion.perception")
 @dataclass
 class PerceptionConfig(ServiceConfig):
     backend: str = "sim"
-    """Perception backend (see agents.perception.BACKENDS)."""
+    """Perception backend (see agents.perception.BACKENDS): ``sim`` reads the frames' instance masks, ``learned`` pixels alone."""
+    weights: str = ""
+    """Pixel backends: the learned detector's weights (default checkpoints/perception/detector-<split>.pt), or the
+    folder of a pretrained owlvit / clip model (agents.pretrained)."""
+    split: str = "18/4"
+    """Learned backend: the class split whose detector to load when --weights is not given."""
     miss_rate: float = DetectorNoise.miss_rate
     """Detector miss rate per frame (sim backend)."""
     box_jitter: float = DetectorNoise.box_jitter
@@ -64,6 +72,14 @@ class PerceptionConfig(ServiceConfig):
         super().__post_init__()
         if self.backend not in BACKENDS:
             raise ValueError(f"backend {self.backend!r} unknown; valid: {sorted(BACKENDS)}")
+        if self.split not in catalog.SPLITS:
+            raise ValueError(f"split {self.split!r} unknown; valid: {sorted(catalog.SPLITS)}")
+        if self.weights and self.backend not in PIXEL_BACKENDS:
+            raise ValueError(f"weights={self.weights!r} is for --backend {'/'.join(PIXEL_BACKENDS)}, not {self.backend!r}")
+        if self.weights and not os.path.exists(self.weights):
+            raise ValueError(f"weights={self.weights!r}: no such file or folder")
+        if self.backend in PIXEL_BACKENDS and self.backend != "learned" and not self.weights:
+            raise ValueError(f"backend={self.backend!r} needs --weights, a local folder written by save_pretrained (docs/perception.md)")
         if self.map_every_s < 0 or self.odometry_wait_s < 0:
             raise ValueError(f"map_every_s={self.map_every_s} and odometry_wait_s={self.odometry_wait_s} must be >= 0")
 
@@ -77,8 +93,10 @@ def class_lut(instance_classes: dict[int, str]) -> np.ndarray:
     return lut
 
 
-def class_map(frame: RgbdFrame, lut: np.ndarray | None = None) -> np.ndarray:
-    """Instance ids -> catalog class indices."""
+def class_map(frame: RgbdFrame, lut: np.ndarray | None = None) -> np.ndarray | None:
+    """Instance ids -> catalog class indices; None for a frame without masks."""
+    if frame.instance_seg is None or frame.instance_classes is None:
+        return None
     lut = class_lut(frame.instance_classes) if lut is None else lut
     return lut[np.clip(frame.instance_seg + 1, 0, len(lut) - 1)]
 
@@ -113,6 +131,7 @@ class PerceptionService:
         self.cfg = cfg
         self.node = node
         self.encoder = TextEncoder()
+        self.backend = self._backend()  # once: a learned backend's weights load (or fail) at start-up
         self.frames = node.subscribe(K.frames(cfg.ns), RgbdFrame, latest=True)
         self.extractor: FeatureExtractor | None = None
         self.scan: ObstacleScan | None = None
@@ -127,15 +146,18 @@ class PerceptionService:
         self._map_episode = -1
         self.seat = Succession(node)
 
+    def _backend(self) -> PerceptionBackend:
+        cfg = self.cfg
+        if cfg.backend == "sim":
+            return make_backend("sim", noise=DetectorNoise(cfg.miss_rate, cfg.box_jitter, cfg.false_positive_rate), encoder=self.encoder)
+        return make_backend(cfg.backend, weights=cfg.weights or None, split=cfg.split, encoder=self.encoder)
+
     def _extractor_for(self, frame: RgbdFrame) -> FeatureExtractor:
         i = frame.intrinsics
         key = (i.width_px, i.height_px, i.fx_px, i.fy_px, i.cx_px, i.cy_px, frame.camera_pitch_rad)
         if self.extractor is None or key != self._geo_key:
             geo = DepthGeometry(i.width_px, i.height_px, i.fx_px, i.fy_px, i.cx_px, i.cy_px, frame.camera_pitch_rad)
-            kwargs: dict[str, object] = {"encoder": self.encoder}
-            if self.cfg.backend == "sim":
-                kwargs["noise"] = DetectorNoise(self.cfg.miss_rate, self.cfg.box_jitter, self.cfg.false_positive_rate)
-            self.extractor = FeatureExtractor(geo, make_backend(self.cfg.backend, **kwargs), self.encoder, self.cfg.rgb_size, objects=True)
+            self.extractor = FeatureExtractor(geo, self.backend, self.encoder, self.cfg.rgb_size, objects=True)
             self._map = OdometryMap(geo, self.cfg.map_every_s) if self.cfg.memory else None
             self.scan = ObstacleScan(geo)
             self._geo_key = key
@@ -191,7 +213,22 @@ class PerceptionService:
             self._map_episode = frame.episode_id
         return self._map(frame.header.stamp_ns, position_m, yaw_rad, frame.depth_m)
 
+    def _readable(self, frame: RgbdFrame) -> bool:
+        """A sim-backend frame needs masks (else it is counted and dropped); a learned backend counts the
+        frames that carried ground truth it did not read, which the stack asserts is none."""
+        c = self.node.counters
+        if self.cfg.backend == "sim" and frame.instance_seg is None:
+            c["frames_without_ground_truth"] += 1
+            if c["frames_without_ground_truth"] == 1:
+                log.warning("frame %d has no instance masks: the sim backend cannot read it (use --backend learned); dropped", frame.header.seq)
+            return False
+        if self.cfg.backend in PIXEL_BACKENDS and frame.has_ground_truth:
+            c["frames_with_ground_truth"] += 1
+        return True
+
     def handle(self, frame: RgbdFrame, odom: Odometry | None = None) -> Features | None:
+        if not self._readable(frame):
+            return None
         ex = self._extractor_for(frame)
         if frame.episode_id != self.episode_id:
             try:
@@ -201,7 +238,8 @@ class PerceptionService:
                 log.warning("cannot embed target %r: %s", frame.target_class, e)
                 return None
             self.episode_id = frame.episode_id
-            self._lut = class_lut(frame.instance_classes)  # the scene, so the table, is fixed per episode
+            # the scene, so the table, is fixed per episode
+            self._lut = class_lut(frame.instance_classes) if frame.instance_classes is not None else None
         f = ex(frame.rgb, frame.depth_m, class_map(frame, self._lut), frame.altitude_m)
         return Features(
             header=self.node.header("features"), episode_id=frame.episode_id, frame_seq=frame.header.seq,

@@ -91,6 +91,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shield", default="on", choices=["on", "off"],
                     help="flight control's shield (services.shield): setpoints limited so the drone can stop short of what the depth "
                          "camera saw and stays in the scene's geofence; off = the paper's setup (default %(default)s)")
+    ap.add_argument("--perception", default="sim", choices=["sim", "learned"],
+                    help="perception backend: sim (the simulator's instance masks with a detector-noise model) or learned (the "
+                         "detector of checkpoints/perception/ on pixels alone; the sim then sends frames without ground truth, "
+                         "and the run fails if any reached perception) (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("runs/stack"), help="logs, latency JSON/CSV and results (default %(default)s)")
     ap.add_argument("--ns", default="aion", help="Zenoh key namespace (default %(default)s)")
     add_stack_args(ap, ZENOH_PORT, MAVLINK_PORT)
@@ -113,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
         **spec_args(ap, args),
         extra={"policy": ["--inference-hz", str(args.inference_hz), "--impl", impl, *explorer, "--reckless-mode", args.reckless_mode, "--reckless-seed", str(args.seed)],
                "flight_control": ["--backend", args.flight_backend, "--shield", args.shield],
-               "perception": ["--memory"] if args.map_explorer else []},
+               "perception": [*(["--memory"] if args.map_explorer else []), "--backend", args.perception],
+               **({"sim": ["--no-ground-truth"]} if args.perception == "learned" else {})},
         log_dir=args.out / "logs",
         record_meta={"run_command": command_line(), "run_commit": git_commit(), "scene": args.scene,  # the recorder's names this run
                      "episodes": json.dumps(episodes), "checkpoints": checkpoints_id(
@@ -133,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     rate, ending, died = 0.0, "done", None
     restarts: list[dict] = []
     vehicle: dict[str, int] = {}
+    perception_counters: dict[str, int] = {}
     written: list[Path] = []
     t0 = time.monotonic()
     previous = {sig: signal.signal(sig, raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}  # stop as Ctrl-C does
@@ -155,9 +161,10 @@ def main(argv: list[str] | None = None) -> int:
                 mon.poll()
                 time.sleep(0.05)
             lat = mon.summary()
-            sim_counters = stack.sim_counters()
+            sim_counters = stack.counters()
             vehicle = {k.removeprefix("vehicle_"): v for k, v in sim_counters.items() if k.startswith("vehicle_")}
             lat.setdefault("shield", {}).update({k.removeprefix("shield_"): v for k, v in sim_counters.items() if k.startswith("shield_")})
+            perception_counters = stack.counters("perception")
             rate = mon.actions / ep_time if ep_time > 0 else 0.0
             written += mon.write(args.out)
     except KeyboardInterrupt:  # during start-up or shut-down
@@ -166,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     report(rows, lat, rate, impl, args, ending)
+    leaked = ground_truth_leak(args.perception, perception_counters)
     for r in restarts:
         print(f"  {r['why']}: restarted as {r['as']}, which went live (--restart on-failure)")
     write_text(args.out / "episodes.json", json.dumps({"summary": summarize([_record(r) for r in rows]), "episodes": rows, "latency": lat,
@@ -174,7 +182,8 @@ def main(argv: list[str] | None = None) -> int:
                                                        **({"died": died.name, "exit_code": died.returncode, "why": str(died), "at": died.when} if died else {}),
                                                        "restarts": [{k: r[k] for k in ("service", "why", "as")} for r in restarts],
                                                        "shield": args.shield, "interventions": {k: int(v) for k, v in lat.get("shield", {}).items()},
-                                                       "vehicle": vehicle,
+                                                       "vehicle": vehicle, "perception": args.perception,
+                                                       "perception_counters": perception_counters,
                                                        **summarize([_record(r) for r in rows])}, indent=2))
     print("  wrote " + ", ".join(map(str, [journal, args.out / "summary.json", args.out / "episodes.json", *written])))
     if spec.record and spec.record_path.is_file():
@@ -185,7 +194,16 @@ def main(argv: list[str] | None = None) -> int:
     if ending == "interrupted":
         print(f"interrupted after {len(rows)} of {len(episodes)} episode(s): every service stopped, the episodes flown are kept")
         return 130
-    return 3 if died else 0
+    return 3 if died else 4 if leaked else 0
+
+
+def ground_truth_leak(backend: str, counters: dict[str, int]) -> bool:
+    """With learned perception, whether any frame that reached perception carried ground truth (it must not)."""
+    if backend != "learned":
+        return False
+    n = counters.get("frames_with_ground_truth", 0)
+    print(f"  perception learned: {n} frame(s) with ground truth reached it" + ("" if n == 0 else " -- it must be none: FAILED"))
+    return n > 0
 
 
 def _record(r: dict) -> EpisodeRecord:

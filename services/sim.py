@@ -70,6 +70,9 @@ class SimConfig(ServiceConfig):
     """Seconds one action lasts: an episode of max_steps lasts max_steps * action_hold_s of sim time."""
     idle_scene: str = "Beechwood"
     """Scene loaded before the first episode."""
+    ground_truth: bool = True
+    """Send instance masks and the pose in each frame (for the sim perception backend); --no-ground-truth sends
+    what a real camera gives: RGB, depth, intrinsics and altitude (the judge keeps its own ground truth)."""
     tick_s: float = 0.025
     """Lockstep (--clock sim): sim time advanced per tick; every service steps once per tick."""
     ack_timeout_s: float = 60.0
@@ -301,13 +304,15 @@ class SimService:
         ))
         rgb, depth, inst = self.world.render(pos, yaw)
         cam = self.camera
+        gt = self.cfg.ground_truth
         frame = RgbdFrame(
             header=hdr,
-            episode_id=ep.id, rgb=rgb, depth_m=depth, instance_seg=inst, instance_classes=self.world.instance_class,
+            episode_id=ep.id, rgb=rgb, depth_m=depth,
             intrinsics=CameraIntrinsics(cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px, cam.width_px, cam.height_px),
             camera_pitch_rad=cam.pitch_rad, altitude_m=float(pos[2]), target_class=ep.cmd.target_class,
-            gt_pose=Pose(float(pos[0]), float(pos[1]), float(pos[2]), float(yaw)),
             episode_seed=ep.cmd.seed,
+            instance_seg=inst if gt else None, instance_classes=self.world.instance_class if gt else None,
+            gt_pose=Pose(float(pos[0]), float(pos[1]), float(pos[2]), float(yaw)) if gt else None,
         )
         self.node.publish(K.frames(self.cfg.ns), frame, large=True)
         ep.pending_view = (pos, yaw, depth)

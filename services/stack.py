@@ -273,7 +273,7 @@ class Stack:
         self.procs: dict[str, subprocess.Popen] = {}
         self.node: Node | None = None
         self._health: Any = None
-        self._sim_counters: dict[str, int] = {}
+        self._counters: dict[str, dict[str, int]] = {}
         self._heard: dict[str, float] = {}
         """Instance -> monotonic time of its latest Health (started: the start time plus START_GRACE_S)."""
         self._mavlink_ports: dict[str, int] = {}
@@ -346,28 +346,28 @@ class Stack:
         """Until the vehicle reports armed and OFFBOARD (flight control's handshake takes ~2 s)."""
         t_end = time.monotonic() + timeout_s
         while time.monotonic() < t_end:
-            c = self.sim_counters()
+            c = self.counters()
             if c.get("vehicle_armed") and c.get("vehicle_offboard"):
                 return
             time.sleep(0.05)
         raise TimeoutError(f"the vehicle was not armed in OFFBOARD after {timeout_s} s (logs: {self.spec.log_dir})")
 
-    def sim_counters(self) -> dict[str, int]:
-        """The sim's counters in its latest Health (1 Hz): vehicle state, and in lockstep how often it went
-        on without a service (lockstep_left: killed; lockstep_timeouts: alive but silent)."""
+    def counters(self, role: str = "sim") -> dict[str, int]:
+        """A role's counters in the latest Health (1 Hz) heard from any instance of it: the sim's hold vehicle
+        state and, in lockstep, how often it went on without a service (lockstep_left: killed; lockstep_timeouts:
+        alive but silent); perception's, what frames it dropped or read."""
         self._read_health()
-        return self._sim_counters
+        return self._counters.get(role, {})
 
     def _read_health(self) -> None:
-        """Every instance's Health: when each was last heard, and the sim's counters."""
+        """Every instance's Health: when each was last heard, and each role's counters."""
         assert self.node is not None and self._health is not None
         while (s := self._health.try_recv()) is not None:
             h = self.node.decode(str(s.key_expr), Health, s.payload.to_bytes())
             if h is None:
                 continue
             self._heard[h.instance] = time.monotonic()
-            if h.role == "sim":
-                self._sim_counters = dict(h.counters)
+            self._counters[h.role] = dict(h.counters)
 
     def wait_alive(self, names: Sequence[str], timeout_s: float) -> None:
         """Until each of ``names`` is alive: a role (any instance of it) or an instance started here
@@ -443,7 +443,7 @@ class Stack:
 
     def close(self) -> None:
         if self.node is not None and self.spec.clock == "sim":
-            c = self.sim_counters()
+            c = self.counters()
             if lapses := c.get("lockstep_left", 0) + c.get("lockstep_timeouts", 0):
                 log.warning("lockstep: the sim went on without a service %d times (logs: %s); those episodes may not replay",
                             lapses, self.spec.log_dir)

@@ -163,7 +163,7 @@ def test_lockstep_goes_on_without_a_killed_service(tmp_path):
         sim_log = (tmp_path / "logs" / "sim-1.log").read_text()
         assert "perception-1 left before acking" in sim_log
         time.sleep(1.2)  # the next 1 Hz Health
-        assert st.sim_counters().get("lockstep_left") == 1 and not st.sim_counters().get("lockstep_timeouts")
+        assert st.counters().get("lockstep_left") == 1 and not st.counters().get("lockstep_timeouts")
 
 
 def test_lockstep_same_seed_same_latency_same_episode(tmp_path):
@@ -295,7 +295,7 @@ def test_flight_control_swap_mid_episode(stack):
     tel = _telemetry(stack, 3.0)
     assert tel and all(t.mode == "OFFBOARD" for t in tel)
     assert max(_speed(t) for t in tel) > 0.1 or len({round(t.yaw_rad, 2) for t in tel}) > 3, "the drone stopped flying after the swap"
-    c = stack.sim_counters()
+    c = stack.counters()
     assert c.get("vehicle_stream_overlaps", -1) == 0 and c.get("vehicle_failsafes", -1) == 0
     assert _stop_episode(stack, waiter, ack.episode_id).reason in ("stop", "done")
 
