@@ -339,7 +339,11 @@ def learned_paths(paths: list[Path | None], args: argparse.Namespace) -> list[Pa
     out = [p for p in paths if p is not None and p.stem in ("aion-g", "aion-g-14-8")]
     missing = sorted({load_policy(p).train_split for p in out} - {s for s in catalog.SPLITS if detector_path(s).is_file()})
     if missing:
-        raise SystemExit(f"--perception learned: no detector for split(s) {', '.join(missing)} in checkpoints/perception/ (make train-perception)")
+        why = f"no detector for split(s) {', '.join(missing)} in checkpoints/perception/ (make train-perception)"
+        if "sim" not in args.perception:
+            raise SystemExit(f"--perception learned: {why}")
+        print(f"learned-perception rows left out: {why}")
+        return [p for p in out if load_policy(p).train_split not in missing]
     return out
 
 

@@ -136,8 +136,11 @@ def test_defaults_resolve_from_the_package_not_the_working_directory(tmp_path, m
 
 def test_run_stack_tiny(tmp_path):
     out = subprocess.run([sys.executable, "-m", "services.run_stack", "--episodes", "1", "--max-steps", "4", "--out", str(tmp_path), "--ns", "aiontest",
-                          "--record"], capture_output=True, text=True, timeout=300)
+                          "--record", "--perception", "learned"], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    # pixels alone: the sim sent no ground truth and perception counted none reaching it
+    assert "perception learned: 0 frame(s) with ground truth reached it" in out.stdout
+    assert json.loads((tmp_path / "summary.json").read_text())["perception"] == "learned"
     assert "SR" in out.stdout and "latency frame_to_setpoint" in out.stdout
     assert "Zenoh tcp/127.0.0.1:17447; MAVLink udp 127.0.0.1:14640 (a swapped-in flight control: 14641)" in out.stdout  # beside zenohd's and PX4 SITL's ports
     data = json.loads((tmp_path / "episodes.json").read_text())
@@ -257,7 +260,7 @@ def test_sweep_tiny(tmp_path):
 
 def test_dual_eval_tiny(tmp_path):
     """Table 5 through the stack: the shipped AION-g behind the AION-e seat, one house, a few actions per episode."""
-    out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--impls", "aion,aion+scripted-explorer,aion+shield", "--episodes", "1", "--max-steps", "3", "--houses", "Ihlen",
+    out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--impls", "aion,aion+scripted-explorer,aion+shield+learned", "--episodes", "1", "--max-steps", "3", "--houses", "Ihlen",
                           "--out", str(tmp_path), "--logs", str(tmp_path / "logs")], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     data = json.loads((tmp_path / "table5.json").read_text())
@@ -273,6 +276,7 @@ def test_dual_eval_tiny(tmp_path):
     g_sha, e_sha = sha256_file(ROOT / "checkpoints" / "aion-g-seat.pt"), sha256_file(ROOT / "checkpoints" / "aion-e.pt")
     assert seats["aion"].startswith("checkpoints/aion-e.pt sha256=" + e_sha) and g_sha in seats["aion"]
     assert seats["aion+scripted-explorer"].startswith("scripted + checkpoints/aion-g-seat.pt sha256=" + g_sha)
+    assert "checkpoints/perception/detector-18-4.pt sha256=" in seats["aion+shield+learned"]  # flown on the learned detector
     assert "## Provenance" in (tmp_path / "table5.md").read_text()
 
 
