@@ -201,6 +201,7 @@ def choose_threshold(net: OpenVocabNet, val: FrameSet, split: str, encoder: Text
 
 
 def train(split: str, epochs: int, frames: int, batch: int, lr: float, data: Path, run_dir: Path, out: Path, seed: int = 0) -> Path:
+    provenance = begin_run()  # the code that trains, fixed before any work
     torch.manual_seed(seed)
     sets = frame_sets(data, frames, seed)
     train_fs = concat([sets["train-rooms"], sets["train-houses"]])
@@ -251,7 +252,7 @@ def train(split: str, epochs: int, frames: int, batch: int, lr: float, data: Pat
         atomic_write(ckpt, functools.partial(_save, state))
     threshold, f1 = choose_threshold(net, sets["val-houses"], split, encoder)
     print(f"train_perception {split}: threshold {threshold} (validation F1 {f1:.3f} on {len(sets['val-houses'])} frames of {', '.join(SCENE_SETS['val-houses'][:2])}, ...)")
-    meta = DetectorMeta(split, tg.vocab, threshold, steps=total, frames={k: len(v) for k, v in sets.items()}, provenance=begin_run())
+    meta = DetectorMeta(split, tg.vocab, threshold, steps=total, frames={k: len(v) for k, v in sets.items()}, provenance=provenance)
     return save_detector(out, net, meta)
 
 

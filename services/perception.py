@@ -3,7 +3,6 @@
     python -m services.perception --backend sim
     python -m services.perception --backend learned      # pixels alone: no ground truth read
 
-
 Frames are taken from a latest-value channel, so a slow backend skips frames
 instead of queueing them. ``--memory`` adds f_map (agents.memory, not in the
 paper) for an explorer that reads it, placed by flight control's Odometry (the
@@ -30,7 +29,14 @@ from agents.features import (
     ObstacleScan,
 )
 from agents.memory import LAYERS, MAP_CELLS, EgoMap
-from agents.perception import BACKENDS, PIXEL_BACKENDS, DetectorNoise, FeatureExtractor, PerceptionBackend, make_backend
+from agents.perception import (
+    BACKENDS,
+    PIXEL_BACKENDS,
+    DetectorNoise,
+    FeatureExtractor,
+    PerceptionBackend,
+    make_backend,
+)
 from agents.text import TextEncoder
 from aion_msgs import Features, ObstacleDistance, Odometry, RgbdFrame
 from aion_msgs import keys as K
@@ -240,7 +246,8 @@ class PerceptionService:
             self.episode_id = frame.episode_id
             # the scene, so the table, is fixed per episode
             self._lut = class_lut(frame.instance_classes) if frame.instance_classes is not None else None
-        f = ex(frame.rgb, frame.depth_m, class_map(frame, self._lut), frame.altitude_m)
+        semantic = class_map(frame, self._lut) if self.cfg.backend not in PIXEL_BACKENDS else None  # never handed to a pixel backend
+        f = ex(frame.rgb, frame.depth_m, semantic, frame.altitude_m)
         return Features(
             header=self.node.header("features"), episode_id=frame.episode_id, frame_seq=frame.header.seq,
             frame_stamp_ns=frame.header.stamp_ns, target_class=frame.target_class, f_dist=f["f_dist"], f_roi=f["f_roi"],
