@@ -13,6 +13,7 @@ the seen and over the unseen target classes; f_semantic against the sim backend'
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from pathlib import Path
 
@@ -78,6 +79,31 @@ def class_scores(preds: list, fs: FrameSet, cls: str, vocab: list[str], threshol
             "precision": ht[above].sum() / above.sum() if above.any() else float("nan")}
 
 
+def found_and_named(preds: list, fs: FrameSet, cls: str, vocab: list[str]) -> str:
+    """Of the frames showing ``cls``: how often a candidate box overlaps it (IoU >= 0.5), the median heat of the best
+    such box, and what the vocabulary softmax names it most often: why a class is or is not detected."""
+    from collections import Counter
+
+    k = catalog.CLASS_INDEX[cls]
+    heats, names, shown = [], Counter(), 0
+    for i, (boxes, heat, probs) in enumerate(preds):
+        g = fs.boxes_of(i)
+        g = g[g[:, 1] == k, 2:6]
+        if not len(g):
+            continue
+        shown += 1
+        if not len(heat):
+            continue
+        m = box_iou(boxes, g).max(1) >= 0.5
+        if m.any():
+            j = np.flatnonzero(m)[heat[m].argmax()]
+            heats.append(float(heat[j]))
+            names[vocab[int(probs[j].argmax())]] += 1
+    top = ", ".join(f"{n} {c}" for n, c in names.most_common(3))
+    return (f"{cls}: a box in {100 * len(heats) / max(shown, 1):.0f} % of {shown} frames, median heat "
+            f"{np.median(heats) if heats else 0:.2f}, named {top or '-'}")
+
+
 def semantic_agreement(backend: LearnedPerception, fs: FrameSet, encoder: TextEncoder, n: int) -> dict[str, float]:
     """Pearson r and mean |difference| of f_semantic, learned against sim (exact masks), every target queried."""
     sim = SimPerception(encoder=encoder)
@@ -130,8 +156,10 @@ def evaluate(split: str, weights: Path, sets: dict[str, FrameSet], encoder: Text
             row[f"{which}_classes"] = len(cs)
             row[f"{which}_gt_boxes"] = sum(per[c]["gt"] for c in cs)
             for m in ("ap50", "recall", "precision"):
-                row[f"{which}_{m}"] = float(np.nanmean([per[c][m] for c in cs])) * 100 if cs else float("nan")
+                vals = [per[c][m] for c in cs if not math.isnan(per[c][m])]  # precision is undefined for a class never detected
+                row[f"{which}_{m}"] = float(np.mean(vals)) * 100 if vals else float("nan")
         row.update(semantic_agreement(backend, fs, encoder, semantic_frames))
+        row["found_and_named"] = "; ".join(found_and_named(preds, fs, c, vocab) for c in catalog.TARGETS if per[c]["gt"] > 0)
         row["per_class_ap50"] = " ".join(f"{c}:{per[c]['ap50'] * 100:.0f}" for c in catalog.TARGETS if per[c]["gt"] > 0)
         rows.append(row)
         print(f"eval_perception {split} {name}: AP50 seen {row['seen_ap50']:.1f} unseen {row['unseen_ap50']:.1f}, "
@@ -160,6 +188,10 @@ def markdown(rows: list[dict], sets: dict[str, FrameSet]) -> str:
                      f"{x['semantic_mae']:.3f} | {x['cpu_ms_per_frame']:.1f} | {x['fps_one_core']:.0f} | {x['fps_one_core'] / TARGET_FPS:.2f} |")
     lines += ["", "Per-class AP50 (%):", ""]
     lines += [f"- {x['split']} {x['scenes']}: {x['per_class_ap50']}" for x in rows]
+    lines += ["", "Found and named: per target class, how often a candidate box overlaps it (IoU >= 0.5) in the frames that show "
+              "it, the median centre heat of the best such box, and the names the vocabulary softmax gives those boxes most often "
+              "(an unseen class named after a seen one is why its AP is low):", ""]
+    lines += [f"- {x['split']} {x['scenes']}: {x['found_and_named']}" for x in rows]
     lines += ["", "## Provenance", "", f"Written by `{r['run_command']}` at commit `{r['run_commit']}` on {r['run_date']}.", ""]
     lines += [f"- detector {s}: `{c}`, threshold {t}" for s, c, t in sorted({(x["split"], x["checkpoint"], x["threshold"]) for x in rows})]
     lines += [f"- frames {name}: {len(fs)} rendered with seed {EVAL_SEED} from {', '.join(SCENE_SETS[name][:3])}, ... "
