@@ -85,7 +85,9 @@ def found_and_named(preds: list, fs: FrameSet, cls: str, vocab: list[str]) -> st
     from collections import Counter
 
     k = catalog.CLASS_INDEX[cls]
-    heats, names, shown = [], Counter(), 0
+    heats: list[float] = []
+    names: Counter[str] = Counter()
+    shown = 0
     for i, (boxes, heat, probs) in enumerate(preds):
         g = fs.boxes_of(i)
         g = g[g[:, 1] == k, 2:6]
