@@ -132,6 +132,8 @@ class AionPolicy:
         """(inputs, reward terms) switched off in training: what a Table 3 row is without."""
         self.train_split = str(train.get("split", "18/4"))
         """The seen/unseen split it was trained on: its unseen classes are unseen only under this split."""
+        self.train_perception = str(train.get("perception", "sim"))
+        """What its features came from in training: sim (the simulator's masks) or learned (agents.detector)."""
         self.start_geodesic_m = str(train.get("start_geodesic_m", ""))
         """The start range ('lo,hi' m from a success pose) of its last training run; empty: starts anywhere."""
         self.greedy = greedy

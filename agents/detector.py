@@ -52,18 +52,28 @@ class OpenVocabNet(nn.Module):
         self.stem = nn.Sequential(_conv(3, 24, 2), _conv(24, 48, 2), _conv(48, 48), _conv(48, width, 2), _conv(width, width))
         self.down = nn.Sequential(_conv(width, 128, 2), _conv(128, 128))
         self.lateral = nn.Conv2d(128, width, 1)
-        self.heat = _head(width, 64, 1)
-        self.box = _head(width, 64, 4)
-        self.embed = _head(width, 128, EMBED_DIM)
-        self.sem = _head(width, 128, EMBED_DIM)
-        last = self.heat[-1]
-        assert isinstance(last, nn.Conv2d) and last.bias is not None
-        nn.init.constant_(last.bias, -2.19)  # CenterNet's prior: ~10 % of cells start positive
+        add_heads(self, width)
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         f = self.stem(x)
         f = f + F.interpolate(self.lateral(self.down(f)), size=f.shape[-2:], mode="nearest")
-        return {"heat": self.heat(f), "box": self.box(f), "embed": self.embed(f), "sem": self.sem(f)}
+        return heads(self, f)
+
+
+def add_heads(net: nn.Module, width: int) -> None:
+    """The detection and embedding heads on a stride-8 feature map of ``width`` channels, shared by every
+    backbone (OpenVocabNet's CNN, agents.pretrained.Dinov2Net), so decoding and scoring are one code path."""
+    net.heat = _head(width, 64, 1)
+    net.box = _head(width, 64, 4)
+    net.embed = _head(width, 128, EMBED_DIM)
+    net.sem = _head(width, 128, EMBED_DIM)
+    last = net.heat[-1]
+    assert isinstance(last, nn.Conv2d) and last.bias is not None
+    nn.init.constant_(last.bias, -2.19)  # CenterNet's prior: ~10 % of cells start positive
+
+
+def heads(net: nn.Module, f: torch.Tensor) -> dict[str, torch.Tensor]:
+    return {k: getattr(net, k)(f) for k in ("heat", "box", "embed", "sem")}
 
 
 def patch_vectors(sem: torch.Tensor) -> torch.Tensor:
@@ -81,24 +91,33 @@ class DetectorMeta:
     threshold: float = 0.3
     """Score above which a box counts as a detection; chosen on validation frames (agents.train_perception)."""
     width: int = 96
+    backbone: str = ""
+    """'' for OpenVocabNet's own CNN; 'dinov2' for heads on a frozen DINOv2 (agents.pretrained), whose weights stay in their folder."""
     steps: int = 0
     frames: dict[str, int] = field(default_factory=dict)
     provenance: dict[str, str] = field(default_factory=dict)
 
 
-def save_detector(path: Path, net: OpenVocabNet, meta: DetectorMeta) -> Path:
+def save_detector(path: Path, net: nn.Module, meta: DetectorMeta) -> Path:
     state = {"weights": net.state_dict(), "meta": json.dumps(asdict(meta)), "steps": meta.steps}  # steps: as agents.provenance reads it
     return atomic_write(path, lambda p: torch.save(state, p))
 
 
-def load_detector(path: Path | str) -> tuple[OpenVocabNet, DetectorMeta]:
+def read_detector(path: Path | str) -> tuple[dict[str, torch.Tensor], DetectorMeta]:
+    """A detector file's trainable weights and metadata (weights_only)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"detector weights {path}: no such file (make train-perception writes checkpoints/perception/)")
     state = torch.load(path, map_location="cpu", weights_only=True)
-    meta = DetectorMeta(**json.loads(state["meta"]))
+    return state["weights"], DetectorMeta(**json.loads(state["meta"]))
+
+
+def load_detector(path: Path | str) -> tuple[OpenVocabNet, DetectorMeta]:
+    weights, meta = read_detector(path)
+    if meta.backbone:
+        raise ValueError(f"detector {path}: heads for a {meta.backbone} backbone; load it with --backend {meta.backbone} --weights <its folder>")
     net = OpenVocabNet(meta.width)
-    net.load_state_dict(state["weights"])
+    net.load_state_dict(weights)
     return net.eval(), meta
 
 
@@ -161,8 +180,9 @@ class LearnedPerception:
     """
 
     def __init__(self, weights: Path | str | None = None, split: str = "18/4", encoder: TextEncoder | None = None,
-                 threshold: float | None = None) -> None:
-        self.net, self.meta = load_detector(weights if weights is not None else detector_path(split))
+                 threshold: float | None = None, model: tuple[nn.Module, DetectorMeta] | None = None) -> None:
+        """``model``: a detector already built (another backbone's, agents.pretrained) instead of a file to load."""
+        self.net, self.meta = model if model is not None else load_detector(weights if weights is not None else detector_path(split))
         self.threshold = self.meta.threshold if threshold is None else threshold
         self.encoder = encoder or TextEncoder()
         self.vocab = list(catalog.CLASS_NAMES)

@@ -77,7 +77,7 @@ if TYPE_CHECKING:
 
 EPISODES = paths.EPISODES / "objectnav_test.json"
 SUMMARY_KEYS = ("g_sr_seen", "g_sr_unseen", "g_spl_seen", "g_spl_unseen", "g_cr", "e_fcr_min", "e_cr_max", "g_fcr_max", "dual_sr",
-                "learned_g_sr_seen", "learned_g_sr_unseen", "learned_dual_sr",
+                "learned_g_sr_seen", "learned_g_sr_unseen", "learned_tuned_g_sr_seen", "learned_tuned_g_sr_unseen", "learned_dual_sr",
                 "gs_sr_seen", "gs_sr_unseen", "gs_spl_seen", "gs_spl_unseen", "gs_cr", "eg_fcr_min", "eg_cr_max", "dual_sr_guard",
                 *(f"{a}_{m}" for a in ARCHS for m in ("sr_seen", "spl_seen", "cr")))
 NOTES = ("A trained policy is scored only on the split it was trained on (under the other split some of its 'unseen' classes "
@@ -86,7 +86,10 @@ NOTES = ("A trained policy is scored only on the split it was trained on (under 
          "a CNN trained with the policy instead of frozen ResNet-18 features (agents/baselines.py). "
          "'+ Done gate': Done masked unless the detected box is centred; '+ range stop': Done called as soon as the detected box "
          "is centred and the median depth range inside it is within the checkpoint's threshold (chosen on the validation episodes, "
-         "results/validation/goal.md, recorded in checkpoints/selection.json); neither is in the paper.")
+         "results/validation/goal.md, recorded in checkpoints/selection.json); neither is in the paper. "
+         "'+ learned perception': features from the split's detector (checkpoints/perception/, agents.detector) on pixels alone, no "
+         "ground truth read; 'fine-tuned on learned perception': the shipped checkpoint trained on with those features "
+         "(agents.train --perception learned; which file ships chosen on the validation episodes flown on learned perception).")
 
 
 def first_of_each(items: list[dict], key: str, n: int) -> list[dict]:
@@ -138,6 +141,10 @@ LEARNED = " + learned perception"
 """Suffix of a row flown on the learned detector of its split (agents.detector) instead of the simulator's masks."""
 GUARD = " + forward guard"
 """Suffix of a row flown with the forward guard (agents.aion_policy.GUARD_AHEAD_M)."""
+TUNED = " fine-tuned on learned perception"
+"""After the model's name: a checkpoint trained on (or fine-tuned to) learned-perception features (agents.train --perception learned)."""
+TUNED_STEM = "-learned"
+"""A shipped goal checkpoint's fine-tune on learned perception: aion-g-learned.pt beside aion-g.pt; flown on learned perception only."""
 
 
 GUARD_NOTE = (f"'{GUARD.strip()}': Forward masked while f_dist shows a return within {GUARD_HALF_WIDTH_M:.2f} m either side of the "
@@ -149,7 +156,8 @@ def label_of(policy) -> str:  # noqa: ANN001
     gate = GATE if getattr(policy, "done_gate", False) else ""
     stop = STOP if getattr(policy, "range_stop_m", 0.0) else ""
     guard = GUARD if getattr(policy, "guard_m", 0.0) else ""
-    return f"{model_label(policy.name)}{gate}{stop}{guard} ({steps_text(policy)})"
+    tuned = TUNED if getattr(policy, "train_perception", "sim") == "learned" else ""
+    return f"{model_label(policy.name)}{tuned}{gate}{stop}{guard} ({steps_text(policy)})"
 
 
 def policy_checkpoints(policy) -> str:  # noqa: ANN001
@@ -333,10 +341,12 @@ def run_jobs(paths: list[Path | None], episodes: list[dict], jobs: int, motion: 
 
 
 def learned_paths(paths: list[Path | None], args: argparse.Namespace) -> list[Path]:
-    """AION-g checkpoints to fly again on learned perception: those of the splits with a detector in checkpoints/perception/."""
+    """AION-g checkpoints to fly again on learned perception: those of the splits with a detector in checkpoints/perception/,
+    each followed by its fine-tune on learned perception (aion-g-learned.pt) where one ships."""
     if "learned" not in args.perception or args.done_gate:
         return []
-    out = [p for p in paths if p is not None and p.stem in ("aion-g", "aion-g-14-8")]
+    base = [p for p in paths if p is not None and p.stem in ("aion-g", "aion-g-14-8")]
+    out = [q for p in base for q in (p, p.with_name(p.stem + TUNED_STEM + p.suffix)) if q.is_file()]
     missing = sorted({load_policy(p).train_split for p in out} - {s for s in catalog.SPLITS if detector_path(s).is_file()})
     if missing:
         why = f"no detector for split(s) {', '.join(missing)} in checkpoints/perception/ (make train-perception)"
@@ -429,6 +439,7 @@ def table2_summary(rows: list[dict]) -> dict[str, float]:
     ungated row, or its gated one where it has none (a checkpoint trained with the gate); AION-g's
     range-stop row under gs_."""
     keys = {model_label("aion-g"): "g", model_label("aion-g") + STOP: "gs", model_label("aion-g") + LEARNED: "learned_g",
+            model_label("aion-g") + TUNED + LEARNED: "learned_tuned_g",
             **{model_label(a): a for a in ARCHS}}
     picked: dict[str, dict] = {}
     for r in rows:
@@ -441,8 +452,8 @@ def table2_summary(rows: list[dict]) -> dict[str, float]:
     out: dict[str, float] = {}
     for model, r in picked.items():
         key = keys[model]
-        if key == "learned_g":  # the eval line holds its success rates alone
-            out |= {"learned_g_sr_seen": r["seen_sr"], "learned_g_sr_unseen": r["unseen_sr"]}
+        if key.startswith("learned_"):  # the eval line holds its success rates alone
+            out |= {f"{key}_sr_seen": r["seen_sr"], f"{key}_sr_unseen": r["unseen_sr"]}
             continue
         out |= {f"{key}_sr_seen": r["seen_sr"], f"{key}_spl_seen": r["seen_spl"], f"{key}_cr": (r["seen_cr"] + r["unseen_cr"]) / 2}
         if key in ("g", "gs"):

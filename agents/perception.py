@@ -187,10 +187,23 @@ def _clip(**kwargs: Any) -> PerceptionBackend:
     return ClipPerception(**kwargs)
 
 
-BACKENDS: dict[str, Callable[..., PerceptionBackend]] = {"sim": SimPerception, "learned": _learned, "owlvit": _owlvit, "clip": _clip}
-"""Perception backends by name: ``sim`` reads the simulator's masks; ``learned`` (our detector), ``owlvit`` and
-``clip`` (pretrained folders, agents.pretrained) read pixels alone."""
-PIXEL_BACKENDS = ("learned", "owlvit", "clip")
+def _dinov2(**kwargs: Any) -> PerceptionBackend:
+    from .pretrained import dinov2_perception
+
+    return dinov2_perception(**kwargs)
+
+
+def _yolo(**kwargs: Any) -> PerceptionBackend:
+    from .pretrained import YoloPerception
+
+    return YoloPerception(**kwargs)
+
+
+BACKENDS: dict[str, Callable[..., PerceptionBackend]] = {"sim": SimPerception, "learned": _learned, "owlvit": _owlvit, "clip": _clip,
+                                                         "dinov2": _dinov2, "yolo": _yolo}
+"""Perception backends by name: ``sim`` reads the simulator's masks; ``learned`` (our detector), ``owlvit``,
+``clip``, ``dinov2`` (pretrained folders) and ``yolo`` (an ONNX export; agents.pretrained) read pixels alone."""
+PIXEL_BACKENDS = ("learned", "owlvit", "clip", "dinov2", "yolo")
 """The backends that never read ground truth; all but ``learned`` need --weights."""
 
 

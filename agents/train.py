@@ -124,6 +124,10 @@ class TrainConfig:
     ray: str = ""
     """Run the rollout workers as Ray actors (agents.train_ray): auto starts a local cluster (or joins the one
     `ray start --head` runs on this machine), an address (host:6379) joins that cluster; '' runs worker processes."""
+    perception: str = "sim"
+    """AION-g's features: sim (the simulator's masks through the detector-error model, as every shipped policy
+    was trained) or learned (its split's detector of checkpoints/perception/ on pixels alone, agents.detector;
+    run name gets -learned), to fine-tune a policy on what it will see without ground truth."""
     init_from: str = ""
     """A policy checkpoint (e.g. checkpoints/aion-g.pt) to start from when --out holds no training
     checkpoint: its weights and step count, with a fresh optimiser."""
@@ -155,6 +159,10 @@ class TrainConfig:
             raise ValueError(f"ray={self.ray!r}: 'auto' (a local cluster) or a head node's host:port, e.g. 10.0.0.5:6379")
         if self.ray and importlib.util.find_spec("ray") is None:
             raise ValueError(f"ray={self.ray!r}: Ray is not installed (pip install ray==2.60.0)")
+        if self.perception not in ("sim", "learned"):
+            raise ValueError(f"perception {self.perception!r} unknown; valid: ['learned', 'sim']")
+        if self.perception == "learned" and (self.policy != "g" or self.arch != "aion"):
+            raise ValueError(f"perception='learned' with policy={self.policy!r}, arch={self.arch!r}: AION-g (--policy g, --arch aion) only")
         if self.done_gate and self.policy != "g":
             raise ValueError("done_gate masks the goal policy's Done; AION-e (--policy e) has no Done")
         if not self.out:
@@ -194,6 +202,8 @@ class TrainConfig:
             name += "-inview"
         if self.done_gate:
             name += "-gate"
+        if self.perception != "sim":
+            name += f"-{self.perception}"
         return name
 
     def start_range_m(self) -> tuple[float, float] | None:
@@ -253,7 +263,12 @@ def make_env(cfg: TrainConfig, worker: int):  # noqa: ANN201
         goal = ObjectNavEnv(EnvConfig(scene_ids=tuple(scenes), target_classes=seen, max_steps=cfg.max_episode_steps,
                                       motion=cfg.motion, start_geodesic_m=None if paper_starts else cfg.start_range_m(),
                                       start_in_view=cfg.start_in_view and not paper_starts))
-        features = AionFeatures(goal, objects=cfg.arch != "aion")
+        backend = None
+        if cfg.perception == "learned":
+            from .detector import LearnedPerception
+
+            backend = LearnedPerception(split=cfg.split)
+        features = AionFeatures(goal, objects=cfg.arch != "aion", backend=backend)
         return GoalReward(features, cfg.reward_config()), set(catalog.split_classes(cfg.split, "unseen"))  # type: ignore[arg-type]
     explore = ExplorationEnv(EnvConfig(scene_ids=tuple(houses.house_ids()), max_steps=150, turn_deg=15.0, geodesics=False, motion=cfg.motion))
     return ExploreReward(AionFeatures(explore, memory=cfg.memory), cfg.reward_config()), set()  # type: ignore[arg-type]
@@ -363,8 +378,17 @@ def save_checkpoint(path: Path, model: PolicyNet, optim: SharedAdam, steps: int,
         "train": dataclasses.asdict(cfg),
         **({"imitation": imitation} if imitation else {}),
         **({"recent_score": score} if score is not None else {}),
+        **({"detector": detector_id(cfg.split)} if cfg.perception == "learned" else {}),
     }
     atomic_write(path, lambda p: torch.save(payload, p))  # a crash never leaves half a checkpoint
+
+
+def detector_id(split: str) -> str:
+    """The detector a learned-perception run trains on, by path, hash and steps (agents.provenance)."""
+    from .detector import detector_path
+    from .provenance import checkpoint_id
+
+    return checkpoint_id(detector_path(split))
 
 
 def load_checkpoint(path: Path) -> dict:

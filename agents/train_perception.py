@@ -2,6 +2,7 @@
 
     python -m agents.train_perception --split 18/4          # both splits: make train-perception
     python -m agents.train_perception --split 14/8 --epochs 2 --frames 400   # a quick try
+    python -m agents.train_perception --split 18/4 --backbone /models/dinov2-small   # heads on a frozen DINOv2
 
 Frames (agents.perception_data) are rendered once into --data and reused by both splits: the training
 rooms 1-20 and 60 training houses to learn from, 10 houses outside the training ids to choose the
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from sim import catalog
 
@@ -159,7 +161,7 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(area(a)[:, None] + area(b)[None, :] - inter, 1e-9)
 
 
-def predict(net: OpenVocabNet, fs: FrameSet, vocab: list[str], encoder: TextEncoder, batch: int = 128) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def predict(net: nn.Module, fs: FrameSet, vocab: list[str], encoder: TextEncoder, batch: int = 128) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """decode() of every frame of ``fs`` against ``vocab``."""
     emb = torch.from_numpy(encoder.matrix(vocab))
     res = []
@@ -190,7 +192,7 @@ def detection_f1(preds: list, fs: FrameSet, classes: tuple[str, ...], vocab: lis
     return 2 * tp / max(2 * tp + fp + fn, 1)
 
 
-def choose_threshold(net: OpenVocabNet, val: FrameSet, split: str, encoder: TextEncoder) -> tuple[float, float]:
+def choose_threshold(net: nn.Module, val: FrameSet, split: str, encoder: TextEncoder) -> tuple[float, float]:
     """The threshold with the best detection F1 over the split's seen targets on the validation houses."""
     vocab = list(catalog.CLASS_NAMES)
     preds = predict(net, val, vocab, encoder)
@@ -200,17 +202,29 @@ def choose_threshold(net: OpenVocabNet, val: FrameSet, split: str, encoder: Text
     return float(THRESHOLDS[k]), float(f1[k])
 
 
-def train(split: str, epochs: int, frames: int, batch: int, lr: float, data: Path, run_dir: Path, out: Path, seed: int = 0) -> Path:
+def make_net(backbone: str = "") -> nn.Module:
+    """OpenVocabNet, or with ``backbone`` (a DINOv2 folder) the heads on that frozen backbone (agents.pretrained)."""
+    if not backbone:
+        return OpenVocabNet()
+    from .pretrained import Dinov2Net
+
+    return Dinov2Net(backbone)
+
+
+def train(split: str, epochs: int, frames: int, batch: int, lr: float, data: Path, run_dir: Path, out: Path, seed: int = 0,
+          backbone: str = "", sets: dict[str, FrameSet] | None = None) -> Path:
+    """``sets``: frame sets already made (train-rooms, train-houses, val-houses) instead of those under ``data``."""
     provenance = begin_run()  # the code that trains, fixed before any work
     torch.manual_seed(seed)
-    sets = frame_sets(data, frames, seed)
+    sets = sets or frame_sets(data, frames, seed)
+    run_dir.mkdir(parents=True, exist_ok=True)
     train_fs = concat([sets["train-rooms"], sets["train-houses"]])
     tg = Targets(train_fs, split)
     tensors = _tensors(train_fs, tg)
     encoder = TextEncoder()
     text = F.normalize(torch.from_numpy(encoder.matrix([*tg.vocab, STRUCTURE_NAME])), dim=-1)
-    net = OpenVocabNet()
-    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    net = make_net(backbone)
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)  # a backbone's weights are not among them
     steps_per_epoch = math.ceil(len(train_fs) / batch)
     total = epochs * steps_per_epoch
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=total, pct_start=0.05)
@@ -252,7 +266,8 @@ def train(split: str, epochs: int, frames: int, batch: int, lr: float, data: Pat
         atomic_write(ckpt, functools.partial(_save, state))
     threshold, f1 = choose_threshold(net, sets["val-houses"], split, encoder)
     print(f"train_perception {split}: threshold {threshold} (validation F1 {f1:.3f} on {len(sets['val-houses'])} frames of {', '.join(SCENE_SETS['val-houses'][:2])}, ...)")
-    meta = DetectorMeta(split, tg.vocab, threshold, steps=total, frames={k: len(v) for k, v in sets.items()}, provenance=provenance)
+    meta = DetectorMeta(split, tg.vocab, threshold, backbone="dinov2" if backbone else "", steps=total,
+                        frames={k: len(v) for k, v in sets.items()}, provenance=provenance)
     return save_detector(out, net, meta)
 
 
@@ -279,14 +294,23 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int_in(1, 256), default=0, help="torch threads (0: torch's default)")
     p.add_argument("--data", type=Path, default=DATA, help="where rendered frame sets are kept")
     p.add_argument("--run-dir", type=Path, default=None, help="checkpoint and progress.csv (default runs/train-perception-<split>)")
-    p.add_argument("--out", type=Path, default=None, help="the model to write (default checkpoints/perception/detector-<split>.pt)")
+    p.add_argument("--out", type=Path, default=None, help="the model to write (default checkpoints/perception/detector-<split>.pt; "
+                   "with --backbone, aion-heads-<split>.pt in its folder)")
+    p.add_argument("--backbone", default="", help="a DINOv2 folder written by save_pretrained: train the heads on that frozen backbone "
+                   "instead of OpenVocabNet (the dinov2 backend, agents.pretrained)")
     a = p.parse_args(argv)
+    if a.backbone and not (Path(a.backbone) / "config.json").is_file():
+        p.error(f"--backbone {a.backbone}: no config.json there; need a DINOv2 folder written by save_pretrained")
     if a.threads:
         torch.set_num_threads(a.threads)
     tag = a.split.replace("/", "-")
-    run_dir = a.run_dir or ROOT / "runs" / f"train-perception-{tag}"
-    run_dir.mkdir(parents=True, exist_ok=True)
-    out = train(a.split, a.epochs, a.frames, a.batch, a.lr, a.data, run_dir, a.out or detector_path(a.split), a.seed)
+    run_dir = a.run_dir or ROOT / "runs" / f"train-perception-{'dinov2-' if a.backbone else ''}{tag}"
+    default_out = detector_path(a.split)
+    if a.backbone:
+        from .pretrained import dinov2_head_path
+
+        default_out = dinov2_head_path(a.backbone, a.split)
+    out = train(a.split, a.epochs, a.frames, a.batch, a.lr, a.data, run_dir, a.out or default_out, a.seed, a.backbone)
     print(f"train_perception: wrote {out}")
 
 

@@ -3,6 +3,7 @@
     python -m agents.validate                                  # the shipped goal policies and explorer, with and without their rules
     python -m agents.validate --goal runs/train-g/best.pt,runs/train-g/checkpoint.pt --explore none
     python -m agents.validate --range-stop-m 0,0.8,1.0,1.2 --explore none
+    python -m agents.validate --goal checkpoints/aion-g.pt,runs/train-g-gate-learned/best.pt --explore none --perception learned
 
 Every choice that shapes a reported figure (which checkpoint ships, best or last, a threshold,
 an inference-time rule) is made here, never on the test episodes of Tables 2-5:
@@ -65,17 +66,29 @@ def rule_name(range_stop_m: float = 0.0, guard_m: float = 0.0) -> str:
     return f"forward guard {guard_m:.3f} m" if guard_m else "none (the paper's)"
 
 
-def goal_row(path: Path, range_stop_m: float, per_type: int) -> dict:
-    """One goal checkpoint with one rule over its split's validation episodes."""
+def goal_row(path: Path, range_stop_m: float, per_type: int, perception: str = "sim") -> dict:
+    """One goal checkpoint with one rule over its split's validation episodes, on ``perception`` (sim: the
+    simulator's masks; learned: its split's detector on pixels alone)."""
+    from .detector import detector_path
     from .evaluate import label_of, policy_checkpoints, run_policy
+    from .provenance import checkpoint_id
 
     policy = AionPolicy(path, range_stop_m=range_stop_m)
     episodes = goal_episodes(policy.train_split, per_type)
-    results, _ = run_policy(policy, episodes, f"{path.name} ({rule_name(range_stop_m)})")
+    results, _ = run_policy(policy, episodes, f"{path.name} ({rule_name(range_stop_m)}, {perception})", perception=perception)
     s = summarize([r for _, r in results])
     row = {"model": label_of(policy), "checkpoint": display_path(path), "split": policy.train_split, "rule": rule_name(range_stop_m),
-           "range_stop_m": range_stop_m, "sr": s["sr"], "spl": s["spl"], "cr": s["cr"], "n": len(results)}
-    return stamp(row, policy_checkpoints(policy), episodes)
+           "range_stop_m": range_stop_m, "perception": perception, "trained_perception": policy.train_perception,
+           "sr": s["sr"], "spl": s["spl"], "cr": s["cr"], "n": len(results)}
+    ckpts = policy_checkpoints(policy)
+    if perception == "learned":
+        ckpts += "; " + checkpoint_id(detector_path(policy.train_split))
+    return stamp(row, ckpts, episodes)
+
+
+def perception_of(row: dict) -> str:
+    """What a row was flown on (rows written before the column existed: the simulator's masks)."""
+    return str(row.get("perception") or "sim")
 
 
 def explore_row(path: Path, guard_m: float, runs_per_house: int) -> dict:
@@ -96,18 +109,22 @@ def explore_row(path: Path, guard_m: float, runs_per_house: int) -> dict:
 
 def merge(old: list[dict], new: list[dict]) -> list[dict]:
     """Old rows with each (checkpoint, rule) flown now replaced in place; new ones appended."""
-    fresh = {(r["checkpoint"], r["rule"]): r for r in new}
-    out = [fresh.pop((r["checkpoint"], r["rule"]), r) for r in old]
+    def key(r: dict) -> tuple[str, str, str]:
+        return r["checkpoint"], r["rule"], perception_of(r)
+
+    fresh = {key(r): r for r in new}
+    out = [fresh.pop(key(r), r) for r in old]
     return out + list(fresh.values())
 
 
 def pick(rows: list[dict], kind: str) -> dict[str, dict]:
-    """Per checkpoint, the row the criterion prefers. Goal: the highest SPL among rules whose SR is within
-    SR_TOLERANCE of the best SR (SR first, as the paper ranks; then the path). Explore: the highest FCR among
-    rules with CR <= EXPLORE_CR_MAX (all rules when none is)."""
+    """Per checkpoint, the row the criterion prefers among those flown on the perception it was trained on.
+    Goal: the highest SPL among rules whose SR is within SR_TOLERANCE of the best SR (SR first, as the paper
+    ranks; then the path). Explore: the highest FCR among rules with CR <= EXPLORE_CR_MAX (all rules when none is)."""
     best: dict[str, dict] = {}
-    for ckpt in dict.fromkeys(r["checkpoint"] for r in rows):
-        mine = [r for r in rows if r["checkpoint"] == ckpt]
+    own = [r for r in rows if perception_of(r) == str(r.get("trained_perception") or "sim")]
+    for ckpt in dict.fromkeys(r["checkpoint"] for r in own):
+        mine = [r for r in own if r["checkpoint"] == ckpt]
         if kind == "goal":
             top = max(r["sr"] for r in mine)
             best[ckpt] = max((r for r in mine if r["sr"] >= top - SR_TOLERANCE), key=lambda r: (r["spl"], r["sr"]))
@@ -136,10 +153,13 @@ def record_selection(rows: list[dict], kind: str, path: Path = SELECTION) -> dic
 def write_goal(rows: list[dict], out: Path) -> None:
     lines = ["# Validation: goal reaching in the training rooms, seen classes (data/episodes/objectnav_val.json)", "",
              "Never a test episode: these pick checkpoints and rules; Tables 2-3 report the test rooms.", "",
-             "| Model | Checkpoint | Split | Rule | SR | SPL | CR | n |", "|---|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['model']} | {r['checkpoint']} | {r['split']} | {r['rule']} | {r['sr']:.1f} | {r['spl']:.1f} | {r['cr']:.1f} | {r['n']} |"
+             "| Model | Checkpoint | Split | Perception | Rule | SR | SPL | CR | n |", "|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['model']} | {r['checkpoint']} | {r['split']} | {perception_of(r)} | {r['rule']} | {r['sr']:.1f} | {r['spl']:.1f} | {r['cr']:.1f} | {r['n']} |"
               for r in rows]
-    lines += ["", f"Preferred (highest SPL among rules within {SR_TOLERANCE:.0f} points of the best SR): " + "; ".join(f"{c}: {r['rule']}" for c, r in pick(rows, "goal").items()), "",
+    lines += ["", f"Preferred (highest SPL among rules within {SR_TOLERANCE:.0f} points of the best SR, on the perception each checkpoint "
+              "was trained on): " + "; ".join(f"{c}: {r['rule']}" for c, r in pick(rows, "goal").items()), "",
+              "Perception: sim, the simulator's masks through the detector-error model; learned, the split's detector of "
+              "checkpoints/perception/ on pixels alone (agents.detector).", "",
               CR_DEFINITION, "", SPL_DEFINITION, "", markdown(rows, group_key="rule")]
     write_text(out / "goal.md", "\n".join(lines))
     write_csv(out / "goal.csv", rows)
@@ -181,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--guard-m", type=floats_in(0.0, 5.0, "m"), default=f"0,{GUARD_AHEAD_M}", help="forward-guard reaches flown for each explorer, m (0: off; default %(default)s)")
     ap.add_argument("--per-type", type=int_in(0, 25), default=0, help="goal episodes per room type, 1-25 (default 0: all 25)")
     ap.add_argument("--runs-per-house", type=int_in(0, 3), default=0, help="exploration runs per house, 1-3 (default 0: all 3)")
+    ap.add_argument("--perception", choices=("sim", "learned"), default="sim", help="what the goal checkpoints' features come from: sim "
+                    "(the simulator's masks) or learned (their split's detector on pixels alone; default %(default)s)")
     ap.add_argument("--jobs", type=int_in(1, 64), default=min(2, os.cpu_count() or 1), help="goal rows flown in parallel processes (default %(default)s)")
     ap.add_argument("--out", type=Path, default=OUT, help="output folder (default results/validation)")
     ap.add_argument("--select", action="store_true", help="write each checkpoint's preferred rule into checkpoints/selection.json "
@@ -193,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     begin_run()
     if goal or (args.select and (args.out / "goal.csv").is_file()):  # --goal none --select: choose again from the rows kept
         todo = [(p, s) for p in goal for s in (stops if AionPolicy(p).name == "aion-g" else [0.0])]
-        rows = run_goal(todo, args.per_type, args.jobs)
+        rows = run_goal(todo, args.per_type, args.jobs, args.perception)
         if not args.per_type:
             rows = merge(read_rows(args.out / "goal.csv"), rows)
         write_goal(rows, args.out if not args.per_type else args.out / "quick")
@@ -209,8 +231,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def run_goal(todo: list[tuple[Path, float]], per_type: int, jobs: int) -> list[dict]:
-    return map_spawned(goal_row, [(p, s, per_type) for p, s in todo], jobs)
+def run_goal(todo: list[tuple[Path, float]], per_type: int, jobs: int, perception: str = "sim") -> list[dict]:
+    return map_spawned(goal_row, [(p, s, per_type, perception) for p, s in todo], jobs)
 
 
 if __name__ == "__main__":

@@ -55,9 +55,9 @@ class PerceptionConfig(ServiceConfig):
     """Perception backend (see agents.perception.BACKENDS): ``sim`` reads the frames' instance masks, ``learned`` pixels alone."""
     weights: str = ""
     """Pixel backends: the learned detector's weights (default checkpoints/perception/detector-<split>.pt), or the
-    folder of a pretrained owlvit / clip model (agents.pretrained)."""
+    folder of a pretrained owlvit / clip / dinov2 model, or a YOLO ONNX export (agents.pretrained)."""
     split: str = "18/4"
-    """Learned backend: the class split whose detector to load when --weights is not given."""
+    """learned: the class split whose detector to load when --weights is not given; dinov2: whose heads to load from the folder."""
     miss_rate: float = DetectorNoise.miss_rate
     """Detector miss rate per frame (sim backend)."""
     box_jitter: float = DetectorNoise.box_jitter

@@ -264,6 +264,26 @@ def test_ablation_flags_are_validated_and_named():
     with pytest.raises(ValueError, match="no_reward.*valid"):
         TrainConfig(policy="e", no_reward="collision")  # exploration has no collision term
     assert TrainConfig(split="14/8").run_name() == "train-g-14-8"
+    assert TrainConfig(done_gate=True, perception="learned").run_name() == "train-g-gate-learned"
+    for bad in ({"perception": "lidar"}, {"policy": "e", "perception": "learned"}, {"arch": "mjo", "perception": "learned"}):
+        with pytest.raises(ValueError, match="perception"):
+            TrainConfig(**bad)
+
+
+
+def test_a_learned_perception_run_trains_on_the_detector_and_names_it():
+    from agents.detector import LearnedPerception
+    from agents.train import TrainConfig, detector_id, make_env
+
+    cfg = TrainConfig(done_gate=True, perception="learned", split="14/8")
+    env, unseen = make_env(cfg, 0)
+    assert isinstance(env.env.extractor.backend, LearnedPerception) and env.env.extractor.backend.meta.split == "14/8"
+    obs, _ = env.reset(seed=0)
+    from sim import catalog
+
+    assert obs["f_semantic"].shape == (9,) and unseen == set(catalog.split_classes("14/8", "unseen"))
+    assert detector_id("14/8").startswith("checkpoints/perception/detector-14-8.pt sha256=")
+    env.close()
 
 
 def test_mixed_goal_scenes_give_even_workers_rooms_and_odd_workers_the_house_task():
@@ -771,6 +791,9 @@ def test_range_stop_says_done_once_the_centred_detection_is_near(tmp_path):
 
     s = table2_summary([row("AION-g + Done gate (10 steps)", 90.0), row("AION-g + Done gate + range stop (10 steps)", 93.0)])
     assert (s["g_sr_seen"], s["gs_sr_seen"], s["gs_spl_seen"], s["gs_cr"]) == (90.0, 93.0, 60.0, 3.0)
+    s = table2_summary([row("AION-g + Done gate + learned perception (10 steps)", 50.0),
+                        row("AION-g fine-tuned on learned perception + Done gate + learned perception (20 steps)", 70.0)])
+    assert (s["learned_g_sr_seen"], s["learned_tuned_g_sr_seen"], s["learned_tuned_g_sr_unseen"]) == (50.0, 70.0, 70.0) and "g_sr_seen" not in s
 
 
 def test_a_gate_trained_checkpoint_takes_the_place_of_its_ungated_row():

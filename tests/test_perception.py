@@ -280,3 +280,96 @@ def test_pretrained_backends_load_a_saved_folder_and_answer_from_pixels(kind: st
         make_backend(kind, weights=tmp_path)
     with pytest.raises(ValueError, match="needs --weights"):
         make_backend(kind)
+
+
+def test_dinov2_heads_train_on_a_frozen_backbone_and_answer_from_pixels(tmp_path: Path, frames: FrameSet):
+    """The DINOv2 seam: heads trained on rendered frames over a saved (tiny) DINOv2, which neither trains nor
+    goes into the heads' file; the dinov2 backend then gives every feature from pixels alone."""
+    from transformers import Dinov2Config, Dinov2Model
+
+    from agents.detector import load_detector
+    from agents.features import DepthGeometry
+    from agents.perception import FeatureExtractor, make_backend
+    from agents.pretrained import dinov2_head_path
+    from agents.train_perception import train
+
+    folder = tmp_path / "dinov2"
+    torch.manual_seed(0)
+    Dinov2Model(Dinov2Config(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64, patch_size=14,
+                             image_size=224)).save_pretrained(folder)
+    with pytest.raises(FileNotFoundError, match="agents.train_perception --split 18/4 --backbone"):
+        make_backend("dinov2", weights=folder, split="18/4")
+    before = {k: v.clone() for k, v in Dinov2Model.from_pretrained(folder).state_dict().items()}
+    head = train("18/4", 1, 12, 6, 1e-3, tmp_path, tmp_path / "run", dinov2_head_path(folder, "18/4"),
+                 sets={"train-rooms": frames, "train-houses": frames, "val-houses": frames}, backbone=str(folder))
+    saved = torch.load(head, map_location="cpu", weights_only=True)["weights"]
+    assert "proj.0.weight" in saved and "heat.2.bias" in saved and not any("embeddings" in k or "encoder" in k for k in saved)
+    after = Dinov2Model.from_pretrained(folder).state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    backend = make_backend("dinov2", weights=folder, split="18/4")
+    trained = backend.net._backbone[0].state_dict()
+    assert all(torch.equal(before[k], trained[k]) for k in before)  # training left the backbone as loaded
+    backend.threshold = 0.0
+    ex = FeatureExtractor(DepthGeometry(128, 128, 64.0, 64.0, 64.0, 64.0, math.radians(30)), backend, objects=True)
+    ex.reset("Toaster", seed=0)
+    out = ex(frames.rgb[0], frames.depth_m[0].astype(np.float32), None, 1.2)
+    assert out["f_semantic"].shape == (9,) and np.all(np.abs(out["f_semantic"]) <= 1.0 + 1e-5) and np.ptp(out["f_semantic"]) > 0
+    assert out["f_objects"].shape == (len(catalog.CLASS_NAMES), 4)
+    with pytest.raises(ValueError, match="--backend dinov2"):
+        load_detector(head)
+
+
+def _tiny_yolo_onnx(path: Path, names: dict[int, str] | None, side: int = 64) -> Path:
+    """A YOLO-shaped ONNX file as Ultralytics exports one: input 'images' 1x3xSxS, output 'output0'
+    1 x (4 + classes) x candidates (cx, cy, w, h in input pixels, then class scores), 'names' in the
+    metadata. Its output is fixed: a laptop at (32, 16) 16x8 px scored 0.9 and a tv at (16, 48) 8x8 px, 0.6."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    pred = np.zeros((1, 7, 5), np.float32)
+    pred[0, :4, 0], pred[0, 5, 0] = (32, 16, 16, 8), 0.9
+    pred[0, :4, 1], pred[0, 6, 1] = (16, 48, 8, 8), 0.6
+    nodes = [helper.make_node("ReduceMean", ["images"], ["m"], keepdims=0), helper.make_node("Mul", ["m", "zero"], ["z"]),
+             helper.make_node("Add", ["pred", "z"], ["output0"])]  # the output depends on the input, as a real model's does
+    graph = helper.make_graph(nodes, "tiny_yolo", [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, side, side])],
+                              [helper.make_tensor_value_info("output0", TensorProto.FLOAT, [1, 7, 5])],
+                              [numpy_helper.from_array(pred, "pred"), numpy_helper.from_array(np.zeros((), np.float32), "zero")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    if names is not None:
+        helper.set_model_props(model, {"names": repr(names), "imgsz": f"[{side}, {side}]"})
+    onnx.save(model, path)
+    return path
+
+
+def test_yolo_backend_reads_an_ultralytics_onnx_export_and_answers_by_class_name(tmp_path: Path):
+    """The YOLO seam: boxes come back in frame pixels through the letterbox, a queried name is answered by
+    the nearest YOLO class name (Television -> tv) or not at all (no class near ToiletPaper), and
+    f_semantic peaks in the patch the target's box covers."""
+    from agents.features import DepthGeometry
+    from agents.perception import FeatureExtractor, make_backend
+    from agents.text import TextEncoder
+
+    path = _tiny_yolo_onnx(tmp_path / "yolo.onnx", {0: "toaster", 1: "laptop", 2: "tv"})
+    yolo = make_backend("yolo", weights=path)
+    square = np.zeros((128, 128, 3), np.uint8)
+    assert np.allclose(yolo.detect_target(square, None, "Laptop"), [48, 24, 80, 40])
+    assert np.allclose(yolo.detect_target(square, None, "Television"), [24, 88, 40, 104])
+    assert yolo.detect_target(square, None, "Toaster") is None and yolo.detect_target(square, None, "ToiletPaper") is None
+    wide = np.zeros((96, 128, 3), np.uint8)  # letterboxed: 8 px of grey above and below the 64 x 48 image
+    assert np.allclose(yolo.detect_target(wide, None, "Laptop"), [48, 8, 80, 24])
+    sim = yolo.patch_similarity(square, None, TextEncoder()("Laptop"))
+    assert sim.shape == (9,) and int(sim.argmax()) == 1 and np.all(np.abs(sim) <= 1 + 1e-5)
+    objects = yolo.detect_objects(square, None)
+    found = {catalog.CLASS_NAMES[i] for i in np.flatnonzero(objects[:, 0])}
+    assert found == {"Laptop", "Television"}
+    ex = FeatureExtractor(DepthGeometry(128, 128, 64.0, 64.0, 64.0, 64.0, math.radians(30)), yolo, objects=True)
+    ex.reset("Laptop", seed=0)
+    out = ex(square, np.full((128, 128), 2.0, np.float32), None, 1.2)
+    assert out["f_bbox"][0] > 0 and int(out["f_semantic"].argmax()) == 1
+    with pytest.raises(ValueError, match="names"):
+        make_backend("yolo", weights=_tiny_yolo_onnx(tmp_path / "bare.onnx", None))
+    with pytest.raises(FileNotFoundError, match="onnx"):
+        make_backend("yolo", weights=tmp_path / "yolov8n.pt")
+    with pytest.raises(ValueError, match="needs --weights"):
+        make_backend("yolo")

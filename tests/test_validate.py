@@ -50,6 +50,19 @@ def test_pick_prefers_spl_for_goals_and_fcr_within_the_cr_bound_for_explorers():
     assert [(r["checkpoint"], r["spl"]) for r in merged] == [("a", 2.0), ("b", 0.0), ("c", 0.0)]
 
 
+def test_a_checkpoint_is_chosen_on_the_perception_it_was_trained_on():
+    """Rows flown on learned perception sit beside the sim rows of the same checkpoint and rule, and only a
+    checkpoint trained on learned perception has its rule picked from them."""
+    sim_row, learned_row = row("a", "none", spl=10.0), row("a", "none", spl=90.0, perception="learned")
+    assert len(V.merge([sim_row], [learned_row])) == 2
+    assert V.merge([sim_row, learned_row], [row("a", "none", spl=20.0)])[0]["spl"] == 20.0  # an old row without the column is sim
+    rows = [sim_row, learned_row, row("a", "stop", spl=30.0, perception="learned"),
+            row("ft", "none", spl=5.0, perception="learned", trained_perception="learned"),
+            row("ft", "stop", spl=50.0, perception="learned", trained_perception="learned")]
+    chosen = V.pick(rows, "goal")
+    assert chosen["a"]["spl"] == 10.0 and chosen["ft"]["rule"] == "stop"
+
+
 def test_validate_entry_point_scores_a_checkpoint_with_provenance(tmp_path):
     from agents.provenance import sha256_file
     from tests.helpers import untrained_checkpoint
