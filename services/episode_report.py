@@ -65,9 +65,24 @@ def collect(path: Path) -> tuple[list[Episode], list[Telemetry], dict[int, int]]
     return [e for e in episodes.values() if e.result is not None], telemetry, setpoint_ns
 
 
-def frame_of(path: Path, episode_id: int, seq: int) -> RgbdFrame | None:
-    return next((r.msg for r in messages(path, {"/sim/frame"}) if isinstance(r.msg, RgbdFrame)
-                 and r.msg.episode_id == episode_id and r.msg.header.seq == seq), None)
+def shown_frame(ep: Episode) -> int:
+    """The frame a report shows: the first detection's, else the episode's last."""
+    return ep.first_detection.frame_seq if ep.first_detection is not None else ep.last_frame_seq
+
+
+def frames_of(path: Path, wanted: set[tuple[int, int]]) -> dict[tuple[int, int], RgbdFrame]:
+    """The frames named by (episode id, seq), in one pass over the camera channel that ends once all are found
+    (a report per episode, not a pass per episode: a lockstep recording holds hundreds of MB of frames)."""
+    found: dict[tuple[int, int], RgbdFrame] = {}
+    if not wanted:
+        return found
+    for r in messages(path, {"/sim/frame"}):
+        m = r.msg
+        if isinstance(m, RgbdFrame) and (key := (m.episode_id, m.header.seq)) in wanted:
+            found[key] = m
+            if len(found) == len(wanted):
+                break
+    return found
 
 
 def _box(ax, f: Features, w: int, h: int) -> None:  # noqa: ANN001
@@ -75,7 +90,8 @@ def _box(ax, f: Features, w: int, h: int) -> None:  # noqa: ANN001
     ax.add_patch(plt.Rectangle(((cx - bw / 2) * w - 0.5, (cy - bh / 2) * h - 0.5), bw * w, bh * h, fill=False, color="lime", lw=1.5))
 
 
-def report(path: Path, ep: Episode, telemetry: list[Telemetry], setpoint_ns: dict[int, int], out: Path, clock: str = "wall") -> Path:
+def report(path: Path, ep: Episode, frame: RgbdFrame | None, telemetry: list[Telemetry], setpoint_ns: dict[int, int], out: Path,
+           clock: str = "wall") -> Path:
     assert ep.result is not None
     res = ep.result
     end_ns = res.header.stamp_ns
@@ -83,7 +99,6 @@ def report(path: Path, ep: Episode, telemetry: list[Telemetry], setpoint_ns: dic
     xy = np.array([(t.north_m, -t.east_m) for t in track]) if track else np.zeros((0, 2))  # NED -> world x north, y west
     fig, axes = plt.subplots(1, 4, figsize=(17, 4.2), gridspec_kw={"width_ratios": [1, 1, 1.3, 1.3]})
     det = ep.first_detection
-    frame = frame_of(path, ep.episode_id, det.frame_seq if det is not None else ep.last_frame_seq)
     if frame is not None:
         h, w = frame.rgb.shape[:2]
         axes[0].imshow(frame.rgb)
@@ -149,7 +164,9 @@ def write_reports(path: Path, out: Path | None = None, only: set[int] | None = N
     out = out or path.with_name(f"{path.stem}-episodes")
     clock = metadata(path).get("clock", "wall")
     episodes, telemetry, setpoint_ns = collect(path)
-    return [report(path, ep, telemetry, setpoint_ns, out, clock) for ep in episodes if only is None or ep.episode_id in only]
+    episodes = [ep for ep in episodes if only is None or ep.episode_id in only]
+    frames = frames_of(path, {(ep.episode_id, shown_frame(ep)) for ep in episodes})
+    return [report(path, ep, frames.get((ep.episode_id, shown_frame(ep))), telemetry, setpoint_ns, out, clock) for ep in episodes]
 
 
 def main(argv: list[str] | None = None) -> int:

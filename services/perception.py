@@ -85,7 +85,8 @@ class PerceptionConfig(ServiceConfig):
         if self.weights and not os.path.exists(self.weights):
             raise ValueError(f"weights={self.weights!r}: no such file or folder")
         if self.backend in PIXEL_BACKENDS and self.backend != "learned" and not self.weights:
-            raise ValueError(f"backend={self.backend!r} needs --weights, a local folder written by save_pretrained (docs/perception.md)")
+            what = "an ONNX file exported by Ultralytics" if self.backend == "yolo" else "a local folder written by save_pretrained"
+            raise ValueError(f"backend={self.backend!r} needs --weights, {what} (docs/perception.md)")
         if self.map_every_s < 0 or self.odometry_wait_s < 0:
             raise ValueError(f"map_every_s={self.map_every_s} and odometry_wait_s={self.odometry_wait_s} must be >= 0")
 

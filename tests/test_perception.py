@@ -90,13 +90,15 @@ def test_missing_weights_and_unknown_backend_are_clear_errors(tmp_path: Path):
         load_detector(tmp_path / "no-such.pt")
     with pytest.raises(ValueError, match=r"weights='.*nope.pt': no such file"):
         PerceptionConfig(backend="learned", weights=str(tmp_path / "nope.pt"))
-    with pytest.raises(ValueError, match="unknown; valid: \\['clip', 'learned', 'owlvit', 'sim'\\]"):
-        make_backend("yolo")
-    with pytest.raises(ValueError, match="backend 'yolo' unknown"):
+    with pytest.raises(ValueError, match="unknown; valid: \\['clip', 'dinov2', 'learned', 'owlvit', 'sim', 'yolo'\\]"):
+        make_backend("yolo-world")
+    with pytest.raises(ValueError, match="backend 'yolo-world' unknown"):
+        PerceptionConfig(backend="yolo-world")
+    with pytest.raises(ValueError, match="backend='yolo' needs --weights"):
         PerceptionConfig(backend="yolo")
     with pytest.raises(ValueError, match="backend='clip' needs --weights"):
         PerceptionConfig(backend="clip")
-    with pytest.raises(ValueError, match="is for --backend learned/owlvit/clip, not 'sim'"):
+    with pytest.raises(ValueError, match="is for --backend learned/owlvit/clip/dinov2/yolo, not 'sim'"):
         PerceptionConfig(backend="sim", weights=str(tmp_path))
 
 

@@ -207,3 +207,34 @@ def test_live_view_serves_camera_and_pose_to_a_foxglove_client(tmp_path):
         finally:
             proc.terminate()
             proc.wait(20)
+
+
+def test_episode_reports_fetch_their_frames_in_one_pass_that_stops_when_all_are_found(tmp_path, monkeypatch):
+    from aion_msgs import CameraIntrinsics, Header, RgbdFrame
+    from services import episode_report
+
+    def frame(ep: int, seq: int) -> RgbdFrame:
+        return RgbdFrame(header=Header(seq=seq, stamp_ns=1_000 + seq, source="cam"), episode_id=ep, rgb=np.full((8, 8, 3), seq, np.uint8),
+                         depth_m=np.ones((8, 8), np.float32), intrinsics=CameraIntrinsics(4.0, 4.0, 4.0, 4.0, 8, 8),
+                         camera_pitch_rad=0.5, altitude_m=1.0, target_class="Mug")
+
+    path = tmp_path / "r.mcap"
+    with open(path, "wb") as f:
+        sink = McapSink(f, {"run_command": "test"})
+        for seq in range(1, 31):
+            sink.add("/sim/frame", frame(1 if seq <= 15 else 2, seq), 1_000 + seq)
+        sink.finish()
+    read: list[int] = []
+    real = episode_report.messages
+
+    def counting(p, topics=None):  # noqa: ANN001, ANN202
+        for r in real(p, topics):
+            read.append(r.msg.header.seq)
+            yield r
+
+    monkeypatch.setattr(episode_report, "messages", counting)
+    got = episode_report.frames_of(path, {(1, 4), (2, 20), (2, 99)})
+    assert sorted(got) == [(1, 4), (2, 20)] and int(got[(2, 20)].rgb[0, 0, 0]) == 20 and len(read) == 30  # (2, 99) absent: to the end
+    read.clear()
+    assert sorted(episode_report.frames_of(path, {(1, 4), (2, 20)})) == [(1, 4), (2, 20)] and read[-1] == 20  # stops at the last one wanted
+    assert episode_report.frames_of(path, set()) == {}
