@@ -218,7 +218,7 @@ def test_dynamic_env_runs_same_interface():
 
 
 def test_stable_baselines3_ppo_trains_on_the_wrapped_env_unchanged():
-    """The snippet in the README: SB3's PPO on AionFeatures + r_g, no adapter (a few hundred steps)."""
+    """The snippet in docs/stack.md: SB3's PPO on AionFeatures + r_g, no adapter (a few hundred steps)."""
     sb3 = pytest.importorskip("stable_baselines3")
     from agents.rewards import GoalReward
 
