@@ -85,8 +85,8 @@ class FlightConfig(ServiceConfig):
     """Geofence north_min,north_max,east_min,east_max,alt_min,alt_max (m, LOCAL_NED, altitude above the floor);
     '' takes the scene's bounds the simulator publishes."""
     tap_mavlink: bool = False
-    """Publish every MAVLink frame of the link, both ways, as MavlinkPacket (what a recording decodes); pymavlink
-    backend only (MAVSDK's traffic stays inside mavsdk_server)."""
+    """Publish every MAVLink frame of the link, both ways, as MavlinkPacket (what a recording decodes); on the mavsdk
+    backend through a relay in front of mavsdk_server (services.mavlink_tap), whose traffic stays inside it otherwise."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -417,16 +417,13 @@ def main(cfg: FlightConfig) -> None:
     if cfg.backend == "mavsdk":
         from .mavsdk_link import MavsdkLink
 
-        link = MavsdkLink(cfg.mavlink_url)
+        link = MavsdkLink(cfg.mavlink_url, tap=cfg.tap_mavlink)
     else:
         link = PymavlinkLink(cfg.mavlink_url)
     with Node("flight_control", cfg) as node:
         fc = FlightControl(cfg, node, link)
-        if cfg.tap_mavlink:
-            if isinstance(link, PymavlinkLink):
-                link.tap()
-            else:
-                log.warning("--tap-mavlink: the mavsdk backend's MAVLink stays inside mavsdk_server; nothing is tapped")
+        if cfg.tap_mavlink and isinstance(link, PymavlinkLink):
+            link.tap()
         log.info("flight control up: %s on %s, hold %.2f s, %g Hz, shield %s", cfg.backend, cfg.mavlink_url, cfg.action_hold_s, cfg.setpoint_hz,
                  f"on (margin {cfg.shield_margin_m:.2f} m, data <= {cfg.shield_max_age_s:.2f} s old, scans kept {cfg.shield_memory_s:g} s)" if fc.shield else "off")
         try:

@@ -22,12 +22,18 @@ from mavsdk.asyncio.plugins.telemetry.telemetry import FlightMode, TelemetryAsyn
 
 from aion_msgs import ObstacleDistance
 
+from .mavlink_tap import MavlinkTap
+
 log = logging.getLogger("aion.flight.mavsdk")
 
 
 class MavsdkLink:
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, tap: bool = False) -> None:
         self.url = url  # udpin://host:port, MAVSDK's own syntax
+        self._tap = MavlinkTap(url) if tap else None
+        """With tap, the vehicle's port is the relay's (services.mavlink_tap) and mavsdk_server listens behind it."""
+        self.tapped = self._tap.tapped if self._tap is not None else None
+        """As PymavlinkLink.tapped: (direction, name, frame bytes) of each frame since the last drain, with tap only."""
         self.armed = False
         self.offboard = False
         self.connected = False
@@ -61,7 +67,7 @@ class MavsdkLink:
 
     async def _connect(self) -> None:
         self.mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
-        await self.mavsdk.add_any_connection(self.url)
+        await self.mavsdk.add_any_connection(self._tap.inner_url if self._tap is not None else self.url)
         system = None
         while system is None:
             system = await self.mavsdk.first_autopilot(timeout_s=3.0)
@@ -139,3 +145,5 @@ class MavsdkLink:
             pass
         self.loop.call_soon_threadsafe(self.loop.stop)
         self.thread.join(timeout=5)
+        if self._tap is not None:
+            self._tap.close()

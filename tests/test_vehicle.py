@@ -225,6 +225,40 @@ def test_flight_control_links_read_the_vehicles_local_position(rig, backend):
         link.close()
 
 
+def test_the_mavsdk_backend_is_tapped_both_ways_through_a_relay(rig):
+    """--tap-mavlink on the mavsdk backend: the vehicle's frames reach mavsdk_server through the relay (the pose
+    arrives) and both directions are kept as decodable frames, as the pymavlink backend's tap keeps them."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from services.mavsdk_link import MavsdkLink
+
+    world, motion, vehicle, gcs = rig
+    gcs.close()
+    port = vehicle.conn.destination_addr[1]
+    link = MavsdkLink(f"udpin://127.0.0.1:{port}", tap=True)
+    assert link._tap is not None and link._tap.inner_url != link.url
+    seen: list[tuple[str, str, bytes]] = []
+    t, t_end = 0.0, time.monotonic() + 20.0
+    try:
+        while (link.pose_count < 3 or not {d for d, _, _ in seen} >= {"rx", "tx"}) and time.monotonic() < t_end:
+            vehicle.tick(t)
+            t += 0.02
+            time.sleep(0.01)
+            link.poll()
+            while link.tapped:
+                seen.append(link.tapped.popleft())
+        assert link.pose_count >= 3 and link.pose_ned == pytest.approx(vehicle.ned_state()[:3] + vehicle.ned_state()[6:], abs=1e-4)
+    finally:
+        link.close()
+    rx = {name for d, name, _ in seen if d == "rx"}
+    tx = {name for d, name, _ in seen if d == "tx"}
+    assert {"HEARTBEAT", "LOCAL_POSITION_NED", "AUTOPILOT_VERSION"} <= rx and "COMMAND_LONG" in tx  # MAVSDK asks, the vehicle answers
+    parser = mavlink2.MAVLink(None)
+    for _, name, data in seen[:50]:
+        assert parser.decode(bytearray(data)).get_type() == name
+    assert link._tap.forwarded["rx"] > 0 and link._tap.forwarded["tx"] > 0
+
+
 def test_flight_control_logs_and_counts_every_failsafe_and_recovery(caplog):
     """A vehicle that drops out of OFFBOARD and comes back is never silent: both are logged and counted in Health."""
     from collections import Counter
