@@ -49,7 +49,7 @@ import re
 import subprocess
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -71,9 +71,6 @@ from .parallel import map_spawned
 from .provenance import begin_run, checkpoint_id, checkpoints_id, episodes_sha256, markdown, stamp
 from .scripted import ScriptedPolicy
 from .wrappers import AionFeatures
-
-if TYPE_CHECKING:
-    from collections.abc import Callable
 
 EPISODES = paths.EPISODES / "objectnav_test.json"
 SUMMARY_KEYS = ("g_sr_seen", "g_sr_unseen", "g_spl_seen", "g_spl_unseen", "g_cr", "e_fcr_min", "e_cr_max", "g_fcr_max", "dual_sr",
@@ -560,33 +557,45 @@ GUARDED_VARIANTS = ("aion-e-egocentric-map",)
 """Table 4 variants also flown with the forward guard, rows '<stem>+guard' (AION-e's own is 'aion-e+guard')."""
 
 
-def table4_runs(args: argparse.Namespace) -> list[tuple[str, Callable[[], tuple[list[dict], list[Track]]]]]:
-    """Table 4's rows in order, each as (checkpoint stem or reference name, a function that flies its runs)."""
+REFERENCE_EXPLORERS = {"scripted-explorer": "scripted explorer (reference, no learning)",
+                       "oracle-explorer": "oracle explorer (privileged: true map and pose; upper reference)"}
+"""Table 4's reference rows: name -> label."""
+
+
+def explore_job(name: str, path: Path | None, turn_deg: float, guard_m: float, no_done: bool, runs: int, motion: str,
+                steps: int) -> tuple[list[dict], list[Track]]:
+    """One Table 4 row's runs, from picklable arguments only (a spawned process or a Ray task flies it): a checkpoint,
+    or a reference explorer by name (path None)."""
+    if path is None:
+        ref = ScriptedPolicy(allow_done=False) if name == "scripted-explorer" else OracleExplorer()
+        return run_explore(ref, REFERENCE_EXPLORERS[name], runs, 15.0, motion=motion, steps=steps)
+    kw: dict[str, Any] = {"guard_m": guard_m} if guard_m else {}
+    if no_done:
+        kw["no_done"] = True
+    pol = load_policy(path, **kw)
+    label = label_of(pol)
+    if path.parent.name == "ablations":
+        label = f"AION-e, {path.stem.removeprefix('aion-e-').replace('-', ' ')}{GUARD if pol.guard_m else ''} ({steps_text(pol)})"
+    return run_explore(pol, label, runs, turn_deg, objects=pol.cfg.arch != "aion", motion=motion, steps=steps)
+
+
+def table4_runs(args: argparse.Namespace) -> list[tuple[str, tuple[Any, ...]]]:
+    """Table 4's rows in order, each as (checkpoint stem or reference name, explore_job's arguments)."""
     runs, motion, steps = explore_runs(args), args.explore_motion, args.explore_steps
 
-    def policy_rows(path: Path, turn_deg: float, label: Callable[[AionPolicy], str] = label_of, **kw: float):
-        def go() -> tuple[list[dict], list[Track]]:
-            pol = load_policy(path, **kw)
-            return run_explore(pol, label(pol), runs, turn_deg, objects=pol.cfg.arch != "aion", motion=motion, steps=steps)
-        return go
-
-    def variant(path: Path) -> Callable[[AionPolicy], str]:
-        return lambda v: (f"AION-e, {path.stem.removeprefix('aion-e-').replace('-', ' ')}{GUARD if v.guard_m else ''} "
-                          f"({steps_text(v)})")
+    def row(name: str, path: Path | None, turn_deg: float = 15.0, guard_m: float = 0.0, no_done: bool = False) -> tuple[str, tuple[Any, ...]]:
+        return name, (name, path, turn_deg, guard_m, no_done, runs, motion, steps)
 
     e_path = args.checkpoints / "aion-e.pt"
-    todo = [("aion-e", policy_rows(e_path, 15.0)), ("aion-e+guard", policy_rows(e_path, 15.0, guard_m=GUARD_AHEAD_M))] if e_path.exists() else []
+    todo = [row("aion-e", e_path), row("aion-e+guard", e_path, guard_m=GUARD_AHEAD_M)] if e_path.exists() else []
     if not todo:
         print(f"no AION-e checkpoint at {e_path}: its rows are missing (train with `make train-e`)")
     for p in sorted((args.checkpoints / "ablations").glob("aion-e-*.pt")):
-        todo.append((p.stem, policy_rows(p, 15.0, variant(p))))
+        todo.append(row(p.stem, p))
         if p.stem in GUARDED_VARIANTS:
-            todo.append((p.stem + "+guard", policy_rows(p, 15.0, variant(p), guard_m=GUARD_AHEAD_M)))
-    todo += [(p.stem, policy_rows(p, 30.0, no_done=True)) for p in goal_checkpoints(args.checkpoints) if p.stem in ("aion-g", "mjo", "ssnet")]
-    for name, ref, label in (("scripted-explorer", ScriptedPolicy(allow_done=False), "scripted explorer (reference, no learning)"),
-                             ("oracle-explorer", OracleExplorer(), "oracle explorer (privileged: true map and pose; upper reference)")):
-        todo.append((name, lambda ref=ref, label=label: run_explore(ref, label, runs, 15.0, motion=motion, steps=steps)))
-    return todo
+            todo.append(row(p.stem + "+guard", p, guard_m=GUARD_AHEAD_M))
+    todo += [row(p.stem, p, 30.0, no_done=True) for p in goal_checkpoints(args.checkpoints) if p.stem in ("aion-g", "mjo", "ssnet")]
+    return todo + [row(name, None) for name in REFERENCE_EXPLORERS]
 
 
 def table4_summary(rows: list[dict]) -> dict[str, float]:
@@ -607,7 +616,7 @@ def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
     todo = table4_runs(args)
     if args.only:
         names = [n for n, _ in todo]
-        todo = [(n, go) for n, go in todo if n in args.only]
+        todo = [(n, call) for n, call in todo if n in args.only]
         if not todo:
             print(f"--only {','.join(args.only)} names no Table 4 row ({','.join(names)}): Table 4 left as it is")
             return
@@ -618,8 +627,7 @@ def table_4(args: argparse.Namespace, summary: dict[str, float]) -> None:
         raise SystemExit(f"--explore-steps {args.explore_steps}: {args.out / f'{stem}.csv'} holds runs of {sorted(flown_with)} steps; "
                          "--only merges rows flown with the same budget (fly them all again without --only)")
     rows, tracks = [], []
-    for name, go in todo:
-        r, t = go()
+    for (name, _), (r, t) in zip(todo, map_spawned(explore_job, [call for _, call in todo], args.jobs, args.ray), strict=True):
         rows += r
         if name in ("aion-e", "aion-g"):
             tracks += t
@@ -694,9 +702,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="Tables 2/3 motion: discrete (0.15 m moves, the paper's AI2-THOR protocol) or dynamic (as the stack flies; "
                          "written as table2_dynamic / table3_dynamic, left out of the eval line) (default %(default)s)")
     ap.add_argument("--dual-episodes", type=int_in(1, 100), default=None, help="Table 5 episodes per (house, target), 1-100 (default 5, quick 1)")
-    ap.add_argument("--jobs", type=int_in(1, 64), default=min(2, os.cpu_count() or 1), help="Table 2 policies evaluated in parallel processes (default %(default)s)")
-    ap.add_argument("--ray", default="", help="Tables 2 and 3: each policy's episodes as a Ray task, on a local cluster (auto) or a "
-                    "running one (host:port; docs/training.md); Tables 4 and 5 stay on this machine")
+    ap.add_argument("--jobs", type=int_in(1, 64), default=min(2, os.cpu_count() or 1), help="Tables 2-4: policies evaluated in parallel processes (default %(default)s)")
+    ap.add_argument("--ray", default="", help="Tables 2-4: each policy's episodes as a Ray task, on a local cluster (auto) or a "
+                    "running one (host:port; docs/training.md); Table 5's stack stays on this machine")
     ap.add_argument("--dual-max-steps", type=int_in(1, 1000), default=150, help="Table 5 actions per episode (default %(default)s)")
     ap.add_argument("--dual-impls", default="", help="Table 5 pairings, as services.dual_eval --impls (default: its default, the four pairings; "
                     "dual_sr needs 'aion')")

@@ -284,7 +284,7 @@ def test_evaluate_table4_tiny(tmp_path):
     """Exploration table with no checkpoints: the scripted explorer row, FCR and CR per held-out house."""
     short = ["--explore-runs", "1", "--explore-steps", "20"]  # the paper's 150 steps a run cost minutes here
     out = subprocess.run([sys.executable, "-m", "agents.evaluate", "--tables", "4", *short, "--checkpoints", str(tmp_path / "none"),
-                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+                          "--out", str(tmp_path), "--jobs", "2"], capture_output=True, text=True, timeout=300)  # two rows, two spawned processes
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     md = (tmp_path / "table4_quick.md").read_text()  # fewer runs than the paper's 5: never over the committed table4.*
     assert not (tmp_path / "table4.md").exists()
@@ -313,7 +313,7 @@ def test_evaluate_table4_tiny(tmp_path):
     def figures(rr):
         return [{k: v for k, v in r.items() if k not in run_keys} for r in rr]
 
-    assert figures(again) == figures(rows)  # the scripted rows flown again give the same numbers (seeded), in place
+    assert figures(again) == figures(rows)  # the scripted rows flown again, in this process, give the same numbers (seeded), in place
     for old, new in zip(rows, again, strict=True):  # each row names the run it came from: the re-flown ones this run, the kept ones theirs
         flown = new["model"].startswith("scripted")
         assert ("--only scripted-explorer" in new["run_command"]) == flown and (new == old) == (not flown)
