@@ -108,8 +108,9 @@ def zenoh_config(cfg: ServiceConfig, role: str = "", acl: dict[str, Any] | None 
     return session_config(cfg.zenoh_mode, cfg.connect, cfg.listen, cfg.zenoh_config, tls, acl, auth)
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A loopback port (TCP, or UDP with SOCK_DGRAM) nothing holds now; the caller binds it a moment later."""
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 

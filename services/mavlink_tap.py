@@ -16,16 +16,11 @@ from collections import deque
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from .common import free_port
+
 log = logging.getLogger("aion.flight.tap")
 TAPPED_MAX = 4096
 """Frames kept between two drains (flight control drains them every loop): the oldest go first."""
-
-
-def free_udp_port() -> int:
-    """A loopback UDP port nothing holds now (mavsdk_server binds it a moment later)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _parser() -> mavlink2.MAVLink:
@@ -44,7 +39,7 @@ class MavlinkTap:
         self.outer.bind((host, int(port)))
         self.inner = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.inner.bind(("127.0.0.1", 0))
-        self.mavsdk_addr = ("127.0.0.1", free_udp_port())
+        self.mavsdk_addr = ("127.0.0.1", free_port(socket.SOCK_DGRAM))  # mavsdk_server binds it
         self.inner_url = f"udpin://{self.mavsdk_addr[0]}:{self.mavsdk_addr[1]}"
         self.vehicle_addr: tuple[str, int] | None = None
         self.tapped: deque[tuple[str, str, bytes]] = deque(maxlen=TAPPED_MAX)

@@ -257,9 +257,7 @@ def port_free(port: int, kind: int = socket.SOCK_STREAM) -> bool:
 def free_udp_pair() -> int:
     """A UDP port p with p + 1 free too (the vehicle's two MAVLink links)."""
     for _ in range(100):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            p = int(s.getsockname()[1])
+        p = free_port(socket.SOCK_DGRAM)
         if p < 65535 and port_free(p, socket.SOCK_DGRAM) and port_free(p + 1, socket.SOCK_DGRAM):
             return p
     raise RuntimeError("no two adjacent free UDP ports on 127.0.0.1")
