@@ -27,7 +27,7 @@ OUT = Path(__file__).resolve().parent.parent / "data" / "episodes"
 PER_TYPE = 150
 VAL_PER_TYPE = 25
 VAL_SEED = 20261222
-VAL_HOUSES = tuple(f"house_{houses.N_TRAIN_HOUSES + i}" for i in range(4))
+VAL_HOUSES = houses.VAL_HOUSES
 VAL_EXPLORE_RUNS = 3
 
 

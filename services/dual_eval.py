@@ -173,16 +173,18 @@ def write(rows: list[dict], out: Path, flown: dict, g_checkpoint: str = "", shie
     """Table 5 from ``rows``; ``flown`` (per_target, max_steps, seed, houses) names the episode list and goes into the JSON."""
     out.mkdir(parents=True, exist_ok=True)
     pairings = list(dict.fromkeys(r["pairing"] for r in rows))
-    lines = [f"# Table 5 format: dual policy through the four-service stack (dynamic mode, lockstep), unseen targets (18/4), held-out houses, "
+    house_ids = flown["houses"]
+    where = "validation houses (no table reports them)" if set(house_ids) <= set(houses.VAL_HOUSES) else "held-out houses"
+    lines = [f"# Table 5 format: dual policy through the four-service stack (dynamic mode, lockstep), unseen targets (18/4), {where}, "
              f"{flown['per_target']} episode(s) per target and house, at most {flown['max_steps']} actions", "",
-             "| Pairing | Object | " + " | ".join(f"{h} SR | {h} CR" for h in houses.EVAL_HOUSES) + " |",
-             "|---|---|" + "---|---|" * len(houses.EVAL_HOUSES)]
+             "| Pairing | Object | " + " | ".join(f"{h} SR | {h} CR" for h in house_ids) + " |",
+             "|---|---|" + "---|---|" * len(house_ids)]
     overall: dict[str, float] = {}
     for p in pairings:
         mine = [r for r in rows if r["pairing"] == p]
         for target in dict.fromkeys(r["target"] for r in mine):
             cells = []
-            for h in houses.EVAL_HOUSES:
+            for h in house_ids:
                 rr = [r for r in mine if r["house"] == h and r["target"] == target]
                 if not rr:
                     cells.append("- | -")
@@ -194,7 +196,7 @@ def write(rows: list[dict], out: Path, flown: dict, g_checkpoint: str = "", shie
         moves = sum(r["move_steps"] for r in mine)
         overall[p] = 100.0 * sum(r["success"] for r in mine) / len(mine)
         lines.append(f"| {p} | **all** | SR {overall[p]:.1f} % over {len(mine)} episodes, CR "
-                     f"{100.0 * sum(r['collisions'] for r in mine) / max(moves, 1):.1f} % |" + " |" * (2 * len(houses.EVAL_HOUSES) - 1))
+                     f"{100.0 * sum(r['collisions'] for r in mine) / max(moves, 1):.1f} % |" + " |" * (2 * len(house_ids) - 1))
     map_seat = f", AION-e with f_map {display_path(E_MAP_CHECKPOINT)} (perception --memory, placed by the vehicle's odometry)" if any(
         MAP_EXPLORER in parse_pairing(r["impl"])[1] for r in rows) else ""
     lines += ["", CR_DEFINITION, "", f"Seats: AION-e {display_path(E_CHECKPOINT)}{map_seat}; AION-g {display_path(g_path('aion', g_checkpoint))} in the aion pairings "
@@ -228,8 +230,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int_in(1, 100), default=5, help="episodes per (house, unseen target) (paper: 5; default %(default)s)")
     ap.add_argument("--max-steps", type=int_in(1, 1000), default=150, help="actions per episode, each held 0.5 s (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episode list (default %(default)s)")
-    ap.add_argument("--houses", default=",".join(houses.EVAL_HOUSES), help="held-out houses (default %(default)s)")
-    ap.add_argument("--out", type=Path, default=RESULTS, help="table folder (default: the repository's results/)")
+    ap.add_argument("--houses", default="", help=f"houses to fly (default: the held-out {','.join(houses.EVAL_HOUSES)}; with --validation "
+                    f"{','.join(houses.VAL_HOUSES)})")
+    ap.add_argument("--validation", action="store_true", help="fly the validation houses, where the shield's and the hand-over's settings are "
+                    "chosen, into results/validation/ (the tables never report them)")
+    ap.add_argument("--out", type=Path, default=None, help="table folder (default: the repository's results/, or results/validation/ "
+                    "with --validation)")
     ap.add_argument("--logs", type=Path, default=Path("runs/dual_eval"), help="service logs (default %(default)s)")
     ap.add_argument("--keep-others", action=argparse.BooleanOptionalAction, default=True,
                     help="keep the rows of pairings not flown now from an earlier table5.json in --out that flew the same episode list "
@@ -251,9 +257,11 @@ def main(argv: list[str] | None = None) -> int:
         impls = [i for i in impls if i not in missing]
     if not impls or args.episodes < 1 or args.max_steps < 1:
         ap.error("need >= 1 trained goal policy, --episodes >= 1 and --max-steps >= 1")
-    house_ids = tuple(h for h in args.houses.split(",") if h)
-    if bad_h := [h for h in house_ids if h not in houses.EVAL_HOUSES]:
-        ap.error(f"--houses {bad_h} unknown; valid: {list(houses.EVAL_HOUSES)}")
+    allowed = houses.VAL_HOUSES if args.validation else houses.EVAL_HOUSES
+    house_ids = tuple(h for h in args.houses.split(",") if h) or allowed
+    if bad_h := [h for h in house_ids if h not in allowed]:
+        ap.error(f"--houses {bad_h} unknown{' with --validation' if args.validation else ''}; valid: {list(allowed)}")
+    args.out = args.out or (RESULTS / "validation" if args.validation else RESULTS)
     logging.basicConfig(level=logging.WARNING)
     print(f"dual_eval: each pairing's stack on {StackSpec(**ports).describe()}")
     begin_run()

@@ -78,9 +78,12 @@ class FlightConfig(ServiceConfig):
     """Closest the body's centre may come to an obstacle: its 0.12 m radius and 3 cm."""
     shield_max_age_s: float = 0.5
     """Obstacle data older than this is none: no horizontal motion until fresh data comes (PX4's CP_GO_NO_DATA = 0)."""
-    shield_memory_s: float = 0.5
-    """How long each scan stays in the shield's map, placed by odometry where it was taken (default: PX4's sector
-    timeout, RANGE_STREAM_TIMEOUT_US; longer keeps a corner the +-37.5 deg camera passed, at the cost of more vetoes)."""
+    shield_memory_s: float = 3.0
+    """How long each scan stays in the shield's map, placed by odometry where it was taken (PX4's sector timeout,
+    RANGE_STREAM_TIMEOUT_US, is 0.5 s; 3 s, chosen on the validation houses, keeps a corner the +-37.5 deg camera passed)."""
+    shield_delay_s: float = 0.05
+    """Added to each plan's horizon for the odometry's age on arrival and the vehicle's reaction (PX4's CP_DELAY plays
+    this part there; the stack's own: telemetry at 30 Hz, setpoints taken at the next 25 ms sim tick)."""
     fence: str = ""
     """Geofence north_min,north_max,east_min,east_max,alt_min,alt_max (m, LOCAL_NED, altitude above the floor);
     '' takes the scene's bounds the simulator publishes."""
@@ -96,6 +99,8 @@ class FlightConfig(ServiceConfig):
             raise ValueError(f"shield_margin_m={self.shield_margin_m} must be in [0, 2] m and shield_max_age_s={self.shield_max_age_s} in (0, 5] s")
         if not 0.0 <= self.shield_memory_s <= 20.0:
             raise ValueError(f"shield_memory_s={self.shield_memory_s} must be in [0, 20] s")
+        if not 0.0 <= self.shield_delay_s <= 1.0:
+            raise ValueError(f"shield_delay_s={self.shield_delay_s} must be in [0, 1] s")
         parse_fence(self.fence)
         if self.backend not in ("pymavlink", "mavsdk"):
             raise ValueError(f"backend {self.backend!r} unknown; valid: ['mavsdk', 'pymavlink']")
@@ -227,7 +232,7 @@ class FlightControl:
         self.others = node.subscribe(K.setpoints(cfg.ns), VelocitySetpoint, latest=False)
         self._other_sp_ns = -(1 << 62)
         self.shield = Shield(cfg.shield_margin_m, cfg.shield_max_age_s, cfg.action_hold_s, parse_fence(cfg.fence),
-                             cfg.shield_memory_s) if cfg.shield == "on" else None
+                             cfg.shield_memory_s, 1.0 / cfg.setpoint_hz + cfg.shield_delay_s) if cfg.shield == "on" else None
         self.scans = node.subscribe(K.obstacles(cfg.ns), ObstacleDistance, latest=True)
         self.fences = node.subscribe(K.geofence(cfg.ns), Geofence, latest=True)
         self._bad_actions = 0

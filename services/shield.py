@@ -8,12 +8,21 @@ is older than a timeout (RANGE_STREAM_TIMEOUT_US, 0.5 s: ``max_age_s``), and ref
 data for (CP_GO_NO_DATA = 0). PX4's map is body-frame and each sector expires after that timeout, which suits a
 360 deg sensor; the camera here sees +-37.5 deg, so a corner passed within half a second is forgotten while
 still beside the body (a contact in Chemistry did exactly that: seen 0.19 m away at 35 deg, out of view as the
-drone crept on, forgotten 0.5 s later, met at 77 deg). Each scan stays for ``memory_s`` (PX4's 0.5 s by
-default) where it was captured, placed by the vehicle's own odometry, and the map is every scan of that window. Unlike PX4, which
-slows by ``MPC_XY_P * distance`` and adds ``v * (CP_DELAY + data age)``, it moves the scan by the vehicle's own
-odometry since the capture and asks the vehicle's velocity-tracking model (sim.clearance) where the body can
-go if the setpoint is held for a whole action hold and then dropped: the largest fraction of the commanded
-velocity whose sweep keeps ``margin_m`` from every obstacle point and stays inside the fence is flown.
+drone crept on, forgotten 0.5 s later, met at 77 deg). Each scan stays for ``memory_s`` where it was captured,
+placed by the vehicle's own odometry, and the map is every scan of that window: 3 s by default, chosen on the
+validation houses, where 0.5 s (PX4's) and 1.5 s each left two side contacts with corners out of view and 3 s
+none (docs/stack.md); the scenes are static and the odometry exact, so an old scan is no less true.
+
+Flight control asks at every setpoint (20 Hz), so the shield plans one setpoint period ahead, not a whole action
+hold: the commanded velocity is flown until the next setpoint (the vehicle's velocity-tracking lag, sim.clearance),
+then the vehicle brakes at its hardest, a reference of BRAKE_M_S against the motion (0.165 m from a Forward's
+speed, against 0.536 m for letting go). The largest fraction of the command whose plan keeps ``margin_m`` from
+every obstacle point, stays in seen space and inside the fence is flown; when even a hover's plan does not, the
+shield brakes now. Planning the hold instead (as this module did until 2026-12-24) vetoed Forwards half a metre
+from anything, most of them needless: the drone can brake later than it can coast to rest. Like PX4, which slows
+by ``MPC_XY_P * distance`` with a ``v * (CP_DELAY + data age)`` lead, it acts on the vehicle's velocity; unlike
+PX4 it moves each scan by the odometry since its capture and asks the vehicle's own tracking model where the
+body can still stop.
 
 The camera sees 90 degrees ahead at the body's height; above and below the body it sees nothing, so climb and
 descent are held inside the geofence's altitude band (the scene's floor and ceiling margins) instead.
@@ -21,6 +30,7 @@ descent are held inside the geofence's altitude band (the scene's floor and ceil
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 from collections import deque
@@ -30,8 +40,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from aion_msgs import OBSTACLE_UNKNOWN_CM, SHIELD_KINDS, Geofence, ObstacleDistance
-from sim.clearance import BODY_CLEARANCE_M, stop_distance_m, sweep_distance_m
+from sim.clearance import BODY_CLEARANCE_M, brake_distance_m, lag_step, sweep_distance_m
 from sim.drone import ACTION_HOLD_S, FORWARD_M_S, TAU_XY_S, TAU_Z_S, VERTICAL_M_S, YAW_RATE_RAD_S
+from sim.world import DRONE_RADIUS_M
 
 log = logging.getLogger("aion.shield")
 
@@ -41,6 +52,9 @@ LIMITS = (FORWARD_M_S, FORWARD_M_S, VERTICAL_M_S, YAW_RATE_RAD_S)
 """The largest |forward|, |left|, |up| (m/s) and |yaw rate| (rad/s) an action asks for (sim.drone, paper Sec. V)."""
 SEARCH_STEPS = 8
 """Bisection steps on the fraction of the commanded horizontal velocity: 1/256 of it, 1.6 mm of a Forward's hold."""
+BRAKE_M_S = FORWARD_M_S
+"""How hard the shield brakes: a reference this fast against the motion (2.4 m/s^2 from a Forward's speed, under the
+acceleration limit)."""
 MIN_SPEED_M_S = 0.02
 """A horizontal setpoint slower than this is none: the search's last steps only creep."""
 TELEPORT_M = 1.0
@@ -123,8 +137,9 @@ class Shield:
     intervention, if any, it made."""
 
     def __init__(self, margin_m: float = BODY_CLEARANCE_M, max_age_s: float = 0.5, hold_s: float = ACTION_HOLD_S,
-                 fence: Geofence | None = None, memory_s: float = 0.5) -> None:
-        self.margin_m, self.max_age_ns, self.hold_s = margin_m, int(max_age_s * 1e9), hold_s
+                 fence: Geofence | None = None, memory_s: float = 3.0, setpoint_s: float = 0.05) -> None:
+        """``setpoint_s``: how long a setpoint is flown before the next one can brake, the delay included."""
+        self.margin_m, self.max_age_ns, self.hold_s, self.setpoint_s = margin_m, int(max_age_s * 1e9), hold_s, setpoint_s
         self.memory_ns = int(max(memory_s, max_age_s) * 1e9)
         self.configured_fence = fence
         self.fence: Geofence | None = fence
@@ -162,7 +177,11 @@ class Shield:
         self.poses.append(pose)
 
     def _pose_at(self, t_ns: int) -> Pose | None:
-        return min(self.poses, key=lambda p: abs(p.t_ns - t_ns), default=None)
+        """The odometry sample nearest ``t_ns`` (samples arrive in time order)."""
+        if not self.poses:
+            return None
+        i = bisect.bisect_left(self.poses, t_ns, key=lambda p: p.t_ns)
+        return min((self.poses[j] for j in (i - 1, i) if 0 <= j < len(self.poses)), key=lambda p: abs(p.t_ns - t_ns))
 
     def limit(self, ref: tuple[float, float, float, float], t_ns: int) -> tuple[tuple[float, float, float, float], str | None]:
         """The setpoint to fly and the intervention made (None: flown as asked)."""
@@ -201,42 +220,69 @@ class Shield:
         return math.copysign(allowed, up_m_s), "fenced"
 
     def _horizontal(self, fwd: float, left: float, now: Pose, t_ns: int) -> tuple[tuple[float, float], str | None]:
-        if fwd == 0.0 and left == 0.0:
+        """Forward and left such that, flown until the next setpoint and then braked to rest, the body keeps
+        ``margin_m`` from every obstacle point, stays in seen space and inside the fence; a brake when not even
+        a hover does (the drone already moves too fast to stop later)."""
+        v0 = np.array(now.velocity_ned_m_s[:2])
+        speed0 = float(np.linalg.norm(v0))
+        if fwd == 0.0 and left == 0.0 and speed0 < MIN_SPEED_M_S:
             return (0.0, 0.0), None
         scans = self._map(t_ns)
         if not scans:
-            return (0.0, 0.0), "stale"
-        v0 = np.array(now.velocity_ned_m_s[:2])
-        speed0 = float(np.linalg.norm(v0))
-        momentum = v0 / speed0 * stop_distance_m(speed0) if speed0 > 1e-6 else np.zeros(2)
+            return (0.0, 0.0), ("stale" if (fwd, left) != (0.0, 0.0) else None)
+        horizon_s = self.setpoint_s + max(0.0, (t_ns - now.t_ns) / 1e9)  # until the next setpoint, from the odometry's time
         v_cmd = body_to_ned(fwd, left, now.yaw_rad)
-        speed = float(np.linalg.norm(v_cmd))
-        reach = v_cmd * (self.hold_s + (stop_distance_m(speed) - speed * TAU_XY_S) / speed)
         here = np.array([now.north_m, now.east_m])
         obstacles = np.concatenate([scan_points_ned(scan, at) for scan, at in scans]) - here
-        reachable = float(np.linalg.norm(momentum) + np.linalg.norm(reach)) + self.margin_m
+        reachable = (speed0 + float(np.linalg.norm(v_cmd))) * horizon_s + brake_distance_m(max(speed0, float(np.linalg.norm(v_cmd)))) + self.margin_m
         obstacles = obstacles[np.linalg.norm(obstacles, axis=1) < reachable]  # no fraction of the command gets near the rest
 
+        def plan(fraction: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            """The tick's parallelogram (v0 h, fraction v_cmd h), where the tick ends, and the brake from there."""
+            p1, v1 = lag_step(v0, v_cmd * fraction, horizon_s)
+            speed1 = float(np.linalg.norm(v1))
+            brake = v1 / speed1 * brake_distance_m(speed1) if speed1 > 1e-6 else np.zeros(2)
+            return v_cmd * fraction * horizon_s, p1, brake
+
         def clear(fraction: float) -> bool:
-            command = reach * fraction
-            if len(obstacles) and float(sweep_distance_m(obstacles, momentum, command).min()) < self.margin_m:
+            command, p1, brake = plan(fraction)
+            if len(obstacles) and min(float(sweep_distance_m(obstacles, v0 * horizon_s, command).min()),
+                                      float(sweep_distance_m(obstacles - p1, brake, np.zeros(2)).min())) < self.margin_m:
                 return False
-            corners = here + np.array([momentum, command, momentum + command])
-            moved = np.linalg.norm(corners - here, axis=1) > 1e-3  # a zero momentum or command goes nowhere
+            corners = here + np.array([v0 * horizon_s, command, p1, p1 + brake])
+            # a hover's drift may reach the margin's slack (3 cm) into unseen space (braking the last millimetres of a
+            # turn's drift protects nothing); a command may not, or it could creep on without end
+            slack_m = self.margin_m - DRONE_RADIUS_M if fraction == 0.0 else 1e-3
+            moved = np.linalg.norm(corners - here, axis=1) > slack_m
             return not moved.any() or seen_in_any(scans, corners[moved])
 
         def fenced_in(fraction: float) -> bool:
-            command = reach * fraction
-            return self._inside_box(here + np.array([momentum, command, momentum + command]))
+            command, p1, brake = plan(fraction)
+            return self._inside_box(here + np.array([v0 * horizon_s, command, p1, p1 + brake]))
 
+        if not (clear(0.0) and fenced_in(0.0)):  # coasting one more tick is already too far: brake now
+            return self._brake(v0, now.yaw_rad), ("stopped" if not clear(0.0) else "fenced")
+        if fwd == 0.0 and left == 0.0:
+            return (0.0, 0.0), None
         by_obstacles, by_fence = largest_fraction(clear), largest_fraction(fenced_in)
         fraction = min(by_obstacles, by_fence)
-        if fraction * speed < MIN_SPEED_M_S:
+        if fraction * float(np.linalg.norm(v_cmd)) < MIN_SPEED_M_S:
             fraction = 0.0
         if fraction >= 1.0:
             return (fwd, left), None
         kind = "fenced" if by_fence <= by_obstacles else ("clamped" if fraction > 0 else "stopped")
         return (fwd * fraction, left * fraction), kind
+
+    def _brake(self, v0_ned: np.ndarray, yaw_rad: float) -> tuple[float, float]:
+        """The body-frame reference that stops the drone hardest without reversing it: against the motion at
+        BRAKE_M_S, or, once a tick of that would overshoot, just enough to be at rest at the next setpoint."""
+        speed = float(np.linalg.norm(v0_ned))
+        if speed < 1e-6:
+            return (0.0, 0.0)
+        decay = math.exp(-self.setpoint_s / TAU_XY_S)
+        ref = -v0_ned / speed * min(BRAKE_M_S, speed * decay / (1.0 - decay))
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        return (float(ref[0] * c + ref[1] * s), float(ref[0] * s - ref[1] * c))
 
     def _inside_box(self, points_ned: np.ndarray) -> bool:
         f = self.fence

@@ -40,6 +40,7 @@ from sim.navgrid import CEILING_MARGIN_M, MIN_ALT_M, NavGrid
 from sim.world import CameraConfig, World
 
 from .common import DEFAULT_ENDPOINT, Node, ServiceConfig, run_main
+from .monitor import VETO_COUNTS
 from .vehicle import Px4Vehicle, parse_target
 
 log = logging.getLogger("aion.sim")
@@ -144,6 +145,8 @@ class SimService:
         ns = cfg.ns
         self.queries = node.session.declare_queryable(K.episode_control(ns), zenoh.handlers.FifoChannel(64))
         self.setpoints = node.subscribe(K.setpoints(ns), VelocitySetpoint, latest=False)
+        for k in VETO_COUNTS:
+            node.counters[f"shield_{k}"] += 0  # in Health from the start: no veto is a figure too
         self._last_frame_t = -math.inf
         self._last_fence_t = -math.inf
 
@@ -261,7 +264,7 @@ class SimService:
             self.node.sim_time_ns = int(round(self.t_s * 1e9))  # stamps below carry this tick's time
         ep = self.episode
         for sp in self.setpoints.poll():
-            if ep is not None and (abs(sp.forward_m_s) > 1e-6 or abs(sp.up_m_s) > 1e-6 or abs(sp.left_m_s) > 1e-6):
+            if ep is not None and max(abs(sp.asked_forward_m_s), abs(sp.asked_up_m_s), abs(sp.asked_left_m_s)) > 1e-6:  # a move asked
                 ep.move_frames.add(sp.frame_seq)
             if ep is not None and sp.shield in OBSTACLE_VETOES and sp.frame_seq not in ep.vetoed_frames:
                 self._judge_veto(ep, sp)

@@ -41,6 +41,29 @@ def travel_m(v_cmd_m_s: float, v0_m_s: float, hold_s: float = ACTION_HOLD_S, tau
     return abs(v_cmd_m_s) * hold_s + excess + stop_distance_m(v0_m_s, tau_s, accel_max_m_s2)
 
 
+def brake_distance_m(speed_m_s: float, brake_m_s: float = FORWARD_M_S, tau_s: float = TAU_XY_S,
+                     accel_max_m_s2: float = MAX_ACCEL_XY_M_S2) -> float:
+    """Distance to rest from ``speed_m_s`` when the reference is set to ``brake_m_s`` against the motion (how
+    flight control's shield stops): under the lag ``v tau - V tau ln((v + V) / V)``, 0.165 m from 0.8 m/s against
+    stop_distance_m's 0.536 m; where the acceleration limit binds (v + V above ``a tau``), the part flown at it first."""
+    v, big_v = abs(float(speed_m_s)), float(brake_m_s)
+    if big_v <= 0.0:
+        return stop_distance_m(v, tau_s, accel_max_m_s2)
+    knee = accel_max_m_s2 * tau_s - big_v  # the speed below which the lag, not the limit, sets the deceleration
+    limited = 0.0
+    if v > knee > 0.0:
+        limited, v = (v * v - knee * knee) / (2.0 * accel_max_m_s2), knee
+    return limited + v * tau_s - big_v * tau_s * math.log((v + big_v) / big_v)
+
+
+def lag_step(v0_m_s: np.ndarray, ref_m_s: np.ndarray, dt_s: float, tau_s: float = TAU_XY_S) -> tuple[np.ndarray, np.ndarray]:
+    """Displacement and velocity after holding the velocity reference ``ref_m_s`` for ``dt_s`` from ``v0_m_s``
+    (horizontal vectors) under the lag, below the acceleration limit (the actions ask at most 1.6 m/s of change)."""
+    decay = math.exp(-dt_s / tau_s)
+    v0, ref = np.asarray(v0_m_s, np.float64), np.asarray(ref_m_s, np.float64)
+    return ref * dt_s + (v0 - ref) * tau_s * (1.0 - decay), ref + (v0 - ref) * decay
+
+
 FORWARD_REACH_M = travel_m(FORWARD_M_S, FORWARD_M_S) + DRONE_RADIUS_M
 """1.06 m: a Forward held from full speed flies 0.4 m, then coasts 0.54 m to rest, and the body's front is a
 radius ahead of the camera (the policy's forward guard reach)."""

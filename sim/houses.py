@@ -28,6 +28,9 @@ EVAL_HOUSES: tuple[str, ...] = ("Chemistry", "Beechwood", "Ihlen")
 """Held-out houses, named after the paper's IsaacSim scenes (ours are generated stand-ins, each >= 60 m2)."""
 
 N_TRAIN_HOUSES = 10_000
+VAL_HOUSES: tuple[str, ...] = tuple(f"house_{N_TRAIN_HOUSES + i}" for i in range(4))
+"""Validation houses: generated like the training houses, outside the exploration training ids and never held out;
+explorers, the dual policy's rules and the shield are chosen on them (docs/evaluation.md)."""
 DOOR_W_M = 0.9
 DOOR_H_M = 2.1
 

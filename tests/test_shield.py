@@ -14,7 +14,15 @@ import pytest
 from agents.features import DepthGeometry, ObstacleScan, forward_blocked
 from aion_msgs import OBSTACLE_UNKNOWN_CM, Geofence, Header, ObstacleDistance
 from services.shield import Pose, Shield
-from sim.clearance import FORWARD_REACH_M, corridor_clearance_m, stop_distance_m, sweep_distance_m, travel_m
+from sim.clearance import (
+    FORWARD_REACH_M,
+    brake_distance_m,
+    corridor_clearance_m,
+    lag_step,
+    stop_distance_m,
+    sweep_distance_m,
+    travel_m,
+)
 from sim.drone import MAX_ACCEL_XY_M_S2, TAU_XY_S
 
 H = Header(0, 0, "test")
@@ -122,19 +130,78 @@ def shield_with(scan: ObstacleDistance | None, velocity=(0.0, 0.0, 0.0), yaw=0.0
     return s
 
 
-def test_shield_slows_to_stop_short_of_a_wall():
-    # wall 0.5 m ahead, at rest: the hold flies 0.4 * f m; keep 0.15 m from the nearest point (0.4995 m, 2.5 deg off)
-    ref, kind = shield_with(scan_at(50)).limit((0.8, 0.0, 0.0, 0.0), 0)
-    assert kind == "clamped" and ref[0] == pytest.approx(0.8 * (0.4995 - 0.15) / 0.4, abs=0.01)
-    assert shield_with(scan_at(300)).limit((0.8, 0.0, 0.0, 0.0), 0) == ((0.8, 0.0, 0.0, 0.0), None)
-    ref, kind = shield_with(scan_at(12)).limit((0.8, 0.0, 0.0, 0.1), 0)
-    assert kind == "stopped" and ref == (0.0, 0.0, 0.0, 0.1)  # turning stays allowed
+def wall_scan(wall_m: float, north_m: float, stamp_ns: int, half_fov_deg: float = 37.5) -> ObstacleDistance:
+    """What the camera sees of a flat wall at north = ``wall_m`` from ``north_m``, nose north: each sector wholly
+    in view at its nearest range, the rest unseen."""
+    d = np.full(72, OBSTACLE_UNKNOWN_CM, np.uint16)
+    for i in range(72):
+        centre = i * 5.0 if i <= 36 else i * 5.0 - 360.0
+        if abs(centre) + 2.5 <= half_fov_deg:
+            d[i] = min(1001, int(100 * (wall_m - north_m) / math.cos(math.radians(max(0.0, abs(centre) - 2.5)))))
+    return ObstacleDistance(H, 1, 0, stamp_ns, d, 5.0, 0.0, 5, 1000)
 
 
-def test_shield_counts_momentum():
-    # 0.8 m/s already: coasting alone flies 0.536 m, so a wall at 0.6 m leaves no room for any forward command
-    ref, kind = shield_with(scan_at(60), velocity=(0.8, 0.0, 0.0)).limit((0.8, 0.0, 0.0, 0.0), 0)
-    assert kind == "stopped" and ref[0] == 0.0
+def fly_closed_loop(shield: Shield, scan_of, ref=(0.8, 0.0, 0.0, 0.0), seconds: float = 6.0, v0: float = 0.0):
+    """The shield at 20 Hz over the lag of sim.drone integrated at 2400 Hz, flying north along a line, the asked
+    ``ref`` every setpoint; ``scan_of(north_m, t_ns)`` is the camera's view then (None: no new frame). Returns
+    (north, speed) at every setpoint and the kinds of intervention."""
+    north, v, out, kinds = 0.0, v0, [], []
+    for k in range(int(seconds * 20)):
+        t_ns = int(k * 0.05e9)
+        shield.on_pose(Pose(t_ns, north, 0.0, -1.0, 0.0, (v, 0.0, 0.0)))
+        if (scan := scan_of(north, t_ns)) is not None:
+            shield.on_scan(scan)
+        flown, kind = shield.limit(ref, t_ns)
+        kinds.append(kind)
+        for _ in range(120):
+            dv = (flown[0] - v) / 2400 / TAU_XY_S
+            v += max(-MAX_ACCEL_XY_M_S2 / 2400, min(MAX_ACCEL_XY_M_S2 / 2400, dv))
+            north += v / 2400
+        out.append((north, v))
+    return np.array(out), kinds
+
+
+def test_brake_distance_matches_the_integrated_lag():
+    assert brake_distance_m(0.8) == pytest.approx(0.8 * 0.67 - 0.8 * 0.67 * math.log(2.0))  # 0.165 m, a third of coasting
+    for v0 in (0.3, 0.8, 2.5):  # the last one decelerates at the 3 m/s^2 limit first
+        v, x = v0, 0.0
+        while v > 0:
+            v += max(-MAX_ACCEL_XY_M_S2 / 24000, (-0.8 - v) / 24000 / TAU_XY_S)
+            x += max(v, 0.0) / 24000
+        assert brake_distance_m(v0) == pytest.approx(x, rel=1e-3)
+    p1, v1 = lag_step(np.array([0.8, 0.0]), np.zeros(2), 0.05)  # a tick of coasting
+    assert p1[0] == pytest.approx(0.8 * 0.67 * (1 - math.exp(-0.05 / 0.67))) and v1[0] == pytest.approx(0.8 * math.exp(-0.05 / 0.67))
+
+
+def test_shield_flies_as_asked_while_it_can_still_brake():
+    # at rest half a metre from a wall: a tick of Forward and a brake cover 1.5 mm, so the Forward goes out unchanged
+    assert shield_with(scan_at(50)).limit((0.8, 0.0, 0.0, 0.0), 0) == ((0.8, 0.0, 0.0, 0.0), None)
+    # at 0.8 m/s: a tick (0.04 m) and the brake (0.165 m) reach 0.2 m, so the margin holds from 0.36 m on, not from 0.3 m
+    assert shield_with(scan_at(40), velocity=(0.8, 0.0, 0.0)).limit((0.8, 0.0, 0.0, 0.0), 0) == ((0.8, 0.0, 0.0, 0.0), None)
+    ref, kind = shield_with(scan_at(30), velocity=(0.8, 0.0, 0.0)).limit((0.8, 0.0, 0.0, 0.1), 0)
+    assert kind == "stopped" and ref == pytest.approx((-0.8, 0.0, 0.0, 0.1))  # braking hard, still turning
+    ref, kind = shield_with(scan_at(35), velocity=(0.8, 0.0, 0.0)).limit((0.8, 0.0, 0.0, 0.0), 0)
+    assert kind == "clamped" and 0.0 < ref[0] < 0.8
+
+
+def test_shield_brakes_momentum_whatever_is_asked():
+    # a turn asked at 0.8 m/s, 0.3 m from the wall: the shield brakes; far from it, the turn goes out as asked
+    ref, kind = shield_with(scan_at(30), velocity=(0.8, 0.0, 0.0)).limit((0.0, 0.0, 0.0, 0.4), 0)
+    assert kind == "stopped" and ref[0] == pytest.approx(-0.8) and ref[3] == 0.4
+    assert shield_with(scan_at(300), velocity=(0.8, 0.0, 0.0)).limit((0.0, 0.0, 0.0, 0.4), 0) == ((0.0, 0.0, 0.0, 0.4), None)
+    # slow enough that a tick of the hardest brake would reverse it: just enough to be at rest at the next setpoint
+    ref, _ = shield_with(scan_at(13), velocity=(0.02, 0.0, 0.0)).limit((0.8, 0.0, 0.0, 0.0), 0)
+    decay = math.exp(-0.05 / TAU_XY_S)
+    assert ref[0] == pytest.approx(-0.02 * decay / (1 - decay))
+
+
+def test_reckless_forward_stops_short_of_a_wall_and_not_sooner():
+    # Forward asked for 6 s toward a wall 1.5 m ahead, a new frame every 0.1 s: the body keeps the margin and comes to
+    # rest within a few centimetres of it, not a stopping distance away
+    track, kinds = fly_closed_loop(Shield(), lambda n, t: wall_scan(1.5, n, t) if t % int(0.1e9) == 0 else None)
+    gap = 1.5 - track[:, 0]
+    assert gap.min() >= 0.15 - 0.01 and gap[-1] <= 0.15 + 0.06 and abs(track[-1, 1]) < 0.02
+    assert kinds[0] is None and {"clamped", "stopped"} & set(kinds)
 
 
 def test_shield_refuses_stale_and_unseen():
@@ -149,46 +216,49 @@ def test_shield_refuses_stale_and_unseen():
 
 
 def test_shield_remembers_what_it_saw_before_a_turn():
-    # a wall 0.5 m north seen at t=0; turned to face east, the camera sees open space; sliding left (north) is
-    # still limited by the remembered wall rather than refused as unseen, until that scan is memory_s old
-    s = Shield()
-    s.on_pose(Pose(0, 0.0, 0.0, -1.0, 0.0, (0.0, 0.0, 0.0)))
-    s.on_scan(scan_at(50, stamp_ns=0))
-    s.on_pose(Pose(int(0.1e9), 0.0, 0.0, -1.0, math.pi / 2, (0.0, 0.0, 0.0)))
+    # a wall 0.3 m north seen at t=0 while flying north at 0.8 m/s; turned to face east, the camera sees open space;
+    # the remembered wall still brakes the slide north, and once that scan is memory_s old north is unseen space
+    s = Shield(memory_s=0.5)
+    s.on_pose(Pose(0, 0.0, 0.0, -1.0, 0.0, (0.8, 0.0, 0.0)))
+    s.on_scan(scan_at(30, stamp_ns=0))
+    s.on_pose(Pose(int(0.1e9), 0.0, 0.0, -1.0, math.pi / 2, (0.8, 0.0, 0.0)))
     s.on_scan(scan_at(300, stamp_ns=int(0.1e9)))
     ref, kind = s.limit((0.0, 0.8, 0.0, 0.0), int(0.1e9))
-    assert kind == "clamped" and ref[1] == pytest.approx(0.8 * (0.4995 - 0.15) / 0.4, abs=0.01)
-    assert s.limit((0.0, 0.8, 0.0, 0.0), int(0.55e9)) == ((0.0, 0.0, 0.0, 0.0), "stopped")  # forgotten: north unseen
-    assert s.limit((0.8, 0.0, 0.0, 0.0), int(0.61e9))[1] == "stale"  # the newest scan is over 0.5 s old
-    s.on_pose(Pose(int(0.56e9), 5.0, 0.0, -1.0, math.pi / 2, (0.0, 0.0, 0.0)))  # a reset: the map is another place's
-    assert s.limit((0.8, 0.0, 0.0, 0.0), int(0.56e9)) == ((0.0, 0.0, 0.0, 0.0), "stale")
+    assert kind == "stopped" and ref[1] == pytest.approx(-0.8)  # left is north now: braking against it
+    s2 = Shield(memory_s=0.5)
+    s2.on_pose(Pose(0, 0.0, 0.0, -1.0, 0.0, (0.8, 0.0, 0.0)))
+    s2.on_scan(scan_at(300, stamp_ns=0))
+    s2.on_pose(Pose(int(0.1e9), 0.0, 0.0, -1.0, math.pi / 2, (0.8, 0.0, 0.0)))
+    s2.on_scan(scan_at(300, stamp_ns=int(0.1e9)))
+    assert s2.limit((0.0, 0.8, 0.0, 0.0), int(0.1e9)) == ((0.0, 0.8, 0.0, 0.0), None)  # remembered free: flown
+    assert s2.limit((0.0, 0.8, 0.0, 0.0), int(0.55e9))[1] == "stopped"  # forgotten: momentum into unseen space brakes
+    assert s2.limit((0.8, 0.0, 0.0, 0.0), int(0.61e9))[1] == "stale"  # the newest scan is over 0.5 s old
+    s2.on_pose(Pose(int(0.56e9), 5.0, 0.0, -1.0, math.pi / 2, (0.0, 0.0, 0.0)))  # a reset: the map is another place's
+    assert s2.limit((0.8, 0.0, 0.0, 0.0), int(0.56e9)) == ((0.0, 0.0, 0.0, 0.0), "stale")
 
 
 def test_a_corner_out_of_view_is_still_avoided():
-    # the Chemistry contact: a corner 0.19 m away 35 deg right of the nose, then out of the camera's view; 0.6 s
-    # later a full Forward would sweep the body past it
-    def scan(stamp_ns: int, corner: bool) -> ObstacleDistance:
+    # the Chemistry contact: a corner 0.19 m away 35 deg right of the nose (0.11 m aside of the path, inside the
+    # body's margin), seen once, then out of the camera's view; Forward asked from rest
+    def scan(north_m: float, stamp_ns: int) -> ObstacleDistance:
         d = scan_at(300, stamp_ns).distances_cm.copy()
-        d[7] = 19 if corner else 301
+        if stamp_ns == 0:
+            d[7] = 19
         return ObstacleDistance(H, 1, 0, stamp_ns, d, 5.0, 0.0, 5, 1000)
 
-    def flown(memory_s: float) -> tuple:
-        s = Shield(memory_s=memory_s)
-        s.on_pose(Pose(0, 0.0, 0.0, -1.0, 0.0, (0.0, 0.0, 0.0)))
-        s.on_scan(scan(0, True))
-        s.on_pose(Pose(int(0.6e9), 0.0, 0.0, -1.0, 0.0, (0.0, 0.0, 0.0)))
-        s.on_scan(scan(int(0.6e9), False))
-        return s.limit((0.8, 0.0, 0.0, 0.0), int(0.6e9))
-
-    assert flown(0.5) == ((0.8, 0.0, 0.0, 0.0), None)  # forgotten after PX4's 0.5 s: flown as asked, into the corner
-    ref, kind = flown(3.0)
-    assert kind == "clamped" and ref[0] < 0.2  # creeps no closer than the margin
+    corner = np.array([0.19 * math.cos(math.radians(35)), 0.19 * math.sin(math.radians(35))])
+    for memory_s, kept in ((0.5, False), (3.0, True)):
+        track, _ = fly_closed_loop(Shield(memory_s=memory_s), lambda n, t: scan(n, t) if t % int(0.1e9) == 0 else None, seconds=1.5)
+        aside = np.hypot(track[:, 0] - corner[0], corner[1])
+        assert (aside.min() >= 0.12) == kept  # remembered 3 s the body never touches it; after PX4's 0.5 s it does
 
 
 def test_geofence_box_and_band():
-    fence = Geofence(H, 1, -1.0, 0.3, -5.0, 5.0, 0.3, 2.1)
-    ref, kind = shield_with(scan_at(1001), fence=fence).limit((0.8, 0, 0, 0), 0)  # nothing seen; the fence 0.3 m ahead
-    assert kind == "fenced" and ref[0] == pytest.approx(0.8 * 0.3 / 0.4, abs=0.01)
+    fence = Geofence(H, 1, -1.0, 0.19, -5.0, 5.0, 0.3, 2.1)  # nothing seen; the fence 0.19 m ahead, between a tick's coast and brake
+    ref, kind = shield_with(scan_at(1001), fence=fence, velocity=(0.8, 0.0, 0.0)).limit((0.8, 0, 0, 0), 0)  # and a Forward's
+    assert kind == "fenced" and 0.0 < ref[0] < 0.8
+    ref, kind = shield_with(scan_at(1001), fence=Geofence(H, 1, -1.0, 0.1, -5.0, 5.0, 0.3, 2.1), velocity=(0.8, 0.0, 0.0)).limit((0.8, 0, 0, 0), 0)
+    assert kind == "fenced" and ref[0] == pytest.approx(-0.8)
     assert shield_with(scan_at(1001), down=-2.0, fence=fence).limit((0, 0, 0.15, 0), 0) == ((0, 0, 0.15, 0), None)
     ref, kind = shield_with(scan_at(1001), down=-2.05, fence=fence).limit((0, 0, 0.15, 0), 0)
     assert kind == "fenced" and ref[2] == pytest.approx(0.05 / 0.5)
