@@ -290,8 +290,14 @@ def run_stack(tmp_path, *args):
 @pytest.mark.parametrize("backend", ["pymavlink", pytest.param("mavsdk", marks=pytest.mark.slow)])
 def test_reckless_forward_never_touches_a_wall_with_the_shield(tmp_path, backend):
     """Always Forward for 12 s (up to 9.6 m in a house a few metres across): the shield stops it short, on either backend."""
-    stdout, summary, rows = run_stack(tmp_path, "--max-steps", "24", "--flight-backend", backend)
+    stdout, summary, rows = run_stack(tmp_path, "--max-steps", "24", "--flight-backend", backend, "--record")
     assert "shield on: interventions" in stdout
+    from aion_msgs import VelocitySetpoint
+    from services.recording import messages
+
+    recorded = [r.msg for r in messages(next((tmp_path / "logs").glob("recording-*.mcap"))) if isinstance(r.msg, VelocitySetpoint)]
+    assert {"clamped", "stopped"} & {sp.shield for sp in recorded}  # each intervention is in the recording, beside what was asked
+    assert any(sp.shield and sp.asked_forward_m_s > sp.forward_m_s for sp in recorded)
     assert rows[0]["collisions"] == 0 and rows[0]["path_m"] > 0.3, rows  # it flew, and stopped short
     hits = summary["interventions"]
     assert hits["clamped"] + hits["stopped"] > 0 and hits["bad_input"] == 0, hits

@@ -4,6 +4,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from agents import validate as V
 from agents.paths import ROOT  # noqa: E402
 from sim import catalog, houses, rooms
@@ -107,3 +109,16 @@ def test_selection_is_recorded_per_file_and_lapses_when_the_file_changes(tmp_pat
     assert selected_rule(ckpt, record)["range_stop_m"] == 1.2
     untrained_checkpoint(ckpt, steps=4)  # retrained: what was chosen for the old file no longer applies
     assert selected_rule(ckpt, record) is None
+
+
+def test_the_stacks_validation_list_shares_nothing_with_table_5():
+    """dual_eval --validation: the generated validation houses, never a held-out or exploration-training house,
+    with every unseen 18/4 target each holds; a house of the other list is refused in one line."""
+    from services.dual_eval import episode_list, main
+
+    val = episode_list(1, 0, houses.VAL_HOUSES)
+    test = episode_list(1, 0)
+    assert len(val) == 11 and {h for h, _, _ in val} <= set(houses.VAL_HOUSES) - set(houses.house_ids()) - set(houses.EVAL_HOUSES)
+    assert {t for _, t, _ in val} <= set(catalog.split_classes("18/4", "unseen")) and not {h for h, _, _ in val} & {h for h, _, _ in test}
+    with pytest.raises(SystemExit):
+        main(["--validation", "--houses", "Chemistry"])
