@@ -232,7 +232,7 @@ class FlightControl:
         self.others = node.subscribe(K.setpoints(cfg.ns), VelocitySetpoint, latest=False)
         self._other_sp_ns = -(1 << 62)
         self.shield = Shield(cfg.shield_margin_m, cfg.shield_max_age_s, cfg.action_hold_s, parse_fence(cfg.fence),
-                             cfg.shield_memory_s, 1.0 / cfg.setpoint_hz + cfg.shield_delay_s) if cfg.shield == "on" else None
+                             cfg.shield_memory_s, 1.0 / cfg.setpoint_hz, cfg.shield_delay_s) if cfg.shield == "on" else None
         self.scans = node.subscribe(K.obstacles(cfg.ns), ObstacleDistance, latest=True)
         self.fences = node.subscribe(K.geofence(cfg.ns), Geofence, latest=True)
         self._bad_actions = 0

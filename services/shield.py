@@ -13,8 +13,8 @@ placed by the vehicle's own odometry, and the map is every scan of that window: 
 validation houses, where 0.5 s (PX4's) and 1.5 s each left two side contacts with corners out of view and 3 s
 none (docs/stack.md); the scenes are static and the odometry exact, so an old scan is no less true.
 
-Flight control asks at every setpoint (20 Hz), so the shield plans one setpoint period ahead, not a whole action
-hold: the commanded velocity is flown until the next setpoint (the vehicle's velocity-tracking lag, sim.clearance),
+Flight control asks at every setpoint (20 Hz), so the shield plans one setpoint period ahead (the longest recent
+interval between setpoints, when a loaded host stretches them), not a whole action hold: the commanded velocity is flown until the next setpoint (the vehicle's velocity-tracking lag, sim.clearance),
 then the vehicle brakes at its hardest, a reference of BRAKE_M_S against the motion (0.165 m from a Forward's
 speed, against 0.536 m for letting go). The largest fraction of the command whose plan keeps ``margin_m`` from
 every obstacle point, stays in seen space and inside the fence is flown; when even a hover's plan does not, the
@@ -55,6 +55,8 @@ SEARCH_STEPS = 8
 BRAKE_M_S = FORWARD_M_S
 """How hard the shield brakes: a reference this fast against the motion (2.4 m/s^2 from a Forward's speed, under the
 acceleration limit)."""
+GAP_WINDOW = 40
+"""Setpoint intervals the horizon looks back over: 2 s at 20 Hz."""
 MIN_SPEED_M_S = 0.02
 """A horizontal setpoint slower than this is none: the search's last steps only creep."""
 TELEPORT_M = 1.0
@@ -137,9 +139,13 @@ class Shield:
     intervention, if any, it made."""
 
     def __init__(self, margin_m: float = BODY_CLEARANCE_M, max_age_s: float = 0.5, hold_s: float = ACTION_HOLD_S,
-                 fence: Geofence | None = None, memory_s: float = 3.0, setpoint_s: float = 0.05) -> None:
-        """``setpoint_s``: how long a setpoint is flown before the next one can brake, the delay included."""
+                 fence: Geofence | None = None, memory_s: float = 3.0, setpoint_s: float = 0.05, delay_s: float = 0.0) -> None:
+        """``setpoint_s``: the setpoint period; ``delay_s``: the odometry's age on arrival and the vehicle's reaction."""
         self.margin_m, self.max_age_ns, self.hold_s, self.setpoint_s = margin_m, int(max_age_s * 1e9), hold_s, setpoint_s
+        self.delay_s = delay_s
+        self.gaps_s: deque[float] = deque(maxlen=GAP_WINDOW)
+        """The intervals between the latest setpoints: a loaded host stretches them, and a setpoint is flown until the next."""
+        self._last_t_ns: int | None = None
         self.memory_ns = int(max(memory_s, max_age_s) * 1e9)
         self.configured_fence = fence
         self.fence: Geofence | None = fence
@@ -174,6 +180,7 @@ class Shield:
         if last is not None and math.hypot(pose.north_m - last.north_m, pose.east_m - last.east_m) > TELEPORT_M:
             self.scans.clear()  # an episode reset moved the vehicle: the map belongs to another place
             self.poses.clear()
+            self.gaps_s.clear()
         self.poses.append(pose)
 
     def _pose_at(self, t_ns: int) -> Pose | None:
@@ -185,6 +192,9 @@ class Shield:
 
     def limit(self, ref: tuple[float, float, float, float], t_ns: int) -> tuple[tuple[float, float, float, float], str | None]:
         """The setpoint to fly and the intervention made (None: flown as asked)."""
+        if self._last_t_ns is not None and t_ns > self._last_t_ns:
+            self.gaps_s.append(min((t_ns - self._last_t_ns) / 1e9, self.max_age_ns / 1e9))  # a stream that stopped is not a gap
+        self._last_t_ns = t_ns
         if not valid_setpoint(ref):
             self._log_once("bad_input", f"setpoint {ref} is not finite or exceeds {LIMITS}: hovering")
             return (0.0, 0.0, 0.0, 0.0), "bad_input"
@@ -230,7 +240,8 @@ class Shield:
         scans = self._map(t_ns)
         if not scans:
             return (0.0, 0.0), ("stale" if (fwd, left) != (0.0, 0.0) else None)
-        horizon_s = self.setpoint_s + max(0.0, (t_ns - now.t_ns) / 1e9)  # until the next setpoint, from the odometry's time
+        # until the next setpoint (as late as one came lately), from the odometry's time
+        horizon_s = max([self.setpoint_s, *self.gaps_s]) + self.delay_s + max(0.0, (t_ns - now.t_ns) / 1e9)
         v_cmd = body_to_ned(fwd, left, now.yaw_rad)
         here = np.array([now.north_m, now.east_m])
         obstacles = np.concatenate([scan_points_ned(scan, at) for scan, at in scans]) - here

@@ -204,6 +204,18 @@ def test_reckless_forward_stops_short_of_a_wall_and_not_sooner():
     assert kinds[0] is None and {"clamped", "stopped"} & set(kinds)
 
 
+def test_late_setpoints_lengthen_the_plan():
+    # 0.8 m/s, 0.4 m from a wall: at 20 Hz a tick and the brake fit; after setpoints 0.2 s apart the shield plans
+    # for one that late, and cuts the command
+    s = shield_with(scan_at(40), velocity=(0.8, 0.0, 0.0))
+    assert s.limit((0.8, 0.0, 0.0, 0.0), 0) == ((0.8, 0.0, 0.0, 0.0), None)
+    for k in (1, 2):
+        s.on_pose(Pose(int(k * 0.2e9), 0.0, 0.0, -1.0, 0.0, (0.8, 0.0, 0.0)))
+        s.on_scan(scan_at(40, stamp_ns=int(k * 0.2e9)))
+        ref, kind = s.limit((0.8, 0.0, 0.0, 0.0), int(k * 0.2e9))
+    assert kind in ("clamped", "stopped") and ref[0] < 0.8
+
+
 def test_shield_refuses_stale_and_unseen():
     assert shield_with(scan_at(300, stamp_ns=0), t_ns=int(0.6e9)).limit((0.8, 0, 0, 0), int(0.6e9))[1] == "stale"
     assert shield_with(None).limit((0.8, 0, 0, 0), 0) == ((0.0, 0.0, 0.0, 0.0), "stale")
