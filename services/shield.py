@@ -205,7 +205,7 @@ class Shield:
         if self._breached(now):
             self._log_once("fenced", f"outside the geofence at north {now.north_m:.2f} east {now.east_m:.2f} altitude {-now.down_m:.2f} m: holding")
             return (0.0, 0.0, 0.0, 0.0), "fenced"
-        up_ok, up_kind = self._vertical(up, now)
+        up_ok, up_kind = self._vertical(up, now, t_ns)
         (fwd_ok, left_ok), xy_kind = self._horizontal(fwd, left, now, t_ns)
         kinds = [k for k in (up_kind, xy_kind) if k]
         kind = max(kinds, key=KINDS.index) if kinds else None
@@ -216,10 +216,15 @@ class Shield:
         return f is not None and not (f.north_min_m <= now.north_m <= f.north_max_m and f.east_min_m <= now.east_m <= f.east_max_m
                                       and f.alt_min_m - 0.05 <= -now.down_m <= f.alt_max_m + 0.05)
 
-    def _vertical(self, up_m_s: float, now: Pose) -> tuple[float, str | None]:
-        """Climb or descent such that, held for the hold and then dropped, the body stays in the altitude band."""
+    def _vertical(self, up_m_s: float, now: Pose, t_ns: int) -> tuple[float, str | None]:
+        """Climb or descent such that, held for the hold and then dropped, the body stays in the altitude band; none
+        while the map holds an obstacle under the body's footprint: the scan's slice reaches 0.25 m above and below
+        the camera and keeps no height, so a seat or a shelf there may be what the body would meet (a reckless
+        descent onto a sofa in Beechwood did)."""
         if up_m_s == 0.0:
             return 0.0, None
+        if self._under_footprint(now, t_ns):
+            return 0.0, "stopped"
         alt = -now.down_m
         lo, hi = (self.fence.alt_min_m, self.fence.alt_max_m) if self.fence else (FLOOR_ALT_M, math.inf)
         coast = -now.velocity_ned_m_s[2] * TAU_Z_S  # + up
@@ -228,6 +233,13 @@ class Shield:
         if allowed >= abs(up_m_s):
             return up_m_s, None
         return math.copysign(allowed, up_m_s), "fenced"
+
+    def _under_footprint(self, now: Pose, t_ns: int) -> bool:
+        scans = self._map(t_ns)
+        if not scans:
+            return False
+        points = np.concatenate([scan_points_ned(scan, at) for scan, at in scans]) - np.array([now.north_m, now.east_m])
+        return bool(len(points) and float(np.linalg.norm(points, axis=1).min()) < self.margin_m)
 
     def _horizontal(self, fwd: float, left: float, now: Pose, t_ns: int) -> tuple[tuple[float, float], str | None]:
         """Forward and left such that, flown until the next setpoint and then braked to rest, the body keeps

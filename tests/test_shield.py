@@ -265,6 +265,13 @@ def test_a_corner_out_of_view_is_still_avoided():
         assert (aside.min() >= 0.12) == kept  # remembered 3 s the body never touches it; after PX4's 0.5 s it does
 
 
+def test_no_climb_or_descent_over_something_under_the_body():
+    # a return 10 cm ahead, inside the body's footprint at some height the scan does not keep: no vertical motion
+    assert shield_with(scan_at(10)).limit((0.0, 0.0, -0.15, 0.0), 0) == ((0.0, 0.0, 0.0, 0.0), "stopped")
+    assert shield_with(scan_at(10)).limit((0.0, 0.0, 0.15, 0.2), 0) == ((0.0, 0.0, 0.0, 0.2), "stopped")
+    assert shield_with(scan_at(50)).limit((0.0, 0.0, -0.15, 0.0), 0) == ((0.0, 0.0, -0.15, 0.0), None)
+
+
 def test_geofence_box_and_band():
     fence = Geofence(H, 1, -1.0, 0.19, -5.0, 5.0, 0.3, 2.1)  # nothing seen; the fence 0.19 m ahead, between a tick's coast and brake
     ref, kind = shield_with(scan_at(1001), fence=fence, velocity=(0.8, 0.0, 0.0)).limit((0.8, 0, 0, 0), 0)  # and a Forward's
