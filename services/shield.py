@@ -14,8 +14,9 @@ validation houses, where 0.5 s (PX4's) and 1.5 s each left two side contacts wit
 none (docs/stack.md); the scenes are static and the odometry exact, so an old scan is no less true.
 
 Flight control asks at every setpoint (20 Hz), so the shield plans one setpoint period ahead (the longest recent
-interval between setpoints, when a loaded host stretches them), not a whole action hold: the commanded velocity is flown until the next setpoint (the vehicle's velocity-tracking lag, sim.clearance),
-then the vehicle brakes at its hardest, a reference of BRAKE_M_S against the motion (0.165 m from a Forward's
+interval between setpoints, when a loaded host stretches them), not a whole action hold: the commanded velocity is
+flown until the next setpoint (the vehicle's velocity-tracking lag, sim.clearance), then the vehicle brakes at
+its hardest, a reference of BRAKE_M_S against the motion (0.165 m from a Forward's
 speed, against 0.536 m for letting go). The largest fraction of the command whose plan keeps ``margin_m`` from
 every obstacle point, stays in seen space and inside the fence is flown; when even a hover's plan does not, the
 shield brakes now. Planning the hold instead (as this module did until 2026-12-24) vetoed Forwards half a metre
@@ -205,8 +206,11 @@ class Shield:
         if self._breached(now):
             self._log_once("fenced", f"outside the geofence at north {now.north_m:.2f} east {now.east_m:.2f} altitude {-now.down_m:.2f} m: holding")
             return (0.0, 0.0, 0.0, 0.0), "fenced"
-        up_ok, up_kind = self._vertical(up, now, t_ns)
-        (fwd_ok, left_ok), xy_kind = self._horizontal(fwd, left, now, t_ns)
+        scans = self._map(t_ns)
+        here = np.array([now.north_m, now.east_m])
+        points = np.concatenate([scan_points_ned(scan, at) for scan, at in scans]) - here if scans else np.zeros((0, 2))
+        up_ok, up_kind = self._vertical(up, now, points)
+        (fwd_ok, left_ok), xy_kind = self._horizontal(fwd, left, now, t_ns, scans, points)
         kinds = [k for k in (up_kind, xy_kind) if k]
         kind = max(kinds, key=KINDS.index) if kinds else None
         return (fwd_ok, left_ok, up_ok, yaw_rate), kind
@@ -216,14 +220,14 @@ class Shield:
         return f is not None and not (f.north_min_m <= now.north_m <= f.north_max_m and f.east_min_m <= now.east_m <= f.east_max_m
                                       and f.alt_min_m - 0.05 <= -now.down_m <= f.alt_max_m + 0.05)
 
-    def _vertical(self, up_m_s: float, now: Pose, t_ns: int) -> tuple[float, str | None]:
+    def _vertical(self, up_m_s: float, now: Pose, obstacles: np.ndarray) -> tuple[float, str | None]:
         """Climb or descent such that, held for the hold and then dropped, the body stays in the altitude band; none
         while the map holds an obstacle under the body's footprint: the scan's slice reaches 0.25 m above and below
         the camera and keeps no height, so a seat or a shelf there may be what the body would meet (a reckless
         descent onto a sofa in Beechwood did)."""
         if up_m_s == 0.0:
             return 0.0, None
-        if self._under_footprint(now, t_ns):
+        if len(obstacles) and float(np.linalg.norm(obstacles, axis=1).min()) < self.margin_m:
             return 0.0, "stopped"
         alt = -now.down_m
         lo, hi = (self.fence.alt_min_m, self.fence.alt_max_m) if self.fence else (FLOOR_ALT_M, math.inf)
@@ -234,29 +238,21 @@ class Shield:
             return up_m_s, None
         return math.copysign(allowed, up_m_s), "fenced"
 
-    def _under_footprint(self, now: Pose, t_ns: int) -> bool:
-        scans = self._map(t_ns)
-        if not scans:
-            return False
-        points = np.concatenate([scan_points_ned(scan, at) for scan, at in scans]) - np.array([now.north_m, now.east_m])
-        return bool(len(points) and float(np.linalg.norm(points, axis=1).min()) < self.margin_m)
-
-    def _horizontal(self, fwd: float, left: float, now: Pose, t_ns: int) -> tuple[tuple[float, float], str | None]:
+    def _horizontal(self, fwd: float, left: float, now: Pose, t_ns: int, scans: list[tuple[ObstacleDistance, Pose]],
+                    obstacles: np.ndarray) -> tuple[tuple[float, float], str | None]:
         """Forward and left such that, flown until the next setpoint and then braked to rest, the body keeps
-        ``margin_m`` from every obstacle point, stays in seen space and inside the fence; a brake when not even
-        a hover does (the drone already moves too fast to stop later)."""
+        ``margin_m`` from every obstacle point (``obstacles``: the map's, relative to the body), stays in seen space
+        and inside the fence; a brake when not even a hover does (the drone already moves too fast to stop later)."""
         v0 = np.array(now.velocity_ned_m_s[:2])
         speed0 = float(np.linalg.norm(v0))
         if fwd == 0.0 and left == 0.0 and speed0 < MIN_SPEED_M_S:
             return (0.0, 0.0), None
-        scans = self._map(t_ns)
         if not scans:
             return (0.0, 0.0), ("stale" if (fwd, left) != (0.0, 0.0) else None)
         # until the next setpoint (as late as one came lately), from the odometry's time
         horizon_s = max([self.setpoint_s, *self.gaps_s]) + self.delay_s + max(0.0, (t_ns - now.t_ns) / 1e9)
         v_cmd = body_to_ned(fwd, left, now.yaw_rad)
         here = np.array([now.north_m, now.east_m])
-        obstacles = np.concatenate([scan_points_ned(scan, at) for scan, at in scans]) - here
         reachable = (speed0 + float(np.linalg.norm(v_cmd))) * horizon_s + brake_distance_m(max(speed0, float(np.linalg.norm(v_cmd)))) + self.margin_m
         obstacles = obstacles[np.linalg.norm(obstacles, axis=1) < reachable]  # no fraction of the command gets near the rest
 
@@ -283,8 +279,9 @@ class Shield:
             command, p1, brake = plan(fraction)
             return self._inside_box(here + np.array([v0 * horizon_s, command, p1, p1 + brake]))
 
-        if not (clear(0.0) and fenced_in(0.0)):  # coasting one more tick is already too far: brake now
-            return self._brake(v0, now.yaw_rad), ("stopped" if not clear(0.0) else "fenced")
+        hover_clear = clear(0.0)
+        if not (hover_clear and fenced_in(0.0)):  # coasting one more tick is already too far: brake now
+            return self._brake(v0, now.yaw_rad), ("stopped" if not hover_clear else "fenced")
         if fwd == 0.0 and left == 0.0:
             return (0.0, 0.0), None
         by_obstacles, by_fence = largest_fraction(clear), largest_fraction(fenced_in)
@@ -304,8 +301,8 @@ class Shield:
             return (0.0, 0.0)
         decay = math.exp(-self.setpoint_s / TAU_XY_S)
         ref = -v0_ned / speed * min(BRAKE_M_S, speed * decay / (1.0 - decay))
-        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-        return (float(ref[0] * c + ref[1] * s), float(ref[0] * s - ref[1] * c))
+        fwd, left = body_to_ned(float(ref[0]), float(ref[1]), yaw_rad)  # the FLU <-> NED reflection is its own inverse
+        return (float(fwd), float(left))
 
     def _inside_box(self, points_ned: np.ndarray) -> bool:
         f = self.fence
