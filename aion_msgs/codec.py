@@ -17,7 +17,7 @@ from typing import Any, ClassVar, TypeVar
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """Bumped on any incompatible wire change; carried in every Header and checked on decode."""
 
 TYPE_KEY = "_type"

@@ -40,7 +40,7 @@ def odometry(ns: str = DEFAULT_NS) -> str:
 
 
 def mavlink(ns: str = DEFAULT_NS) -> str:
-    """MavlinkPacket, each MAVLink frame of flight control's link in both directions (flight control --tap-mavlink)."""
+    """MavlinkFrames, the MAVLink frames of flight control's link in both directions, in batches (flight control --tap-mavlink)."""
     return f"{ns}/flight/mavlink"
 
 

@@ -362,15 +362,40 @@ MAVLINK_DIRECTIONS = ("tx", "rx")
 """tx: flight control to the vehicle; rx: the vehicle to flight control."""
 
 
-@dataclass(frozen=True)
-class MavlinkPacket(Message):
-    """One MAVLink frame as it crossed flight control's link, for recordings (flight control --tap-mavlink)."""
+MAVLINK_FRAME_MAX = 280
+"""Bytes in the longest MAVLink 2 frame (signed, full payload)."""
+MAVLINK_BATCH_MAX = 256
+"""Frames in one MavlinkFrames at most."""
 
-    TYPE = "MavlinkPacket"
+
+@dataclass(frozen=True)
+class MavlinkFrames(Message):
+    """The MAVLink frames that crossed flight control's link in one direction since its last such message (flight control
+    --tap-mavlink), for recordings. A batch: the link's ~170 frames/s cost the stack ~20 messages/s."""
+
+    TYPE = "MavlinkFrames"
     header: Header = field(header_spec())
     direction: str = field(str_spec(2, MAVLINK_DIRECTIONS), doc="tx: to the vehicle; rx: from it")
-    name: str = field(str_spec(64), doc="the MAVLink message name, e.g. SET_POSITION_TARGET_LOCAL_NED")
-    data: np.ndarray = field(array_spec("uint8", (None,), max_elems=280), doc="the frame's bytes, header and checksum included")
+    wall_ns: np.ndarray = field(array_spec("int64", (None,), max_elems=MAVLINK_BATCH_MAX),
+                                doc="when the link sent or read each frame (wall clock, ns since the epoch)")
+    lengths: np.ndarray = field(array_spec("uint16", (None,), max_elems=MAVLINK_BATCH_MAX), doc="each frame's bytes")
+    data: np.ndarray = field(array_spec("uint8", (None,), max_elems=MAVLINK_BATCH_MAX * MAVLINK_FRAME_MAX),
+                             doc="the frames end to end, headers and checksums included")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if len(self.lengths) != len(self.wall_ns):
+            raise MessageError("MavlinkFrames.lengths", f"{len(self.lengths)} lengths for {len(self.wall_ns)} frames")
+        if len(self.lengths) and not 1 <= int(self.lengths.min()) <= int(self.lengths.max()) <= MAVLINK_FRAME_MAX:
+            raise MessageError("MavlinkFrames.lengths", f"{self.lengths.tolist()[:8]}: each must be in [1, {MAVLINK_FRAME_MAX}] bytes")
+        if int(self.lengths.sum()) != len(self.data):
+            raise MessageError("MavlinkFrames.data", f"{len(self.data)} bytes; the lengths add up to {int(self.lengths.sum())}")
+
+    def frames(self) -> list[tuple[int, bytes]]:
+        """(wall_ns, frame bytes) of each frame, in order."""
+        ends = np.cumsum(self.lengths, dtype=np.int64)
+        raw = self.data.tobytes()
+        return [(int(t), raw[e - n:e]) for t, n, e in zip(self.wall_ns, self.lengths.astype(np.int64), ends, strict=True)]
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
@@ -390,7 +415,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     Health,
     Clock,
     ClockAck,
-    MavlinkPacket,
+    MavlinkFrames,
 )
 
 BY_TYPE: dict[str, type[Message]] = {m.TYPE: m for m in ALL_MESSAGES}

@@ -12,9 +12,11 @@ backend (masks + detector noise, MiniLM patch similarities) and the policy
 `--impl` flies (default aion: the shipped AION-e and AION-g, as make run-stack
 does). Also the unthrottled closed-loop decision rate of that policy (frames at 60 Hz),
 the scripted pilot's beside it for reference, and the four processes' resident
-memory, and what recording costs (services.recorder on every key): the 4-process e2e p50 with the
-recorder beside it over the one without (paired in each repeat), and the file's size per minute of flight,
-raw and with --compress; and, where network namespaces can be made (root), the same 4-process run across
+memory, and what recording costs (services.recorder on every key, flight control's MAVLink tap with it):
+in one flight of one stack, phases without a recorder and with one joined alternate, and each recorded
+phase's e2e p50 is set over the mean of the unrecorded phases either side of it (the pair differs by the
+recorder alone, not by the stack's start or the flight); the file's size per minute of flight, raw and
+with --compress; and, where network namespaces can be made (root), the same 4-process run across
 topologies/three-hosts.toml (each host a namespace with its own Zenoh router, services as clients) against
 loopback peers. The last line is machine-readable.
 """
@@ -25,6 +27,7 @@ import argparse
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -216,16 +219,26 @@ def recording_mib_per_min(path: Path) -> float:
     return path.stat().st_size / 2**20 / max((st.message_end_time - st.message_start_time) / 60e9, 1e-9)
 
 
-def across_processes(seconds: float, frame_hz: float, log_dir: Path, impl: str, record: bool = False,
-                     compress: bool = False, topology: Topology | None = None) -> tuple[dict, float, float, list[Pose]]:
+def stack_spec(log_dir: Path, frame_hz: float, impl: str, **kw: Any) -> StackSpec:
+    """The benchmarked stack: the policy unthrottled, frames at ``frame_hz``."""
+    return StackSpec(log_dir=log_dir, extra={"policy": ["--impl", impl, "--inference-hz", "0", "--action-hold-s", "0"],
+                                             "sim": ["--frame-hz", str(frame_hz)], **kw.pop("extra", {})}, **kw)
+
+
+def reset(st: Stack) -> None:
+    assert st.node is not None
+    st.command(EpisodeCommand(header=st.node.header("c"), command="reset", scene_id=SCENE, target_class=TARGET, seed=1, max_steps=10_000))
+
+
+def across_processes(seconds: float, frame_hz: float, log_dir: Path, impl: str,
+                     topology: Topology | None = None) -> tuple[dict, float, float, list[Pose]]:
     """Latency, action rate, RSS, and the camera poses of the frames (from the telemetry sent with each)."""
-    spec = StackSpec(log_dir=log_dir, extra={"policy": ["--impl", impl, "--inference-hz", "0", "--action-hold-s", "0"],
-                                             "sim": ["--frame-hz", str(frame_hz)]}, record=record, record_compress=compress, topology=topology)
+    spec = stack_spec(log_dir, frame_hz, impl, topology=topology)
     with Stack(spec) as st:
         assert st.node is not None
         mon = LatencyMonitor(st.node)
         telemetry = st.node.subscribe(K.telemetry(st.node.cfg.ns), Telemetry, latest=False)
-        st.command(EpisodeCommand(header=st.node.header("c"), command="reset", scene_id=SCENE, target_class=TARGET, seed=1, max_steps=10_000))
+        reset(st)
         time.sleep(1.0)
         mon.poll()
         mon.reset()
@@ -240,10 +253,47 @@ def across_processes(seconds: float, frame_hz: float, log_dir: Path, impl: str, 
         rate = mon.actions / (time.monotonic() - t0)
         mem = rss_mb([p.pid for p in st.procs.values()])
         st.command(EpisodeCommand(header=st.node.header("c"), command="stop"))
-    summary = mon.summary()
-    if record:
-        summary["record_mib_per_min"] = {"value": recording_mib_per_min(spec.record_path)}
-    return summary, rate, mem, poses
+    return mon.summary(), rate, mem, poses
+
+
+def e2e_p50(mon: LatencyMonitor, seconds: float) -> float:
+    """The e2e p50 (ms) over the next ``seconds`` of flight."""
+    mon.poll()
+    mon.reset()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        time.sleep(0.05)
+        mon.poll()
+    return float(mon.summary()["frame_to_setpoint"]["p50"])
+
+
+def recording_cost(seconds: float, log_dir: Path, impl: str, recorded: int = 2) -> tuple[float, dict[str, float]]:
+    """The median over recorded phases of (e2e p50 recorded) / (mean e2e p50 of the unrecorded phases either side),
+    phases of ``seconds`` alternating in one flight; and MiB per minute of the recordings, raw then --compress."""
+    spec = stack_spec(log_dir, FRAME_HZ, impl, extra={"flight_control": ["--tap-mavlink"]})  # the tap idles until a recorder listens
+    ratios, sizes = [], {}
+    with Stack(spec) as st:
+        assert st.node is not None
+        mon = LatencyMonitor(st.node)
+        reset(st)
+        time.sleep(1.0)
+        before = e2e_p50(mon, seconds)
+        for i in range(recorded):
+            st.spec.record, st.spec.record_compress = True, i % 2 == 1
+            name = f"recorder-{i + 2}"
+            st.start_role("recorder", name)
+            st.wait_alive([name], 60.0)
+            time.sleep(1.0)  # past its start-up
+            on = e2e_p50(mon, seconds)
+            st.stop_role(name)
+            path = spec.record_path.with_name(f"{spec.record_path.stem}-{i + 2}.mcap")
+            sizes.setdefault("png" if st.spec.record_compress else "raw", recording_mib_per_min(path))
+            time.sleep(1.0)  # past its finishing the file
+            after = e2e_p50(mon, seconds)
+            ratios.append(on / ((before + after) / 2))
+            before = after
+        st.command(EpisodeCommand(header=st.node.header("c"), command="stop"))
+    return float(np.median(ratios)), sizes
 
 
 def main() -> None:
@@ -272,18 +322,17 @@ def main() -> None:
         _, rate, _, _ = across_processes(args.seconds / 2, 60.0, args.out / f"logs_60hz_{i}", args.impl)
         _, scripted_rate, _, _ = (0.0, rate, 0.0, []) if args.impl == "scripted" else across_processes(
             args.seconds / 2, 60.0, args.out / f"logs_60hz_scripted_{i}", "scripted")
-        rec, _, _, _ = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_rec_{i}", args.impl, record=True, compress=i == 1)
+        record_ratio, sizes = recording_cost(args.seconds, args.out / f"logs_10hz_rec_{i}", args.impl)
         hosts = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_hosts_{i}", args.impl, topology=three)[0] if three else None
         e2e = lat["frame_to_setpoint"]
-        reps.append({"record_p50": rec["frame_to_setpoint"]["p50"], "record_ratio": rec["frame_to_setpoint"]["p50"] / e2e["p50"],
-                     f"record_mib_min_{'png' if i == 1 else 'raw'}": rec["record_mib_per_min"]["value"],
+        reps.append({"record_ratio": record_ratio, **{f"record_mib_min_{k}": v for k, v in sizes.items()},
                      **({"hosts_p50": hosts["frame_to_setpoint"]["p50"], "hosts_ratio": hosts["frame_to_setpoint"]["p50"] / e2e["p50"]}
                         if hosts else {}),"inproc_p50": inproc["p50"], "inproc_p99": inproc["p99"], "e2e_p50": e2e["p50"], "e2e_p99": e2e["p99"], "n": e2e["n"],
                      "features_p50": lat["frame_to_features"]["p50"], "action_p50": lat["frame_to_action"]["p50"], "ratio": e2e["p50"] / inproc["p50"],
                      "p99_over": e2e["p99"] / e2e["p50"], "rate": rate, "scripted_rate": scripted_rate, "mem": mem})
         r = reps[-1]
         print(f"repeat {i + 1}/{args.repeats}: in-process p50 {r['inproc_p50']:.1f} ms, 4 processes p50 {r['e2e_p50']:.1f} / p99 {r['e2e_p99']:.1f} ms, "
-              f"ratio {r['ratio']:.2f}, unthrottled {r['rate']:.1f} Hz; recorded p50 {r['record_p50']:.1f} ms", flush=True)
+              f"ratio {r['ratio']:.2f}, unthrottled {r['rate']:.1f} Hz; recording's cost {r['record_ratio']:.3f}", flush=True)
     m = {k: float(np.median([r[k] for r in reps if k in r])) for k in {k for r in reps for k in r}}
     floor = transport_floor()
     print(f"\nmedians over {args.repeats} repeats{'':4s}{'measured':>10s}{'reference':>11s}")
@@ -298,7 +347,8 @@ def main() -> None:
           "(closed loop, frames at 60 Hz; paper: 2.7 Hz on a GPU with YOLO/CLIP/DINOv2)")
     print(f"{'  the same, scripted pilot (Hz)':34s}{m['scripted_rate']:10.1f}   (no network: the stack's own ceiling)")
     print(f"{'RSS of the 4 processes (MB)':34s}{m['mem']:10.0f}{'< ' + str(int(REF_RSS_MB)):>11s}")
-    print(f"{'e2e p50 recording / not':34s}{m['record_ratio']:10.3f}{'<= ' + str(REF_RECORD_RATIO):>11s}   (recorder on every key, paired per repeat)")
+    print(f"{'e2e p50 recording / not':34s}{m['record_ratio']:10.3f}{'<= ' + str(REF_RECORD_RATIO):>11s}   "
+          "(recorder on every key joining one flight, against the phases either side)")
     png = f" / {m['record_mib_min_png']:.0f} with --compress" if "record_mib_min_png" in m else ""
     if "hosts_p50" in m:
         print(f"{'3 hosts e2e p50 (ms), / loopback':34s}{m['hosts_p50']:10.1f} / {m['hosts_ratio']:.2f}   "

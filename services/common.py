@@ -82,8 +82,13 @@ class ServiceConfig:
     clock: str = "wall"
     """wall: real time. sim: lockstep on the simulator's clock (faster than real time, reproducible)."""
     log_level: str = "INFO"
+    torch_threads: int = 1
+    """torch's intra-op threads where a service runs nets (policy, learned perception): theirs are small, and a
+    second thread only spins against the stack's other processes (e2e p50 29 -> 27 ms on 2 cores, bench/stack_latency)."""
 
     def __post_init__(self) -> None:
+        if not 1 <= self.torch_threads <= 256:
+            raise ValueError(f"torch_threads={self.torch_threads} must be in [1, 256]")
         if self.zenoh_mode not in MODES:
             raise ValueError(f"zenoh_mode {self.zenoh_mode!r} unknown; valid: {list(MODES)}")
         if self.tls_dir and not os.path.isfile(os.path.join(self.tls_dir, "ca.pem")):
@@ -374,7 +379,8 @@ class Node:
     def subscribe(self, key: str, cls: type[M], latest: bool = True) -> Inbox[M]:
         return Inbox(self, key, cls, latest)
 
-    def publish(self, key: str, msg: Message, large: bool = False) -> None:
+    def publisher(self, key: str, large: bool = False) -> zenoh.Publisher:
+        """The session's publisher of ``key``, declared once: BLOCK for large messages and in lockstep, DROP otherwise."""
         pub = self._publishers.get(key)
         if pub is None:
             # lockstep counts on every message arriving (a dropped Clock, ack or announced message
@@ -382,6 +388,15 @@ class Node:
             cc = zenoh.CongestionControl.BLOCK if large or self.cfg.clock == "sim" else zenoh.CongestionControl.DROP
             # express: no batching delay; every message here is latency-relevant
             pub = self._publishers[key] = self.session.declare_publisher(key, congestion_control=cc, express=True)
+        return pub
+
+    def subscribed(self, key: str) -> bool:
+        """Whether any subscriber matches ``key`` now (Zenoh's matching status): work only a listener needs can wait for one."""
+        status: Any = self.publisher(key).matching_status  # a MatchingStatus (the stubs say bool)
+        return bool(getattr(status, "matching", status))
+
+    def publish(self, key: str, msg: Message, large: bool = False) -> None:
+        pub = self.publisher(key, large)
         pub.put(msg.to_bytes())
         hdr = getattr(msg, "header", None)
         if hdr is not None:
@@ -491,4 +506,12 @@ class Node:
 
 def run_main(main: Callable[[Any], None], cls: type[ServiceConfig], prog: str, doc: str) -> None:
     cfg = parse_dataclass(cls, prog, doc)
+    limit_torch_threads(cfg.torch_threads)
     main(cfg)
+
+
+def limit_torch_threads(n: int) -> None:
+    """torch's intra-op pool to ``n`` threads, whether torch is imported already or later (it reads OMP_NUM_THREADS)."""
+    os.environ["OMP_NUM_THREADS"] = str(n)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(n)

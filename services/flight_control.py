@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -34,16 +35,18 @@ from aion_msgs import (
     EpisodeResult,
     Geofence,
     Header,
-    MavlinkPacket,
+    MavlinkFrames,
     ObstacleDistance,
     Odometry,
     VelocitySetpoint,
 )
 from aion_msgs import keys as K
+from aion_msgs.messages import MAVLINK_BATCH_MAX
 from sim.clearance import BODY_CLEARANCE_M
 from sim.drone import DONE, action_velocity
 
 from .common import Node, ServiceConfig, Succession, now_ns, run_main
+from .mavlink_tap import Tapped
 from .shield import KINDS, Pose, Shield, valid_setpoint
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -53,6 +56,8 @@ mavlink = mavutil.mavlink
 log = logging.getLogger("aion.flight")
 PX4_OFFBOARD = 6
 POLL_S = 0.002
+TAP_PERIOD_S = 0.1
+"""--tap-mavlink publishes the frames of its link at least this often, in batches (each frame keeps its own time)."""
 """Actions are polled this often; the 20 Hz stream and new actions go out from the same loop."""
 HANDOVER_GAP_S = 0.3
 """A flight control taking over from a live one sends its first setpoint this long after it went live, and only once no
@@ -88,7 +93,7 @@ class FlightConfig(ServiceConfig):
     """Geofence north_min,north_max,east_min,east_max,alt_min,alt_max (m, LOCAL_NED, altitude above the floor);
     '' takes the scene's bounds the simulator publishes."""
     tap_mavlink: bool = False
-    """Publish every MAVLink frame of the link, both ways, as MavlinkPacket (what a recording decodes); on the mavsdk
+    """Publish every MAVLink frame of the link, both ways, as MavlinkFrames (what a recording decodes); on the mavsdk
     backend through a relay in front of mavsdk_server (services.mavlink_tap), whose traffic stays inside it otherwise."""
 
     def __post_init__(self) -> None:
@@ -141,8 +146,8 @@ class PymavlinkLink:
         """North, east, down (m/s) of the latest LOCAL_POSITION_NED."""
         self.pose_count = 0
         self._yaw_rad: float | None = None
-        self.tapped: deque[tuple[str, str, bytes]] | None = None
-        """With tap(): (direction, name, frame bytes) of each MAVLink frame sent or received since the last drain."""
+        self.tapped: deque[Tapped] | None = None
+        """With tap(): each MAVLink frame sent or received since the last drain."""
 
     def tap(self) -> None:
         self.tapped = deque(maxlen=4096)
@@ -150,7 +155,7 @@ class PymavlinkLink:
 
     def _sent(self, msg: Any) -> None:
         if self.tapped is not None:
-            self.tapped.append(("tx", msg.get_type(), bytes(msg.get_msgbuf())))
+            self.tapped.append(Tapped("tx", msg.get_type(), time.time_ns(), bytes(msg.get_msgbuf())))
 
     def poll(self) -> None:
         position = None
@@ -163,7 +168,7 @@ class PymavlinkLink:
                 break
             kind = msg.get_type()
             if self.tapped is not None and kind != "BAD_DATA":
-                self.tapped.append(("rx", kind, bytes(msg.get_msgbuf())))
+                self.tapped.append(Tapped("rx", kind, time.time_ns(), bytes(msg.get_msgbuf())))
             if kind == "HEARTBEAT" and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
                 self.target = (msg.get_srcSystem(), msg.get_srcComponent())
                 self.heartbeat_ns = now_ns()
@@ -375,12 +380,31 @@ class FlightControl:
             self.shield.on_pose(Pose(self.node.now_ns(), n, e, d, yaw, self.link.velocity_ned))
         self.node.publish(K.odometry(self.cfg.ns), Odometry(self.node.header("odometry"), n, e, d, yaw))
 
-    def publish_tapped(self) -> None:
-        """The MAVLink frames the link saw since the last call (--tap-mavlink), one MavlinkPacket each."""
+    def publish_tapped(self, force: bool = False) -> None:
+        """The MAVLink frames the link saw (--tap-mavlink), one MavlinkFrames per direction once the oldest waited
+        TAP_PERIOD_S or MAVLINK_BATCH_MAX wait (``force``: now, whatever waits); dropped while nothing subscribes."""
         tapped = getattr(self.link, "tapped", None)
+        if not tapped or not (force or len(tapped) >= MAVLINK_BATCH_MAX or time.time_ns() - tapped[0].wall_ns >= TAP_PERIOD_S * 1e9):
+            return
+        if not self.node.subscribed(K.mavlink(self.cfg.ns)):  # no recorder or live view: nothing to encode for
+            tapped.clear()
+            return
+        batches: dict[str, list[Tapped]] = {"tx": [], "rx": []}
         while tapped:
-            direction, name, data = tapped.popleft()
-            self.node.publish(K.mavlink(self.cfg.ns), MavlinkPacket(self.node.header("mavlink"), direction, name, np.frombuffer(data, np.uint8)))
+            f = tapped.popleft()
+            batch = batches[f.direction]
+            batch.append(f)
+            if len(batch) == MAVLINK_BATCH_MAX:
+                self._publish_frames(batch)
+                batch.clear()
+        for batch in batches.values():
+            if batch:
+                self._publish_frames(batch)
+
+    def _publish_frames(self, batch: list[Tapped]) -> None:
+        msg = MavlinkFrames(self.node.header("mavlink"), batch[0].direction, np.array([f.wall_ns for f in batch], np.int64),
+                            np.array([len(f.data) for f in batch], np.uint16), np.frombuffer(b"".join(f.data for f in batch), np.uint8))
+        self.node.publish(K.mavlink(self.cfg.ns), msg)
 
     def _watch_mode(self, t_ns: int) -> None:
         """Log and count every way in and out of OFFBOARD once it was reached: a failsafe and its recovery are never silent."""
@@ -438,6 +462,7 @@ def main(cfg: FlightConfig) -> None:
                 node.counters["armed"] = int(link.armed)
                 node.counters["offboard"] = int(link.offboard)
         finally:
+            fc.publish_tapped(force=True)
             link.close()
 
 

@@ -12,7 +12,9 @@ import logging
 import select
 import socket
 import threading
+import time
 from collections import deque
+from typing import NamedTuple
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -23,6 +25,16 @@ TAPPED_MAX = 4096
 """Frames kept between two drains (flight control drains them every loop): the oldest go first."""
 
 
+class Tapped(NamedTuple):
+    """One MAVLink frame a link sent or read."""
+
+    direction: str
+    """tx: to the vehicle; rx: from it."""
+    name: str
+    wall_ns: int
+    data: bytes
+
+
 def _parser() -> mavlink2.MAVLink:
     p = mavlink2.MAVLink(None)
     p.robust_parsing = True
@@ -30,7 +42,7 @@ def _parser() -> mavlink2.MAVLink:
 
 
 class MavlinkTap:
-    """Vehicle <-> this relay <-> mavsdk_server (``inner_url``). ``tapped`` holds (direction, name, frame bytes),
+    """Vehicle <-> this relay <-> mavsdk_server (``inner_url``). ``tapped`` holds a Tapped per frame,
     "rx" for what the vehicle sent, "tx" for what MAVSDK sent, as PymavlinkLink.tapped does."""
 
     def __init__(self, url: str) -> None:
@@ -42,7 +54,7 @@ class MavlinkTap:
         self.mavsdk_addr = ("127.0.0.1", free_port(socket.SOCK_DGRAM))  # mavsdk_server binds it
         self.inner_url = f"udpin://{self.mavsdk_addr[0]}:{self.mavsdk_addr[1]}"
         self.vehicle_addr: tuple[str, int] | None = None
-        self.tapped: deque[tuple[str, str, bytes]] = deque(maxlen=TAPPED_MAX)
+        self.tapped: deque[Tapped] = deque(maxlen=TAPPED_MAX)
         self.forwarded = {"rx": 0, "tx": 0}
         self._parsers = {"rx": _parser(), "tx": _parser()}
         self._stop = threading.Event()
@@ -50,9 +62,10 @@ class MavlinkTap:
         self._thread.start()
 
     def _keep(self, direction: str, data: bytes) -> None:
+        t_ns = time.time_ns()
         for m in self._parsers[direction].parse_buffer(data) or []:
             if m.get_type() != "BAD_DATA":
-                self.tapped.append((direction, m.get_type(), bytes(m.get_msgbuf())))
+                self.tapped.append(Tapped(direction, m.get_type(), t_ns, bytes(m.get_msgbuf())))
 
     def _run(self) -> None:
         while not self._stop.is_set():

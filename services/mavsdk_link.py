@@ -33,7 +33,7 @@ class MavsdkLink:
         self._tap = MavlinkTap(url) if tap else None
         """With tap, the vehicle's port is the relay's (services.mavlink_tap) and mavsdk_server listens behind it."""
         self.tapped = self._tap.tapped if self._tap is not None else None
-        """As PymavlinkLink.tapped: (direction, name, frame bytes) of each frame since the last drain, with tap only."""
+        """As PymavlinkLink.tapped: a Tapped per frame since the last drain, with tap only."""
         self.armed = False
         self.offboard = False
         self.connected = False

@@ -16,7 +16,6 @@ import json
 import logging
 import os
 import shutil
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -100,9 +99,8 @@ class Recorder:
         self.queue: deque[tuple[int, str, bytes]] = deque()
         self._bad_logged: set[str] = set()
 
-        def hand_over(sample: Any, q: deque[tuple[int, str, bytes]] = self.queue, wake: threading.Event = node.wake) -> None:
+        def hand_over(sample: Any, q: deque[tuple[int, str, bytes]] = self.queue) -> None:
             q.append((time.time_ns(), str(sample.key_expr), sample.payload.to_bytes()))
-            wake.set()
 
         self.sub = node.session.declare_subscriber(f"{node.cfg.ns}/**", hand_over)
 

@@ -30,7 +30,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from scipy.spatial.transform import Rotation
 
-from aion_msgs import SCHEMA_VERSION, EpisodeResult, Features, MavlinkPacket, Message, RgbdFrame, Telemetry
+from aion_msgs import SCHEMA_VERSION, EpisodeResult, Features, MavlinkFrames, Message, RgbdFrame, Telemetry
 from aion_msgs.jsonio import from_json, json_schema, to_json
 
 PROFILE = "aion"
@@ -193,7 +193,7 @@ class Layout:
 
         self._mavlink = mavlink2.MAVLink(None)
         self._mavlink.robust_parsing = True
-        """Decodes flight control's tapped frames (MavlinkPacket) into each message's fields, as pymavlink names them."""
+        """Decodes flight control's tapped frames (MavlinkFrames) into each message's fields, as pymavlink names them."""
 
     def encode(self, topic: str, msg: Message, log_ns: int) -> list[Record]:
         publish_ns = msg.header.stamp_ns if hasattr(msg, "header") else log_ns
@@ -202,9 +202,8 @@ class Layout:
             self.schemas[name] = ("jsonschema", json.dumps(json_schema(type(msg))).encode())
         out = [Record(topic, name, "jsonschema", "json", json.dumps(to_json(msg), separators=(",", ":")).encode(), log_ns, publish_ns)]
         out += [self._typed(t, fmsg, log_ns, publish_ns) for t, fmsg in self.typed.convert(topic, msg)]
-        if isinstance(msg, MavlinkPacket):
-            out += [Record(f"/mavlink/{msg.direction}/{m.get_type()}", "", "", "json", json.dumps(m.to_dict(), default=str).encode(),
-                           log_ns, publish_ns) for m in self._mavlink.parse_buffer(msg.data.tobytes()) or []]
+        if isinstance(msg, MavlinkFrames):
+            out += self._mavlink_records(msg, log_ns)
         if isinstance(msg, RgbdFrame):
             self._episode_start.setdefault(msg.episode_id, (log_ns, publish_ns))
         elif isinstance(msg, EpisodeResult) and msg.episode_id in self._episode_start:
@@ -213,6 +212,11 @@ class Layout:
             start_log, start_stamp = self._episode_start.pop(msg.episode_id)
             out.append(self._typed("/scene", scene_update(msg.scene_id, msg.target_class, start_stamp), start_log, start_stamp))
         return out
+
+    def _mavlink_records(self, msg: MavlinkFrames, log_ns: int) -> list[Record]:
+        """Each frame on ``/mavlink/<direction>/<NAME>``, its publish time when the link sent or read it."""
+        return [Record(f"/mavlink/{msg.direction}/{m.get_type()}", "", "", "json", json.dumps(m.to_dict(), default=str).encode(), log_ns, t_ns)
+                for t_ns, data in msg.frames() for m in self._mavlink.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
 
     def _typed(self, topic: str, fmsg: Any, log_ns: int, publish_ns: int) -> Record:
         s = type(fmsg).get_schema()

@@ -8,6 +8,10 @@ starts with the flags the recording names (or ``--perception-args`` / ``--policy
 starts nothing: run your own against ``--ns``. With ``--compare`` it prints, per decision, the new policy's action
 beside the recorded one and the agreement, and checks each new feature vector against the recorded one bit for bit
 (the same perception must reproduce them exactly). Nothing flies: the new actions move no drone.
+
+A lockstep recording (dual_eval's, ``--clock sim``) is replayed in lockstep: the services run on the recorded sim
+clock, and each recorded tick's Clock goes out once the inputs it announced have, and the next only after every
+service acked it, as the simulator does; so their rate limits and holds fall on the recorded frames.
 """
 
 from __future__ import annotations
@@ -25,10 +29,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from agents.cli import float_in
 from agents.files import write_text
-from aion_msgs import Action, Features, Message, RgbdFrame
+from aion_msgs import Action, Clock, ClockAck, Features, Message, RgbdFrame
 from aion_msgs import keys as K
 
 from .common import Node, ServiceConfig, free_port
@@ -106,19 +111,27 @@ def recorded_outputs(path: Path) -> Comparison:
     return c
 
 
-def service_argv(role: str, ns: str, endpoint: str, extra: list[str]) -> list[str]:
-    return [sys.executable, "-m", f"services.{role}", "--ns", ns, "--instance", f"{role}-replay", "--clock", "wall",
+CLOCK = "/sim/clock"
+
+
+def service_argv(role: str, ns: str, endpoint: str, extra: list[str], clock: str = "wall") -> list[str]:
+    return [sys.executable, "-m", f"services.{role}", "--ns", ns, "--instance", instance_of(role), "--clock", clock,
             "--connect", endpoint, *extra]
 
 
-def start_services(node: Node, endpoint: str, args_by_role: dict[str, list[str]], log_dir: Path, timeout_s: float = 90.0) -> list[subprocess.Popen]:
+def instance_of(role: str) -> str:
+    return f"{role}-replay"
+
+
+def start_services(node: Node, endpoint: str, args_by_role: dict[str, list[str]], log_dir: Path, clock: str = "wall",
+                   timeout_s: float = 90.0) -> list[subprocess.Popen]:
     """The services to replay into, started as processes (never forked from this one), live before the first frame."""
     log_dir.mkdir(parents=True, exist_ok=True)
     procs = []
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
     for role, extra in args_by_role.items():
         out = open(log_dir / f"{role}-replay.log", "wb")  # noqa: SIM115 - owned by the process
-        procs.append(subprocess.Popen(service_argv(role, node.cfg.ns, endpoint, extra), stdout=out, stderr=subprocess.STDOUT,
+        procs.append(subprocess.Popen(service_argv(role, node.cfg.ns, endpoint, extra, clock), stdout=out, stderr=subprocess.STDOUT,
                                       env=env, start_new_session=True))
     watches = {role: node.watch(role) for role in args_by_role}
     t_end = time.monotonic() + timeout_s
@@ -146,12 +159,7 @@ def stop(procs: list[subprocess.Popen]) -> None:
 
 def _put(node: Node, key: str, msg: Message) -> None:
     """The recorded message as it was sent, with its own header, sequence and stamps; BLOCK, as frames go."""
-    pub = node._publishers.get(key)
-    if pub is None:
-        import zenoh
-
-        pub = node._publishers[key] = node.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
-    pub.put(msg.to_bytes())
+    node.publisher(key, large=True).put(msg.to_bytes())
 
 
 def replay(path: Path, node: Node, rate: float, comparison: Comparison, episodes: set[int] | None, paced: bool,
@@ -197,6 +205,94 @@ def replay(path: Path, node: Node, rate: float, comparison: Comparison, episodes
     return sent
 
 
+class Lockstep:
+    """The simulator's side of lockstep, from a recording: announces what went out, waits for every service's ack."""
+
+    def __init__(self, node: Node, recorded_ns: str, expected: set[str], procs: dict[str, subprocess.Popen], on_wait: Any,
+                 ack_timeout_s: float = 60.0) -> None:
+        self.node, self.recorded_ns, self.procs, self.on_wait, self.ack_timeout_s = node, recorded_ns, procs, on_wait, ack_timeout_s
+        self.joined = set(expected)
+        """Instances whose ack each tick waits for: those started here, and any other that acked once (as the sim joins them)."""
+        self.acks = node.session.declare_subscriber(f"{node.cfg.ns}/clock_ack/**", zenoh.handlers.FifoChannel(4096))
+        self.passed: dict[str, int] = {}
+        """'<topic>|<source>' -> the highest seq of the recording read past (sent, or left out with its episode)."""
+        self.published: dict[str, int] = {}
+        """What the next Clock announces, keys in the replay's namespace: the inputs sent and what the services acked."""
+        self.ticks = 0
+
+    def on_input(self, topic: str, msg: Message, sent: bool) -> None:
+        key = f"{topic}|{msg.header.source}"  # type: ignore[attr-defined]
+        seq = msg.header.seq  # type: ignore[attr-defined]
+        self.passed[key] = max(self.passed.get(key, -1), seq)
+        if sent:
+            self.published[f"{self.node.cfg.ns}{key}"] = seq
+
+    def ready(self, clock: Clock) -> bool:
+        """Whether every input ``clock`` announced has been read past (an input the recorder heard after its tick waits)."""
+        for k, seq in clock.published.items():
+            key = k.removeprefix(self.recorded_ns)
+            if key.rpartition("|")[0] in INPUTS and self.passed.get(key, -1) < seq:
+                return False
+        return True
+
+    def tick(self, clock: Clock) -> None:
+        """Publish the recorded tick with what this replay announces; return once every joined service acked it."""
+        msg = Clock(header=clock.header, tick=clock.tick, sim_time_ns=clock.sim_time_ns, published=dict(self.published))
+        _put(self.node, K.clock(self.node.cfg.ns), msg)
+        waiting, t_end = set(self.joined), time.monotonic() + self.ack_timeout_s
+        while True:
+            while (sample := self.acks.try_recv()) is not None:
+                ack = self.node.decode(str(sample.key_expr), ClockAck, sample.payload.to_bytes())
+                if ack is None:
+                    continue
+                self.joined.add(ack.header.source)
+                self.published.update(ack.published)
+                if ack.tick == clock.tick:
+                    waiting.discard(ack.header.source)
+            self.on_wait()
+            if not waiting:
+                break
+            if dead := [n for n in waiting if n in self.procs and self.procs[n].poll() is not None]:
+                raise RuntimeError(f"service {dead[0]} exited with code {self.procs[dead[0]].returncode} before acking tick {clock.tick}")
+            if time.monotonic() > t_end:
+                raise TimeoutError(f"no ack of tick {clock.tick} from {sorted(waiting)} in {self.ack_timeout_s:.0f} s")
+            time.sleep(0.0002)
+        self.ticks += 1
+
+
+def replay_lockstep(path: Path, node: Node, comparison: Comparison, episodes: set[int] | None, recorded_ns: str,
+                    procs: dict[str, subprocess.Popen]) -> tuple[int, int]:
+    """Every recorded input, in file order, with the recorded ticks between them (Lockstep); returns the messages
+    and the ticks sent."""
+    actions = node.subscribe(K.actions(node.cfg.ns), Action, latest=False)
+    features = node.subscribe(K.features(node.cfg.ns), Features, latest=False)
+
+    def drain() -> None:
+        for a in actions.poll():
+            comparison.on_action(a)
+        for f in features.poll():
+            comparison.on_features(f)
+
+    step = Lockstep(node, recorded_ns, set(procs), procs, drain)
+    pending: list[Clock] = []
+    sent = 0
+    for rec in messages(path, {*INPUTS, CLOCK}):
+        if isinstance(rec.msg, Clock):
+            pending.append(rec.msg)
+        else:
+            keep = episodes is None or getattr(rec.msg, "episode_id", None) in (None, *episodes)
+            if keep:
+                _put(node, f"{node.cfg.ns}{rec.topic}", rec.msg)
+                sent += 1
+            step.on_input(rec.topic, rec.msg, keep)
+        while pending and step.ready(pending[0]):
+            step.tick(pending.pop(0))
+    for clock in pending:  # the file ended before what they announced: the services go on without it, as they would live
+        step.tick(clock)
+    drain()
+    return sent, step.ticks
+
+
 def print_comparison(c: Comparison, max_rows: int) -> None:
     print(f"\n{'episode':>7} {'frame':>6}  {'recorded':9} {'new':9}")
     for d in c.decisions[:max_rows]:
@@ -216,7 +312,10 @@ def print_comparison(c: Comparison, max_rows: int) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.replay", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("file", type=Path, help="an MCAP recording (services.recorder, run_stack --record)")
-    ap.add_argument("--rate", type=float_in(0.05, 20.0, "x"), default=1.0, help="speed against the recorded timing (default %(default)s)")
+    ap.add_argument("--rate", type=float_in(0.05, 20.0, "x"), default=1.0, help="speed against the recorded timing, wall-clock replay only "
+                    "(default %(default)s)")
+    ap.add_argument("--clock", choices=("auto", "wall", "sim"), default="auto", help="sim: lockstep on the recorded sim clock, as fast as the "
+                    "services go; wall: the recorded timing; auto: as the recording was made (default %(default)s)")
     ap.add_argument("--compare", action="store_true", help="compare the new actions and features with the recorded ones")
     ap.add_argument("--paced", action=argparse.BooleanOptionalAction, default=True,
                     help="publish only the frames the recorded perception answered, each after the new perception answered the "
@@ -252,20 +351,28 @@ def main(argv: list[str] | None = None) -> int:
     port = args.zenoh_port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     comparison = recorded_outputs(args.file)
+    clock = meta.get("clock", "wall") if args.clock == "auto" else args.clock
+    pace = "in lockstep on the recorded sim clock" if clock == "sim" else f"at {args.rate:g}x"
     print(f"replaying {args.file} (recorded {meta.get('run_date', '?')} by {meta.get('run_command', '?')}, commit {meta.get('run_commit', '?')[:12]}) "
-          f"at {args.rate:g}x into namespace {args.ns} on {endpoint}", flush=True)
+          f"{pace} into namespace {args.ns} on {endpoint}", flush=True)
     with Node("replay", ServiceConfig(instance="replay", ns=args.ns, connect="", listen=endpoint, log_level="WARNING")) as node:
-        procs = start_services(node, endpoint, by_role, args.out / "logs") if by_role else []
+        procs = start_services(node, endpoint, by_role, args.out / "logs", clock) if by_role else []
         try:
             print(f"  {', '.join(f'{r} {shlex.join(a)}' for r, a in by_role.items()) or 'no services started'}", flush=True)
             t0 = time.monotonic()
-            sent = replay(args.file, node, args.rate, comparison, episodes, args.paced and "perception" in by_role)
-            print(f"  published {sent} recorded messages in {time.monotonic() - t0:.1f} s", flush=True)
+            if clock == "sim":
+                sent, ticks = replay_lockstep(args.file, node, comparison, episodes, meta.get("ns", "aion"),
+                                              {instance_of(r): p for r, p in zip(by_role, procs, strict=True)})
+                print(f"  published {sent} recorded messages over {ticks} ticks in {time.monotonic() - t0:.1f} s", flush=True)
+            else:
+                sent = replay(args.file, node, args.rate, comparison, episodes, args.paced and "perception" in by_role)
+                print(f"  published {sent} recorded messages in {time.monotonic() - t0:.1f} s", flush=True)
         finally:
             stop(procs)
     if args.compare:
         print_comparison(comparison, args.rows)
-        write_text(args.out / "compare.json", json.dumps({"file": str(args.file), "recording": meta, "services": by_role, "rate": args.rate,
+        write_text(args.out / "compare.json", json.dumps({"file": str(args.file), "recording": meta, "services": by_role, "clock": clock,
+                                                           "rate": args.rate if clock == "wall" else None,
                                                            **comparison.summary(), "per_decision": comparison.decisions}, indent=1))
         print(f"  wrote {args.out / 'compare.json'}")
     return 0

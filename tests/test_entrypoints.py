@@ -160,6 +160,8 @@ def test_run_stack_tiny(tmp_path):
     assert {names[t] for t in ("/camera/rgb", "/camera/depth", "/tf", "/drone/pose", "/drone/trajectory", "/camera/detections", "/scene")} == {
         "foxglove.RawImage", "foxglove.FrameTransform", "foxglove.PoseInFrame", "foxglove.PosesInFrame", "foxglove.ImageAnnotations",
         "foxglove.SceneUpdate"}
+    by_topic = {ch.topic: summary.statistics.channel_message_counts.get(i, 0) for i, ch in summary.channels.items()}
+    assert by_topic["/mavlink/tx/SET_POSITION_TARGET_LOCAL_NED"] > 20 and by_topic["/mavlink/rx/LOCAL_POSITION_NED"] > 20  # the tap, both ways
     counts = {}
     for r in messages(rec):
         counts[r.topic] = counts.get(r.topic, 0) + 1

@@ -19,7 +19,7 @@ from aion_msgs import (
     Geofence,
     Header,
     Health,
-    MavlinkPacket,
+    MavlinkFrames,
     MessageError,
     ObstacleDistance,
     Odometry,
@@ -85,7 +85,8 @@ def samples():
         Health(hdr(), "policy", "policy-1", {"actions_out": 2.7}, {"decode_errors/aion/perception/features": 3}),
         Clock(hdr(), 7, 175_000_000, {"aion/sim/frame|sim-1": 3}),
         ClockAck(hdr(), 7, {"aion/perception/features|perception-1": 3}),
-        MavlinkPacket(hdr(), "tx", "HEARTBEAT", np.frombuffer(_heartbeat(), np.uint8)),
+        MavlinkFrames(hdr(), "tx", np.array([5_000, 5_100], np.int64), np.array([len(_heartbeat())] * 2, np.uint16),
+                      np.frombuffer(_heartbeat() * 2, np.uint8)),
     ]
 
 
@@ -223,6 +224,17 @@ def test_map_must_be_three_uint8_layers_and_odometry_finite():
         dataclasses.replace(good, f_map=np.zeros((3, 48, 48), np.float32))
     with pytest.raises(MessageError, match="Odometry.yaw_rad.*not finite"):
         Odometry(hdr(), 1.0, 2.0, -1.0, float("inf"))
+
+
+def test_mavlink_frames_lengths_must_cover_the_bytes():
+    good = next(m for m in samples() if isinstance(m, MavlinkFrames))
+    assert [t for t, _ in good.frames()] == [5_000, 5_100] and all(f == _heartbeat() for _, f in good.frames())
+    with pytest.raises(MessageError, match="MavlinkFrames.data.*add up to"):
+        dataclasses.replace(good, data=good.data[:-1])
+    with pytest.raises(MessageError, match="MavlinkFrames.lengths.*2 lengths for 1 frames"):
+        dataclasses.replace(good, wall_ns=good.wall_ns[:1])
+    with pytest.raises(MessageError, match="MavlinkFrames.lengths.*must be in"):
+        dataclasses.replace(good, lengths=np.array([0, 2 * len(_heartbeat())], np.uint16))
 
 
 # -- JSON (recordings) -------------------------------------------------------------------------------------------

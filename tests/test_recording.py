@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from aion_msgs import Action, Telemetry
+from aion_msgs import SCHEMA_VERSION, Action, Telemetry
 from aion_msgs import keys as K
 from services.recorder import check_output
 from services.recording import McapSink, RecordingError, messages, metadata
@@ -55,8 +55,9 @@ def test_every_message_reads_back_exactly_with_foxglove_channels_beside(tmp_path
     assert summary.chunk_indexes and all(c.compression == "zstd" for c in summary.chunk_indexes)
     assert schemas["/mavlink/tx/HEARTBEAT"] == ""  # flight control's tapped frame, decoded by pymavlink: self-describing JSON
     with open(path, "rb") as f:
-        beat = next(json.loads(m.data) for _, ch, m in make_reader(f).iter_messages(topics=["/mavlink/tx/HEARTBEAT"]))
-    assert beat["mavpackettype"] == "HEARTBEAT" and beat["type"] == 18 and beat["system_status"] == 4
+        beats = [(m.publish_time, json.loads(m.data)) for _, ch, m in make_reader(f).iter_messages(topics=["/mavlink/tx/HEARTBEAT"])]
+    assert [t for t, _ in beats] == [5_000, 5_100]  # one record per frame of the batch, at the time the link sent it
+    assert all(b["mavpackettype"] == "HEARTBEAT" and b["type"] == 18 and b["system_status"] == 4 for _, b in beats)
 
 
 def test_compressed_camera_decodes_to_the_published_pixels(tmp_path):
@@ -100,11 +101,11 @@ def test_clear_errors_for_other_versions_and_files(tmp_path, monkeypatch):
 
     path = tmp_path / "v.mcap"
     write(path, [samples()[5]])
-    assert metadata(path)["schema_version"] == "3"
-    monkeypatch.setattr(services.recording, "SCHEMA_VERSION", 2)  # as an older build wrote it
+    assert metadata(path)["schema_version"] == str(SCHEMA_VERSION)
+    monkeypatch.setattr(services.recording, "SCHEMA_VERSION", SCHEMA_VERSION - 1)  # as an older build wrote it
     write(path, [samples()[5]])
     monkeypatch.undo()
-    with pytest.raises(RecordingError, match="version 2; this build reads version 3"):
+    with pytest.raises(RecordingError, match=f"version {SCHEMA_VERSION - 1}; this build reads version {SCHEMA_VERSION}"):
         metadata(path)
     (tmp_path / "x.mcap").write_bytes(b"not an mcap file at all")
     with pytest.raises(RecordingError, match="not a readable MCAP"):
@@ -161,6 +162,21 @@ def test_recorded_flight_replays_into_the_same_services_exactly(tmp_path):
     result = json.loads((tmp_path / "replay" / "compare.json").read_text())
     assert result["matched"] >= 10 and result["agreement"] == 1.0, r.stdout[-2000:]
     assert result["features_differ"] == 0 and result["features_same"] >= 40, r.stdout[-2000:]
+
+
+def test_lockstep_recording_replays_in_lockstep_exactly(tmp_path):
+    """A dual_eval recording (lockstep on the sim clock) replayed on its recorded ticks: the policy's rate limit and
+    holds fall on the recorded frames, so every decision and feature vector is as recorded."""
+    subprocess.run([sys.executable, "-m", "services.dual_eval", "--impls", "aion", "--episodes", "1", "--max-steps", "8", "--houses", "Chemistry",
+                    "--record", "--out", str(tmp_path / "table"), "--logs", str(tmp_path / "logs")], cwd=ROOT, check=True, timeout=400, capture_output=True)
+    rec = next((tmp_path / "logs").glob("*/recording-*.mcap"))
+    assert metadata(rec)["clock"] == "sim"
+    r = subprocess.run([sys.executable, "-m", "services.replay", str(rec), "--compare", "--out", str(tmp_path / "replay")],
+                       cwd=ROOT, check=True, timeout=400, capture_output=True, text=True)
+    assert "in lockstep on the recorded sim clock" in r.stdout and " ticks in " in r.stdout
+    result = json.loads((tmp_path / "replay" / "compare.json").read_text())
+    assert result["clock"] == "sim" and result["matched"] >= 20 and result["agreement"] == 1.0, r.stdout[-2000:]
+    assert result["features_differ"] == 0 and result["features_same"] >= 100, r.stdout[-2000:]
 
 
 def test_live_view_serves_camera_and_pose_to_a_foxglove_client(tmp_path):

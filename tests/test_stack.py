@@ -331,3 +331,26 @@ def test_restart_on_failure_brings_a_killed_service_back(tmp_path):
         assert set(_sources(stack, K.features(stack.spec.ns), Features)) == {"perception-2"}
         assert len(_sources(stack, K.actions(stack.spec.ns), Action, 2.0)) >= 2
         assert _stop_episode(stack, waiter, ack.episode_id).reason in ("stop", "done")
+
+
+def test_subscribed_follows_a_listener_coming_and_going():
+    """Node.subscribed (Zenoh's matching status), what flight control's MAVLink tap waits on: false until a
+    subscriber matches the key, wildcards included, and false again once it left."""
+    from services.common import Node, ServiceConfig, free_port
+
+    port, ns = free_port(), f"match{os.getpid()}"
+    with Node("pub", ServiceConfig(instance="pub", ns=ns, connect="", listen=f"tcp/127.0.0.1:{port}", log_level="WARNING")) as pub, \
+            Node("rec", ServiceConfig(instance="rec", ns=ns, connect=f"tcp/127.0.0.1:{port}", log_level="WARNING")) as rec:
+        key = K.mavlink(ns)
+
+        def settles(want: bool) -> bool:
+            t_end = time.monotonic() + 10.0
+            while time.monotonic() < t_end and pub.subscribed(key) != want:
+                time.sleep(0.05)
+            return pub.subscribed(key) == want
+
+        assert settles(False)
+        sub = rec.session.declare_subscriber(f"{ns}/**", lambda s: None)
+        assert settles(True)
+        sub.undeclare()
+        assert settles(False)

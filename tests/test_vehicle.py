@@ -237,10 +237,10 @@ def test_the_mavsdk_backend_is_tapped_both_ways_through_a_relay(rig):
     port = vehicle.conn.destination_addr[1]
     link = MavsdkLink(f"udpin://127.0.0.1:{port}", tap=True)
     assert link._tap is not None and link._tap.inner_url != link.url
-    seen: list[tuple[str, str, bytes]] = []
+    seen: list = []
     t, t_end = 0.0, time.monotonic() + 20.0
     try:
-        while (link.pose_count < 3 or not {d for d, _, _ in seen} >= {"rx", "tx"}) and time.monotonic() < t_end:
+        while (link.pose_count < 3 or not {f.direction for f in seen} >= {"rx", "tx"}) and time.monotonic() < t_end:
             vehicle.tick(t)
             t += 0.02
             time.sleep(0.01)
@@ -250,12 +250,12 @@ def test_the_mavsdk_backend_is_tapped_both_ways_through_a_relay(rig):
         assert link.pose_count >= 3 and link.pose_ned == pytest.approx(vehicle.ned_state()[:3] + vehicle.ned_state()[6:], abs=1e-4)
     finally:
         link.close()
-    rx = {name for d, name, _ in seen if d == "rx"}
-    tx = {name for d, name, _ in seen if d == "tx"}
+    rx = {f.name for f in seen if f.direction == "rx"}
+    tx = {f.name for f in seen if f.direction == "tx"}
     assert {"HEARTBEAT", "LOCAL_POSITION_NED", "AUTOPILOT_VERSION"} <= rx and "COMMAND_LONG" in tx  # MAVSDK asks, the vehicle answers
     parser = mavlink2.MAVLink(None)
-    for _, name, data in seen[:50]:
-        assert parser.decode(bytearray(data)).get_type() == name
+    for f in seen[:50]:
+        assert parser.decode(bytearray(f.data)).get_type() == f.name and abs(f.wall_ns - time.time_ns()) < 60e9
     assert link._tap.forwarded["rx"] > 0 and link._tap.forwarded["tx"] > 0
 
 
