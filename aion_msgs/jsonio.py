@@ -2,7 +2,9 @@
 
 Recordings (services.recorder) store each key's messages this way, so Foxglove, jq or any JSON reader opens them
 without this package, and :func:`from_json` turns them back into the very message (arrays keep dtype, shape and
-bytes, base64-coded; JSON object keys are strings, so integer keys are restored from the field's type).
+bytes, base64-coded; JSON object keys are strings, so integer keys are restored from the field's type). A recording
+may hold an array's bytes once, in a typed channel beside it (the camera's images): the array then names that
+channel instead of carrying ``data``, and the reader puts the bytes back before :func:`from_json`.
 The committed ``aion_msgs/schemas.json`` is what ``python -m aion_msgs.jsonio --write`` prints; a test fails when
 a field changes without it.
 """
@@ -27,10 +29,12 @@ from .messages import ALL_MESSAGES, BY_TYPE
 SCHEMAS_FILE = Path(__file__).with_name("schemas.json")
 ARRAY_SCHEMA = {
     "type": "object",
-    "description": "an n-d array: numpy dtype, shape, and the C-order bytes, base64",
+    "description": "an n-d array: numpy dtype, shape, and the C-order bytes, base64 (data); or, in a recording, the "
+                   "channel whose message of the same publish time holds those bytes (channel)",
     "properties": {"dtype": {"type": "string"}, "shape": {"type": "array", "items": {"type": "integer"}},
-                   "data": {"type": "string", "contentEncoding": "base64"}},
-    "required": ["dtype", "shape", "data"],
+                   "data": {"type": "string", "contentEncoding": "base64"}, "channel": {"type": "string"}},
+    "required": ["dtype", "shape"],
+    "oneOf": [{"required": ["data"]}, {"required": ["channel"]}],
 }
 
 
@@ -49,9 +53,14 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def to_json(msg: Message) -> dict[str, Any]:
-    """The message as a JSON object, its type under ``_type``."""
-    return {TYPE_KEY: msg.TYPE, **_plain(msg._to_wire())}
+def to_json(msg: Message, elsewhere: dict[str, str] | None = None) -> dict[str, Any]:
+    """The message as a JSON object, its type under ``_type``; each array field ``elsewhere`` names holds the
+    channel its bytes are in instead of them."""
+    wire = msg._to_wire()
+    for name, channel in (elsewhere or {}).items():
+        arr = wire[name]
+        wire[name] = {"dtype": arr["dtype"], "shape": arr["shape"], "channel": channel}
+    return {TYPE_KEY: msg.TYPE, **_plain(wire)}
 
 
 def _wire(tp: Any, value: Any, path: str) -> Any:
@@ -61,6 +70,10 @@ def _wire(tp: Any, value: Any, path: str) -> Any:
         inner = [a for a in args if a is not type(None)]
         return None if value is None else _wire(inner[0], value, path)
     if tp is np.ndarray:
+        if isinstance(value, dict) and "channel" in value and "data" not in value:
+            raise MessageError(path, f"its bytes are in channel {value['channel']!r}: read it with services.recording.messages")
+        if isinstance(value, dict) and isinstance(value.get("data"), bytes):  # put back from that channel by the reader
+            return value
         if not isinstance(value, dict) or not isinstance(value.get("data"), str):
             raise MessageError(path, "expected an array object with base64 data")
         try:

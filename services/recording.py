@@ -1,7 +1,8 @@
 """What a recording holds and how it is read back: the MCAP layout shared by the recorder, the replay and reports.
 
 Every Zenoh key of the namespace is one JSON channel, its topic the key below the namespace (``/sim/frame``), its
-schema generated from aion_msgs (aion_msgs.jsonio): the record a replay reads, bit for bit. Beside them, typed
+schema generated from aion_msgs (aion_msgs.jsonio): the record a replay reads, bit for bit. A camera frame's pixels
+and depth are stored once, in the typed image channels (FRAME_ARRAYS), which its JSON names; the reader joins them. Beside them, typed
 Foxglove channels (protobuf schemas from foxglove-sdk) that Foxglove and other MCAP tools draw without this
 package: the camera, depth, the target's detections, the drone's pose, transform and trajectory.
 
@@ -46,6 +47,8 @@ TRAJECTORY_STEP_M = 0.02
 """A pose joins the trajectory once the drone moved this far from the last one kept."""
 RESET_JUMP_M = 1.0
 """A jump in telemetry longer than this is an episode reset: the trajectory starts again."""
+FRAME_ARRAYS = {"rgb": "/camera/rgb", "depth_m": "/camera/depth"}
+"""RgbdFrame's arrays and the typed channel whose message of the frame's stamp holds each one's bytes."""
 
 
 class RecordingError(RuntimeError):
@@ -200,7 +203,8 @@ class Layout:
         name = f"aion.{msg.TYPE}"
         if name not in self.schemas:
             self.schemas[name] = ("jsonschema", json.dumps(json_schema(type(msg))).encode())
-        out = [Record(topic, name, "jsonschema", "json", json.dumps(to_json(msg), separators=(",", ":")).encode(), log_ns, publish_ns)]
+        obj = to_json(msg, FRAME_ARRAYS if isinstance(msg, RgbdFrame) else None)
+        out = [Record(topic, name, "jsonschema", "json", json.dumps(obj, separators=(",", ":")).encode(), log_ns, publish_ns)]
         out += [self._typed(t, fmsg, log_ns, publish_ns) for t, fmsg in self.typed.convert(topic, msg)]
         if isinstance(msg, MavlinkFrames):
             out += self._mavlink_records(msg, log_ns)
@@ -332,16 +336,58 @@ def metadata(path: Path) -> dict[str, str]:
 
 def messages(path: Path, topics: set[str] | None = None) -> Iterator[Recorded]:
     """The messages of the keys' JSON channels (schema ``aion.*``) in file order (``topics``: only those), as far as
-    the file goes."""
+    the file goes; a frame's arrays joined back from the image channels that hold them."""
     metadata(path)
-    schemas: dict[int, str] = {}
-    channels: dict[int, tuple[str, bool]] = {}
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, tuple[str, bool, Schema | None]] = {}
+    images = ImageDecoder()
+    waiting: dict[tuple[str, int], tuple[dict[str, Any], str, McapMessage, str]] = {}
+    """(image channel, publish time) -> the frame's JSON waiting for it, its topic, its record, the field."""
     for r in _records(path):
         if isinstance(r, Schema):
-            schemas[r.id] = r.name
+            schemas[r.id] = r
         elif isinstance(r, Channel):
-            channels[r.id] = (r.topic, r.message_encoding == "json" and schemas.get(r.schema_id, "").startswith("aion."))
+            schema = schemas.get(r.schema_id)
+            channels[r.id] = (r.topic, r.message_encoding == "json" and schema is not None and schema.name.startswith("aion."), schema)
         elif isinstance(r, McapMessage):
-            topic, ours = channels[r.channel_id]
+            topic, ours, schema = channels[r.channel_id]
             if ours and (topics is None or topic in topics):
-                yield Recorded(topic, r.log_time, r.publish_time, from_json(json.loads(r.data)))
+                obj = json.loads(r.data)
+                refs = [(k, v["channel"]) for k, v in obj.items() if isinstance(v, dict) and "channel" in v and "data" not in v]
+                for field_name, channel in refs:
+                    waiting[(channel, r.publish_time)] = (obj, topic, r, field_name)
+                if not refs:
+                    yield Recorded(topic, r.log_time, r.publish_time, from_json(obj))
+            elif (key := (topic, r.publish_time)) in waiting and schema is not None:
+                obj, frame_topic, frame, field_name = waiting.pop(key)
+                arr = obj[field_name]
+                obj[field_name] = {"dtype": arr["dtype"], "shape": arr["shape"], "data": images.pixels(schema, r.data)}
+                if not any(isinstance(v, dict) and "channel" in v and "data" not in v for v in obj.values()):
+                    yield Recorded(frame_topic, frame.log_time, frame.publish_time, from_json(obj))
+
+
+class ImageDecoder:
+    """A typed image record's bytes, as the frame held them: RawImage's data as is, CompressedImage's PNG decoded
+    (lossless) to RGB. Protobuf classes are built from the schema the file carries."""
+
+    def __init__(self) -> None:
+        self._classes: dict[int, Any] = {}
+
+    def pixels(self, schema: Schema, data: bytes) -> bytes:
+        msg = self._class(schema).FromString(data)
+        if schema.name == "foxglove.CompressedImage":
+            bgr = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise RecordingError(f"a {schema.name} whose {msg.format!r} data does not decode")
+            return bytes(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).tobytes())
+        return bytes(msg.data)
+
+    def _class(self, schema: Schema) -> Any:
+        if schema.id not in self._classes:
+            from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+            pool = descriptor_pool.DescriptorPool()
+            for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+                pool.Add(fd)
+            self._classes[schema.id] = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+        return self._classes[schema.id]

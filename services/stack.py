@@ -152,7 +152,9 @@ class StackSpec:
             n = (instance or "recorder-1").rsplit("-", 1)[1]
             path = self.record_path if n == "1" else self.record_path.with_name(f"{self.record_path.stem}-{n}.mcap")  # a restart's own file
             services = json.dumps({r: self.extra.get(r, []) for r in ROLES})
-            out += ["--meta", json.dumps({"services": services, **self.record_meta}), *(["--compress"] if self.record_compress else [])]
+            topology = f"{self.topology.source}: {self.topology.describe()}" if self.topology is not None else "one host, loopback peers"
+            meta = {"services": services, "topology": topology, **self.record_meta}
+            out += ["--meta", json.dumps(meta), *(["--compress"] if self.record_compress else [])]
             out += ["--out", str(path.resolve()), "--overwrite"] if self.record else []
             out += ["--foxglove-port", str(self.foxglove_port)] if self.foxglove_port is not None else []
         return out + list(self.extra.get(role, []))

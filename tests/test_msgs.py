@@ -261,6 +261,24 @@ def test_json_errors_name_the_field():
         from_json(obj, Features)
 
 
+
+def test_json_array_held_in_another_channel_matches_the_schema_and_needs_its_bytes():
+    import jsonschema
+
+    from aion_msgs.jsonio import from_json, json_schema, to_json
+
+    frame = samples()[3]
+    ref = json.loads(json.dumps(to_json(frame, {"rgb": "/camera/rgb"})))
+    assert ref["rgb"] == {"dtype": "uint8", "shape": list(frame.rgb.shape), "channel": "/camera/rgb"}
+    jsonschema.Draft202012Validator(json_schema(type(frame))).validate(ref)
+    with pytest.raises(jsonschema.ValidationError):  # neither bytes nor a channel
+        jsonschema.Draft202012Validator(json_schema(type(frame))).validate({**ref, "rgb": {"dtype": "uint8", "shape": [1]}})
+    with pytest.raises(MessageError, match="RgbdFrame.rgb.*channel '/camera/rgb'"):
+        from_json(ref)
+    back = {**ref, "rgb": {"dtype": "uint8", "shape": ref["rgb"]["shape"], "data": frame.rgb.tobytes()}}  # as the reader joins it
+    assert from_json(back).to_bytes() == frame.to_bytes()
+
+
 def test_committed_schemas_are_the_generated_ones():
     from aion_msgs.jsonio import SCHEMAS_FILE, all_schemas
 

@@ -77,6 +77,11 @@ def test_compressed_camera_decodes_to_the_published_pixels(tmp_path):
     assert np.array_equal(cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB), frame.rgb)
     depth = got["/camera/depth"][1]
     assert frame.depth_m.tobytes() in depth  # 32FC1, the array's bytes as they were
+    # stored once: the frame's JSON names the image channels, and reads back whole from them (PNG is lossless)
+    stored = json.loads(got["/t/RgbdFrame"][1])
+    assert stored["rgb"]["channel"] == "/camera/rgb" and stored["depth_m"]["channel"] == "/camera/depth" and "data" not in stored["rgb"]
+    assert len(got["/t/RgbdFrame"][1]) < 2_000
+    assert [r.msg.to_bytes() for r in messages(path)] == [frame.to_bytes()]
 
 
 def test_truncated_file_reads_to_its_last_complete_chunk(tmp_path):
@@ -170,7 +175,8 @@ def test_lockstep_recording_replays_in_lockstep_exactly(tmp_path):
     subprocess.run([sys.executable, "-m", "services.dual_eval", "--impls", "aion", "--episodes", "1", "--max-steps", "8", "--houses", "Chemistry",
                     "--record", "--out", str(tmp_path / "table"), "--logs", str(tmp_path / "logs")], cwd=ROOT, check=True, timeout=400, capture_output=True)
     rec = next((tmp_path / "logs").glob("*/recording-*.mcap"))
-    assert metadata(rec)["clock"] == "sim"
+    meta = metadata(rec)
+    assert meta["clock"] == "sim" and meta["topology"] == "one host, loopback peers" and meta["checkpoints"] and json.loads(meta["episodes"])
     r = subprocess.run([sys.executable, "-m", "services.replay", str(rec), "--compare", "--out", str(tmp_path / "replay")],
                        cwd=ROOT, check=True, timeout=400, capture_output=True, text=True)
     assert "in lockstep on the recorded sim clock" in r.stdout and " ticks in " in r.stdout
