@@ -219,6 +219,24 @@ def recording_mib_per_min(path: Path) -> float:
     return path.stat().st_size / 2**20 / max((st.message_end_time - st.message_start_time) / 60e9, 1e-9)
 
 
+def compressed_mib_per_min(path: Path) -> float:
+    """The same flight's size per minute with --compress: the recording's messages written again with the camera's
+    RGB as PNG, a chunk closed every second of log time as the recorder closes them."""
+    from services.recording import McapSink, messages, metadata
+
+    out = path.with_name(f"{path.stem}-compressed.mcap")
+    with open(out, "wb") as f:
+        sink = McapSink(f, metadata(path), compress=True)
+        chunk_s = None
+        for r in messages(path):
+            if chunk_s is not None and r.log_ns // 1_000_000_000 != chunk_s:
+                sink.flush()
+            chunk_s = r.log_ns // 1_000_000_000
+            sink.add(r.topic, r.msg, r.log_ns)
+        sink.finish()
+    return recording_mib_per_min(out)
+
+
 def stack_spec(log_dir: Path, frame_hz: float, impl: str, **kw: Any) -> StackSpec:
     """The benchmarked stack: the policy unthrottled, frames at ``frame_hz``."""
     return StackSpec(log_dir=log_dir, extra={"policy": ["--impl", impl, "--inference-hz", "0", "--action-hold-s", "0"],
@@ -267,11 +285,12 @@ def e2e_p50(mon: LatencyMonitor, seconds: float) -> float:
     return float(mon.summary()["frame_to_setpoint"]["p50"])
 
 
-def recording_cost(seconds: float, log_dir: Path, impl: str, recorded: int = 2) -> tuple[float, dict[str, float]]:
+def recording_cost(seconds: float, log_dir: Path, impl: str, recorded: int = 3) -> tuple[float, dict[str, float]]:
     """The median over recorded phases of (e2e p50 recorded) / (mean e2e p50 of the unrecorded phases either side),
-    phases of ``seconds`` alternating in one flight; and MiB per minute of the recordings, raw then --compress."""
+    phases of ``seconds`` alternating in one flight; and MiB per minute of the first recording, raw and --compress."""
     spec = stack_spec(log_dir, FRAME_HZ, impl, extra={"flight_control": ["--tap-mavlink"]})  # the tap idles until a recorder listens
-    ratios, sizes = [], {}
+    ratios: list[float] = []
+    first: Path | None = None
     with Stack(spec) as st:
         assert st.node is not None
         mon = LatencyMonitor(st.node)
@@ -279,7 +298,7 @@ def recording_cost(seconds: float, log_dir: Path, impl: str, recorded: int = 2) 
         time.sleep(1.0)
         before = e2e_p50(mon, seconds)
         for i in range(recorded):
-            st.spec.record, st.spec.record_compress = True, i % 2 == 1
+            st.spec.record = True
             name = f"recorder-{i + 2}"
             st.start_role("recorder", name)
             st.wait_alive([name], 60.0)
@@ -287,13 +306,14 @@ def recording_cost(seconds: float, log_dir: Path, impl: str, recorded: int = 2) 
             on = e2e_p50(mon, seconds)
             st.stop_role(name)
             path = spec.record_path.with_name(f"{spec.record_path.stem}-{i + 2}.mcap")
-            sizes.setdefault("png" if st.spec.record_compress else "raw", recording_mib_per_min(path))
+            first = first or path
             time.sleep(1.0)  # past its finishing the file
             after = e2e_p50(mon, seconds)
             ratios.append(on / ((before + after) / 2))
             before = after
         st.command(EpisodeCommand(header=st.node.header("c"), command="stop"))
-    return float(np.median(ratios)), sizes
+    assert first is not None
+    return float(np.median(ratios)), {"raw": recording_mib_per_min(first), "png": compressed_mib_per_min(first)}
 
 
 def main() -> None:
@@ -322,7 +342,7 @@ def main() -> None:
         _, rate, _, _ = across_processes(args.seconds / 2, 60.0, args.out / f"logs_60hz_{i}", args.impl)
         _, scripted_rate, _, _ = (0.0, rate, 0.0, []) if args.impl == "scripted" else across_processes(
             args.seconds / 2, 60.0, args.out / f"logs_60hz_scripted_{i}", "scripted")
-        record_ratio, sizes = recording_cost(args.seconds, args.out / f"logs_10hz_rec_{i}", args.impl)
+        record_ratio, sizes = recording_cost(args.seconds * 0.8, args.out / f"logs_10hz_rec_{i}", args.impl)
         hosts = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_hosts_{i}", args.impl, topology=three)[0] if three else None
         e2e = lat["frame_to_setpoint"]
         reps.append({"record_ratio": record_ratio, **{f"record_mib_min_{k}": v for k, v in sizes.items()},
