@@ -29,6 +29,8 @@ from .common import Node, ServiceConfig, run_main
 from .recording import Layout, LiveSink, McapSink
 
 log = logging.getLogger("aion.recorder")
+IDLE_LAG_S = 2.0
+"""Behind by more than this (its oldest queued message's age), the writer leaves SCHED_IDLE until it has caught up."""
 MIN_FREE_MB = 64
 """A recording does not start on a disk with less room than this: it would fail part-way, losing the end."""
 
@@ -51,6 +53,9 @@ class RecorderConfig(ServiceConfig):
     """A JSON object of strings the driver adds to the recording's metadata (the services' flags, the episodes)."""
     nice: int = 10
     """Scheduling niceness added to the recorder: on a busy machine the flight's services go first (it only lags)."""
+    idle: bool = True
+    """Write on Linux's SCHED_IDLE, on cores nothing else wants (receiving stays at --nice, so no publisher waits on it);
+    behind by IDLE_LAG_S it writes at --nice until it caught up. Off: always at --nice."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -98,11 +103,23 @@ class Recorder:
         self.prefix = f"{node.cfg.ns}/"
         self.queue: deque[tuple[int, str, bytes]] = deque()
         self._bad_logged: set[str] = set()
+        self._idle = False
 
         def hand_over(sample: Any, q: deque[tuple[int, str, bytes]] = self.queue) -> None:
             q.append((time.time_ns(), str(sample.key_expr), sample.payload.to_bytes()))
 
         self.sub = node.session.declare_subscriber(f"{node.cfg.ns}/**", hand_over)
+
+    def pace(self, idle: bool) -> None:
+        """The writing thread on SCHED_IDLE while it keeps up, at its niceness while it is IDLE_LAG_S behind."""
+        behind = bool(self.queue) and time.time_ns() - self.queue[0][0] > IDLE_LAG_S * 1e9
+        want = idle and not behind
+        if want != self._idle and hasattr(os, "SCHED_IDLE"):
+            os.sched_setscheduler(0, os.SCHED_IDLE if want else os.SCHED_OTHER, os.sched_param(0))
+            self._idle = want
+            if behind:
+                self.node.counters["fell_behind"] += 1
+                log.info("%.0f s behind: writing at nice %d until caught up", IDLE_LAG_S, os.getpriority(os.PRIO_PROCESS, 0))
 
     def drain(self) -> int:
         """Write what arrived; returns how many messages."""
@@ -146,6 +163,7 @@ def main(cfg: RecorderConfig) -> None:
                      f"; Foxglove live view on ws://{cfg.foxglove_host}:{live.port}" if live else "")
             last_flush = time.monotonic()
             for _ in node.loop(0.05):
+                rec.pace(cfg.idle)
                 rec.drain()
                 if sink is not None and time.monotonic() - last_flush >= cfg.flush_s:
                     sink.flush()

@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -260,3 +261,35 @@ def test_episode_reports_fetch_their_frames_in_one_pass_that_stops_when_all_are_
     read.clear()
     assert sorted(episode_report.frames_of(path, {(1, 4), (2, 20)})) == [(1, 4), (2, 20)] and read[-1] == 20  # stops at the last one wanted
     assert episode_report.frames_of(path, set()) == {}
+
+
+def test_recorder_writes_on_idle_cores_until_it_falls_behind():
+    """The writing thread runs on SCHED_IDLE while it keeps up; IDLE_LAG_S behind it takes its niceness back (counted),
+    and returns to SCHED_IDLE once the queue is empty."""
+    import threading
+    from collections import Counter
+    from types import SimpleNamespace
+
+    from services.recorder import IDLE_LAG_S, Recorder
+
+    seen: list[int] = []
+
+    def in_thread() -> None:  # its own thread: the test's main thread keeps its policy
+        rec = Recorder.__new__(Recorder)
+        rec.node, rec.queue, rec._idle = SimpleNamespace(counters=Counter()), deque(), False
+        rec.pace(True)
+        seen.append(os.sched_getscheduler(0))
+        rec.queue.append((time.time_ns() - int((IDLE_LAG_S + 1) * 1e9), "/k", b""))
+        rec.pace(True)
+        seen.append(os.sched_getscheduler(0))
+        rec.queue.clear()
+        rec.pace(True)
+        seen.append(os.sched_getscheduler(0))
+        rec.pace(False)
+        seen.append(os.sched_getscheduler(0))
+        seen.append(rec.node.counters["fell_behind"])
+
+    t = threading.Thread(target=in_thread)
+    t.start()
+    t.join()
+    assert seen == [os.SCHED_IDLE, os.SCHED_OTHER, os.SCHED_IDLE, os.SCHED_OTHER, 1]
