@@ -24,6 +24,7 @@ import shlex
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -162,12 +163,8 @@ def _put(node: Node, key: str, msg: Message) -> None:
     node.publisher(key, large=True).put(msg.to_bytes())
 
 
-def replay(path: Path, node: Node, rate: float, comparison: Comparison, episodes: set[int] | None, paced: bool,
-           answer_timeout_s: float = 10.0) -> int:
-    """Publish the recorded inputs with their recorded spacing (divided by ``rate``); feed the new outputs to the
-    comparison as they come. Paced: only the frames the recorded perception answered, each once the new perception
-    answered the one before (its noise is one stream per episode: a frame skipped in one run and not in the other
-    would shift every draw after it). Returns how many messages went out."""
+def listen(node: Node, comparison: Comparison) -> Callable[[], None]:
+    """Subscribes to the new services' actions and features; the returned call feeds what arrived to ``comparison``."""
     actions = node.subscribe(K.actions(node.cfg.ns), Action, latest=False)
     features = node.subscribe(K.features(node.cfg.ns), Features, latest=False)
 
@@ -177,6 +174,16 @@ def replay(path: Path, node: Node, rate: float, comparison: Comparison, episodes
         for f in features.poll():
             comparison.on_features(f)
 
+    return drain
+
+
+def replay(path: Path, node: Node, rate: float, comparison: Comparison, episodes: set[int] | None, paced: bool,
+           answer_timeout_s: float = 10.0) -> int:
+    """Publish the recorded inputs with their recorded spacing (divided by ``rate``); feed the new outputs to the
+    comparison as they come. Paced: only the frames the recorded perception answered, each once the new perception
+    answered the one before (its noise is one stream per episode: a frame skipped in one run and not in the other
+    would shift every draw after it). Returns how many messages went out."""
+    drain = listen(node, comparison)
     sent, t0, first, last_frame = 0, time.monotonic(), None, None
     for rec in messages(path, set(INPUTS)):
         if episodes is not None and getattr(rec.msg, "episode_id", None) not in (None, *episodes):
@@ -264,15 +271,7 @@ def replay_lockstep(path: Path, node: Node, comparison: Comparison, episodes: se
                     procs: dict[str, subprocess.Popen]) -> tuple[int, int]:
     """Every recorded input, in file order, with the recorded ticks between them (Lockstep); returns the messages
     and the ticks sent."""
-    actions = node.subscribe(K.actions(node.cfg.ns), Action, latest=False)
-    features = node.subscribe(K.features(node.cfg.ns), Features, latest=False)
-
-    def drain() -> None:
-        for a in actions.poll():
-            comparison.on_action(a)
-        for f in features.poll():
-            comparison.on_features(f)
-
+    drain = listen(node, comparison)
     step = Lockstep(node, recorded_ns, set(procs), procs, drain)
     pending: list[Clock] = []
     sent = 0
