@@ -1,9 +1,9 @@
 """What a recording holds and how it is read back: the MCAP layout shared by the recorder, the replay and reports.
 
 Every Zenoh key of the namespace is one JSON channel, its topic the key below the namespace (``/sim/frame``), its
-schema generated from aion_msgs (aion_msgs.jsonio): the record a replay reads, bit for bit. A camera frame's pixels
-and depth are stored once, in the typed image channels (FRAME_ARRAYS), which its JSON names; the reader joins them. Beside them, typed
-Foxglove channels (protobuf schemas from foxglove-sdk) that Foxglove and other MCAP tools draw without this
+schema generated from aion_msgs (aion_msgs.jsonio): the record a replay reads, bit for bit (a camera frame's pixels
+and depth are stored once, in the typed image channels its JSON names, FRAME_ARRAYS; the reader joins them). Beside
+them, typed Foxglove channels (protobuf schemas from foxglove-sdk) that Foxglove and other MCAP tools draw without this
 package: the camera, depth, the target's detections, the drone's pose, transform and trajectory.
 
 Times: a message's log time is when the recorder received it (wall clock), its publish time the stamp it carries
@@ -353,7 +353,7 @@ def messages(path: Path, topics: set[str] | None = None) -> Iterator[Recorded]:
             topic, ours, schema = channels[r.channel_id]
             if ours and (topics is None or topic in topics):
                 obj = json.loads(r.data)
-                refs = [(k, v["channel"]) for k, v in obj.items() if isinstance(v, dict) and "channel" in v and "data" not in v]
+                refs = held_elsewhere(obj)
                 for field_name, channel in refs:
                     waiting[(channel, r.publish_time)] = (obj, topic, r, field_name)
                 if not refs:
@@ -362,8 +362,13 @@ def messages(path: Path, topics: set[str] | None = None) -> Iterator[Recorded]:
                 obj, frame_topic, frame, field_name = waiting.pop(key)
                 arr = obj[field_name]
                 obj[field_name] = {"dtype": arr["dtype"], "shape": arr["shape"], "data": images.pixels(schema, r.data)}
-                if not any(isinstance(v, dict) and "channel" in v and "data" not in v for v in obj.values()):
+                if not held_elsewhere(obj):
                     yield Recorded(frame_topic, frame.log_time, frame.publish_time, from_json(obj))
+
+
+def held_elsewhere(obj: dict[str, Any]) -> list[tuple[str, str]]:
+    """(field, channel) of each array of a JSON message whose bytes are in another channel (aion_msgs.jsonio.to_json)."""
+    return [(k, v["channel"]) for k, v in obj.items() if isinstance(v, dict) and "channel" in v and "data" not in v]
 
 
 class ImageDecoder:

@@ -215,10 +215,10 @@ def replay(path: Path, node: Node, rate: float, comparison: Comparison, episodes
 class Lockstep:
     """The simulator's side of lockstep, from a recording: announces what went out, waits for every service's ack."""
 
-    def __init__(self, node: Node, recorded_ns: str, expected: set[str], procs: dict[str, subprocess.Popen], on_wait: Any,
+    def __init__(self, node: Node, recorded_ns: str, procs: dict[str, subprocess.Popen], on_wait: Any,
                  ack_timeout_s: float = 60.0) -> None:
         self.node, self.recorded_ns, self.procs, self.on_wait, self.ack_timeout_s = node, recorded_ns, procs, on_wait, ack_timeout_s
-        self.joined = set(expected)
+        self.joined = set(procs)
         """Instances whose ack each tick waits for: those started here, and any other that acked once (as the sim joins them)."""
         self.acks = node.session.declare_subscriber(f"{node.cfg.ns}/clock_ack/**", zenoh.handlers.FifoChannel(4096))
         self.passed: dict[str, int] = {}
@@ -272,7 +272,7 @@ def replay_lockstep(path: Path, node: Node, comparison: Comparison, episodes: se
     """Every recorded input, in file order, with the recorded ticks between them (Lockstep); returns the messages
     and the ticks sent."""
     drain = listen(node, comparison)
-    step = Lockstep(node, recorded_ns, set(procs), procs, drain)
+    step = Lockstep(node, recorded_ns, procs, drain)
     pending: list[Clock] = []
     sent = 0
     for rec in messages(path, {*INPUTS, CLOCK}):
