@@ -52,6 +52,7 @@ from sim.world import CameraConfig, World  # noqa: E402
 
 SCENE, TARGET = "Beechwood", "Laptop"
 THREE_HOSTS = Path(__file__).resolve().parent.parent / "topologies" / "three-hosts.toml"
+THREE_HOSTS_50MS = THREE_HOSTS.with_name("three-hosts-50ms.toml")
 FRAME_HZ = 10.0  # camera rate for the latency phases, on both paths
 REF_P50_RATIO, REF_P99_OVER_P50, REF_HZ, REF_RSS_MB, REF_RECORD_RATIO = 1.2, 2.0, 30.0, 2048.0, 1.05
 EMBEDDING = TextEncoder()(TARGET)
@@ -331,6 +332,7 @@ def main() -> None:
         echo_peer(args.echo_port, args.echo_seconds)
         return
     three = load(THREE_HOSTS) if not can_make_hosts() else None
+    three_50ms = load(THREE_HOSTS_50MS) if three else None
     if three is None:
         print(f"three hosts: not measured ({can_make_hosts()})")
     # The machine is shared: each repeat pairs an in-process run with a 4-process run taken right
@@ -344,10 +346,11 @@ def main() -> None:
             args.seconds / 2, 60.0, args.out / f"logs_60hz_scripted_{i}", "scripted")
         record_ratio, sizes = recording_cost(args.seconds * 0.8, args.out / f"logs_10hz_rec_{i}", args.impl)
         hosts = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_hosts_{i}", args.impl, topology=three)[0] if three else None
+        slow = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_hosts50_{i}", args.impl, topology=three_50ms)[0] if three_50ms else None
         e2e = lat["frame_to_setpoint"]
         reps.append({"record_ratio": record_ratio, **{f"record_mib_min_{k}": v for k, v in sizes.items()},
                      **({"hosts_p50": hosts["frame_to_setpoint"]["p50"], "hosts_ratio": hosts["frame_to_setpoint"]["p50"] / e2e["p50"]}
-                        if hosts else {}),"inproc_p50": inproc["p50"], "inproc_p99": inproc["p99"], "e2e_p50": e2e["p50"], "e2e_p99": e2e["p99"], "n": e2e["n"],
+                        if hosts else {}), **({"hosts50_p50": slow["frame_to_setpoint"]["p50"]} if slow else {}), "inproc_p50": inproc["p50"], "inproc_p99": inproc["p99"], "e2e_p50": e2e["p50"], "e2e_p99": e2e["p99"], "n": e2e["n"],
                      "features_p50": lat["frame_to_features"]["p50"], "action_p50": lat["frame_to_action"]["p50"], "ratio": e2e["p50"] / inproc["p50"],
                      "p99_over": e2e["p99"] / e2e["p50"], "rate": rate, "scripted_rate": scripted_rate, "mem": mem})
         r = reps[-1]
@@ -373,6 +376,9 @@ def main() -> None:
     if "hosts_p50" in m:
         print(f"{'3 hosts e2e p50 (ms), / loopback':34s}{m['hosts_p50']:10.1f} / {m['hosts_ratio']:.2f}   "
               "(namespaces, a router each, services as clients; paired per repeat)")
+    if "hosts50_p50" in m:
+        print(f"{'  the same, 50 ms on compute (ms)':34s}{m['hosts50_p50']:10.1f}   (+{m['hosts50_p50'] - m['hosts_p50']:.0f} ms: the frame "
+              "crosses compute's link in, the action out; services.wire)")
     print(f"{'recording size (MiB per minute)':34s}{m['record_mib_min_raw']:10.0f}{png}   (frames at {FRAME_HZ:g} Hz, 128 x 128 RGB-D)")
     print(f"backends: perception=sim (masks + detector noise, MiniLM patch similarities), policy={args.impl}, flight=pymavlink; "
           f"render of the {SCENE} house at the same flown poses on both paths (capture stamp before rendering)")
@@ -382,6 +388,7 @@ def main() -> None:
         f"scripted_unthrottled_hz={m['scripted_rate']:.1f} policy={args.impl} rss_mb={m['mem']:.0f} "
         f"record_p50_ratio={m['record_ratio']:.3f} record_mib_per_min={m['record_mib_min_raw']:.1f}"
         + (f" hosts_e2e_p50_ms={m['hosts_p50']:.2f} hosts_p50_ratio={m['hosts_ratio']:.3f}" if "hosts_p50" in m else "")
+        + (f" hosts_50ms_e2e_p50_ms={m['hosts50_p50']:.2f}" if "hosts50_p50" in m else "")
     )
 
 

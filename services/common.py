@@ -318,6 +318,7 @@ class Node:
         self.sim_time_ns = 0
         self.lockstep_timeouts = 0
         self.session = zenoh.open(zenoh_config(cfg, role, acl))
+        self._transports = self.session.info.declare_transport_events_listener(zenoh.handlers.FifoChannel(256))
         self.token: Any = None
         self.ready_ns: int | None = None
         """Wall time this instance declared its liveliness token (Succession ranks instances by it)."""
@@ -406,12 +407,26 @@ class Node:
     def tick(self, name: str) -> None:
         self.rates.setdefault(name, RateMeter()).tick()
 
+    def _count_transports(self) -> None:
+        """Zenoh sessions to other nodes lost, and opened again after a loss (a router restarted, a link back)."""
+        while (event := self._transports.try_recv()) is not None:
+            t = event.transport
+            if self.cfg.zenoh_mode == "router" and str(t.whatami) == "client":
+                continue  # a router's clients come and go with the services; its links to other routers are the news
+            if event.kind == zenoh.SampleKind.DELETE:
+                self.counters["zenoh_transports_closed"] += 1
+                log.warning("lost the Zenoh session to %s %s", t.whatami, t.zid)
+            elif self.counters["zenoh_transports_closed"] > self.counters["zenoh_reconnects"]:
+                self.counters["zenoh_reconnects"] += 1
+                log.info("Zenoh session to %s %s open again", t.whatami, t.zid)
+
     def health(self) -> None:
         """Publish health at 1 Hz (call often; it rate-limits itself)."""
         t = now_ns()
         if t - self._last_health < 1_000_000_000:
             return
         self._last_health = t
+        self._count_transports()
         msg = Health(
             header=self.header("health"),
             role=self.role,

@@ -4,13 +4,20 @@
 
 The host's services are clients of it; it links to the other hosts' routers by the static endpoints given, with
 multicast and gossip scouting off (services.zenoh_config). It publishes a 1 Hz Health like every service, so a
-router that hangs or dies is reported by name.
+router that hangs or dies is reported by name, and counts there the sessions it refused (a certificate from
+another CA, no password or a wrong one), logging the first of each cause.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import re
+import threading
+from collections import Counter
 from dataclasses import dataclass
+
+import zenoh
 
 from .common import Node, ServiceConfig, run_main
 from .zenoh_config import access_control
@@ -42,11 +49,47 @@ class RouterConfig(ServiceConfig):
             raise ValueError("acl_identities without tls_dir: access control reads the certificates' names (give --tls-dir)")
 
 
+ZENOH_LOG = "warn,zenoh_transport::unicast::establishment::accept=debug"
+"""Zenoh's own log as the router keeps it: warnings, and the session handshakes it refuses (logged at debug)."""
+REFUSALS = {"fatal alert": "tls", "Invalid password": "bad_password", "UsrPwd extension - Recv InitSyn. Expected extension": "no_password"}
+"""Zenoh 1.10's log lines for a refused session (zenoh_link_tls, zenoh_transport's usrpwd.rs) -> the cause counted."""
+ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+class RefusalTap:
+    """Zenoh logs from Rust to file descriptor 1, out of Python's reach: this puts a pipe there, passes every line
+    on to the real stdout and counts each refused session in Health (``zenoh_refused/<cause>``), logging it once a
+    cause in our own log. Must start before the session, as Zenoh's logger reads its target once."""
+
+    def __init__(self, counters: Counter[str]) -> None:
+        self.counters = counters
+        read_fd, write_fd = os.pipe()
+        self._stdout = os.dup(1)
+        os.dup2(write_fd, 1)
+        os.close(write_fd)
+        threading.Thread(target=self._pump, args=(read_fd,), daemon=True, name="zenoh-log").start()
+        zenoh.init_log_from_env_or(ZENOH_LOG)
+
+    def _pump(self, read_fd: int) -> None:
+        with os.fdopen(read_fd, "rb") as lines:
+            for line in lines:
+                os.write(self._stdout, line)
+                text = ANSI.sub("", line.decode(errors="replace"))
+                for pattern, cause in REFUSALS.items():
+                    if pattern in text:
+                        self.counters[f"zenoh_refused/{cause}"] += 1
+                        if self.counters[f"zenoh_refused/{cause}"] == 1:
+                            log.warning("refused a session (%s): %s (further ones are counted in Health)", cause, text.strip()[-200:])
+
+
 def main(cfg: RouterConfig) -> None:
     names = [n for n in cfg.acl_identities.split(",") if n]
     routers = [n for n in cfg.acl_routers.split(",") if n]
     acl = access_control(cfg.ns, names, [*routers, cfg.tls_identity or "router"]) if names else None
+    refused: Counter[str] = Counter()
+    RefusalTap(refused)
     with Node("router", cfg, acl) as node:
+        node.counters = refused  # one tally: the tap's refusals beside the node's own counts
         log.info("router up: listening on %s, linked to %s%s", cfg.listen, cfg.connect or "no other router",
                  f"; mutual TLS, access for {', '.join(names)} (Actions: policy only)" if acl else "")
         for _ in node.loop(0.2):

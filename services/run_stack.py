@@ -53,6 +53,7 @@ from .policy import (
 )
 from .shield import KINDS
 from .stack import ServiceDied, Stack, StackSpec, add_stack_args, spec_args
+from .topology import link_lines
 
 ZENOH_PORT, MAVLINK_PORT = 17447, 14640
 """Defaults beside, never on, zenohd's 7447 and PX4 SITL's 14540, so a real router or SITL on the same machine keeps its ports."""
@@ -124,7 +125,11 @@ def main(argv: list[str] | None = None) -> int:
                      "episodes": json.dumps(episodes), "checkpoints": checkpoints_id(
             *((E_MAP_CHECKPOINT if args.map_explorer else E_CHECKPOINT, default_g_checkpoint(impl)) if impl not in HAND_WRITTEN else ()))},
     )
-    print(f"starting sim, perception, policy, flight_control on {spec.describe()} (logs in {spec.log_dir}) ...", flush=True)
+    if spec.attach is not None:
+        print(f"attaching to the services already running on {spec.describe()}: they fly with the flags services.deploy gave "
+              "them (--impl, --shield and --perception here only name them in the report) ...", flush=True)
+    else:
+        print(f"starting sim, perception, policy, flight_control on {spec.describe()} (logs in {spec.log_dir}) ...", flush=True)
     if spec.foxglove_port is not None:
         print(f"live view: open Foxglove, Open connection -> Foxglove WebSocket, ws://127.0.0.1:{spec.foxglove_port}", flush=True)
     if spec.topology is None:
@@ -139,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     restarts: list[dict] = []
     vehicle: dict[str, int] = {}
     perception_counters: dict[str, int] = {}
+    links: dict[str, dict] = {}
+    sessions: dict[str, dict[str, int]] = {}
     written: list[Path] = []
     t0 = time.monotonic()
     previous = {sig: signal.signal(sig, raise_interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}  # stop as Ctrl-C does
@@ -165,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
             vehicle = {k.removeprefix("vehicle_"): v for k, v in sim_counters.items() if k.startswith("vehicle_")}
             lat.setdefault("shield", {}).update({k.removeprefix("shield_"): v for k, v in sim_counters.items() if k.startswith("shield_")})
             perception_counters = stack.counters("perception")
+            links = spec.hosts.link_counts() if spec.hosts is not None else {}
+            sessions = {n: z for n in stack.procs if (z := {k: v for k, v in stack.counters(n).items() if k.startswith("zenoh_")})}
             rate = mon.actions / ep_time if ep_time > 0 else 0.0
             written += mon.write(args.out)
     except KeyboardInterrupt:  # during start-up or shut-down
@@ -173,6 +182,10 @@ def main(argv: list[str] | None = None) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     report(rows, lat, rate, impl, args, ending)
+    for line in link_lines(links):
+        print(f"  {line}")
+    if sessions:
+        print("  Zenoh sessions lost, reopened and refused (Health): " + "; ".join(f"{n} {z}" for n, z in sessions.items()))
     leaked = ground_truth_leak(args.perception, perception_counters)
     for r in restarts:
         print(f"  {r['why']}: restarted as {r['as']}, which went live (--restart on-failure)")
@@ -183,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
                                                        "restarts": [{k: r[k] for k in ("service", "why", "as")} for r in restarts],
                                                        "shield": args.shield, "interventions": {k: int(v) for k, v in lat.get("shield", {}).items()},
                                                        "vehicle": vehicle, "perception": args.perception,
-                                                       "perception_counters": perception_counters,
+                                                       "perception_counters": perception_counters, "links": links, "sessions": sessions,
                                                        **summarize([_record(r) for r in rows])}, indent=2))
     print("  wrote " + ", ".join(map(str, [journal, args.out / "summary.json", args.out / "episodes.json", *written])))
     if spec.record and spec.record_path.is_file():

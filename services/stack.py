@@ -32,7 +32,8 @@ from aion_msgs import keys as K
 from .certs import ROLES as CERT_ROLES
 from .certs import make_pki, topology_identities
 from .common import Node, ServiceConfig, free_port
-from .topology import RELAY_PORT, ROUTER_PORT, Hosts, Topology, TopologyError, can_make_hosts, load
+from .topology import ROUTER_PORT, Host, Hosts, Topology, TopologyError, can_make_hosts, load
+from .zenoh_config import auth_settings, tls_settings
 
 log = logging.getLogger("aion.stack")
 ROLES = ("sim", "perception", "policy", "flight_control")
@@ -80,6 +81,9 @@ class StackSpec:
     """The topology's namespaces while the stack is up (Stack makes and removes them)."""
     pki: Path | None = None
     """The run's CA and certificates while a topology's stack is up (made at start, removed at close)."""
+    attach: Path | None = None
+    """A certificate folder (make certs): drive the topology's services already running on real hosts (services.deploy
+    started them) as its ``driver`` identity; start no host, router or service (but the recorder), stop none."""
     started_utc: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H-%M-%SZ", time.gmtime()))
 
     def __post_init__(self) -> None:
@@ -120,15 +124,14 @@ class StackSpec:
 
     def _host_argv(self, role: str, instance: str | None, mavlink_port: int | None, base: list[str]) -> list[str]:
         """A service (or router) inside its host's namespace, a client of that host's router."""
-        assert self.topology is not None and self.hosts is not None
+        assert self.topology is not None and self.pki is not None
         t = self.topology
-        assert self.pki is not None
         if role == "router":
             name = instance or "router-1"
             host = t.hosts[int(name.rsplit("-", 1)[1]) - 1]
             others = t.router_connects(host)
             routers = [f"router-{i + 1}" for i in range(len(t.hosts)) if f"router-{i + 1}" != name]
-            return [*self.hosts.exec_prefix(host), *base, "--listen", t.router_endpoint(host), "--connect", ",".join(others),
+            return [*self._prefix(host), *base, "--listen", t.router_endpoint(host), "--connect", ",".join(others),
                     "--tls-dir", str(self.pki), "--tls-identity", name, "--acl-identities", ",".join(CERT_ROLES),
                     "--acl-routers", ",".join(routers)]
         host = t.host_of("sim" if role == "recorder" else role)
@@ -141,7 +144,11 @@ class StackSpec:
         if role == "flight_control":
             base += ["--mavlink-url", f"udpin://{companion}:{mavlink_port or self.mavlink_port}"]
         loopback = self._loopback_argv(role, instance)
-        return [*self.hosts.exec_prefix(host), *base, *loopback]
+        return [*self._prefix(host), *base, *loopback]
+
+    def _prefix(self, host: Host) -> list[str]:
+        """What runs a command on ``host``: inside its namespace, or nothing on a real machine (services.deploy)."""
+        return self.hosts.exec_prefix(host) if self.hosts is not None else []
 
     def _loopback_argv(self, role: str, instance: str | None) -> list[str]:
         """The flags that do not depend on where the service runs: the recorder's, the tap, the driver's extras."""
@@ -213,6 +220,9 @@ def add_stack_args(ap: argparse.ArgumentParser, zenoh_port: int | None = None, m
     ap.add_argument("--topology", type=Path, default=None, help="a topology file (topologies/*.toml): each host a network namespace "
                     "with its own Zenoh router, the services as clients of their host's router (root only; default: one host, "
                     "loopback peers)")
+    ap.add_argument("--attach", type=Path, default=None, metavar="CERTS",
+                    help="with --topology: drive its services already running on real hosts (python -m services.deploy started "
+                         "them; docs/deploy.md) as the driver identity from the CERTS folder (make certs); start none of them")
     ap.add_argument("--restart", default="no", choices=RESTART_CHOICES, help="on-failure: start a service that died or went silent "
                     f"again (not the sim; at most {MAX_RESTARTS} per role); default %(default)s")
 
@@ -237,9 +247,17 @@ def spec_args(ap: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str
             topology = load(args.topology)
         except TopologyError as e:
             ap.error(str(e))
-        if why := can_make_hosts():
+        if args.attach is None and (why := can_make_hosts()):
             ap.error(why)
-    return {"topology": topology, "zenoh_port": zenoh_port, "mavlink_port": mavlink_port, "mavlink_swap_port": mavlink_port + 1, "listen": args.listen,
+    if args.attach is not None:
+        if topology is None:
+            ap.error("--attach drives a topology's services on real hosts: give --topology too")
+        try:
+            tls_settings(str(args.attach), "driver")
+            auth_settings(str(args.attach), "driver", router=False)
+        except ValueError as e:
+            ap.error(f"--attach {args.attach}: {e}")
+    return {"topology": topology, "attach": args.attach, "zenoh_port": zenoh_port, "mavlink_port": mavlink_port, "mavlink_swap_port": mavlink_port + 1, "listen": args.listen,
             "connect": args.connect, "restart": args.restart, "record": args.record, "record_compress": args.compress,
             "foxglove_port": args.foxglove}
 
@@ -305,11 +323,15 @@ class Stack:
 
     def start(self, timeout_s: float = 60.0) -> None:
         if self.spec.topology is not None:
-            self._start_hosts(timeout_s)
+            if self.spec.attach is not None:
+                self.spec.pki = self.spec.attach
+            else:
+                self._start_hosts(timeout_s)
             sim_host = self.spec.topology.host_of("sim")
             driver = ServiceConfig(instance="driver", ns=self.spec.ns, zenoh_mode="client", connect=self.spec.topology.router_endpoint(sim_host),
                                    tls_dir=str(self.spec.pki), log_level="WARNING")
-            self.start_role("sim")
+            if self.spec.attach is None:
+                self.start_role("sim")
         else:
             self.start_role("sim")
             _wait_port(self.spec.zenoh_port, timeout_s, self.procs["sim-1"])
@@ -321,7 +343,7 @@ class Stack:
         if recording:  # first, so that it hears every service from its first message
             self.start_role("recorder")
             self.wait_alive(["recorder"], timeout_s)
-        for role in ROLES[1:]:
+        for role in ROLES[1:] if self.spec.attach is None else ():
             self.start_role(role)
         self.wait_alive(roles, timeout_s)
         self.wait_offboard(timeout_s)
@@ -330,17 +352,12 @@ class Stack:
         """The topology's namespaces, then a router in each, each listening before any service starts."""
         assert self.spec.topology is not None
         self.spec.pki = make_pki(Path(tempfile.mkdtemp(prefix="aion-pki-")), topology_identities(self.spec.topology))
-        self.spec.hosts = Hosts(self.spec.topology).up()
+        self.spec.hosts = Hosts(self.spec.topology, stats_dir=self.spec.log_dir).up(self._spawn)
+        self.procs.update(self.spec.hosts.wires)  # a wire that dies is named like any service
         for i, host in enumerate(self.spec.topology.hosts):
             name = f"router-{i + 1}"
             self.start_role("router", name)
             _wait_port(ROUTER_PORT, timeout_s, self.procs[name], host.address, f"{name} (host {host.name})")
-            if host.delayed:  # its relay, in front of the router in its namespace: what the other hosts reach
-                relay = f"relay-{i + 1}"
-                self.procs[relay] = self._spawn(relay, [*self.spec.hosts.exec_prefix(host), sys.executable, "-m", "services.relay",
-                                                        "--listen", f"{host.address}:{RELAY_PORT}", "--to", f"{host.address}:{ROUTER_PORT}",
-                                                        *[a for k, v in host.link for a in (f"--{k.replace('_', '-')}", f"{v:g}")]])
-                _wait_port(RELAY_PORT, timeout_s, self.procs[relay], host.address, f"{relay} (host {host.name})")
 
     def wait_offboard(self, timeout_s: float) -> None:
         """Until the vehicle reports armed and OFFBOARD (flight control's handshake takes ~2 s)."""
@@ -353,7 +370,8 @@ class Stack:
         raise TimeoutError(f"the vehicle was not armed in OFFBOARD after {timeout_s} s (logs: {self.spec.log_dir})")
 
     def counters(self, role: str = "sim") -> dict[str, int]:
-        """A role's counters in the latest Health (1 Hz) heard from any instance of it: the sim's hold vehicle
+        """A role's counters in the latest Health (1 Hz) heard from any instance of it, or one instance's (router-2's
+        refused sessions, perception-1's reconnects): the sim's hold vehicle
         state and, in lockstep, how often it went on without a service (lockstep_left: killed; lockstep_timeouts:
         alive but silent); perception's, what frames it dropped or read."""
         self._read_health()
@@ -367,7 +385,7 @@ class Stack:
             if h is None:
                 continue
             self._heard[h.instance] = time.monotonic()
-            self._counters[h.role] = dict(h.counters)
+            self._counters[h.role] = self._counters[h.instance] = dict(h.counters)
 
     def wait_alive(self, names: Sequence[str], timeout_s: float) -> None:
         """Until each of ``names`` is alive: a role (any instance of it) or an instance started here
@@ -406,7 +424,7 @@ class Stack:
 
     def _failed(self, err: ServiceDied) -> None:
         role = err.name.rsplit("-", 1)[0]
-        if self.spec.restart != "on-failure" or role in ("sim", "relay") or sum(r["role"] == role for r in self.restarts) >= MAX_RESTARTS:
+        if self.spec.restart != "on-failure" or role in ("sim", "wire") or sum(r["role"] == role for r in self.restarts) >= MAX_RESTARTS:
             raise err
         self.stop_role(err.name, signal.SIGKILL)  # a silent one may be hung or stopped: SIGTERM could wait forever
         n = 1 + max(int(k.rsplit("-", 1)[1]) for k in [*self.procs, err.name, *(r["as"] for r in self.restarts)] if k.startswith(f"{role}-"))
@@ -447,17 +465,17 @@ class Stack:
             if lapses := c.get("lockstep_left", 0) + c.get("lockstep_timeouts", 0):
                 log.warning("lockstep: the sim went on without a service %d times (logs: %s); those episodes may not replay",
                             lapses, self.spec.log_dir)
-        for name in sorted(self.procs, key=lambda n: (n.startswith("router"), n.startswith("recorder"))):  # the recorder last
-            self.stop_role(name)  # but before the routers it hears the others through
+        for name in sorted(self.procs, key=lambda n: (n.startswith(("router", "wire")), n.startswith("recorder"))):  # the recorder last
+            self.stop_role(name)  # but before the routers (and the links) it hears the others through
         if self.node is not None:
             self.node.close()
             self.node = None
         if self.spec.hosts is not None:
             self.spec.hosts.down()
             self.spec.hosts = None
-        if self.spec.pki is not None:
+        if self.spec.pki is not None and self.spec.attach is None:
             shutil.rmtree(self.spec.pki, ignore_errors=True)  # the run's keys go with it
-            self.spec.pki = None
+        self.spec.pki = None
 
     def __enter__(self) -> Stack:
         try:

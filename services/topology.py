@@ -12,10 +12,10 @@ A topology file (TOML)::
     services = ["perception", "policy"]
     [hosts.companion]
     services = ["flight_control"]           # MAVLink crosses companion -> simhost as UDP
-    # link = {delay_ms = 50, jitter_ms = 5, bandwidth_mbit = 20}   # on one host at most, for now
+    # link = {delay_ms = 50, jitter_ms = 5, loss_pct = 10, bandwidth_mbit = 20}   # each way (services.wire)
 
-The hosts' addresses (``subnet``, default 10.213.0.0/24: .1, .2, ... in file order; the bridge .254, for the
-driver in the root namespace) live on that bridge alone, with no route beyond it, so nothing a run sends leaves
+The hosts' addresses (``subnet``, default 10.213.0.0/24: .1, .2, ... in file order, or a host's ``address``; the
+bridge .254, for the driver in the root namespace) live on that bridge alone, with no route beyond it, so nothing a run sends leaves
 the machine. ``services.stack`` brings the hosts up, starts a router per host (services.router, linked to the
 others by static endpoints) and each service as a client of its host's router, and takes everything down again,
 namespaces included, on exit, Ctrl-C or an error.
@@ -25,15 +25,20 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
+import json
 import logging
 import os
 import re
 import shutil
 import subprocess
 import sys
+import time
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from .wire import Conditions, describe
 
 log = logging.getLogger("aion.topology")
 SERVICES = ("sim", "perception", "policy", "flight_control")
@@ -43,10 +48,18 @@ ROUTER_PORT = 7447
 PREFIX = "aion"
 """Namespaces are <PREFIX><pid>-<host>; the bridge and veths <PREFIX>b<pid> and <PREFIX>v<pid>x<i>."""
 HOST_NAME = re.compile(r"^[a-z][a-z0-9]{0,11}$")
-LINK_KEYS = ("delay_ms", "jitter_ms", "bandwidth_mbit")
-"""A host's link conditions, each way (services.relay): TCP only, so no loss (a lost segment is a retransmission)."""
-RELAY_PORT = 7448
-"""A delayed host's entry: its relay, in front of its router (ROUTER_PORT), in its own namespace."""
+LINK_KEYS = ("delay_ms", "jitter_ms", "loss_pct", "bandwidth_mbit")
+"""A host's link conditions, each way, on every frame its link carries (services.wire)."""
+LINK_MAX = {"delay_ms": 5000.0, "jitter_ms": 1000.0, "loss_pct": 50.0, "bandwidth_mbit": 100_000.0}
+
+
+WIRE_START_S = 10.0
+Spawn = Callable[[str, list[str]], subprocess.Popen]
+"""Starts a named helper process of the hosts (services.stack's, to log it and watch it)."""
+
+
+def _spawn(name: str, argv: list[str]) -> subprocess.Popen:
+    return subprocess.Popen(argv, start_new_session=True)
 
 
 class TopologyError(ValueError):
@@ -62,8 +75,12 @@ class Host:
     """Its link's conditions (LINK_KEYS), non-zero ones only; () for a plain link."""
 
     @property
-    def delayed(self) -> bool:
+    def conditioned(self) -> bool:
+        """Its link has conditions: a services.wire carries it instead of a veth pair."""
         return bool(self.link)
+
+    def wire_args(self) -> list[str]:
+        return [a for k, v in self.link for a in (f"--{k.replace('_', '-')}", f"{v:g}")]
 
 
 @dataclass(frozen=True)
@@ -82,21 +99,10 @@ class Topology:
     def router_endpoint(self, host: Host) -> str:
         return f"tls/{host.address}:{ROUTER_PORT}"
 
-    def entry_endpoint(self, host: Host) -> str:
-        """Where the other hosts' routers reach this one: its relay when its link has conditions."""
-        return f"tls/{host.address}:{RELAY_PORT}" if host.delayed else self.router_endpoint(host)
-
     def router_connects(self, host: Host) -> list[str]:
-        """The routers this host's router connects to, one connection per pair of hosts: into the delayed host's
-        relay when one of the two has link conditions, else from the earlier host in the file to the later."""
-        out = []
-        i = self.hosts.index(host)
-        for j, other in enumerate(self.hosts):
-            if other is host:
-                continue
-            if other.delayed or (not host.delayed and j > i):
-                out.append(self.entry_endpoint(other))
-        return out
+        """The routers this host's router connects to, one connection per pair of hosts: from the earlier host
+        in the file to the later."""
+        return [self.router_endpoint(other) for other in self.hosts[self.hosts.index(host) + 1:]]
 
     def describe(self) -> str:
         return "; ".join(f"{h.name} {h.address} ({', '.join(h.services)})" for h in self.hosts)
@@ -139,26 +145,39 @@ def load(path: Path) -> Topology:
             if s in seen:
                 raise TopologyError(f"hosts.{name}.services: {s!r} is on {seen[s]} already; each service runs on one host")
             seen[s] = name
-        hosts.append(Host(name, tuple(services), str(subnet.network_address + i + 1), _link(name, h.get("link", {}))))
-    if len([h for h in hosts if h.delayed]) > 1:
-        raise TopologyError(f"hosts: link conditions on {[h.name for h in hosts if h.delayed]}; on one host at most for now")
+        if unknown_keys := sorted(set(h) - {"services", "link", "address"}):
+            raise TopologyError(f"hosts.{name}.{unknown_keys[0]}: unknown; valid: ['services', 'link', 'address']")
+        hosts.append(Host(name, tuple(services), _address(name, h.get("address"), subnet, i), _link(name, h.get("link", {}))))
+    if len({h.address for h in hosts}) < len(hosts):
+        raise TopologyError(f"hosts: two hosts share an address ({[h.address for h in hosts]}); give each its own")
     if missing := [s for s in SERVICES if s not in seen]:
         raise TopologyError(f"topology {path.name}: no host runs {missing[0]!r}; every one of {list(SERVICES)} must run somewhere")
     return Topology(tuple(hosts), subnet, str(path))
 
 
+def _address(host: str, given: object, subnet: ipaddress.IPv4Network, i: int) -> str:
+    """The host's address: ``address`` if the file gives one (a real machine's, docs/deploy.md), else the i-th of the subnet."""
+    if given is None:
+        return str(subnet.network_address + i + 1)
+    try:
+        address = ipaddress.IPv4Address(given if isinstance(given, str) else "")
+    except ValueError:
+        address = None
+    if address is None or address not in subnet or address in (subnet.network_address, subnet.broadcast_address, subnet.network_address + 254):
+        raise TopologyError(f"hosts.{host}.address={given!r} must be an IPv4 address in subnet {subnet} (not its network, "
+                            f"broadcast or .254, the bridge's)")
+    return str(address)
+
+
 def _link(host: str, link: object) -> tuple[tuple[str, float], ...]:
     if not isinstance(link, dict):
         raise TopologyError(f"hosts.{host}.link must be a table, e.g. {{delay_ms = 50}}")
-    if "loss" in link:
-        raise TopologyError(f"hosts.{host}.link.loss: not emulated (Zenoh runs over TCP, where a loss is a retransmission: "
-                            "give jitter_ms); valid: " + str(list(LINK_KEYS)))
     out = []
     for k, v in link.items():
         if k not in LINK_KEYS:
             raise TopologyError(f"hosts.{host}.link.{k}: unknown; valid: {list(LINK_KEYS)}")
-        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v <= (100_000 if k == "bandwidth_mbit" else 5000):
-            raise TopologyError(f"hosts.{host}.link.{k}={v!r} must be a number in [0, {100_000 if k == 'bandwidth_mbit' else 5000}]")
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v <= LINK_MAX[k]:
+            raise TopologyError(f"hosts.{host}.link.{k}={v!r} must be a number in [0, {LINK_MAX[k]:g}]")
         if v:
             out.append((k, float(v)))
     return tuple(out)
@@ -189,18 +208,23 @@ class Hosts:
     tag: str = field(default_factory=lambda: str(os.getpid()))
     made: list[str] = field(default_factory=list)
     bridge: str = ""
+    wires: dict[str, subprocess.Popen] = field(default_factory=dict)
+    """services.wire per host whose link has conditions, by process name (wire-<i>)."""
+    stats_dir: Path | None = None
+    """Where each wire writes its counts (<stats_dir>/wire-<i>.json); None: not written."""
 
     def netns(self, host: Host) -> str:
         return f"{PREFIX}{self.tag}-{host.name}"
 
     def link(self, host: Host) -> str:
-        """The root-namespace end of the host's veth: where its traffic to the bridge can be watched."""
+        """The root-namespace end of the host's veth (or wire): where its traffic to the bridge can be watched."""
         return f"{PREFIX}v{self.tag}x{self.topology.hosts.index(host)}"[:15]
 
     def exec_prefix(self, host: Host) -> list[str]:
         return ["ip", "netns", "exec", self.netns(host)]
 
-    def up(self) -> Hosts:
+    def up(self, spawn: Spawn | None = None) -> Hosts:
+        """Make the hosts; ``spawn(name, argv)`` starts each wire (default: a plain child process)."""
         if why := can_make_hosts():
             raise TopologyError(why)
         taken = subprocess.run(["ip", "-o", "-4", "addr"], capture_output=True, text=True).stdout
@@ -215,7 +239,10 @@ class Hosts:
                 ns, outer, inner = self.netns(host), self.link(host), f"{PREFIX}p{self.tag}x{i}"[:15]
                 _ip("netns", "add", ns)
                 self.made.append(ns)
-                _ip("link", "add", outer, "type", "veth", "peer", "name", inner)
+                if host.conditioned:
+                    self._wire(i, host, outer, inner, spawn or _spawn)
+                else:
+                    _ip("link", "add", outer, "type", "veth", "peer", "name", inner)
                 _ip("link", "set", inner, "netns", ns)
                 _ip("-n", ns, "link", "set", inner, "name", "eth0")
                 _ip("-n", ns, "addr", "add", f"{host.address}/24", "dev", "eth0")
@@ -229,8 +256,44 @@ class Hosts:
         log.info("hosts up: %s", self.topology.describe())
         return self
 
+    def _wire(self, i: int, host: Host, outer: str, inner: str, spawn: Spawn) -> None:
+        """Start the wire that makes and joins the host's two TAP ends; wait until both exist."""
+        name = f"wire-{i + 1}"
+        stats = ["--stats", str(self.stats_dir / f"{name}.json")] if self.stats_dir is not None else []
+        proc = self.wires[name] = spawn(name, [sys.executable, "-m", "services.wire", "--outer", outer, "--inner", inner, "--seed", str(i),
+                                               *host.wire_args(), *stats])
+        t_end = time.monotonic() + WIRE_START_S
+        while subprocess.run(["ip", "link", "show", inner], capture_output=True).returncode:
+            if proc.poll() is not None or time.monotonic() > t_end:
+                raise TopologyError(f"{name} (host {host.name}'s link) " + (f"exited with {proc.returncode}" if proc.poll() is not None
+                                                                             else f"made no device in {WIRE_START_S:g} s"))
+            time.sleep(0.05)
+
+    def link_counts(self) -> dict[str, dict]:
+        """Each conditioned host's wire counts per direction (what it carried and dropped), and each host's TCP
+        segments retransmitted (the kernel's own count, /proc/net/snmp in its namespace); while the hosts are up."""
+        out: dict[str, dict] = {}
+        for i, host in enumerate(self.topology.hosts):
+            snmp = subprocess.run([*self.exec_prefix(host), "cat", "/proc/net/snmp"], capture_output=True, text=True).stdout
+            tcp = [line.split() for line in snmp.splitlines() if line.startswith("Tcp:")]
+            entry: dict = {"tcp_retrans_segs": int(dict(zip(tcp[0], tcp[1], strict=True))["RetransSegs"]) if len(tcp) == 2 else None}
+            stats = self.stats_dir / f"wire-{i + 1}.json" if self.stats_dir is not None else None
+            if host.conditioned and stats is not None and stats.is_file():
+                entry.update(json.loads(stats.read_text()))
+            out[host.name] = entry
+        return out
+
     def down(self) -> None:
-        """Remove the namespaces (their veths go with them) and the bridge; safe to call twice."""
+        """Stop the wires, remove the namespaces (their veths go with them) and the bridge; safe to call twice."""
+        for proc in self.wires.values():
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(5)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+        self.wires.clear()
         for ns in self.made:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
         self.made.clear()
@@ -243,6 +306,17 @@ class Hosts:
 
     def __exit__(self, *exc: object) -> None:
         self.down()
+
+
+def link_lines(links: dict[str, dict]) -> list[str]:
+    """Hosts.link_counts as one line per host: what its wire carried and dropped, its TCP retransmissions."""
+    out = []
+    for host, c in links.items():
+        ways = [f"{d} {c[d]['frames']} frames, {c[d]['dropped']} dropped ({100 * c[d]['dropped'] / max(1, c[d]['frames']):.1f} %)"
+                for d in ("out", "in") if d in c]
+        cond = f" ({describe(Conditions(**c['conditions']))})" if "conditions" in c else " (plain veth)"
+        out.append(f"link {host}{cond}: " + "; ".join([*ways, f"TCP segments retransmitted {c['tcp_retrans_segs']}"]))
+    return out
 
 
 def clean() -> list[str]:

@@ -6,7 +6,8 @@ Two layouts (docs/architecture.md):
   the others connect there, then reach each other directly (gossip); multicast scouting off.
 * several hosts (``--topology``, services.topology): a **router** per host (services.router), the routers
   connected to each other by static endpoints; each service a **client** of its own host's router; multicast and
-  gossip scouting off, so nothing is discovered that the topology does not name. Every link is TLS with mutual
+  gossip scouting off, so nothing is discovered that the topology does not name; shared memory off, so every
+  payload crosses the hosts' links (namespaces of one machine share /dev/shm). Every link is TLS with mutual
   authentication (services.certs makes the CA and one certificate per identity: its common name is the service's
   role, or ``router-<n>``) and a per-identity password on top, and the routers' access control admits only the
   stack's identities, and Actions only from the policy's.
@@ -84,6 +85,9 @@ def session_config(mode: str = "peer", connect: str = "", listen: str = "", file
         conf.insert_json5("scouting/multicast/enabled", "false")
         if mode != "peer":
             conf.insert_json5("scouting/gossip/enabled", "false")  # routes come from the topology's endpoints only
+            # The topology's hosts are namespaces of one machine and share its /dev/shm, so Zenoh would hand large
+            # payloads from host to host through it; between real hosts they cross the network, so here they must too.
+            conf.insert_json5("transport/shared_memory/enabled", "false")
     connects = [e for e in connect.split(",") if e]
     listens = [e for e in listen.split(",") if e]
     if connects:

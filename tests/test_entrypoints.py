@@ -14,7 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 MODULES = ["services.sim", "services.perception", "services.policy", "services.flight_control", "services.monitor",
-           "services.run_stack", "services.sweep", "services.dual_eval", "services.recorder", "services.replay", "services.episode_report", "services.router", "services.topology", "services.certs", "services.relay",
+           "services.run_stack", "services.sweep", "services.dual_eval", "services.recorder", "services.replay", "services.episode_report", "services.router", "services.topology", "services.certs", "services.wire", "services.deploy",
            "aion_msgs.jsonio", "sim.stats", "agents.demo", "agents.train", "agents.imitate", "agents.evaluate",
            "agents.train_perception", "agents.eval_perception", "agents.perception_data"]
 

@@ -39,8 +39,11 @@ def test_committed_topologies_load():
     ('subnet = "8.8.8.0/24"\n[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]', "subnet"),
     ('[link]\ndelay_ms = 50\n[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]', "per host"),
     ('[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]\nlink = {loss = 0.1}', "hosts.a.link.loss"),
+    ('[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]\nlink = {loss_pct = 60}', "hosts.a.link.loss_pct=60 must be a number in [0, 50]"),
     ('[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]\nlink = {delay_ms = -5}', "hosts.a.link.delay_ms=-5"),
     ('[hosts.a\nservices = []', "not TOML"),
+    ('[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]\naddress = "192.168.1.5"', "hosts.a.address='192.168.1.5'"),
+    ('[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]\nadress = "10.213.0.5"', "hosts.a.adress: unknown"),
 ])
 def test_bad_topologies_name_the_field(tmp_path, text, field):
     path = tmp_path / "t.toml"
@@ -161,6 +164,13 @@ def test_links_are_mutual_tls_and_only_the_policy_may_send_actions(tmp_path):
             _client(router, tls_settings(str(spec.pki), "policy"))  # the right certificate, no password
         with pytest.raises(Exception, match="Unable to connect"):
             _client(router, tls_settings(str(spec.pki), "policy"), {"user": "policy", "password": "guess"})
+        t_end = time.monotonic() + 3.0  # the router counts each refusal in its next Health (1 Hz)
+        while time.monotonic() < t_end and sum(v for k, v in stack.counters("router-2").items() if k.startswith("zenoh_refused/")) < 3:
+            time.sleep(0.2)
+        refused = stack.counters("router-2")
+        assert refused.get("zenoh_refused/no_password") == 1 and refused.get("zenoh_refused/bad_password") == 1, refused
+        assert refused.get("zenoh_refused/tls", 0) >= 1, refused
+        assert "refused a session (bad_password)" in (spec.log_dir / "router-2.log").read_text()
         got: list[str] = []
         sub = stack.node.session.declare_subscriber(K.actions(spec.ns), lambda s: got.append(Action.from_bytes(s.payload.to_bytes()).policy))
         time.sleep(0.5)
@@ -206,26 +216,28 @@ def test_a_killed_router_is_restarted_and_its_clients_reconnect(tmp_path):
         assert fly(1.0) <= 1  # check_alive restarts it within this second
         assert [r["as"] for r in stack.restarts] == ["router-2"]
         assert fly(5.0) >= 5, "no decisions after the router came back"
+        assert stack.counters("perception").get("zenoh_reconnects", 0) >= 1 and stack.counters("policy").get("zenoh_reconnects", 0) >= 1
         res = waiter.wait(ack.episode_id, 120, on_tick=mon.poll)
         assert res.steps > 10 and res.reason == "timeout"
 
 
 @needs_netns
-def test_a_delayed_link_shows_in_the_hops_that_cross_it(tmp_path):
-    """50 ms one-way on compute's link (services.relay in front of its router): the camera frame crosses it once
-    on its way to perception, so capture -> features gains 50 ms (within 10 %); the end to end crosses it twice."""
-    delayed = tmp_path / "delayed.toml"
-    delayed.write_text(THREE.read_text().replace('services = ["perception", "policy"]', 'services = ["perception", "policy"]\nlink = {delay_ms = 50}'))
-    p50 = {}
-    for name, topo in (("plain", THREE), ("delayed", delayed)):
-        out = subprocess.run([sys.executable, "-m", "services.run_stack", "--topology", str(topo), "--episodes", "1", "--max-steps", "12",
-                              "--out", str(tmp_path / name), "--impl", "scripted"], capture_output=True, text=True, timeout=300, cwd=ROOT)
-        assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
-        lat = json.loads((tmp_path / name / "latency.json").read_text())
-        p50[name] = {hop: lat[hop]["p50"] for hop in ("frame_to_features", "frame_to_setpoint")}
-    assert "relay-2" in out.stdout
-    assert 45.0 <= p50["delayed"]["frame_to_features"] - p50["plain"]["frame_to_features"] <= 55.0, p50
-    assert p50["delayed"]["frame_to_setpoint"] - p50["plain"]["frame_to_setpoint"] >= 90.0, p50
+def test_a_ten_percent_loss_on_a_link_for_a_whole_episode_is_counted_and_survived(tmp_path):
+    """10 % loss each way on compute's link (services.wire in place of its veth) for a whole episode: nothing dies,
+    the episode ends, the wire drops about a tenth of each way's frames and simhost's TCP sends its lost frames again."""
+    lossy = tmp_path / "lossy.toml"
+    lossy.write_text(THREE.read_text().replace('services = ["perception", "policy"]', 'services = ["perception", "policy"]\nlink = {loss_pct = 10}'))
+    out = subprocess.run([sys.executable, "-m", "services.run_stack", "--topology", str(lossy), "--episodes", "1", "--max-steps", "12",
+                          "--out", str(tmp_path), "--impl", "scripted"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["ending"] == "done" and summary["episodes"] == 1
+    compute = summary["links"]["compute"]
+    for way in ("out", "in"):
+        assert compute[way]["frames"] > 500 and 0.06 <= compute[way]["dropped"] / compute[way]["frames"] <= 0.14, compute
+    assert summary["links"]["simhost"]["tcp_retrans_segs"] > 0  # what compute lost of simhost's frames, sent again
+    assert "link compute (loss 10 %)" in out.stdout and "wire-2" in out.stdout
+    assert json.loads((tmp_path / "latency.json").read_text())["frame_to_setpoint"]["n"] >= 10
 
 
 @needs_netns
@@ -283,3 +295,61 @@ def test_the_companion_cut_from_the_vehicle_sends_it_to_hold(tmp_path):
         finally:
             subprocess.run(["ip", "link", "set", link, "up"], check=True)
         assert last.mode == "HOLD" and (last.north_m_s ** 2 + last.east_m_s ** 2) ** 0.5 < 0.2
+
+
+@needs_netns
+def test_a_swept_link_delay_shows_in_the_hops_that_cross_it(tmp_path):
+    """sweep --link-delay-ms 0,50: each point flies the topology with that one-way delay on the policy host's link
+    (services.wire), on the wall clock. The action crosses it once on its way to flight control, so action -> setpoint
+    gains 50 ms (within 10 %); the camera frame (114 KB, paced by TCP over the 100 ms round trip) gains at least that
+    on its way to perception, and the end to end crosses the link twice."""
+    bad = subprocess.run([sys.executable, "-m", "services.sweep", "--link-delay-ms", "0,50"], capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode == 2 and "give --topology" in bad.stderr
+    out = subprocess.run([sys.executable, "-m", "services.sweep", "--topology", str(THREE), "--link-delay-ms", "0,50", "--episodes", "1",
+                          "--max-steps", "12", "--impl", "scripted", "--out", str(tmp_path)], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    data = json.loads((tmp_path / "sweep.json").read_text())
+    pts = data["points"]
+    assert [(p["link_host"], p["link_delay_ms"]) for p in pts] == [("compute", 0.0), ("compute", 50.0)]
+    assert "sim_e2e_p50_ms" not in pts[0] and pts[1]["wall_e2e_p50_ms"] - pts[0]["wall_e2e_p50_ms"] >= 90.0, pts
+    assert "episodes a point" in data["sr_resolution"] and "link ms" in out.stdout
+    p50 = {}
+    for name, tag in (("plain", "link0ms_loss0_hz2.7"), ("delayed", "link50ms_loss0_hz2.7")):
+        lat = json.loads((tmp_path / f"latency_{tag}.json").read_text())
+        p50[name] = {hop: lat[hop]["p50"] for hop in ("frame_to_features", "frame_to_action", "frame_to_setpoint")}
+    action_hop = {k: v["frame_to_setpoint"] - v["frame_to_action"] for k, v in p50.items()}
+    assert 45.0 <= action_hop["delayed"] - action_hop["plain"] <= 55.0, p50
+    assert p50["delayed"]["frame_to_features"] - p50["plain"]["frame_to_features"] >= 45.0, p50
+    assert (tmp_path / "sweep_metrics.png").stat().st_size > 1000
+
+
+@needs_netns
+def test_deploy_runs_each_host_and_run_stack_attaches_to_them(tmp_path):
+    """The real-machine path, with namespaces for machines: services.deploy --run on each host (its router, then its
+    services, from certificates made once), and run_stack --attach from the root namespace drives an episode."""
+    from services.certs import make_pki, topology_identities
+
+    t = load(THREE)
+    certs = make_pki(tmp_path / "certs", topology_identities(t))
+    printed = subprocess.run([sys.executable, "-m", "services.deploy", str(THREE), "--host", "compute", "--certs", str(certs)],
+                             capture_output=True, text=True, cwd=ROOT)
+    assert printed.returncode == 0 and "--listen tls/10.213.0.2:7447" in printed.stdout and "router-2.key" in printed.stdout
+    with Hosts(t, tag=f"d{os.getpid() % 10000}") as hosts:
+        procs = [subprocess.Popen([*hosts.exec_prefix(h), sys.executable, "-m", "services.deploy", str(THREE), "--host", h.name, "--certs",
+                                   str(certs), "--run", "--logs", str(tmp_path / h.name),
+                                   *(["--service-args", "policy=--impl scripted"] if h.name == "compute" else [])],
+                                  cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for h in t.hosts]
+        try:
+            out = subprocess.run([sys.executable, "-m", "services.run_stack", "--topology", str(THREE), "--attach", str(certs), "--episodes", "1",
+                                  "--max-steps", "6", "--impl", "scripted", "--out", str(tmp_path / "run")], capture_output=True, text=True,
+                                 timeout=300, cwd=ROOT)
+            assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+            assert "attaching to the services already running" in out.stdout
+            assert json.loads((tmp_path / "run" / "summary.json").read_text())["episodes"] == 1
+            assert all(p.poll() is None for p in procs), "a host's deploy stopped when the driver left"
+        finally:
+            for p in procs:
+                p.send_signal(signal.SIGINT)
+            codes = [p.wait(30) for p in procs]
+    assert codes == [130, 130, 130], [p.stdout.read()[-1000:] for p in procs if p.stdout]
+    assert certs.is_dir() and (certs / "driver.key").is_file()  # attaching never removes the certificates it was given
