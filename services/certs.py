@@ -23,6 +23,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from .mavlink_signing import write_key
 from .topology import Topology, TopologyError, load
 
 VALID_DAYS = 30
@@ -49,7 +50,8 @@ def _write_secret(path: Path, text: str) -> None:
 def make_pki(out: Path, identities: dict[str, list[str]]) -> Path:
     """A CA (``ca.pem``; its key ``ca.key``) and ``<identity>.pem`` / ``<identity>.key`` for each identity, with its
     IP addresses as subject alternative names; and Zenoh's user/password layer on top: ``<identity>.password`` each
-    and ``users.txt`` (every identity's, the routers' dictionary). Returns ``out``."""
+    and ``users.txt`` (every identity's, the routers' dictionary); ``mavlink.key``, the vehicle link's MAVLink 2
+    signing key. Returns ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     out.chmod(0o700)
     now = dt.datetime.now(dt.UTC)
@@ -76,6 +78,7 @@ def make_pki(out: Path, identities: dict[str, list[str]]) -> Path:
     for cn, pw in passwords.items():
         _write_secret(out / f"{cn}.password", pw + "\n")
     _write_secret(out / "users.txt", "".join(f"{cn}:{pw}\n" for cn, pw in passwords.items()))
+    write_key(out / "mavlink.key")  # the vehicle link's MAVLink 2 signing key, shared by the sim and flight control
     return out
 
 

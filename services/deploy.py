@@ -36,9 +36,11 @@ def host_commands(topology: Topology, host: Host, certs: Path, ns: str = "aion",
 
 
 def files_needed(topology: Topology, host: Host) -> list[str]:
-    """The certificate folder's files this host needs: the CA, its router's and its services' identities, the routers' dictionary."""
+    """The certificate folder's files this host needs: the CA, its router's and its services' identities, the routers'
+    dictionary, and the MAVLink signing key where an end of the vehicle link runs."""
     router = f"router-{topology.hosts.index(host) + 1}"
-    return ["ca.pem", "users.txt", *(f"{i}.{ext}" for i in (router, *host.services) for ext in ("pem", "key", "password"))]
+    signing = ["mavlink.key"] if {"sim", "flight_control"} & set(host.services) else []
+    return ["ca.pem", "users.txt", *signing, *(f"{i}.{ext}" for i in (router, *host.services) for ext in ("pem", "key", "password"))]
 
 
 def run(commands: dict[str, list[str]], logs: Path, host: Host) -> int:

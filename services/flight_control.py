@@ -45,6 +45,7 @@ from aion_msgs.messages import MAVLINK_BATCH_MAX
 from sim.clearance import BODY_CLEARANCE_M
 from sim.drone import DONE, action_velocity
 
+from . import mavlink_signing
 from .common import Node, ServiceConfig, Succession, now_ns, run_main
 from .mavlink_tap import Tapped
 from .shield import KINDS, Pose, Shield, valid_setpoint
@@ -92,6 +93,9 @@ class FlightConfig(ServiceConfig):
     fence: str = ""
     """Geofence north_min,north_max,east_min,east_max,alt_min,alt_max (m, LOCAL_NED, altitude above the floor);
     '' takes the scene's bounds the simulator publishes."""
+    mavlink_signing_key: str = ""
+    """A MAVLink 2 signing key file (services.mavlink_signing), the vehicle's own: sign every frame, take only signed
+    ones but HEARTBEAT and RADIO_STATUS (pymavlink backend); '' signs nothing."""
     tap_mavlink: bool = False
     """Publish every MAVLink frame of the link, both ways, as MavlinkFrames (what a recording decodes); on the mavsdk
     backend through a relay in front of mavsdk_server (services.mavlink_tap), whose traffic stays inside it otherwise."""
@@ -111,6 +115,10 @@ class FlightConfig(ServiceConfig):
             raise ValueError(f"backend {self.backend!r} unknown; valid: ['mavsdk', 'pymavlink']")
         if not self.mavlink_url.startswith("udpin://"):
             raise ValueError(f"mavlink_url {self.mavlink_url!r} must look like udpin://127.0.0.1:14540")
+        if self.mavlink_signing_key:
+            mavlink_signing.read_key(self.mavlink_signing_key)
+            if self.backend != "pymavlink":
+                raise ValueError(f"mavlink_signing_key with backend {self.backend!r}: signing is wired to the pymavlink backend only")
         if self.setpoint_hz <= 2.0:
             raise ValueError(f"setpoint_hz={self.setpoint_hz} must exceed 2 (PX4 leaves OFFBOARD below that)")
 
@@ -132,9 +140,11 @@ def parse_fence(text: str) -> Geofence | None:
 class PymavlinkLink:
     """Offboard control over pymavlink, as an onboard computer would do it."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, signing_key: bytes = b"") -> None:
         hostport = url.removeprefix("udpin://")
         self.conn = mavutil.mavlink_connection(f"udpin:{hostport}", source_system=255, source_component=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER, dialect="common")
+        if signing_key:
+            mavlink_signing.sign(self.conn, signing_key)
         self.target = (1, 1)
         self.heartbeat_ns = 0
         self.armed = False
@@ -448,7 +458,7 @@ def main(cfg: FlightConfig) -> None:
 
         link = MavsdkLink(cfg.mavlink_url, tap=cfg.tap_mavlink)
     else:
-        link = PymavlinkLink(cfg.mavlink_url)
+        link = PymavlinkLink(cfg.mavlink_url, mavlink_signing.read_key(cfg.mavlink_signing_key) if cfg.mavlink_signing_key else b"")
     with Node("flight_control", cfg) as node:
         fc = FlightControl(cfg, node, link)
         if cfg.tap_mavlink and isinstance(link, PymavlinkLink):
@@ -461,6 +471,8 @@ def main(cfg: FlightConfig) -> None:
                 fc.publish_tapped()
                 node.counters["armed"] = int(link.armed)
                 node.counters["offboard"] = int(link.offboard)
+                if cfg.mavlink_signing_key:
+                    node.counters["mavlink_signing_rejected"] = mavlink_signing.rejected(link.conn)
         finally:
             fc.publish_tapped(force=True)
             link.close()

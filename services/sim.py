@@ -39,6 +39,7 @@ from sim.metrics import CoverageMap
 from sim.navgrid import CEILING_MARGIN_M, MIN_ALT_M, NavGrid
 from sim.world import CameraConfig, World
 
+from . import mavlink_signing
 from .common import DEFAULT_ENDPOINT, Node, ServiceConfig, run_main
 from .monitor import VETO_COUNTS
 from .vehicle import Px4Vehicle, parse_target
@@ -78,6 +79,9 @@ class SimConfig(ServiceConfig):
     """Lockstep (--clock sim): sim time advanced per tick; every service steps once per tick."""
     ack_timeout_s: float = 60.0
     """Lockstep: wall seconds to wait for a live service's ack before going on without it (one that left is not waited for)."""
+    mavlink_signing_key: str = ""
+    """A MAVLink 2 signing key file (services.mavlink_signing): the vehicle signs what it sends and takes only signed
+    frames but HEARTBEAT and RADIO_STATUS, as PX4 does with a key; '' signs nothing (PX4's default)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -86,6 +90,8 @@ class SimConfig(ServiceConfig):
         if self.frame_hz <= 0 or self.frame_hz > 60:
             raise ValueError(f"frame_hz={self.frame_hz} must be in (0, 60]")
         parse_target(self.mavlink_target)
+        if self.mavlink_signing_key:
+            mavlink_signing.read_key(self.mavlink_signing_key)
         try:
             check_scene_id(self.idle_scene)
         except ValueError as e:
@@ -141,7 +147,8 @@ class SimService:
         self.motion: DynamicMotion
         self.grid: NavGrid
         self._load(cfg.idle_scene)
-        self.vehicle = Px4Vehicle(self.motion, cfg.mavlink_target)
+        self.vehicle = Px4Vehicle(self.motion, cfg.mavlink_target,
+                                  signing_key=mavlink_signing.read_key(cfg.mavlink_signing_key) if cfg.mavlink_signing_key else b"")
         ns = cfg.ns
         self.queries = node.session.declare_queryable(K.episode_control(ns), zenoh.handlers.FifoChannel(64))
         self.setpoints = node.subscribe(K.setpoints(ns), VelocitySetpoint, latest=False)
@@ -330,6 +337,7 @@ def _count(node: Node, svc: SimService) -> None:
     node.counters["vehicle_failsafes"] = svc.vehicle.stats.failsafes
     node.counters["vehicle_stream_overlaps"] = svc.vehicle.stats.stream_overlaps
     node.counters["vehicle_obstacle_distances"] = svc.vehicle.stats.obstacle_distances
+    node.counters["vehicle_signing_rejected"] = svc.vehicle.stats.signing_rejected
     node.counters["vehicle_armed"] = int(svc.vehicle.armed)
     node.counters["vehicle_offboard"] = int(svc.vehicle.offboard)
 

@@ -139,12 +139,20 @@ class StackSpec:
         base += ["--zenoh-mode", "client", "--connect", t.router_endpoint(host), "--tls-dir", str(self.pki)]
         if role == "recorder":  # where the user is: the root namespace, over the bridge (its live view on this loopback)
             return [*base, *self._loopback_argv(role, instance)]
+        signing = ["--mavlink-signing-key", str(self.pki / "mavlink.key")] if self.mavlink_signed else []
         if role == "sim":
-            base += ["--listen", "", "--mavlink-target", f"{companion}:{self.mavlink_port},{companion}:{self.mavlink_swap_port}"]
+            base += ["--listen", "", "--mavlink-target", f"{companion}:{self.mavlink_port},{companion}:{self.mavlink_swap_port}", *signing]
         if role == "flight_control":
-            base += ["--mavlink-url", f"udpin://{companion}:{mavlink_port or self.mavlink_port}"]
+            base += ["--mavlink-url", f"udpin://{companion}:{mavlink_port or self.mavlink_port}", *signing]
         loopback = self._loopback_argv(role, instance)
         return [*self._prefix(host), *base, *loopback]
+
+    @property
+    def mavlink_signed(self) -> bool:
+        """Across hosts the vehicle link is MAVLink 2 signed (services.mavlink_signing), as PX4 can be; but on the
+        mavsdk backend, which signing is not wired to."""
+        fc = self.extra.get("flight_control", [])
+        return self.topology is not None and not any(a == "mavsdk" and fc[i - 1] == "--backend" for i, a in enumerate(fc) if i)
 
     def _prefix(self, host: Host) -> list[str]:
         """What runs a command on ``host``: inside its namespace, or nothing on a real machine (services.deploy)."""
@@ -171,7 +179,7 @@ class StackSpec:
         if self.topology is not None:
             return (f"topology {self.topology.source}: {self.topology.describe()}; a Zenoh router on each (port {ROUTER_PORT}), "
                     f"the driver on the bridge {self.topology.bridge_address}; MAVLink udp {self.topology.host_of('flight_control').address}:"
-                    f"{self.mavlink_port}")
+                    f"{self.mavlink_port}, {'signed' if self.mavlink_signed else 'unsigned (mavsdk backend)'}")
         extra = f", also connected to {self.connect}" if self.connect else ""
         return (f"Zenoh {self.listen or self.endpoint}{extra}; MAVLink udp 127.0.0.1:{self.mavlink_port} "
                 f"(a swapped-in flight control: {self.mavlink_swap_port})")

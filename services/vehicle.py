@@ -36,6 +36,8 @@ from pymavlink import mavutil  # noqa: E402
 
 from sim.drone import DynamicMotion  # noqa: E402
 
+from . import mavlink_signing  # noqa: E402
+
 mavlink = mavutil.mavlink
 
 PX4_MAIN_MANUAL, PX4_MAIN_ALTCTL, PX4_MAIN_POSCTL, PX4_MAIN_AUTO, PX4_MAIN_ACRO, PX4_MAIN_OFFBOARD, PX4_MAIN_STABILIZED = 1, 2, 3, 4, 5, 6, 7
@@ -85,6 +87,8 @@ class VehicleStats:
     rejected_offboard: int = 0
     stream_overlaps: int = 0
     obstacle_distances: int = 0
+    signing_rejected: int = 0
+    """Frames dropped for a missing or wrong MAVLink 2 signature (with a signing key; services.mavlink_signing)."""
     """OBSTACLE_DISTANCE messages received: a companion's depth view. PX4 feeds them to collision prevention, which
     acts in Position mode only (src/lib/collision_prevention), so in OFFBOARD they change nothing; kept for the count."""
 
@@ -111,10 +115,12 @@ OVERLAP_S = 0.1
 class Px4Vehicle:
     """MAVLink side of the simulated drone. Call :meth:`tick` from the sim loop with sim time."""
 
-    def __init__(self, motion: DynamicMotion, target: str = "127.0.0.1:14540", telemetry_hz: float = 30.0) -> None:
+    def __init__(self, motion: DynamicMotion, target: str = "127.0.0.1:14540", telemetry_hz: float = 30.0, signing_key: bytes = b"") -> None:
         self.motion = motion
         self.links = [mavutil.mavlink_connection(f"udpout:{host}:{port}", source_system=1, source_component=1, dialect="common")
                       for host, port in parse_target(target)]
+        for link in self.links if signing_key else ():
+            mavlink_signing.sign(link, signing_key)
         self.conn = self.links[0]
         """The link being answered (the one the message in hand came on); heartbeat and telemetry go to every link."""
         self._last_sp_link: dict[int, float] = {}
@@ -155,6 +161,7 @@ class Px4Vehicle:
                 if msg is None:
                     break
                 self._handle(msg, i)
+        self.stats.signing_rejected = sum(mavlink_signing.rejected(link) for link in self.links)
         if self.offboard and t_s - self._last_sp > COM_OF_LOSS_T_S:
             self._enter_failsafe()
         if self.armed and self.offboard:

@@ -136,6 +136,44 @@ def test_offboard_needs_one_fresh_setpoint_as_px4s_check_does(rig):
     assert _ack(seen, mav.MAV_CMD_DO_SET_MODE) == mav.MAV_RESULT_TEMPORARILY_REJECTED and vehicle.mode_name == "HOLD"
 
 
+def test_a_signing_vehicle_takes_signed_frames_only_as_px4_does(tmp_path):
+    """With a MAVLink 2 signing key (mavlink_sign_control.cpp): an unsigned ARM or one signed with another key is
+    dropped and counted, an unsigned HEARTBEAT is taken, the same key's ARM is accepted, and every frame the vehicle
+    sends is signed."""
+    from services import mavlink_signing
+
+    key = mavlink_signing.read_key(str(mavlink_signing.write_key(tmp_path / "mavlink.key")))
+    assert (tmp_path / "mavlink.key").stat().st_mode & 0o777 == 0o600
+    with pytest.raises(ValueError, match="must hold 32 bytes"):
+        mavlink_signing.read_key(str(tmp_path.joinpath("short.key").write_text("abcd") and tmp_path / "short.key"))
+    world = World(empty_room(10.0, 6.0))
+    motion = DynamicMotion(world)
+    motion.reset(np.array([2.0, 3.0, 1.2]), 0.0)
+    port = _udp_port()
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+    vehicle = Px4Vehicle(motion, f"127.0.0.1:{port}", signing_key=key)
+    try:
+        t, seen = _run(vehicle, motion, gcs, 1.1, 0.0)
+        frames = [bytes(m.get_msgbuf()) for m in seen if m.get_type() != "BAD_DATA"]
+        assert frames and all(f[0] == 0xFD and f[2] & 0x01 for f in frames)  # MAVLink 2, the "signed" incompat flag, each
+        gcs.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        gcs.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)  # unsigned
+        mavlink_signing.sign(gcs, bytes(32))  # another key
+        gcs.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        t, seen = _run(vehicle, motion, gcs, 0.3, t)
+        assert not vehicle.armed and _ack(seen, mav.MAV_CMD_COMPONENT_ARM_DISARM) is None
+        assert vehicle.stats.signing_rejected == 2  # the unsigned HEARTBEAT passed
+        mavlink_signing.sign(gcs, key)
+        gcs.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        t, seen = _run(vehicle, motion, gcs, 0.3, t)
+        assert vehicle.armed and _ack(seen, mav.MAV_CMD_COMPONENT_ARM_DISARM) == mav.MAV_RESULT_ACCEPTED
+        assert vehicle.stats.signing_rejected == 2
+    finally:
+        vehicle.close()
+        gcs.close()
+        world.close()
+
+
 def test_unknown_commands_are_acked_unsupported_and_garbage_ignored(rig):
     world, motion, vehicle, gcs = rig
     t, _ = _run(vehicle, motion, gcs, 0.2, 0.0)
