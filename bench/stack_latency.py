@@ -87,9 +87,16 @@ class _Alone:
         return True
 
 
-def in_process(poses: list[Pose], frame_hz: float, impl: str) -> list[float]:
+STAGES = ("render", "frame_codec", "perception", "features_codec", "policy", "action_to_mavlink")
+"""The in-process pipeline's stages, timed per frame: what each hop of the 4-process stack does besides waiting."""
+HOP_STAGES = {"capture -> features": ("render", "frame_codec", "perception"), "features -> action": ("features_codec", "policy"),
+              "action -> setpoint": ("action_to_mavlink",)}
+
+
+def in_process(poses: list[Pose], frame_hz: float, impl: str, stages: dict[str, list[float]] | None = None) -> list[float]:
     """The pipeline at the poses the 4-process run flew (render cost depends on the view), one frame
-    every 1/frame_hz s as there (back to back, caches stay warm and the figure is flattered)."""
+    every 1/frame_hz s as there (back to back, caches stay warm and the figure is flattered); each stage's
+    time (ms, STAGES) is appended to ``stages`` when given."""
     spec = load_scene(SCENE)
     cam = CameraConfig()
     world = World(spec, cam)
@@ -106,21 +113,31 @@ def in_process(poses: list[Pose], frame_hz: float, impl: str) -> list[float]:
         next_s += 1.0 / frame_hz
         pos = np.array([x_m, y_m, z_m])
         t0 = time.time_ns()
+        marks = [time.perf_counter()]
         rgb, depth, inst = world.render(pos, yaw)
+        marks.append(time.perf_counter())
         frame = RgbdFrame(
             header=Header(seq=i, stamp_ns=t0, source="inproc"), episode_id=1, rgb=rgb, depth_m=depth, instance_seg=inst,
             instance_classes=dict(world.instance_class), intrinsics=CameraIntrinsics(cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px, cam.width_px, cam.height_px),
             camera_pitch_rad=cam.pitch_rad, altitude_m=float(pos[2]), target_class=TARGET, episode_seed=1,
         )
         frame = RgbdFrame.from_bytes(frame.to_bytes())
+        marks.append(time.perf_counter())
         feats = perception.handle(frame)
         assert feats is not None
+        marks.append(time.perf_counter())
         feats = Features.from_bytes(feats.to_bytes())
+        marks.append(time.perf_counter())
         a = policy.act(obs_of(feats, EMBEDDING))
+        marks.append(time.perf_counter())
         act = Action.from_bytes(Action(header=node.header("a"), episode_id=1, action=int(a), policy="x", frame_seq=i, frame_stamp_ns=t0).to_bytes())
         fwd, up, yaw_rate = action_velocity(act.action)
         tx.mav.set_position_target_local_ned_send(0, 1, 1, 8, 1479, 0, 0, 0, fwd, 0, -up, 0, 0, 0, 0, -yaw_rate)
+        marks.append(time.perf_counter())
         out.append((time.time_ns() - t0) / 1e6)
+        if stages is not None:
+            for name, t_a, t_b in zip(STAGES, marks, marks[1:], strict=True):
+                stages.setdefault(name, []).append((t_b - t_a) * 1e3)
         time.sleep(max(0.0, next_s - time.monotonic()))
     world.close()
     rx.close()
@@ -317,6 +334,19 @@ def recording_cost(seconds: float, log_dir: Path, impl: str, recorded: int = 3) 
     return float(np.median(ratios)), {"raw": recording_mib_per_min(first), "png": compressed_mib_per_min(first)}
 
 
+def print_hops(m: dict[str, float]) -> None:
+    """Each hop of the 4-process stack beside the work it holds, timed in process (medians of per-repeat p50s): the
+    gap is what crossing processes adds (codec copies on the wire, Zenoh, waking the receiver, four processes
+    sharing the cores)."""
+    four = {"capture -> features": m["features_p50"], "features -> action": m["action_p50"] - m["features_p50"],
+            "action -> setpoint": m["e2e_p50"] - m["action_p50"]}
+    print(f"{'per hop, p50 (ms)':34s}{'4 procs':>10s}{'work':>8s}{'gap':>8s}   work timed in process: "
+          + ", ".join(f"{k} {m['stage_' + k]:.1f}" for k in STAGES))
+    for hop, names in HOP_STAGES.items():
+        work = sum(m["stage_" + k] for k in names)
+        print(f"{'  ' + hop:34s}{four[hop]:10.1f}{work:8.1f}{four[hop] - work:8.1f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=10.0, help="seconds of flight per stack phase (default %(default)s)")
@@ -340,7 +370,8 @@ def main() -> None:
     reps = []
     for i in range(args.repeats):
         lat, _, mem, poses = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_{i}", args.impl)
-        inproc = percentiles(in_process(poses[: args.frames], FRAME_HZ, args.impl))
+        stages: dict[str, list[float]] = {}
+        inproc = percentiles(in_process(poses[: args.frames], FRAME_HZ, args.impl, stages))
         _, rate, _, _ = across_processes(args.seconds / 2, 60.0, args.out / f"logs_60hz_{i}", args.impl)
         _, scripted_rate, _, _ = (0.0, rate, 0.0, []) if args.impl == "scripted" else across_processes(
             args.seconds / 2, 60.0, args.out / f"logs_60hz_scripted_{i}", "scripted")
@@ -351,7 +382,8 @@ def main() -> None:
         reps.append({"record_ratio": record_ratio, **{f"record_mib_min_{k}": v for k, v in sizes.items()},
                      **({"hosts_p50": hosts["frame_to_setpoint"]["p50"], "hosts_ratio": hosts["frame_to_setpoint"]["p50"] / e2e["p50"]}
                         if hosts else {}), **({"hosts50_p50": slow["frame_to_setpoint"]["p50"]} if slow else {}), "inproc_p50": inproc["p50"], "inproc_p99": inproc["p99"], "e2e_p50": e2e["p50"], "e2e_p99": e2e["p99"], "n": e2e["n"],
-                     "features_p50": lat["frame_to_features"]["p50"], "action_p50": lat["frame_to_action"]["p50"], "ratio": e2e["p50"] / inproc["p50"],
+                     "features_p50": lat["frame_to_features"]["p50"], "action_p50": lat["frame_to_action"]["p50"],
+                     **{f"stage_{k}": float(np.median(v)) for k, v in stages.items()}, "ratio": e2e["p50"] / inproc["p50"],
                      "p99_over": e2e["p99"] / e2e["p50"], "rate": rate, "scripted_rate": scripted_rate, "mem": mem})
         r = reps[-1]
         print(f"repeat {i + 1}/{args.repeats}: in-process p50 {r['inproc_p50']:.1f} ms, 4 processes p50 {r['e2e_p50']:.1f} / p99 {r['e2e_p99']:.1f} ms, "
@@ -364,6 +396,7 @@ def main() -> None:
     for hop, key in (("frame_to_features", "features_p50"), ("frame_to_action", "action_p50")):
         print(f"{'  ' + hop + ' p50 (ms)':34s}{m[key]:10.1f}")
     print(f"{'  one Zenoh hop, idle peers (ms)':34s}{floor[200]:10.2f} (200 B) / {floor[182_000]:.2f} (182 KB, one RgbdFrame)")
+    print_hops(m)
     print(f"{'p50 ratio (4 processes / 1)':34s}{m['ratio']:10.2f}{'<= ' + str(REF_P50_RATIO):>11s}")
     print(f"{'p99 / p50 (4 processes)':34s}{m['p99_over']:10.2f}{'<= ' + str(REF_P99_OVER_P50):>11s}")
     print(f"{'unthrottled decisions, ' + args.impl + ' (Hz)':34s}{m['rate']:10.1f}{'>= ' + str(REF_HZ):>11s}   "
