@@ -16,6 +16,7 @@ import logging
 import os
 import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -291,6 +292,17 @@ class Succession:
                 self.node.counters["handed_over" if not now else "took_back"] += 1
             self._was_leading = now
         return now
+
+
+def stop_process(p: subprocess.Popen, sig: int = signal.SIGTERM, timeout_s: float = 10.0) -> None:
+    """Ask a child process to stop (``sig``) and kill it if it has not within ``timeout_s``."""
+    if p.poll() is None:
+        p.send_signal(sig)
+        try:
+            p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
 
 
 class Node:

@@ -20,9 +20,11 @@ import sys
 import time
 from pathlib import Path
 
-from .stack import StackSpec
+from .common import stop_process
+from .stack import StackSpec, wait_port
 from .topology import ROUTER_PORT, Host, Topology, TopologyError, load
 
+ROUTER_START_S = 20.0
 MAVLINK_PORT = 14640
 """The vehicle's MAVLink port on the companion host (and the next one, for a swapped-in flight control)."""
 
@@ -56,7 +58,7 @@ def run(commands: dict[str, list[str]], logs: Path, host: Host) -> int:
             with open(logs / f"{name}.log", "ab") as log:
                 procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
             if name.startswith("router"):
-                _wait_listening(host.address, procs[name])
+                wait_port(ROUTER_PORT, ROUTER_START_S, procs[name], host.address, name)
             print(f"{name} started (pid {procs[name].pid}), log {logs / f'{name}.log'}", flush=True)
         while not stop["sig"]:
             for name, p in procs.items():
@@ -68,25 +70,7 @@ def run(commands: dict[str, list[str]], logs: Path, host: Host) -> int:
         return 130
     finally:
         for p in reversed(list(procs.values())):
-            if p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-
-
-def _wait_listening(address: str, proc: subprocess.Popen, timeout_s: float = 20.0) -> None:
-    import socket
-
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end and proc.poll() is None:
-        with socket.socket() as s:
-            s.settimeout(0.2)
-            if s.connect_ex((address, ROUTER_PORT)) == 0:
-                return
-        time.sleep(0.1)
-    raise RuntimeError(f"the router did not listen on {address}:{ROUTER_PORT} within {timeout_s:g} s (exit code {proc.poll()})")
+            stop_process(p)
 
 
 def main(argv: list[str] | None = None) -> int:

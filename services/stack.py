@@ -31,7 +31,7 @@ from aion_msgs import keys as K
 
 from .certs import ROLES as CERT_ROLES
 from .certs import make_pki, topology_identities
-from .common import Node, ServiceConfig, free_port
+from .common import Node, ServiceConfig, free_port, stop_process
 from .topology import ROUTER_PORT, Host, Hosts, Topology, TopologyError, can_make_hosts, load
 from .zenoh_config import auth_settings, tls_settings
 
@@ -342,7 +342,7 @@ class Stack:
                 self.start_role("sim")
         else:
             self.start_role("sim")
-            _wait_port(self.spec.zenoh_port, timeout_s, self.procs["sim-1"])
+            wait_port(self.spec.zenoh_port, timeout_s, self.procs["sim-1"])
             driver = ServiceConfig(instance="driver", ns=self.spec.ns, connect=self.spec.connects(), log_level="WARNING")
         self.node = Node("driver", driver)
         self._health = self.node.session.declare_subscriber(K.health("*", "*", self.spec.ns), zenoh.handlers.RingChannel(256))
@@ -365,7 +365,7 @@ class Stack:
         for i, host in enumerate(self.spec.topology.hosts):
             name = f"router-{i + 1}"
             self.start_role("router", name)
-            _wait_port(ROUTER_PORT, timeout_s, self.procs[name], host.address, f"{name} (host {host.name})")
+            wait_port(ROUTER_PORT, timeout_s, self.procs[name], host.address, f"{name} (host {host.name})")
 
     def wait_offboard(self, timeout_s: float) -> None:
         """Until the vehicle reports armed and OFFBOARD (flight control's handshake takes ~2 s)."""
@@ -457,15 +457,8 @@ class Stack:
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
 
     def stop_role(self, name: str, sig: int = signal.SIGTERM) -> None:
-        p = self.procs.pop(name)
         self._heard.pop(name, None)
-        if p.poll() is None:
-            p.send_signal(sig)
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop_process(self.procs.pop(name), sig)
 
     def close(self) -> None:
         if self.node is not None and self.spec.clock == "sim":
@@ -538,7 +531,7 @@ class ResultWaiter:
         raise TimeoutError(f"episode {episode_id} gave no result within {timeout_s} s")
 
 
-def _wait_port(port: int, timeout_s: float, proc: subprocess.Popen, host: str = "127.0.0.1", name: str = "sim") -> None:
+def wait_port(port: int, timeout_s: float, proc: subprocess.Popen, host: str = "127.0.0.1", name: str = "sim") -> None:
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         if proc.poll() is not None:

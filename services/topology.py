@@ -38,6 +38,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .common import stop_process
 from .wire import Conditions, describe
 
 log = logging.getLogger("aion.topology")
@@ -286,13 +287,7 @@ class Hosts:
     def down(self) -> None:
         """Stop the wires, remove the namespaces (their veths go with them) and the bridge; safe to call twice."""
         for proc in self.wires.values():
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+            stop_process(proc, timeout_s=5.0)
         self.wires.clear()
         for ns in self.made:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)

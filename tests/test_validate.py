@@ -122,3 +122,30 @@ def test_the_stacks_validation_list_shares_nothing_with_table_5():
     assert {t for _, t, _ in val} <= set(catalog.split_classes("18/4", "unseen")) and not {h for h, _, _ in val} & {h for h, _, _ in test}
     with pytest.raises(SystemExit):
         main(["--validation", "--houses", "Chemistry"])
+
+
+def test_the_stack_flies_the_goal_seat_and_hand_over_that_validation_chose():
+    """checkpoints/selection.json ["stack"] (services.select_stack, on the validation houses) names exactly the
+    goal seat file and the hand-over rule the stack flies by default."""
+    from agents.paths import CHECKPOINTS, display_path
+    from agents.provenance import sha256_file
+    from services.policy import AION_G_STACK, SWITCH_WINDOW_DECISIONS
+
+    chosen = json.loads((CHECKPOINTS / "selection.json").read_text())["stack"]
+    assert chosen["goal_seat"] == display_path(AION_G_STACK) and chosen["sha256"] == sha256_file(AION_G_STACK)
+    assert chosen["switch_window"] == SWITCH_WINDOW_DECISIONS
+    assert all(set(c["run_command"].split()) >= {"--validation"} for c in chosen["validation"])
+
+
+def test_stack_choice_takes_the_best_sr_then_the_lowest_cr_then_the_default():
+    from services.select_stack import choose
+
+    def cand(seat, pairing, sr, cr):
+        return {"goal_seat": seat, "pairing": pairing, "sr": sr, "cr": cr, "episodes_sha256": "e"}
+
+    seat, other = "checkpoints/aion-g-seat.pt", "checkpoints/aion-g-dynamic.pt"
+    assert choose([cand(seat, "aion", 40.0, 1.0), cand(other, "aion", 50.0, 3.0)])["goal_seat"] == other
+    assert choose([cand(seat, "aion", 49.0, 2.0), cand(other, "aion", 50.0, 1.0)])["goal_seat"] == other  # within 2 points: CR
+    assert choose([cand(other, "aion+paper-handover", 50.0, 1.0), cand(seat, "aion", 50.0, 1.0)])["pairing"] == "aion"  # a tie: the default
+    with pytest.raises(ValueError, match="different episode lists"):
+        choose([cand(seat, "aion", 50.0, 1.0), {**cand(other, "aion", 50.0, 1.0), "episodes_sha256": "f"}])
