@@ -72,7 +72,7 @@ eval: $(STAMP)  ## Tables 2-5, trajectory figures and results/perception.md (QUI
 	$(PY) -m agents.evaluate $(if $(QUICK),--quick) $(ARGS)
 	$(PY) -m agents.eval_perception $(if $(QUICK),--frames-rooms 200 --frames-houses 90)
 
-sweep: $(STAMP)  ## episodes at 0-800 ms injected latency, lockstep on the sim clock; CSV/JSON and plots in runs/sweep
+sweep: $(STAMP)  ## episodes at 0-800 ms injected latency (lockstep), or over a topology link (--link-delay-ms); CSV/JSON, plots in runs/sweep
 	$(PY) -m services.sweep $(ARGS)
 
 IMPL ?= aion
