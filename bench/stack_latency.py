@@ -136,7 +136,7 @@ def in_process(poses: list[Pose], frame_hz: float, impl: str, stages: dict[str, 
         marks.append(time.perf_counter())
         out.append((time.time_ns() - t0) / 1e6)
         if stages is not None:
-            for name, t_a, t_b in zip(STAGES, marks, marks[1:], strict=True):
+            for name, t_a, t_b in zip(STAGES, marks[:-1], marks[1:], strict=True):
                 stages.setdefault(name, []).append((t_b - t_a) * 1e3)
         time.sleep(max(0.0, next_s - time.monotonic()))
     world.close()
