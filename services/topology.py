@@ -55,6 +55,7 @@ LINK_MAX = {"delay_ms": 5000.0, "jitter_ms": 1000.0, "loss_pct": 50.0, "bandwidt
 
 
 WIRE_START_S = 10.0
+DEVICES_GONE_S = 10.0
 Spawn = Callable[[str, list[str]], subprocess.Popen]
 """Starts a named helper process of the hosts (services.stack's, to log it and watch it)."""
 
@@ -285,16 +286,25 @@ class Hosts:
         return out
 
     def down(self) -> None:
-        """Stop the wires, remove the namespaces (their veths go with them) and the bridge; safe to call twice."""
+        """Stop the wires, remove the namespaces (their veths go with them) and the bridge, and wait until the kernel
+        has let the devices go (it tears a namespace down in the background), so that the same names can be made
+        again at once; safe to call twice."""
         for proc in self.wires.values():
             stop_process(proc, timeout_s=5.0)
         self.wires.clear()
         for ns in self.made:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        outers = [self.link(h) for h in self.topology.hosts] if self.made else []
         self.made.clear()
         if self.bridge:
             subprocess.run(["ip", "link", "del", self.bridge], capture_output=True)
             self.bridge = ""
+        t_end = time.monotonic() + DEVICES_GONE_S
+        while outers and time.monotonic() < t_end:
+            present = subprocess.run(["ip", "-o", "link"], capture_output=True, text=True).stdout
+            if not any(re.search(rf"\d+: {o}[:@]", present) for o in outers):
+                break
+            time.sleep(0.05)
 
     def __enter__(self) -> Hosts:
         return self.up()
