@@ -255,10 +255,13 @@ def compressed_mib_per_min(path: Path) -> float:
     return recording_mib_per_min(out)
 
 
-def stack_spec(log_dir: Path, frame_hz: float, impl: str, **kw: Any) -> StackSpec:
-    """The benchmarked stack: the policy unthrottled, frames at ``frame_hz``."""
+def stack_spec(log_dir: Path, frame_hz: float, impl: str, shield: str = "off", **kw: Any) -> StackSpec:
+    """The benchmarked stack: the policy unthrottled, frames at ``frame_hz``; flight control's shield off, as the
+    in-process path has none, so both do the same work (the shield's own cost is its own phase)."""
+    extra = kw.pop("extra", {})
+    fc = ["--shield", shield, *extra.pop("flight_control", [])]
     return StackSpec(log_dir=log_dir, extra={"policy": ["--impl", impl, "--inference-hz", "0", "--action-hold-s", "0"],
-                                             "sim": ["--frame-hz", str(frame_hz)], **kw.pop("extra", {})}, **kw)
+                                             "sim": ["--frame-hz", str(frame_hz)], "flight_control": fc, **extra}, **kw)
 
 
 def reset(st: Stack) -> None:
@@ -267,9 +270,9 @@ def reset(st: Stack) -> None:
 
 
 def across_processes(seconds: float, frame_hz: float, log_dir: Path, impl: str,
-                     topology: Topology | None = None) -> tuple[dict, float, float, list[Pose]]:
+                     topology: Topology | None = None, shield: str = "off") -> tuple[dict, float, float, list[Pose]]:
     """Latency, action rate, RSS, and the camera poses of the frames (from the telemetry sent with each)."""
-    spec = stack_spec(log_dir, frame_hz, impl, topology=topology)
+    spec = stack_spec(log_dir, frame_hz, impl, shield, topology=topology)
     with Stack(spec) as st:
         assert st.node is not None
         mon = LatencyMonitor(st.node)
@@ -378,8 +381,9 @@ def main() -> None:
         record_ratio, sizes = recording_cost(args.seconds * 0.8, args.out / f"logs_10hz_rec_{i}", args.impl)
         hosts = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_hosts_{i}", args.impl, topology=three)[0] if three else None
         slow = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_hosts50_{i}", args.impl, topology=three_50ms)[0] if three_50ms else None
+        shielded = across_processes(args.seconds, FRAME_HZ, args.out / f"logs_10hz_shield_{i}", args.impl, shield="on")[0]["frame_to_setpoint"]
         e2e = lat["frame_to_setpoint"]
-        reps.append({"record_ratio": record_ratio, **{f"record_mib_min_{k}": v for k, v in sizes.items()},
+        reps.append({"record_ratio": record_ratio, "shield_p50": shielded["p50"], **{f"record_mib_min_{k}": v for k, v in sizes.items()},
                      **({"hosts_p50": hosts["frame_to_setpoint"]["p50"], "hosts_ratio": hosts["frame_to_setpoint"]["p50"] / e2e["p50"]}
                         if hosts else {}), **({"hosts50_p50": slow["frame_to_setpoint"]["p50"]} if slow else {}), "inproc_p50": inproc["p50"], "inproc_p99": inproc["p99"], "e2e_p50": e2e["p50"], "e2e_p99": e2e["p99"], "n": e2e["n"],
                      "features_p50": lat["frame_to_features"]["p50"], "action_p50": lat["frame_to_action"]["p50"],
@@ -397,7 +401,9 @@ def main() -> None:
         print(f"{'  ' + hop + ' p50 (ms)':34s}{m[key]:10.1f}")
     print(f"{'  one Zenoh hop, idle peers (ms)':34s}{floor[200]:10.2f} (200 B) / {floor[182_000]:.2f} (182 KB, one RgbdFrame)")
     print_hops(m)
-    print(f"{'p50 ratio (4 processes / 1)':34s}{m['ratio']:10.2f}{'<= ' + str(REF_P50_RATIO):>11s}")
+    print(f"{'p50 ratio (4 processes / 1)':34s}{m['ratio']:10.2f}{'<= ' + str(REF_P50_RATIO):>11s}   (shield off on both paths)")
+    print(f"{'  e2e p50, shield on (ms)':34s}{m['shield_p50']:10.1f}   (run_stack's default: +{m['shield_p50'] - m['e2e_p50']:.1f} ms "
+          "of planning in flight control)")
     print(f"{'p99 / p50 (4 processes)':34s}{m['p99_over']:10.2f}{'<= ' + str(REF_P99_OVER_P50):>11s}")
     print(f"{'unthrottled decisions, ' + args.impl + ' (Hz)':34s}{m['rate']:10.1f}{'>= ' + str(REF_HZ):>11s}   "
           "(closed loop, frames at 60 Hz; paper: 2.7 Hz on a GPU with YOLO/CLIP/DINOv2)")
@@ -422,6 +428,7 @@ def main() -> None:
         f"record_p50_ratio={m['record_ratio']:.3f} record_mib_per_min={m['record_mib_min_raw']:.1f}"
         + (f" hosts_e2e_p50_ms={m['hosts_p50']:.2f} hosts_p50_ratio={m['hosts_ratio']:.3f}" if "hosts_p50" in m else "")
         + (f" hosts_50ms_e2e_p50_ms={m['hosts50_p50']:.2f}" if "hosts50_p50" in m else "")
+        + f" shield_e2e_p50_ms={m['shield_p50']:.2f}"
     )
 
 
