@@ -269,6 +269,21 @@ def reset(st: Stack) -> None:
     st.command(EpisodeCommand(header=st.node.header("c"), command="reset", scene_id=SCENE, target_class=TARGET, seed=1, max_steps=10_000))
 
 
+class Flight:
+    """One flight that goes on for as long as a phase needs: the episode is started again whenever the judge ends
+    it (AION-g finds the Laptop and says Done), so that no phase runs out of decisions."""
+
+    def __init__(self, st: Stack) -> None:
+        self.st, self.results = st, st.results()
+        reset(st)
+
+    def tick(self) -> None:
+        self.results.poll()
+        if self.results.got:
+            self.results.got.clear()
+            reset(self.st)
+
+
 def across_processes(seconds: float, frame_hz: float, log_dir: Path, impl: str,
                      topology: Topology | None = None, shield: str = "off") -> tuple[dict, float, float, list[Pose]]:
     """Latency, action rate, RSS, and the camera poses of the frames (from the telemetry sent with each)."""
@@ -277,7 +292,7 @@ def across_processes(seconds: float, frame_hz: float, log_dir: Path, impl: str,
         assert st.node is not None
         mon = LatencyMonitor(st.node)
         telemetry = st.node.subscribe(K.telemetry(st.node.cfg.ns), Telemetry, latest=False)
-        reset(st)
+        flight = Flight(st)
         time.sleep(1.0)
         mon.poll()
         mon.reset()
@@ -287,6 +302,7 @@ def across_processes(seconds: float, frame_hz: float, log_dir: Path, impl: str,
         while time.monotonic() - t0 < seconds:
             mon.poll()
             poses += [(t.north_m, -t.east_m, -t.down_m, -t.yaw_rad) for t in telemetry.poll()]  # NED back to the sim's frame
+            flight.tick()
             time.sleep(0.05)  # the monitor batches its decoding, away from each hop
         mon.poll()
         rate = mon.actions / (time.monotonic() - t0)
@@ -295,7 +311,7 @@ def across_processes(seconds: float, frame_hz: float, log_dir: Path, impl: str,
     return mon.summary(), rate, mem, poses
 
 
-def e2e_p50(mon: LatencyMonitor, seconds: float) -> float:
+def e2e_p50(mon: LatencyMonitor, flight: Flight, seconds: float) -> float:
     """The e2e p50 (ms) over the next ``seconds`` of flight."""
     mon.poll()
     mon.reset()
@@ -303,6 +319,7 @@ def e2e_p50(mon: LatencyMonitor, seconds: float) -> float:
     while time.monotonic() - t0 < seconds:
         time.sleep(0.05)
         mon.poll()
+        flight.tick()
     return float(mon.summary()["frame_to_setpoint"]["p50"])
 
 
@@ -315,21 +332,21 @@ def recording_cost(seconds: float, log_dir: Path, impl: str, recorded: int = 3) 
     with Stack(spec) as st:
         assert st.node is not None
         mon = LatencyMonitor(st.node)
-        reset(st)
+        flight = Flight(st)
         time.sleep(1.0)
-        before = e2e_p50(mon, seconds)
+        before = e2e_p50(mon, flight, seconds)
         for i in range(recorded):
             st.spec.record = True
             name = f"recorder-{i + 2}"
             st.start_role("recorder", name)
             st.wait_alive([name], 60.0)
             time.sleep(1.0)  # past its start-up
-            on = e2e_p50(mon, seconds)
+            on = e2e_p50(mon, flight, seconds)
             st.stop_role(name)
             path = spec.record_path.with_name(f"{spec.record_path.stem}-{i + 2}.mcap")
             first = first or path
             time.sleep(1.0)  # past its finishing the file
-            after = e2e_p50(mon, seconds)
+            after = e2e_p50(mon, flight, seconds)
             ratios.append(on / ((before + after) / 2))
             before = after
         st.command(EpisodeCommand(header=st.node.header("c"), command="stop"))
