@@ -330,7 +330,7 @@ class Node:
         self.sim_time_ns = 0
         self.lockstep_timeouts = 0
         self.session = zenoh.open(zenoh_config(cfg, role, acl))
-        self._transports = self.session.info.declare_transport_events_listener(zenoh.handlers.FifoChannel(256))
+        self._transports = self.session.info.declare_transport_events_listener(zenoh.handlers.RingChannel(256))  # never blocks Zenoh
         self.token: Any = None
         self.ready_ns: int | None = None
         """Wall time this instance declared its liveliness token (Succession ranks instances by it)."""

@@ -71,9 +71,13 @@ class RefusalTap:
         zenoh.init_log_from_env_or(ZENOH_LOG)
 
     def _pump(self, read_fd: int) -> None:
+        """Runs for the process's life: a pump that stopped would leave Zenoh blocked on a full pipe."""
         with os.fdopen(read_fd, "rb") as lines:
             for line in lines:
-                os.write(self._stdout, line)
+                try:
+                    os.write(self._stdout, line)
+                except OSError:
+                    pass  # stdout gone: the line is lost, the count is not
                 text = ANSI.sub("", line.decode(errors="replace"))
                 for pattern, cause in REFUSALS.items():
                     if pattern in text:
