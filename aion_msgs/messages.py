@@ -174,9 +174,9 @@ class Action(Message):
         return ACTION_NAMES[self.action]
 
 
-SHIELD_KINDS = ("clamped", "stopped", "fenced", "stale", "bad_input")
-"""Flight control's interventions, most severe last: a slower setpoint, none of the commanded motion, held by the
-geofence, no fresh obstacle data, a malformed input (services.shield)."""
+SHIELD_KINDS = ("guided", "clamped", "stopped", "fenced", "stale", "bad_input")
+"""Flight control's interventions, most severe last: a setpoint turned past an obstacle, a slower one, none of the
+commanded motion, held by the geofence, no fresh obstacle data, a malformed input (services.shield)."""
 
 
 @dataclass(frozen=True)

@@ -90,6 +90,9 @@ class FlightConfig(ServiceConfig):
     shield_delay_s: float = 0.05
     """Added to each plan's horizon for the odometry's age on arrival and the vehicle's reaction (PX4's CP_DELAY plays
     this part there; the stack's own: telemetry at 30 Hz, setpoints taken at the next 25 ms sim tick)."""
+    shield_guide_deg: float = 30.0
+    """How far left or right the shield may turn a command an obstacle holds back, to the direction that makes the most
+    progress (PX4's CP_GUIDE_ANG); 0 only slows or stops it. 30 deg, chosen on the validation houses (docs/stack.md)."""
     fence: str = ""
     """Geofence north_min,north_max,east_min,east_max,alt_min,alt_max (m, LOCAL_NED, altitude above the floor);
     '' takes the scene's bounds the simulator publishes."""
@@ -110,6 +113,8 @@ class FlightConfig(ServiceConfig):
             raise ValueError(f"shield_memory_s={self.shield_memory_s} must be in [0, 20] s")
         if not 0.0 <= self.shield_delay_s <= 1.0:
             raise ValueError(f"shield_delay_s={self.shield_delay_s} must be in [0, 1] s")
+        if not 0.0 <= self.shield_guide_deg <= 90.0:
+            raise ValueError(f"shield_guide_deg={self.shield_guide_deg} must be in [0, 90] deg (PX4's CP_GUIDE_ANG range)")
         parse_fence(self.fence)
         if self.backend not in ("pymavlink", "mavsdk"):
             raise ValueError(f"backend {self.backend!r} unknown; valid: ['mavsdk', 'pymavlink']")
@@ -247,7 +252,7 @@ class FlightControl:
         self.others = node.subscribe(K.setpoints(cfg.ns), VelocitySetpoint, latest=False)
         self._other_sp_ns = -(1 << 62)
         self.shield = Shield(cfg.shield_margin_m, cfg.shield_max_age_s, cfg.action_hold_s, parse_fence(cfg.fence),
-                             cfg.shield_memory_s, 1.0 / cfg.setpoint_hz, cfg.shield_delay_s) if cfg.shield == "on" else None
+                             cfg.shield_memory_s, 1.0 / cfg.setpoint_hz, cfg.shield_delay_s, cfg.shield_guide_deg) if cfg.shield == "on" else None
         self.scans = node.subscribe(K.obstacles(cfg.ns), ObstacleDistance, latest=True)
         self.fences = node.subscribe(K.geofence(cfg.ns), Geofence, latest=True)
         self._bad_actions = 0

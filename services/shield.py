@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aion_msgs import OBSTACLE_UNKNOWN_CM, SHIELD_KINDS, Geofence, ObstacleDistance
-from sim.clearance import BODY_CLEARANCE_M, brake_distance_m, lag_step, sweep_distance_m
+from sim.clearance import BODY_CLEARANCE_M, FORWARD_REACH_M, brake_distance_m, lag_step, sweep_distance_m
 from sim.drone import ACTION_HOLD_S, FORWARD_M_S, TAU_XY_S, TAU_Z_S, VERTICAL_M_S, YAW_RATE_RAD_S
 from sim.world import DRONE_RADIUS_M
 
@@ -64,6 +64,13 @@ TELEPORT_M = 1.0
 """A jump between two odometry samples longer than this is a reset, not flight (0.8 m/s at 50 Hz is 1.6 cm)."""
 FLOOR_ALT_M = BODY_CLEARANCE_M
 """Without a geofence, descent stops this far above the floor."""
+GUIDE_DEG = 30.0
+"""How far left or right of a held-back command the shield may turn it: PX4's CP_GUIDE_ANG default
+(src/lib/collision_prevention/collisionprevention_params.c), which _adaptSetpointDirection uses to guide through gaps."""
+GUIDE_LOOKAHEAD_M = FORWARD_REACH_M
+"""How far ahead guidance compares directions: what one Forward's hold and coast cover."""
+GUIDE_STEP_DEG = 5.0
+"""The directions tried: one per obstacle sector (OBSTACLE_DISTANCE's 5 deg)."""
 
 
 @dataclass
@@ -82,6 +89,12 @@ class Pose:
 def valid_setpoint(ref: tuple[float, float, float, float]) -> bool:
     """Finite and within what an action asks for (LIMITS)."""
     return len(ref) == 4 and all(math.isfinite(v) and abs(v) <= lim * (1 + 1e-6) for v, lim in zip(ref, LIMITS, strict=True))
+
+
+def rotate_flu(forward_m_s: float, left_m_s: float, turn_rad: float) -> tuple[float, float]:
+    """A body-frame horizontal velocity turned ``turn_rad`` counter-clockwise (to the left)."""
+    c, s = math.cos(turn_rad), math.sin(turn_rad)
+    return forward_m_s * c - left_m_s * s, forward_m_s * s + left_m_s * c
 
 
 def body_to_ned(forward_m_s: float, left_m_s: float, yaw_rad: float) -> np.ndarray:
@@ -121,6 +134,20 @@ def seen_in_any(scans: list[tuple[ObstacleDistance, Pose]], points_ned: np.ndarr
     return not unseen.any()
 
 
+def free_run_m(points_m: np.ndarray, heading: np.ndarray, margin_m: float, cap_m: float) -> float:
+    """How far the body's centre can go straight along the unit ``heading`` before coming within ``margin_m`` of a
+    point (relative to it), up to ``cap_m``; 0 when one is already that near ahead of it."""
+    if not len(points_m):
+        return cap_m
+    along = points_m @ heading
+    across = np.abs(points_m[:, 0] * heading[1] - points_m[:, 1] * heading[0])
+    ahead = (across < margin_m) & (along > -margin_m)
+    if not ahead.any():
+        return cap_m
+    hits = along[ahead] - np.sqrt(margin_m ** 2 - across[ahead] ** 2)
+    return float(min(cap_m, max(0.0, hits.min())))
+
+
 def largest_fraction(ok: Callable[[float], bool]) -> float:
     """The largest fraction in [0, 1] of the commanded velocity that ``ok`` accepts (ok grows monotonically
     safer as the fraction falls); 0 when even none of it is (the momentum alone is too much)."""
@@ -140,10 +167,14 @@ class Shield:
     intervention, if any, it made."""
 
     def __init__(self, margin_m: float = BODY_CLEARANCE_M, max_age_s: float = 0.5, hold_s: float = ACTION_HOLD_S,
-                 fence: Geofence | None = None, memory_s: float = 3.0, setpoint_s: float = 0.05, delay_s: float = 0.0) -> None:
-        """``setpoint_s``: the setpoint period; ``delay_s``: the odometry's age on arrival and the vehicle's reaction."""
+                 fence: Geofence | None = None, memory_s: float = 3.0, setpoint_s: float = 0.05, delay_s: float = 0.0,
+                 guide_deg: float = GUIDE_DEG) -> None:
+        """``setpoint_s``: the setpoint period; ``delay_s``: the odometry's age on arrival and the vehicle's reaction;
+        ``guide_deg``: how far the shield may turn a held-back command's direction (0: never)."""
         self.margin_m, self.max_age_ns, self.hold_s, self.setpoint_s = margin_m, int(max_age_s * 1e9), hold_s, setpoint_s
         self.delay_s = delay_s
+        steps = int(guide_deg // GUIDE_STEP_DEG)
+        self.guide_offsets_rad = sorted((math.radians(k * GUIDE_STEP_DEG) for k in range(-steps, steps + 1) if k), key=abs)
         self.gaps_s: deque[float] = deque(maxlen=GAP_WINDOW)
         """The intervals between the latest setpoints: a loaded host stretches them, and a setpoint is flown until the next."""
         self._last_t_ns: int | None = None
@@ -239,7 +270,7 @@ class Shield:
         return math.copysign(allowed, up_m_s), "fenced"
 
     def _horizontal(self, fwd: float, left: float, now: Pose, t_ns: int, scans: list[tuple[ObstacleDistance, Pose]],
-                    obstacles: np.ndarray) -> tuple[tuple[float, float], str | None]:
+                    obstacles: np.ndarray, guide: bool = True) -> tuple[tuple[float, float], str | None]:
         """Forward and left such that, flown until the next setpoint and then braked to rest, the body keeps
         ``margin_m`` from every obstacle point (``obstacles``: the map's, relative to the body), stays in seen space
         and inside the fence; a brake when not even a hover does (the drone already moves too fast to stop later)."""
@@ -254,44 +285,67 @@ class Shield:
         v_cmd = body_to_ned(fwd, left, now.yaw_rad)
         here = np.array([now.north_m, now.east_m])
         reachable = (speed0 + float(np.linalg.norm(v_cmd))) * horizon_s + brake_distance_m(max(speed0, float(np.linalg.norm(v_cmd)))) + self.margin_m
-        obstacles = obstacles[np.linalg.norm(obstacles, axis=1) < reachable]  # no fraction of the command gets near the rest
+        near = obstacles[np.linalg.norm(obstacles, axis=1) < reachable]  # no fraction of the command gets near the rest
 
-        def plan(fraction: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            """The tick's parallelogram (v0 h, fraction v_cmd h), where the tick ends, and the brake from there."""
-            p1, v1 = lag_step(v0, v_cmd * fraction, horizon_s)
+        def plan(v: np.ndarray) -> np.ndarray:
+            """The corners of the tick's parallelogram (v0 h, v h), where the tick ends, and where the brake from there
+            comes to rest; relative to the body."""
+            p1, v1 = lag_step(v0, v, horizon_s)
             speed1 = float(np.linalg.norm(v1))
             brake = v1 / speed1 * brake_distance_m(speed1) if speed1 > 1e-6 else np.zeros(2)
-            return v_cmd * fraction * horizon_s, p1, brake
+            return np.array([v0 * horizon_s, v * horizon_s, p1, p1 + brake])
 
-        def clear(fraction: float) -> bool:
-            command, p1, brake = plan(fraction)
-            if len(obstacles) and min(float(sweep_distance_m(obstacles, v0 * horizon_s, command).min()),
-                                      float(sweep_distance_m(obstacles - p1, brake, np.zeros(2)).min())) < self.margin_m:
+        def clear(v: np.ndarray) -> bool:
+            corners = plan(v)
+            if len(near) and min(float(sweep_distance_m(near, corners[0], corners[1]).min()),
+                                 float(sweep_distance_m(near - corners[2], corners[3] - corners[2], np.zeros(2)).min())) < self.margin_m:
                 return False
-            corners = here + np.array([v0 * horizon_s, command, p1, p1 + brake])
             # a hover's drift may reach the margin's slack (3 cm) into unseen space (braking the last millimetres of a
             # turn's drift protects nothing); a command may not, or it could creep on without end
-            slack_m = self.margin_m - DRONE_RADIUS_M if fraction == 0.0 else 1e-3
-            moved = np.linalg.norm(corners - here, axis=1) > slack_m
-            return not moved.any() or seen_in_any(scans, corners[moved])
+            slack_m = self.margin_m - DRONE_RADIUS_M if not v.any() else 1e-3
+            moved = np.linalg.norm(corners, axis=1) > slack_m
+            return not moved.any() or seen_in_any(scans, here + corners[moved])
 
-        def fenced_in(fraction: float) -> bool:
-            command, p1, brake = plan(fraction)
-            return self._inside_box(here + np.array([v0 * horizon_s, command, p1, p1 + brake]))
+        def fenced_in(v: np.ndarray) -> bool:
+            return self._inside_box(here + plan(v))
 
-        hover_clear = clear(0.0)
-        if not (hover_clear and fenced_in(0.0)):  # coasting one more tick is already too far: brake now
+        hover = np.zeros(2)
+        hover_clear = clear(hover)
+        if not (hover_clear and fenced_in(hover)):  # coasting one more tick is already too far: brake now
             return self._brake(v0, now.yaw_rad), ("stopped" if not hover_clear else "fenced")
         if fwd == 0.0 and left == 0.0:
             return (0.0, 0.0), None
-        by_obstacles, by_fence = largest_fraction(clear), largest_fraction(fenced_in)
+        turn = self._turn(v_cmd, obstacles) if guide and self.guide_offsets_rad else 0.0
+        fwd_try, left_try = rotate_flu(fwd, left, turn)
+        v_try = body_to_ned(fwd_try, left_try, now.yaw_rad)
+        by_obstacles = largest_fraction(lambda f: clear(v_try * f))
+        by_fence = largest_fraction(lambda f: fenced_in(v_try * f))
+        if turn and min(by_obstacles, by_fence) * float(np.linalg.norm(v_try)) < MIN_SPEED_M_S:  # turned, it cannot move
+            return self._horizontal(fwd, left, now, t_ns, scans, obstacles, guide=False)
         fraction = min(by_obstacles, by_fence)
-        if fraction * float(np.linalg.norm(v_cmd)) < MIN_SPEED_M_S:
-            fraction = 0.0
         if fraction >= 1.0:
-            return (fwd, left), None
+            return (fwd_try, left_try), ("guided" if turn else None)
+        if fraction * float(np.linalg.norm(v_try)) < MIN_SPEED_M_S:
+            fraction = 0.0
         kind = "fenced" if by_fence <= by_obstacles else ("clamped" if fraction > 0 else "stopped")
-        return (fwd * fraction, left * fraction), kind
+        return (fwd_try * fraction, left_try * fraction), kind
+
+    def _turn(self, v_cmd_ned: np.ndarray, obstacles: np.ndarray) -> float:
+        """PX4's _adaptSetpointDirection (src/lib/collision_prevention/CollisionPrevention.cpp): within ``guide_deg``
+        of a command, the direction with the most room along it: the straight run free of the margin, up to
+        GUIDE_LOOKAHEAD_M, times the cosine of the turn (nearest first on a tie). Radians counter-clockwise; 0 while
+        the command itself has that room. A Forward past a door jamb or the edge of a table thus slides on, as an
+        unshielded body does along what it touches, instead of stopping and being asked again and again."""
+        heading = v_cmd_ned / float(np.linalg.norm(v_cmd_ned))
+        best, best_room = 0.0, free_run_m(obstacles, heading, self.margin_m, GUIDE_LOOKAHEAD_M)
+        if best_room >= GUIDE_LOOKAHEAD_M:
+            return 0.0
+        for offset in self.guide_offsets_rad:
+            c, s = math.cos(offset), math.sin(offset)  # counter-clockwise in FLU is clockwise in NED
+            room = free_run_m(obstacles, np.array([[c, s], [-s, c]]) @ heading, self.margin_m, GUIDE_LOOKAHEAD_M) * c
+            if room > best_room + 1e-3:
+                best, best_room = offset, room
+        return best
 
     def _brake(self, v0_ned: np.ndarray, yaw_rad: float) -> tuple[float, float]:
         """The body-frame reference that stops the drone hardest without reversing it: against the motion at

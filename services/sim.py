@@ -98,7 +98,7 @@ class SimConfig(ServiceConfig):
             raise ValueError(f"idle_scene: {e}") from None
 
 
-OBSTACLE_VETOES = ("clamped", "stopped")
+OBSTACLE_VETOES = ("guided", "clamped", "stopped")
 """The shield's interventions for an obstacle (aion_msgs.SHIELD_KINDS), whose false ones the sim counts."""
 STOP_S = 4 * TAU_XY_S
 """The hover after a judged hold: the velocity lag leaves 2 % of the speed (1.6 cm/s of a Forward)."""

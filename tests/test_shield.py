@@ -122,8 +122,8 @@ def scan_at(distance_cm: int, stamp_ns: int = 0) -> ObstacleDistance:
     return ObstacleDistance(H, 1, 0, stamp_ns, d, 5.0, 0.0, 5, 1000)
 
 
-def shield_with(scan: ObstacleDistance | None, velocity=(0.0, 0.0, 0.0), yaw=0.0, down=-1.0, fence=None, t_ns=0) -> Shield:
-    s = Shield(fence=fence)
+def shield_with(scan: ObstacleDistance | None, velocity=(0.0, 0.0, 0.0), yaw=0.0, down=-1.0, fence=None, t_ns=0, guide_deg=30.0) -> Shield:
+    s = Shield(fence=fence, guide_deg=guide_deg)
     s.on_pose(Pose(t_ns, 0.0, 0.0, down, yaw, velocity))
     if scan is not None:
         s.on_scan(scan)
@@ -180,7 +180,7 @@ def test_shield_flies_as_asked_while_it_can_still_brake():
     assert shield_with(scan_at(40), velocity=(0.8, 0.0, 0.0)).limit((0.8, 0.0, 0.0, 0.0), 0) == ((0.8, 0.0, 0.0, 0.0), None)
     ref, kind = shield_with(scan_at(30), velocity=(0.8, 0.0, 0.0)).limit((0.8, 0.0, 0.0, 0.1), 0)
     assert kind == "stopped" and ref == pytest.approx((-0.8, 0.0, 0.0, 0.1))  # braking hard, still turning
-    ref, kind = shield_with(scan_at(35), velocity=(0.8, 0.0, 0.0)).limit((0.8, 0.0, 0.0, 0.0), 0)
+    ref, kind = shield_with(scan_at(35), velocity=(0.8, 0.0, 0.0), guide_deg=0.0).limit((0.8, 0.0, 0.0, 0.0), 0)
     assert kind == "clamped" and 0.0 < ref[0] < 0.8
 
 
@@ -202,6 +202,52 @@ def test_reckless_forward_stops_short_of_a_wall_and_not_sooner():
     gap = 1.5 - track[:, 0]
     assert gap.min() >= 0.15 - 0.01 and gap[-1] <= 0.15 + 0.06 and abs(track[-1, 1]) < 0.02
     assert kinds[0] is None and {"clamped", "stopped"} & set(kinds)
+
+
+def scan_of_points(points_ne: np.ndarray, north_m: float, east_m: float, stamp_ns: int, half_fov_deg: float = 37.5) -> ObstacleDistance:
+    """What the camera, nose north at (north, east), sees of obstacle points: the nearest per 5 deg sector in view,
+    no return (beyond the 10 m range) elsewhere in view, the rest unseen."""
+    d = np.full(72, OBSTACLE_UNKNOWN_CM, np.uint16)
+    centres = np.array([i * 5.0 if i <= 36 else i * 5.0 - 360.0 for i in range(72)])
+    d[np.abs(centres) + 2.5 <= half_fov_deg] = 1001
+    rel = points_ne - [north_m, east_m]
+    bearing = np.degrees(np.arctan2(rel[:, 1], rel[:, 0]))  # clockwise from the nose
+    for b, r in zip(bearing, np.linalg.norm(rel, axis=1), strict=True):
+        i = int(np.rint(b / 5.0)) % 72
+        if d[i] != OBSTACLE_UNKNOWN_CM:
+            d[i] = min(d[i], int(100 * r))
+    return ObstacleDistance(H, 1, 0, stamp_ns, d, 5.0, 0.0, 5, 1000)
+
+
+def fly_past(shield: Shield, points_ne: np.ndarray, seconds: float = 4.0) -> tuple[np.ndarray, list]:
+    """Forward asked at 20 Hz, nose north, over the lag of sim.drone in both axes, a frame every 0.1 s."""
+    pos, v, track, kinds = np.zeros(2), np.zeros(2), [], []
+    for k in range(int(seconds * 20)):
+        t_ns = int(k * 0.05e9)
+        shield.on_pose(Pose(t_ns, float(pos[0]), float(pos[1]), -1.0, 0.0, (float(v[0]), float(v[1]), 0.0)))
+        if k % 2 == 0:
+            shield.on_scan(scan_of_points(points_ne, float(pos[0]), float(pos[1]), t_ns))
+        (fwd, left, _, _), kind = shield.limit((0.8, 0.0, 0.0, 0.0), t_ns)
+        kinds.append(kind)
+        ref = np.array([fwd, -left])  # nose north: forward is north, left is west
+        for _ in range(120):
+            dv = (ref - v) / 2400 / TAU_XY_S
+            n = float(np.linalg.norm(dv))
+            v = v + (dv if n <= MAX_ACCEL_XY_M_S2 / 2400 else dv / n * MAX_ACCEL_XY_M_S2 / 2400)
+            pos = pos + v / 2400
+            track.append(pos.copy())
+    return np.array(track), kinds
+
+
+def test_guidance_slides_past_a_door_jamb_that_a_slowing_shield_stops_at():
+    # a jamb 0.6 m ahead reaching to 0.05 m right of the path (inside the 0.15 m margin), open space left of it:
+    # turned up to 30 deg (PX4's CP_GUIDE_ANG), Forward slides past it and goes on; only slowed, it stops short
+    jamb = np.array([[0.6, e] for e in np.linspace(0.05, 1.0, 40)])
+    guided, kinds = fly_past(Shield(guide_deg=30.0), jamb)
+    gaps = np.min(np.linalg.norm(guided[:, None, :] - jamb[None], axis=2), axis=1)
+    assert gaps.min() >= 0.15 - 0.01 and guided[-1, 0] > 1.5 and "guided" in kinds
+    stopped, kinds = fly_past(Shield(guide_deg=0.0), jamb)
+    assert stopped[-1, 0] < 0.6 - 0.12 and "guided" not in kinds and {"clamped", "stopped"} & set(kinds)
 
 
 def test_late_setpoints_lengthen_the_plan():
