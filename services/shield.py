@@ -315,7 +315,7 @@ class Shield:
             return self._brake(v0, now.yaw_rad), ("stopped" if not hover_clear else "fenced")
         if fwd == 0.0 and left == 0.0:
             return (0.0, 0.0), None
-        turn = self._turn(v_cmd, speed0, obstacles) if guide and self.guide_offsets_rad else 0.0
+        turn = self._turn(v_cmd, obstacles) if guide and self.guide_offsets_rad else 0.0
         fwd_try, left_try = rotate_flu(fwd, left, turn)
         v_try = body_to_ned(fwd_try, left_try, now.yaw_rad)
         by_obstacles = largest_fraction(lambda f: clear(v_try * f))
@@ -330,17 +330,16 @@ class Shield:
         kind = "fenced" if by_fence <= by_obstacles else ("clamped" if fraction > 0 else "stopped")
         return (fwd_try * fraction, left_try * fraction), kind
 
-    def _turn(self, v_cmd_ned: np.ndarray, speed0_m_s: float, obstacles: np.ndarray) -> float:
+    def _turn(self, v_cmd_ned: np.ndarray, obstacles: np.ndarray) -> float:
         """PX4's _adaptSetpointDirection (src/lib/collision_prevention/CollisionPrevention.cpp): within ``guide_deg``
-        of a command that would touch an obstacle within its hold, the direction with the most room along it: the
-        straight run free of the margin, up to GUIDE_LOOKAHEAD_M, times the cosine of the turn (nearest first on a
-        tie). Radians counter-clockwise; 0 for a command that would touch nothing, or that has the most room. A Forward past a door jamb or the edge of a table thus slides on, as an
+        of a command, the direction with the most room along it: the straight run free of the margin, up to
+        GUIDE_LOOKAHEAD_M, times the cosine of the turn (nearest first on a tie). Radians counter-clockwise; 0 while
+        the command itself has that room. A Forward past a door jamb or the edge of a table thus slides on, as an
         unshielded body does along what it touches, instead of stopping and being asked again and again."""
-        speed = float(np.linalg.norm(v_cmd_ned))
-        heading = v_cmd_ned / speed
-        if free_run_m(obstacles, heading, DRONE_RADIUS_M, GUIDE_LOOKAHEAD_M) >= max(speed, speed0_m_s) * self.hold_s:
-            return 0.0  # held a whole hold, the command would touch nothing: not turned (a turn would be a false veto)
+        heading = v_cmd_ned / float(np.linalg.norm(v_cmd_ned))
         best, best_room = 0.0, free_run_m(obstacles, heading, self.margin_m, GUIDE_LOOKAHEAD_M)
+        if best_room >= GUIDE_LOOKAHEAD_M:
+            return 0.0
         for offset in self.guide_offsets_rad:
             c, s = math.cos(offset), math.sin(offset)  # counter-clockwise in FLU is clockwise in NED
             room = free_run_m(obstacles, np.array([[c, s], [-s, c]]) @ heading, self.margin_m, GUIDE_LOOKAHEAD_M) * c
