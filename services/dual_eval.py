@@ -36,6 +36,7 @@ from sim.metrics import CR_DEFINITION
 from .monitor import VETO_COUNTS, LatencyMonitor, veto_shares
 from .policy import AION_G_STACK, E_MAP_CHECKPOINT, IMPLS, default_g_checkpoint
 from .policy import E_CHECKPOINT as POLICY_E_CHECKPOINT
+from .shield import GUIDE_DEG
 from .stack import ServiceDied, Stack, StackSpec, add_stack_args, exit_died, spec_args
 from .sweep import fly_episodes
 
@@ -66,12 +67,12 @@ GUARD = "guard"
 """Pairing suffix: both trained seats with the forward guard at GUARD_AHEAD_M (policy --guard-m)."""
 SHIELD = "shield"
 """Pairing suffix: flight control's shield on (services.shield); every other row flies with it off, the paper's setup."""
-UNGUIDED = "unguided"
-"""Pairing suffix (with +shield): the shield only slows or stops a command an obstacle holds back, never turns it
-(flight control --shield-guide-deg 0), as it did until 2026-12-25."""
+GUIDED = "guided"
+"""Pairing suffix (with +shield): the shield also turns a command with an obstacle within reach up to PX4's 30 deg
+toward the most room (flight control --shield-guide-deg, services.shield.GUIDE_DEG); by default it only slows or stops it."""
 LEARNED = "learned"
 """Pairing suffix: perception on the learned detector (agents.detector) from pixels alone; the sim sends no ground truth."""
-SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER, RANGE_STOP, MAP_EXPLORER, GUARD, SHIELD, UNGUIDED, LEARNED)
+SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER, RANGE_STOP, MAP_EXPLORER, GUARD, SHIELD, GUIDED, LEARNED)
 
 
 def parse_pairing(pairing: str) -> tuple[str, set[str]]:
@@ -98,7 +99,7 @@ def label(pairing: str, g_checkpoint: str = "") -> str:
     else:
         explorer = "scripted explorer" if SCRIPTED_EXPLORER in mods else "AION-e"
     return (f"{explorer} & {goal}" + (", trained seats with the forward guard" if GUARD in mods else "")
-            + (", shield in flight control" if SHIELD in mods else "") + (" without guidance" if UNGUIDED in mods else "") + (", learned perception" if LEARNED in mods else ""))
+            + (", shield in flight control" if SHIELD in mods else "") + (", guided" if GUIDED in mods else "") + (", learned perception" if LEARNED in mods else ""))
 
 
 def policy_args(pairing: str, g_checkpoint: str = "") -> list[str]:
@@ -137,7 +138,7 @@ def run(impls: list[str], episodes: list[tuple[str, str, int]], max_steps: int, 
             spec = StackSpec(**(ports or {}), clock="sim", log_dir=logs / impl, extra={
                 "policy": policy_args(impl, g_checkpoint),
                 "perception": [*(["--memory"] if MAP_EXPLORER in mods else []), *(["--backend", "learned"] if LEARNED in mods else [])],
-                "flight_control": ["--shield", "on" if SHIELD in mods else "off", *(["--shield-guide-deg", "0"] if UNGUIDED in mods else [])], **({"sim": ["--no-ground-truth"]} if LEARNED in mods else {})},
+                "flight_control": ["--shield", "on" if SHIELD in mods else "off", *(["--shield-guide-deg", str(GUIDE_DEG)] if GUIDED in mods else [])], **({"sim": ["--no-ground-truth"]} if LEARNED in mods else {})},
                 record_meta={"pairing": impl, "episodes": json.dumps(episodes), "checkpoints": seats_id(impl, g_checkpoint)})
             with Stack(spec) as st:
                 assert st.node is not None
@@ -226,8 +227,8 @@ def main(argv: list[str] | None = None) -> int:
                          "detection is within the calibrated range, '+map-explorer' seats the explorer that reads f_map "
                          f"({display_path(E_MAP_CHECKPOINT)}, perception --memory), '+guard' masks both trained seats' Forward while f_dist shows "
                          f"a return in the body's corridor within {GUARD_AHEAD_M:.2f} m, '+shield' turns flight control's shield on (every other "
-                         "row flies without it, the paper's setup), '+unguided' with it never turns a command past an obstacle "
-                         "(only slows or stops it), '+learned' flies perception on the learned detector "
+                         "row flies without it, the paper's setup), '+guided' with it also turns a command past an obstacle "
+                         "(PX4's CP_GUIDE_ANG), '+learned' flies perception on the learned detector "
                          "(checkpoints/perception/) with no ground truth in the frames (default %(default)s)")
     ap.add_argument("--g-checkpoint", default="", help=f"AION-g checkpoint for the aion pairings (default {display_path(AION_G_STACK)}, the stack's; "
                     "another one is named in the pairing's label)")
@@ -250,9 +251,9 @@ def main(argv: list[str] | None = None) -> int:
     impls = [i for i in args.impls.split(",") if i]
     parsed = {i: parse_pairing(i) for i in impls}
     if bad := [i for i, (g, mods) in parsed.items() if g not in IMPLS or g == "scripted" or not mods <= set(SUFFIXES)
-               or {SCRIPTED_EXPLORER, MAP_EXPLORER} <= mods or (UNGUIDED in mods and SHIELD not in mods)]:
+               or {SCRIPTED_EXPLORER, MAP_EXPLORER} <= mods or (GUIDED in mods and SHIELD not in mods)]:
         ap.error(f"--impls {bad} unknown; valid: {[i for i in IMPLS if i != 'scripted']}, each optionally with "
-                 f"{' and/or '.join('+' + m for m in SUFFIXES)} (one explorer at most; +{UNGUIDED} only with +{SHIELD})")
+                 f"{' and/or '.join('+' + m for m in SUFFIXES)} (one explorer at most; +{GUIDED} only with +{SHIELD})")
     if args.g_checkpoint and not Path(args.g_checkpoint).is_file():
         ap.error(f"--g-checkpoint {args.g_checkpoint!r}: no such file")
     if missing := [i for i in impls if not g_path(i, args.g_checkpoint).is_file()

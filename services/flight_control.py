@@ -90,9 +90,10 @@ class FlightConfig(ServiceConfig):
     shield_delay_s: float = 0.05
     """Added to each plan's horizon for the odometry's age on arrival and the vehicle's reaction (PX4's CP_DELAY plays
     this part there; the stack's own: telemetry at 30 Hz, setpoints taken at the next 25 ms sim tick)."""
-    shield_guide_deg: float = 30.0
-    """How far left or right the shield may turn a command an obstacle holds back, to the direction that makes the most
-    progress (PX4's CP_GUIDE_ANG); 0 only slows or stops it. 30 deg, chosen on the validation houses (docs/stack.md)."""
+    shield_guide_deg: float = 0.0
+    """How far left or right the shield may turn a command with an obstacle within reach, to the direction with the most
+    room (PX4's CP_GUIDE_ANG, 30 deg there); 0: it only slows or stops it, as chosen on the validation houses (the
+    same SR, fewer false vetoes; docs/stack.md)."""
     fence: str = ""
     """Geofence north_min,north_max,east_min,east_max,alt_min,alt_max (m, LOCAL_NED, altitude above the floor);
     '' takes the scene's bounds the simulator publishes."""

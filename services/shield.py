@@ -65,7 +65,7 @@ TELEPORT_M = 1.0
 FLOOR_ALT_M = BODY_CLEARANCE_M
 """Without a geofence, descent stops this far above the floor."""
 GUIDE_DEG = 30.0
-"""How far left or right of a held-back command the shield may turn it: PX4's CP_GUIDE_ANG default
+"""How far left or right of a command the shield turns it when asked to guide: PX4's CP_GUIDE_ANG default
 (src/lib/collision_prevention/collisionprevention_params.c), which _adaptSetpointDirection uses to guide through gaps."""
 GUIDE_LOOKAHEAD_M = FORWARD_REACH_M
 """How far ahead guidance compares directions: what one Forward's hold and coast cover."""
@@ -168,9 +168,9 @@ class Shield:
 
     def __init__(self, margin_m: float = BODY_CLEARANCE_M, max_age_s: float = 0.5, hold_s: float = ACTION_HOLD_S,
                  fence: Geofence | None = None, memory_s: float = 3.0, setpoint_s: float = 0.05, delay_s: float = 0.0,
-                 guide_deg: float = GUIDE_DEG) -> None:
+                 guide_deg: float = 0.0) -> None:
         """``setpoint_s``: the setpoint period; ``delay_s``: the odometry's age on arrival and the vehicle's reaction;
-        ``guide_deg``: how far the shield may turn a held-back command's direction (0: never)."""
+        ``guide_deg``: how far the shield may turn a command's direction past an obstacle (0: never; GUIDE_DEG is PX4's)."""
         self.margin_m, self.max_age_ns, self.hold_s, self.setpoint_s = margin_m, int(max_age_s * 1e9), hold_s, setpoint_s
         self.delay_s = delay_s
         steps = int(guide_deg // GUIDE_STEP_DEG)

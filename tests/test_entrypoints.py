@@ -344,6 +344,9 @@ def test_dual_eval_seats_another_aion_g(tmp_path):
     out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--impls", "aion+map-explorer+scripted-explorer"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "one explorer at most" in out.stderr
+    assert label("aion+shield+guided").endswith(", shield in flight control, guided")
+    out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--impls", "aion+guided"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "+guided only with +shield" in out.stderr
 
 
 def test_stack_flies_the_dynamic_mode_aion_g():

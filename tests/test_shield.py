@@ -122,7 +122,7 @@ def scan_at(distance_cm: int, stamp_ns: int = 0) -> ObstacleDistance:
     return ObstacleDistance(H, 1, 0, stamp_ns, d, 5.0, 0.0, 5, 1000)
 
 
-def shield_with(scan: ObstacleDistance | None, velocity=(0.0, 0.0, 0.0), yaw=0.0, down=-1.0, fence=None, t_ns=0, guide_deg=30.0) -> Shield:
+def shield_with(scan: ObstacleDistance | None, velocity=(0.0, 0.0, 0.0), yaw=0.0, down=-1.0, fence=None, t_ns=0, guide_deg=0.0) -> Shield:
     s = Shield(fence=fence, guide_deg=guide_deg)
     s.on_pose(Pose(t_ns, 0.0, 0.0, down, yaw, velocity))
     if scan is not None:
@@ -180,7 +180,7 @@ def test_shield_flies_as_asked_while_it_can_still_brake():
     assert shield_with(scan_at(40), velocity=(0.8, 0.0, 0.0)).limit((0.8, 0.0, 0.0, 0.0), 0) == ((0.8, 0.0, 0.0, 0.0), None)
     ref, kind = shield_with(scan_at(30), velocity=(0.8, 0.0, 0.0)).limit((0.8, 0.0, 0.0, 0.1), 0)
     assert kind == "stopped" and ref == pytest.approx((-0.8, 0.0, 0.0, 0.1))  # braking hard, still turning
-    ref, kind = shield_with(scan_at(35), velocity=(0.8, 0.0, 0.0), guide_deg=0.0).limit((0.8, 0.0, 0.0, 0.0), 0)
+    ref, kind = shield_with(scan_at(35), velocity=(0.8, 0.0, 0.0)).limit((0.8, 0.0, 0.0, 0.0), 0)
     assert kind == "clamped" and 0.0 < ref[0] < 0.8
 
 
