@@ -25,6 +25,10 @@ by ``MPC_XY_P * distance`` with a ``v * (CP_DELAY + data age)`` lead, it acts on
 PX4 it moves each scan by the odometry since its capture and asks the vehicle's own tracking model where the
 body can still stop.
 
+PX4 also turns a blocked setpoint up to CP_GUIDE_ANG toward free space (_adaptSetpointDirection); ``guide_deg`` does
+that here, off by default: on the validation houses it won as many episodes as it lost and most of its turns were of
+setpoints that would have touched nothing (docs/stack.md).
+
 The camera sees 90 degrees ahead at the body's height; above and below the body it sees nothing, so climb and
 descent are held inside the geofence's altitude band (the scene's floor and ceiling margins) instead.
 """
