@@ -122,20 +122,23 @@ def scan_points_ned(scan: ObstacleDistance, at: Pose) -> np.ndarray:
     return np.stack([at.north_m + r * np.cos(angles), at.east_m + r * np.sin(angles)], axis=1)
 
 
-def sector_known(scan: ObstacleDistance, at: Pose, points_ned: np.ndarray) -> np.ndarray:
-    """For each point, whether it lies in a sector the scan has data for, seen from the capture pose."""
-    rel = points_ned - np.array([at.north_m, at.east_m])
-    bearing_deg = np.degrees(np.arctan2(rel[:, 1], rel[:, 0]) - at.yaw_rad) - scan.angle_offset_deg
-    idx = np.mod(np.rint(bearing_deg / scan.increment_deg).astype(np.int64), len(scan.distances_cm))
-    return scan.distances_cm[idx] != OBSTACLE_UNKNOWN_CM
+class SeenSpace:
+    """The map's scans as arrays: whether points lie in a sector some scan has data for is one vectorized look-up
+    (each point's bearing from every capture pose, rounded to that scan's sector)."""
 
+    def __init__(self, scans: list[tuple[ObstacleDistance, Pose]]) -> None:
+        self.origin_ned_m = np.array([[at.north_m, at.east_m] for _, at in scans]).reshape(-1, 2)
+        self.yaw_rad = np.array([at.yaw_rad for _, at in scans])
+        self.offset_deg = np.array([scan.angle_offset_deg for scan, _ in scans])
+        self.increment_deg = np.array([scan.increment_deg for scan, _ in scans])
+        self.known = np.array([scan.distances_cm != OBSTACLE_UNKNOWN_CM for scan, _ in scans]).reshape(len(scans), -1)
 
-def seen_in_any(scans: list[tuple[ObstacleDistance, Pose]], points_ned: np.ndarray) -> bool:
-    """Whether every point lies in a sector that at least one of the scans has data for."""
-    unseen = np.ones(len(points_ned), bool)
-    for scan, at in scans:
-        unseen &= ~sector_known(scan, at, points_ned)
-    return not unseen.any()
+    def seen(self, points_ned: np.ndarray) -> bool:
+        """Whether every point lies in a sector that at least one of the scans has data for."""
+        rel = points_ned[None] - self.origin_ned_m[:, None]
+        bearing_deg = np.degrees(np.arctan2(rel[..., 1], rel[..., 0]) - self.yaw_rad[:, None]) - self.offset_deg[:, None]
+        idx = np.mod(np.rint(bearing_deg / self.increment_deg[:, None]).astype(np.int64), self.known.shape[1])
+        return bool(np.take_along_axis(self.known, idx, axis=1).any(axis=0).all())
 
 
 def free_run_m(points_m: np.ndarray, heading: np.ndarray, margin_m: float, cap_m: float) -> float:
@@ -188,22 +191,34 @@ class Shield:
         self.scans: deque[ObstacleDistance] = deque(maxlen=256)
         """Recent scans, oldest first; those within ``memory_s`` of the setpoint form the obstacle map."""
         self.poses: deque[Pose] = deque(maxlen=1024)
+        self._placed: dict[int, tuple[Pose, np.ndarray]] = {}
+        """Per scan (by capture stamp), the odometry nearest its capture and its points, once no later sample can be nearer."""
         self._logged: set[str] = set()
 
     def on_scan(self, scan: ObstacleDistance) -> None:
         if not self.scans or scan.frame_stamp_ns > self.scans[-1].frame_stamp_ns:
             self.scans.append(scan)
 
-    def _map(self, t_ns: int) -> list[tuple[ObstacleDistance, Pose]]:
-        """The scans no older than ``memory_s`` at ``t_ns``, each with the odometry nearest its capture; none at all
-        when the newest is older than ``max_age_s`` (stale: no horizontal motion)."""
+    def _map(self, t_ns: int) -> list[tuple[ObstacleDistance, Pose, np.ndarray]]:
+        """The scans no older than ``memory_s`` at ``t_ns``, each with the odometry nearest its capture and its points
+        (scan_points_ned); none at all when the newest is older than ``max_age_s`` (stale: no horizontal motion)."""
         if not self.scans or t_ns - self.scans[-1].frame_stamp_ns > self.max_age_ns:
             return []
         kept = []
         for scan in self.scans:
-            at = self._pose_at(scan.frame_stamp_ns)
-            if t_ns - scan.frame_stamp_ns <= self.memory_ns and at is not None and abs(at.t_ns - scan.frame_stamp_ns) <= self.max_age_ns:
-                kept.append((scan, at))
+            if t_ns - scan.frame_stamp_ns > self.memory_ns:
+                continue
+            if (placed := self._placed.get(scan.frame_stamp_ns)) is None:
+                at = self._pose_at(scan.frame_stamp_ns)
+                if at is None or abs(at.t_ns - scan.frame_stamp_ns) > self.max_age_ns:
+                    continue
+                placed = (at, scan_points_ned(scan, at))
+                if self.poses[-1].t_ns >= scan.frame_stamp_ns:  # odometry arrives in time order: none later is nearer
+                    self._placed[scan.frame_stamp_ns] = placed
+            kept.append((scan, *placed))
+        if len(self._placed) > 2 * len(self.scans):
+            oldest = self.scans[0].frame_stamp_ns
+            self._placed = {k: v for k, v in self._placed.items() if k >= oldest}
         return kept if kept and kept[-1][0] is self.scans[-1] else []
 
     def on_geofence(self, fence: Geofence) -> None:
@@ -215,6 +230,7 @@ class Shield:
         last = self.poses[-1] if self.poses else None
         if last is not None and math.hypot(pose.north_m - last.north_m, pose.east_m - last.east_m) > TELEPORT_M:
             self.scans.clear()  # an episode reset moved the vehicle: the map belongs to another place
+            self._placed.clear()
             self.poses.clear()
             self.gaps_s.clear()
         self.poses.append(pose)
@@ -241,9 +257,10 @@ class Shield:
         if self._breached(now):
             self._log_once("fenced", f"outside the geofence at north {now.north_m:.2f} east {now.east_m:.2f} altitude {-now.down_m:.2f} m: holding")
             return (0.0, 0.0, 0.0, 0.0), "fenced"
-        scans = self._map(t_ns)
+        placed = self._map(t_ns)
+        scans = [(scan, at) for scan, at, _ in placed]
         here = np.array([now.north_m, now.east_m])
-        points = np.concatenate([scan_points_ned(scan, at) for scan, at in scans]) - here if scans else np.zeros((0, 2))
+        points = np.concatenate([pts for _, _, pts in placed]) - here if placed else np.zeros((0, 2))
         up_ok, up_kind = self._vertical(up, now, points)
         (fwd_ok, left_ok), xy_kind = self._horizontal(fwd, left, now, t_ns, scans, points)
         kinds = [k for k in (up_kind, xy_kind) if k]
@@ -290,6 +307,7 @@ class Shield:
         here = np.array([now.north_m, now.east_m])
         reachable = (speed0 + float(np.linalg.norm(v_cmd))) * horizon_s + brake_distance_m(max(speed0, float(np.linalg.norm(v_cmd)))) + self.margin_m
         near = obstacles[np.linalg.norm(obstacles, axis=1) < reachable]  # no fraction of the command gets near the rest
+        seen = SeenSpace(scans)
 
         def plan(v: np.ndarray) -> np.ndarray:
             """The corners of the tick's parallelogram (v0 h, v h), where the tick ends, and where the brake from there
@@ -308,7 +326,7 @@ class Shield:
             # turn's drift protects nothing); a command may not, or it could creep on without end
             slack_m = self.margin_m - DRONE_RADIUS_M if not v.any() else 1e-3
             moved = np.linalg.norm(corners, axis=1) > slack_m
-            return not moved.any() or seen_in_any(scans, here + corners[moved])
+            return not moved.any() or seen.seen(here + corners[moved])
 
         def fenced_in(v: np.ndarray) -> bool:
             return self._inside_box(here + plan(v))
