@@ -291,7 +291,7 @@ class Shield:
         return math.copysign(allowed, up_m_s), "fenced"
 
     def _horizontal(self, fwd: float, left: float, now: Pose, t_ns: int, scans: list[tuple[ObstacleDistance, Pose]],
-                    obstacles: np.ndarray, guide: bool = True) -> tuple[tuple[float, float], str | None]:
+                    obstacles: np.ndarray) -> tuple[tuple[float, float], str | None]:
         """Forward and left such that, flown until the next setpoint and then braked to rest, the body keeps
         ``margin_m`` from every obstacle point (``obstacles``: the map's, relative to the body), stays in seen space
         and inside the fence; a brake when not even a hover does (the drone already moves too fast to stop later)."""
@@ -331,19 +331,22 @@ class Shield:
         def fenced_in(v: np.ndarray) -> bool:
             return self._inside_box(here + plan(v))
 
+        def scale_of(ok: Callable[[np.ndarray], bool], v: np.ndarray) -> float:
+            return largest_fraction(lambda f: ok(v * f))
+
         hover = np.zeros(2)
         hover_clear = clear(hover)
         if not (hover_clear and fenced_in(hover)):  # coasting one more tick is already too far: brake now
             return self._brake(v0, now.yaw_rad), ("stopped" if not hover_clear else "fenced")
         if fwd == 0.0 and left == 0.0:
             return (0.0, 0.0), None
-        turn = self._turn(v_cmd, obstacles) if guide and self.guide_offsets_rad else 0.0
-        fwd_try, left_try = rotate_flu(fwd, left, turn)
-        v_try = body_to_ned(fwd_try, left_try, now.yaw_rad)
-        by_obstacles = largest_fraction(lambda f: clear(v_try * f))
-        by_fence = largest_fraction(lambda f: fenced_in(v_try * f))
-        if turn and min(by_obstacles, by_fence) * float(np.linalg.norm(v_try)) < MIN_SPEED_M_S:  # turned, it cannot move
-            return self._horizontal(fwd, left, now, t_ns, scans, obstacles, guide=False)
+        proposed = self._turn(v_cmd, obstacles) if self.guide_offsets_rad else 0.0
+        for turn in dict.fromkeys((proposed, 0.0)):  # the turned command; the asked one when that cannot move
+            fwd_try, left_try = rotate_flu(fwd, left, turn)
+            v_try = body_to_ned(fwd_try, left_try, now.yaw_rad)
+            by_obstacles, by_fence = scale_of(clear, v_try), scale_of(fenced_in, v_try)
+            if min(by_obstacles, by_fence) * float(np.linalg.norm(v_try)) >= MIN_SPEED_M_S:
+                break
         fraction = min(by_obstacles, by_fence)
         if fraction >= 1.0:
             return (fwd_try, left_try), ("guided" if turn else None)
