@@ -16,7 +16,7 @@ from sim.clearance import BODY_CLEARANCE_M, FORWARD_REACH_M
 from sim.drone import DONE, FORWARD
 from sim.navgrid import CENTRAL_FRACTION, SUCCESS_DIST_M
 
-from .features import forward_blocked
+from .features import forward_blocked, held_back
 from .networks import NetConfig, obs_keys, obs_to_tensors
 from .registry import make_net
 
@@ -114,6 +114,8 @@ class AionPolicy:
         instead. The policy's own depth input, as PX4's collision prevention (CP_DIST) uses a range sensor. Not in the paper; 0 = off."""
         self.guard_vetoes = 0
         """Decisions since construction whose unguarded greedy choice was a Forward the guard masked."""
+        self.held_back_vetoes = 0
+        """Decisions whose greedy choice was a Forward masked because flight control held the last one back (held_back)."""
         if self.guard_m and "f_dist" not in self.keys:
             self.keys = (*self.keys, "f_dist")
         if self.done_gate and "f_bbox" not in self.keys:
@@ -155,8 +157,11 @@ class AionPolicy:
         logits = gated_logits(logits, obs.get("f_bbox"), self.done_gate)
         if self.no_done:
             logits[:, DONE] = -torch.inf
-        if self.guard_m and forward_blocked(obs["f_dist"], self.guard_half_width_m, self.guard_m):
-            self.guard_vetoes += int(bool(torch.argmax(logits, dim=1).item() == FORWARD))
+        guarded = bool(self.guard_m) and forward_blocked(obs["f_dist"], self.guard_half_width_m, self.guard_m)
+        if guarded or held_back(obs):
+            vetoed = int(bool(torch.argmax(logits, dim=1).item() == FORWARD))
+            self.guard_vetoes += vetoed if guarded else 0
+            self.held_back_vetoes += 0 if guarded else vetoed
             logits[:, FORWARD] = -torch.inf
         if self.range_stop_m and in_range(obs, self.range_stop_m):
             a = DONE

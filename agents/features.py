@@ -113,6 +113,18 @@ def f_dist(geo: DepthGeometry, depth_m: np.ndarray, altitude_m: float, z: np.nda
     return np.minimum(out, DIST_MAX_M) / np.float32(DIST_MAX_M)  # ranges are >= 0 already
 
 
+HELD_BACK = "forward_held_back"
+"""Observation key the stack adds (policy --shield-aware): 1 when flight control's shield held the last action, a
+Forward, back (services.policy.HELD_BACK_SHARE). Not a feature of training: a trained seat masks Forward on it (agents.aion_policy)."""
+
+
+def held_back(obs: dict[str, np.ndarray]) -> bool:
+    """Whether the stack says the last Forward did not fly: the view is then what it was, and a greedy policy would ask
+    the same Forward again (traced on the validation houses: 45 stopped Forwards in a row)."""
+    flag = obs.get(HELD_BACK)
+    return flag is not None and bool(flag[0] > 0)
+
+
 def forward_blocked(f_dist_scaled: np.ndarray, half_width_m: float, ahead_m: float, hfov_rad: float = math.pi / 2) -> bool:
     """Whether the scan (f_dist as the policy sees it, ranges / DIST_MAX_M) has a return inside the corridor
     ``half_width_m`` either side of the body's path over the next ``ahead_m`` straight on. Each sector is
@@ -193,29 +205,35 @@ def bbox_feature(x0: float, y0: float, x1: float, y1: float, width: int, height:
     return np.array([cx, cy, w, h, w * h, altitude_m], dtype=np.float32)
 
 
-OBSTACLE_INCREMENT_DEG = 5.0
+OBSTACLE_MIN_INCREMENT_DEG = 1.0
+"""OBSTACLE_DISTANCE's finest sector (aion_msgs.ObstacleDistance.increment_deg)."""
 OBSTACLE_MIN_CM, OBSTACLE_MAX_CM = 5, 1000
 """The depth camera's near plane (sim.world.CameraConfig, 5 cm) and the range the scan reports out to (10 m)."""
 
 
 class ObstacleScan:
-    """Depth -> MAVLink OBSTACLE_DISTANCE sectors (72 x 5 deg, body FRD, sector 0 on the nose, clockwise): the
-    nearest horizontal range per sector of the points in f_dist's slice (within SLICE_HALF_M of the camera's
-    height, the floor excluded). Only sectors wholly inside the field of view are known; the rest are
-    OBSTACLE_UNKNOWN_CM, which flight control's shield treats as unseen space."""
+    """Depth -> MAVLink OBSTACLE_DISTANCE sectors (body FRD, clockwise): the nearest horizontal range per sector of
+    the points in f_dist's slice (within SLICE_HALF_M of the camera's height, the floor excluded). The 72 sectors
+    span the view at the body's height, centred on the nose (``increment_deg``, ``angle_offset_deg``; the message
+    allows any increment from 1 deg, as MAVLink's increment_f does): 1.14 deg each for the 30 deg pitched camera,
+    where 5 deg sectors round around the circle knew only 15 of 72 and blurred each return over 5 deg, so the
+    shield kept a door jamb's width from whatever it saw. Sectors beyond the view are OBSTACLE_UNKNOWN_CM, which
+    flight control's shield treats as unseen space, as it does any bearing outside the span."""
 
     def __init__(self, geo: DepthGeometry, bins: int = 72) -> None:
         self.geo, self.bins = geo, bins
         f = geo.factors
         ru, _ = geo.rays
-        azimuth_deg = np.degrees(np.arctan2(ru, f["fwd"]))
-        self.bin = np.mod(np.rint(azimuth_deg / OBSTACLE_INCREMENT_DEG).astype(np.int64), bins).ravel()
+        azimuth_deg = np.degrees(np.arctan2(ru, f["fwd"])).ravel()
         # at the body's height the view is narrower than hfov when the camera pitches: atan(tan(hfov/2) cos(pitch))
         half_fov_deg = math.degrees(math.atan(math.tan(geo.hfov_rad / 2) * math.cos(geo.pitch_rad)))
-        centres = np.arange(bins) * OBSTACLE_INCREMENT_DEG
-        centres = np.where(centres > 180, centres - 360, centres)
-        self.known = np.abs(centres) + OBSTACLE_INCREMENT_DEG / 2 <= half_fov_deg + 1e-6
-        self.ahead = (f["fwd"] > 0).ravel()
+        self.increment_deg = max(OBSTACLE_MIN_INCREMENT_DEG, 2 * half_fov_deg / bins)
+        self.angle_offset_deg = -(bins - 1) / 2 * self.increment_deg
+        centres = self.angle_offset_deg + np.arange(bins) * self.increment_deg
+        self.known = np.abs(centres) + self.increment_deg / 2 <= half_fov_deg + 1e-6
+        self.bin = np.rint((azimuth_deg - self.angle_offset_deg) / self.increment_deg).astype(np.int64)
+        self.ahead = (f["fwd"] > 0).ravel() & (self.bin >= 0) & (self.bin < bins)
+        self.bin = np.clip(self.bin, 0, bins - 1)
 
     def __call__(self, depth_m: np.ndarray, altitude_m: float) -> np.ndarray:
         """uint16 cm per sector (OBSTACLE_UNKNOWN_CM unseen, OBSTACLE_MAX_CM + 1 seen free)."""

@@ -70,9 +70,11 @@ SHIELD = "shield"
 GUIDED = "guided"
 """Pairing suffix (with +shield): the shield also turns a command with an obstacle within reach up to PX4's 30 deg
 toward the most room (flight control --shield-guide-deg, services.shield.GUIDE_DEG); by default it only slows or stops it."""
+SHIELD_AWARE = "shield-aware"
+"""Pairing suffix: both trained seats' Forward masked at the decision after one the shield held back (policy --shield-aware)."""
 LEARNED = "learned"
 """Pairing suffix: perception on the learned detector (agents.detector) from pixels alone; the sim sends no ground truth."""
-SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER, RANGE_STOP, MAP_EXPLORER, GUARD, SHIELD, GUIDED, LEARNED)
+SUFFIXES = (SCRIPTED_EXPLORER, DONE_GATE, PAPER_HANDOVER, RANGE_STOP, MAP_EXPLORER, GUARD, SHIELD, GUIDED, SHIELD_AWARE, LEARNED)
 
 
 def parse_pairing(pairing: str) -> tuple[str, set[str]]:
@@ -99,7 +101,8 @@ def label(pairing: str, g_checkpoint: str = "") -> str:
     else:
         explorer = "scripted explorer" if SCRIPTED_EXPLORER in mods else "AION-e"
     return (f"{explorer} & {goal}" + (", trained seats with the forward guard" if GUARD in mods else "")
-            + (", shield in flight control" if SHIELD in mods else "") + (", guided" if GUIDED in mods else "") + (", learned perception" if LEARNED in mods else ""))
+            + (", shield in flight control" if SHIELD in mods else "") + (", guided" if GUIDED in mods else "")
+            + (", seats shield-aware" if SHIELD_AWARE in mods else "") + (", learned perception" if LEARNED in mods else ""))
 
 
 def policy_args(pairing: str, g_checkpoint: str = "") -> list[str]:
@@ -110,6 +113,7 @@ def policy_args(pairing: str, g_checkpoint: str = "") -> list[str]:
             *(["--switch-window", "0"] if PAPER_HANDOVER in mods else []),
             *(["--range-stop-m", str(RANGE_STOP_M)] if RANGE_STOP in mods else []),
             *(["--guard-m", str(GUARD_AHEAD_M)] if GUARD in mods else []),
+            *(["--shield-aware"] if SHIELD_AWARE in mods else []),
             *(["--g-checkpoint", g_checkpoint] if g_checkpoint and impl == "aion" else [])]
 
 
@@ -228,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
                          f"({display_path(E_MAP_CHECKPOINT)}, perception --memory), '+guard' masks both trained seats' Forward while f_dist shows "
                          f"a return in the body's corridor within {GUARD_AHEAD_M:.2f} m, '+shield' turns flight control's shield on (every other "
                          "row flies without it, the paper's setup), '+guided' with it also turns a command past an obstacle "
-                         "(PX4's CP_GUIDE_ANG), '+learned' flies perception on the learned detector "
+                         "(PX4's CP_GUIDE_ANG), '+shield-aware' with it masks the trained seats' Forward at the decision after one it held back, "
+                         "'+learned' flies perception on the learned detector "
                          "(checkpoints/perception/) with no ground truth in the frames (default %(default)s)")
     ap.add_argument("--g-checkpoint", default="", help=f"AION-g checkpoint for the aion pairings (default {display_path(AION_G_STACK)}, the stack's; "
                     "another one is named in the pairing's label)")
@@ -251,9 +256,9 @@ def main(argv: list[str] | None = None) -> int:
     impls = [i for i in args.impls.split(",") if i]
     parsed = {i: parse_pairing(i) for i in impls}
     if bad := [i for i, (g, mods) in parsed.items() if g not in IMPLS or g == "scripted" or not mods <= set(SUFFIXES)
-               or {SCRIPTED_EXPLORER, MAP_EXPLORER} <= mods or (GUIDED in mods and SHIELD not in mods)]:
+               or {SCRIPTED_EXPLORER, MAP_EXPLORER} <= mods or ({GUIDED, SHIELD_AWARE} & mods and SHIELD not in mods)]:
         ap.error(f"--impls {bad} unknown; valid: {[i for i in IMPLS if i != 'scripted']}, each optionally with "
-                 f"{' and/or '.join('+' + m for m in SUFFIXES)} (one explorer at most; +{GUIDED} only with +{SHIELD})")
+                 f"{' and/or '.join('+' + m for m in SUFFIXES)} (one explorer at most; +{GUIDED} and +{SHIELD_AWARE} only with +{SHIELD})")
     if args.g_checkpoint and not Path(args.g_checkpoint).is_file():
         ap.error(f"--g-checkpoint {args.g_checkpoint!r}: no such file")
     if missing := [i for i in impls if not g_path(i, args.g_checkpoint).is_file()

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.features import (
-    OBSTACLE_INCREMENT_DEG,
     OBSTACLE_MAX_CM,
     OBSTACLE_MIN_CM,
     DepthGeometry,
@@ -199,7 +198,7 @@ class PerceptionService:
         self._extractor_for(frame)
         assert self.scan is not None
         return ObstacleDistance(self.node.header("obstacles"), frame.episode_id, frame.header.seq, frame.header.stamp_ns,
-                                self.scan(frame.depth_m, frame.altitude_m), OBSTACLE_INCREMENT_DEG, 0.0, OBSTACLE_MIN_CM, OBSTACLE_MAX_CM)
+                                self.scan(frame.depth_m, frame.altitude_m), self.scan.increment_deg, self.scan.angle_offset_deg, OBSTACLE_MIN_CM, OBSTACLE_MAX_CM)
 
     def _odometry_for(self, stamp_ns: int) -> Odometry | None:
         """The first odometry received at or after the capture: never one from before an episode's start teleport."""

@@ -28,18 +28,21 @@ import numpy as np
 
 from agents.baselines import ARCHS
 from agents.dual import SWITCH_AFTER_DETECTIONS, SWITCH_WINDOW_DECISIONS, DualPolicy
+from agents.features import HELD_BACK
 from agents.memory import reads_map
 from agents.paths import CHECKPOINTS, display_path
 from agents.scripted import RECKLESS_MODES, RecklessPolicy, ScriptedPolicy
 from agents.text import TextEncoder
-from aion_msgs import Action, EpisodeResult, Features
+from aion_msgs import Action, EpisodeResult, Features, VelocitySetpoint
 from aion_msgs import keys as K
-from sim.drone import ACTION_HOLD_S
+from sim.drone import ACTION_HOLD_S, FORWARD
 
 from .common import FRAME_JITTER_NS, Node, ServiceConfig, Succession, run_main
 
 log = logging.getLogger("aion.policy")
 IMPLS = ("scripted", "aion", *ARCHS, "reckless")
+HELD_BACK_SHARE = 0.5
+"""--shield-aware: a Forward whose setpoints flew less than this share of the speed it asked was held back."""
 HAND_WRITTEN = ("scripted", "reckless")
 """The impls that fly without checkpoints."""
 AION_G_STACK = str(CHECKPOINTS / "aion-g-seat.pt")
@@ -95,6 +98,10 @@ class PolicyConfig(ServiceConfig):
     """Forward guard reach for both trained seats: Forward masked while f_dist shows a return in the body's corridor
     within this (not in the paper; agents.aion_policy.GUARD_AHEAD_M, a Forward's stopping distance, is 1.06 m); 0 = off.
     The scripted explorer is not guarded."""
+    shield_aware: bool = False
+    """Mask both trained seats' Forward at the decision after one that flight control's shield held back (its setpoints,
+    aion/flight/setpoint, flew under HELD_BACK_SHARE of the asked speed): that Forward left the view as it was, and a
+    greedy seat would ask it again. Not in the paper; an inference-time rule chosen on the validation houses."""
     inference_hz: float = 2.7
     """Upper bound on decisions per second (the paper's rate); 0 = unthrottled."""
     action_hold_s: float = ACTION_HOLD_S
@@ -179,6 +186,10 @@ class PolicyService:
         self.last_frame_ns = -(1 << 62)
         self.perceptions = node.watch("perception")
         self.seat = Succession(node)
+        self.setpoints = node.subscribe(K.setpoints(cfg.ns), VelocitySetpoint, latest=False) if cfg.shield_aware else None
+        self.last_action: Action | None = None
+        self.flown_m_s = [0.0, 0.0]
+        """The last action's setpoints: forward speed asked and flown, summed (--shield-aware)."""
         self.needs_map = reads_map(self.policy.explore)
         if self.needs_map:
             log.info("the explorer reads f_map: perception must run with --memory")
@@ -200,6 +211,7 @@ class PolicyService:
             self._pending = f
         for r in self.results.poll():
             self.finished.add(r.episode_id)
+        self._note_setpoints()
         f = self._pending
         if f is not None and f.episode_id in self.finished:
             self._pending = f = None  # nothing to decide for an episode the judge has closed
@@ -214,16 +226,40 @@ class PolicyService:
             self.episode_id = f.episode_id
             self.next_ok_ns = 0  # a new episode gets its first decision at once
             self.last_frame_ns = -(1 << 62)
+            self.last_action = None
         if f is None or self.node.now_ns() < self.next_ok_ns or f.frame_stamp_ns < self.last_frame_ns + self.hold_ns - FRAME_JITTER_NS:
             return None
         self._pending = None
-        a = self.policy.act(obs_of(f, self.target_embedding))
+        obs = obs_of(f, self.target_embedding)
+        if self._held_back():
+            obs[HELD_BACK] = np.ones(1, np.float32)
+            self.node.counters["forwards_held_back"] += 1
+        a = self.policy.act(obs)
+        seats = (self.policy.explore, self.policy.goal)
         if self.cfg.guard_m:
-            self.node.counters["forward_guard_vetoes"] = sum(getattr(p, "guard_vetoes", 0) for p in (self.policy.explore, self.policy.goal))
+            self.node.counters["forward_guard_vetoes"] = sum(getattr(p, "guard_vetoes", 0) for p in seats)
+        if self.cfg.shield_aware:
+            self.node.counters["held_back_vetoes"] = sum(getattr(p, "held_back_vetoes", 0) for p in seats)
         self.next_ok_ns = self.node.now_ns() + self.rate_gap_ns
         self.last_frame_ns = f.frame_stamp_ns
-        return Action(header=self.node.header("action"), episode_id=f.episode_id, action=int(a), policy=self.policy.active_name,
-                      frame_seq=f.frame_seq, frame_stamp_ns=f.frame_stamp_ns)
+        self.last_action = Action(header=self.node.header("action"), episode_id=f.episode_id, action=int(a), policy=self.policy.active_name,
+                                  frame_seq=f.frame_seq, frame_stamp_ns=f.frame_stamp_ns)
+        self.flown_m_s = [0.0, 0.0]
+        return self.last_action
+
+    def _note_setpoints(self) -> None:
+        """Sums what the last action's setpoints asked and flew forward (--shield-aware)."""
+        last = self.last_action
+        for sp in self.setpoints.poll() if self.setpoints is not None else ():
+            if last is not None and sp.frame_seq == last.frame_seq and sp.asked_forward_m_s > 0:
+                self.flown_m_s[0] += sp.asked_forward_m_s
+                self.flown_m_s[1] += max(0.0, sp.forward_m_s)
+
+    def _held_back(self) -> bool:
+        """Whether the shield held the last action, a Forward, back: its setpoints flew under HELD_BACK_SHARE of it."""
+        asked, flown = self.flown_m_s
+        last = self.last_action
+        return last is not None and last.action == FORWARD and asked > 0 and flown < HELD_BACK_SHARE * asked
 
 
 def main(cfg: PolicyConfig) -> None:

@@ -74,7 +74,7 @@ GUIDE_DEG = 30.0
 GUIDE_LOOKAHEAD_M = FORWARD_REACH_M
 """How far ahead guidance compares directions: what one Forward's hold and coast cover."""
 GUIDE_STEP_DEG = 5.0
-"""The directions tried: one per obstacle sector (OBSTACLE_DISTANCE's 5 deg)."""
+"""The directions tried: PX4's collision-prevention bins (BIN_SIZE, 5 deg)."""
 
 
 @dataclass
@@ -134,11 +134,16 @@ class SeenSpace:
         self.known = np.array([scan.distances_cm != OBSTACLE_UNKNOWN_CM for scan, _ in scans]).reshape(len(scans), -1)
 
     def seen(self, points_ned: np.ndarray) -> bool:
-        """Whether every point lies in a sector that at least one of the scans has data for."""
+        """Whether every point lies in a sector that at least one of the scans has data for; a bearing past a
+        scan's last sector (one that spans less than the circle) is outside it."""
         rel = points_ned[None] - self.origin_ned_m[:, None]
+        inc = self.increment_deg[:, None]
         bearing_deg = np.degrees(np.arctan2(rel[..., 1], rel[..., 0]) - self.yaw_rad[:, None]) - self.offset_deg[:, None]
-        idx = np.mod(np.rint(bearing_deg / self.increment_deg[:, None]).astype(np.int64), self.known.shape[1])
-        return bool(np.take_along_axis(self.known, idx, axis=1).any(axis=0).all())
+        idx = np.floor(np.mod(bearing_deg + inc / 2, 360.0) / inc).astype(np.int64)  # from sector 0's leading edge
+        n = self.known.shape[1]
+        inside = idx < n
+        known = np.take_along_axis(self.known, np.minimum(idx, n - 1), axis=1) & inside
+        return bool(known.any(axis=0).all())
 
 
 def free_run_m(points_m: np.ndarray, heading: np.ndarray, margin_m: float, cap_m: float) -> float:

@@ -346,7 +346,9 @@ def test_dual_eval_seats_another_aion_g(tmp_path):
     assert out.returncode == 2 and "one explorer at most" in out.stderr
     assert label("aion+shield+guided").endswith(", shield in flight control, guided")
     out = subprocess.run([sys.executable, "-m", "services.dual_eval", "--impls", "aion+guided"], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 2 and "+guided only with +shield" in out.stderr
+    assert out.returncode == 2 and "+guided and +shield-aware only with +shield" in out.stderr
+    assert label("aion+shield+shield-aware").endswith(", shield in flight control, seats shield-aware")
+    assert "--shield-aware" in policy_args("aion+shield+shield-aware") and "--shield-aware" not in policy_args("aion+shield")
 
 
 def test_stack_flies_the_dynamic_mode_aion_g():
@@ -479,6 +481,54 @@ def test_policy_service_guard_turns_away_from_a_wall_and_counts_it():
                                     f_dist=np.ones(30, np.float32))
         a = answer(clear)
         assert a is not None and a.action == FORWARD and node.counters["forward_guard_vetoes"] == 1
+
+
+def test_shield_aware_policy_turns_after_a_forward_the_shield_held_back():
+    """--shield-aware: a seat preferring Forward asks it, flight control's setpoints for it fly nothing (stopped),
+    so the next decision masks Forward and turns; after the turn, and after a Forward that flew, Forward again."""
+    import dataclasses
+    import time
+
+    import numpy as np
+
+    from aion_msgs import Features, Header, VelocitySetpoint
+    from aion_msgs import keys as K
+    from services.common import Node, free_port
+    from services.policy import PolicyConfig, PolicyService
+    from sim.drone import FORWARD, TURN_LEFT
+    from tests.helpers import forward_then_left_net, publish_and_step
+
+    cfg = PolicyConfig(impl="aion", shield_aware=True, connect="", listen=f"tcp/127.0.0.1:{free_port()}", ns="policyawaretest",
+                       action_hold_s=0.0, inference_hz=0.0)
+    clear = Features(header=Header(seq=0, stamp_ns=0, source="perception-1"), episode_id=1, frame_seq=0, frame_stamp_ns=0, target_class="Laptop",
+                     f_dist=np.ones(30, np.float32), f_roi=np.zeros(4, np.float32), f_bbox=np.zeros(6, np.float32),
+                     f_semantic=np.zeros(9, np.float32), target_detected=False, detection_count=0, altitude_m=1.2, rgb=np.zeros((64, 64, 3), np.uint8))
+    with Node("policy", cfg) as node:
+        svc = PolicyService(cfg, node)
+        svc.policy.explore.net = forward_then_left_net(n_actions=5)
+
+        def flown(seq: int, asked_m_s: float, forward_m_s: float) -> None:
+            for k in range(10):
+                node.publish(K.setpoints(cfg.ns), VelocitySetpoint(Header(seq=k, stamp_ns=0, source="flight_control-1"), forward_m_s, 0.0, 0.0, 0.0, seq, seq,
+                                                                   "stopped" if forward_m_s < asked_m_s else "", asked_m_s))
+            t0 = time.monotonic()
+            while svc.flown_m_s[0] < 10 * asked_m_s - 1e-6 and time.monotonic() - t0 < 2.0:
+                svc.step()
+                time.sleep(0.005)
+
+        def answer(seq: int) -> int:
+            a = publish_and_step(node, svc, K.features(cfg.ns), dataclasses.replace(
+                clear, header=Header(seq=seq, stamp_ns=0, source="perception-1"), frame_seq=seq, frame_stamp_ns=seq))
+            assert a is not None and a.frame_seq == seq
+            return a.action
+
+        assert answer(0) == FORWARD
+        flown(0, 0.8, 0.0)  # the shield stopped it
+        assert answer(1) == TURN_LEFT and node.counters["forwards_held_back"] == 1 and node.counters["held_back_vetoes"] == 1
+        flown(1, 0.0, 0.0)  # a turn asks no forward speed
+        assert answer(2) == FORWARD
+        flown(2, 0.8, 0.8)  # flown as asked
+        assert answer(3) == FORWARD and node.counters["forwards_held_back"] == 1
 
 
 def test_run_stack_refuses_a_port_in_use_in_one_line():

@@ -13,7 +13,7 @@ import pytest
 
 from agents.features import DepthGeometry, ObstacleScan, forward_blocked
 from aion_msgs import OBSTACLE_UNKNOWN_CM, Geofence, Header, ObstacleDistance
-from services.shield import Pose, Shield
+from services.shield import Pose, SeenSpace, Shield
 from sim.clearance import (
     FORWARD_REACH_M,
     brake_distance_m,
@@ -73,13 +73,24 @@ def test_sweep_distance_by_hand():
 
 def test_obstacle_scan_from_depth():
     geo = DepthGeometry(128, 128, 64.0, 64.0, 63.5, 63.5, 0.0)
-    scan = ObstacleScan(geo)(np.full((128, 128), 2.0, np.float32), altitude_m=1.0)  # a wall 2 m ahead
-    assert scan[0] == 200 and scan[1] == 200 and scan[2] == 201  # 2 / cos(2.5 deg) = 2.0019 m
-    assert scan[9] == OBSTACLE_UNKNOWN_CM and scan[36] == OBSTACLE_UNKNOWN_CM  # 45 deg half-seen; behind unseen
-    floor = ObstacleScan(geo)(np.full((128, 128), 2.0, np.float32), altitude_m=0.2)
-    assert floor[0] == 200  # the slice keeps the wall at the body's height, not only the floor
+    obstacles = ObstacleScan(geo)
+    assert obstacles.increment_deg == pytest.approx(1.25) and obstacles.angle_offset_deg == pytest.approx(-44.375)  # 90 deg / 72
+    scan = obstacles(np.full((128, 128), 2.0, np.float32), altitude_m=1.0)  # a wall 2 m ahead
+    assert scan[35] == 200 and scan[36] == 200  # either side of the nose, inner edge on it
+    assert scan[0] == math.floor(200 / math.cos(math.radians(43.75))) + 1 and (scan != OBSTACLE_UNKNOWN_CM).all()  # nearest pixel 0.35 deg in
+    floor = obstacles(np.full((128, 128), 2.0, np.float32), altitude_m=0.2)
+    assert floor[36] == 200  # the slice keeps the wall at the body's height, not only the floor
     pitched = ObstacleScan(DepthGeometry(128, 128, 64.0, 64.0, 63.5, 63.5, math.radians(30)))
-    assert pitched.known.sum() == 15  # at the body's height a 30 deg pitch narrows 90 deg to 81.8
+    assert pitched.known.all() and pitched.increment_deg * 72 == pytest.approx(81.79, abs=0.01)  # at the body's height 90 deg narrows
+
+
+def test_seen_space_ends_at_a_partial_scan_s_last_sector():
+    """72 sectors of 1 deg centred on the nose see +-36 deg; bearings beyond are unseen, not wrapped round to a sector."""
+    d = np.full(72, 1001, np.uint16)
+    seen = SeenSpace([(ObstacleDistance(H, 1, 0, 0, d, 1.0, -35.5, 5, 1000), Pose(0, 0.0, 0.0, -1.0, 0.0, (0.0, 0.0, 0.0)))])
+    ahead = lambda deg: np.array([[math.cos(math.radians(deg)), math.sin(math.radians(deg))]])  # noqa: E731
+    assert seen.seen(ahead(0)) and seen.seen(ahead(35.9)) and seen.seen(ahead(-35.9))
+    assert not seen.seen(ahead(36.6)) and not seen.seen(ahead(-36.6)) and not seen.seen(ahead(90)) and not seen.seen(ahead(180))
 
 
 def test_would_collide_resimulates_without_moving_the_body():
