@@ -220,20 +220,22 @@ class ObstacleScan:
     shield kept a door jamb's width from whatever it saw. Sectors beyond the view are OBSTACLE_UNKNOWN_CM, which
     flight control's shield treats as unseen space, as it does any bearing outside the span."""
 
-    def __init__(self, geo: DepthGeometry, bins: int = 72) -> None:
+    def __init__(self, geo: DepthGeometry, bins: int = 72, increment_deg: float | None = None) -> None:
+        """``increment_deg``: the sector width (default: the view over ``bins``); 72 x 5 deg is the whole circle with
+        sector 0 on the nose, MAVLink's usual layout (scripts/obstacle_scan.py compares the two)."""
         self.geo, self.bins = geo, bins
         f = geo.factors
         ru, _ = geo.rays
         azimuth_deg = np.degrees(np.arctan2(ru, f["fwd"])).ravel()
         # at the body's height the view is narrower than hfov when the camera pitches: atan(tan(hfov/2) cos(pitch))
         half_fov_deg = math.degrees(math.atan(math.tan(geo.hfov_rad / 2) * math.cos(geo.pitch_rad)))
-        self.increment_deg = max(OBSTACLE_MIN_INCREMENT_DEG, 2 * half_fov_deg / bins)
-        self.angle_offset_deg = -(bins - 1) / 2 * self.increment_deg
-        centres = self.angle_offset_deg + np.arange(bins) * self.increment_deg
-        self.known = np.abs(centres) + self.increment_deg / 2 <= half_fov_deg + 1e-6
-        self.bin = np.rint((azimuth_deg - self.angle_offset_deg) / self.increment_deg).astype(np.int64)
-        self.ahead = (f["fwd"] > 0).ravel() & (self.bin >= 0) & (self.bin < bins)
-        self.bin = np.clip(self.bin, 0, bins - 1)
+        inc = self.increment_deg = increment_deg or max(OBSTACLE_MIN_INCREMENT_DEG, 2 * half_fov_deg / bins)
+        self.angle_offset_deg = 0.0 if bins * inc >= 360.0 - 1e-6 else -(bins - 1) / 2 * inc
+        centres = np.mod(self.angle_offset_deg + np.arange(bins) * inc + 180.0, 360.0) - 180.0
+        self.known = np.abs(centres) + inc / 2 <= half_fov_deg + 1e-6
+        bin_ = np.floor(np.mod(azimuth_deg - self.angle_offset_deg + inc / 2, 360.0) / inc).astype(np.int64)  # from sector 0's edge
+        self.ahead = (f["fwd"] > 0).ravel() & (bin_ < bins)
+        self.bin = np.minimum(bin_, bins - 1)
 
     def __call__(self, depth_m: np.ndarray, altitude_m: float) -> np.ndarray:
         """uint16 cm per sector (OBSTACLE_UNKNOWN_CM unseen, OBSTACLE_MAX_CM + 1 seen free)."""

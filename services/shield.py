@@ -109,7 +109,8 @@ def body_to_ned(forward_m_s: float, left_m_s: float, yaw_rad: float) -> np.ndarr
 
 def scan_points_ned(scan: ObstacleDistance, at: Pose) -> np.ndarray:
     """The scan's obstacles as (north, east) points: each sector with a return, at its range, on its two edges
-    and its centre (5 deg apart at 3 m is 0.13 m, under the body's width), seen from the capture pose."""
+    and its centre (perception's 1.14 deg sectors: 3 cm apart at 3 m; 5 deg ones 0.13 m, under the body's width),
+    seen from the capture pose."""
     d = scan.distances_cm.astype(np.float64)
     hit = (d < scan.max_distance_cm + 1) & (d != OBSTACLE_UNKNOWN_CM)
     idx = np.nonzero(hit)[0]

@@ -82,6 +82,10 @@ def test_obstacle_scan_from_depth():
     assert floor[36] == 200  # the slice keeps the wall at the body's height, not only the floor
     pitched = ObstacleScan(DepthGeometry(128, 128, 64.0, 64.0, 63.5, 63.5, math.radians(30)))
     assert pitched.known.all() and pitched.increment_deg * 72 == pytest.approx(81.79, abs=0.01)  # at the body's height 90 deg narrows
+    circle = ObstacleScan(geo, increment_deg=5.0)(np.full((128, 128), 2.0, np.float32), altitude_m=1.0)  # MAVLink's usual layout
+    assert circle[0] == 200 and circle[1] == 200 and circle[2] == 201  # 2 / cos(2.5 deg) = 2.0019 m
+    assert circle[9] == OBSTACLE_UNKNOWN_CM and circle[36] == OBSTACLE_UNKNOWN_CM and circle[71] == 200  # 45 deg half-seen; behind unseen
+    assert ObstacleScan(pitched.geo, increment_deg=5.0).known.sum() == 15
 
 
 def test_seen_space_ends_at_a_partial_scan_s_last_sector():
