@@ -215,10 +215,11 @@ class ObstacleScan:
     """Depth -> MAVLink OBSTACLE_DISTANCE sectors (body FRD, clockwise): the nearest horizontal range per sector of
     the points in f_dist's slice (within SLICE_HALF_M of the camera's height, the floor excluded). The 72 sectors
     span the view at the body's height, centred on the nose (``increment_deg``, ``angle_offset_deg``; the message
-    allows any increment from 1 deg, as MAVLink's increment_f does): 1.14 deg each for the 30 deg pitched camera,
-    where 5 deg sectors round around the circle knew only 15 of 72 and blurred each return over 5 deg, so the
-    shield kept a door jamb's width from whatever it saw. Sectors beyond the view are OBSTACLE_UNKNOWN_CM, which
-    flight control's shield treats as unseen space, as it does any bearing outside the span."""
+    allows any increment from 1 deg, as MAVLink's increment_f does): 1.14 deg each for the 30 deg pitched camera.
+    5 deg sectors round the circle knew 15 of 72 and put each return anywhere across 5 deg, so the shield stopped
+    short of where the body could fly in 13.9 % of straight runs against 8.2 % (scripts/obstacle_scan.py; chosen on
+    validation, docs/stack.md). Sectors beyond the view are OBSTACLE_UNKNOWN_CM, which flight control's shield
+    treats as unseen space, as it does any bearing outside the span."""
 
     def __init__(self, geo: DepthGeometry, bins: int = 72, increment_deg: float | None = None) -> None:
         """``increment_deg``: the sector width (default: the view over ``bins``); 72 x 5 deg is the whole circle with

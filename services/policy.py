@@ -101,7 +101,8 @@ class PolicyConfig(ServiceConfig):
     shield_aware: bool = False
     """Mask both trained seats' Forward at the decision after one that flight control's shield held back (its setpoints,
     aion/flight/setpoint, flew under HELD_BACK_SHARE of the asked speed): that Forward left the view as it was, and a
-    greedy seat would ask it again. Not in the paper; an inference-time rule chosen on the validation houses."""
+    greedy seat would ask it again. Not in the paper; off, as the validation houses chose (it ended the stalls and
+    won no episode: docs/stack.md)."""
     inference_hz: float = 2.7
     """Upper bound on decisions per second (the paper's rate); 0 = unthrottled."""
     action_hold_s: float = ACTION_HOLD_S
