@@ -14,6 +14,7 @@ from functools import cached_property
 import cv2
 import numpy as np
 
+from aion_msgs import obstacle_sector
 from sim.clearance import corridor_clearance_m
 
 N_SECTORS = 30
@@ -234,7 +235,7 @@ class ObstacleScan:
         self.angle_offset_deg = 0.0 if bins * inc >= 360.0 - 1e-6 else -(bins - 1) / 2 * inc
         centres = np.mod(self.angle_offset_deg + np.arange(bins) * inc + 180.0, 360.0) - 180.0
         self.known = np.abs(centres) + inc / 2 <= half_fov_deg + 1e-6
-        bin_ = np.floor(np.mod(azimuth_deg - self.angle_offset_deg + inc / 2, 360.0) / inc).astype(np.int64)  # from sector 0's edge
+        bin_ = obstacle_sector(azimuth_deg, self.angle_offset_deg, inc)
         self.ahead = (f["fwd"] > 0).ravel() & (bin_ < bins)
         self.bin = np.minimum(bin_, bins - 1)
 

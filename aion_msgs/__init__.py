@@ -26,6 +26,7 @@ from .messages import (
     Telemetry,
     VelocitySetpoint,
     decode_any,
+    obstacle_sector,
 )
 
 __all__ = [
@@ -34,6 +35,7 @@ __all__ = [
     "BY_TYPE",
     "OBSTACLE_BINS",
     "OBSTACLE_UNKNOWN_CM",
+    "obstacle_sector",
     "SHIELD_KINDS",
     "SCHEMA_VERSION",
     "Action",

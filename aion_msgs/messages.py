@@ -237,6 +237,13 @@ OBSTACLE_UNKNOWN_CM = 65535
 """UINT16_MAX: nothing known in that sector (outside the sensor's view); max_distance_cm + 1 means seen free."""
 
 
+def obstacle_sector(bearing_deg: np.ndarray, angle_offset_deg: float | np.ndarray, increment_deg: float | np.ndarray) -> np.ndarray:
+    """The OBSTACLE_DISTANCE sector of each bearing (deg clockwise from the nose): counted from sector 0's leading
+    edge round the circle, so a bearing past the last sector of a scan that spans less than the circle gets an
+    index of OBSTACLE_BINS or more (outside it)."""
+    return np.floor(np.mod(bearing_deg - angle_offset_deg + increment_deg / 2, 360.0) / increment_deg).astype(np.int64)
+
+
 @dataclass(frozen=True)
 class ObstacleDistance(Message):
     """Nearest obstacle per horizontal sector around the body, from one depth frame, in MAVLink's OBSTACLE_DISTANCE

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aion_msgs import OBSTACLE_UNKNOWN_CM, SHIELD_KINDS, Geofence, ObstacleDistance
+from aion_msgs import OBSTACLE_UNKNOWN_CM, SHIELD_KINDS, Geofence, ObstacleDistance, obstacle_sector
 from sim.clearance import BODY_CLEARANCE_M, FORWARD_REACH_M, brake_distance_m, lag_step, sweep_distance_m
 from sim.drone import ACTION_HOLD_S, FORWARD_M_S, TAU_XY_S, TAU_Z_S, VERTICAL_M_S, YAW_RATE_RAD_S
 from sim.world import DRONE_RADIUS_M
@@ -138,9 +138,8 @@ class SeenSpace:
         """Whether every point lies in a sector that at least one of the scans has data for; a bearing past a
         scan's last sector (one that spans less than the circle) is outside it."""
         rel = points_ned[None] - self.origin_ned_m[:, None]
-        inc = self.increment_deg[:, None]
-        bearing_deg = np.degrees(np.arctan2(rel[..., 1], rel[..., 0]) - self.yaw_rad[:, None]) - self.offset_deg[:, None]
-        idx = np.floor(np.mod(bearing_deg + inc / 2, 360.0) / inc).astype(np.int64)  # from sector 0's leading edge
+        bearing_deg = np.degrees(np.arctan2(rel[..., 1], rel[..., 0]) - self.yaw_rad[:, None])
+        idx = obstacle_sector(bearing_deg, self.offset_deg[:, None], self.increment_deg[:, None])
         n = self.known.shape[1]
         inside = idx < n
         known = np.take_along_axis(self.known, np.minimum(idx, n - 1), axis=1) & inside
