@@ -11,7 +11,10 @@ still beside the body (a contact in Chemistry did exactly that: seen 0.19 m away
 drone crept on, forgotten 0.5 s later, met at 77 deg). Each scan stays for ``memory_s`` where it was captured,
 placed by the vehicle's own odometry, and the map is every scan of that window: 3 s by default, chosen on the
 validation houses, where 0.5 s (PX4's) and 1.5 s each left two side contacts with corners out of view and 3 s
-none (docs/stack.md); the scenes are static and the odometry exact, so an old scan is no less true.
+none (docs/stack.md); the scenes are static and the odometry exact, so an old scan is no less true. A drone that
+creeps in place for longer forgets what it passed: in Table 5 (2ceac1b) one grazed a toilet-paper roll 50 deg
+right of its nose, seen last 1.9 m back and out of the scan's span since. So the map also keeps keyframes: a scan
+captured 0.25 m or 20 deg from every other keyframe stays for ``keyframe_s`` (30 s) while within 3 m of the body.
 
 Flight control asks at every setpoint (20 Hz), so the shield plans one setpoint period ahead (the longest recent
 interval between setpoints, when a loaded host stretches them), not a whole action hold: the commanded velocity is
@@ -30,7 +33,10 @@ that here, off by default: on the validation houses it won as many episodes as i
 setpoints that would have touched nothing (docs/stack.md).
 
 The camera sees 90 degrees ahead at the body's height; above and below the body it sees nothing, so climb and
-descent are held inside the geofence's altitude band (the scene's floor and ceiling margins) instead.
+descent are held inside the geofence's altitude band (the scene's floor and ceiling margins) instead, and refused
+while anything the map holds is within a radius of the margin (0.27 m from the body's axis): the camera looks at most
+15 deg above the horizon, so it never sees whether a thing beside the body goes on over it, as a door's lintel
+does over its jamb (three Table 5 contacts at 2ceac1b: the goal seat climbing in a doorway, jamb 0.12-0.19 m aside).
 """
 
 from __future__ import annotations
@@ -75,6 +81,13 @@ GUIDE_LOOKAHEAD_M = FORWARD_REACH_M
 """How far ahead guidance compares directions: what one Forward's hold and coast cover."""
 GUIDE_STEP_DEG = 5.0
 """The directions tried: PX4's collision-prevention bins (BIN_SIZE, 5 deg)."""
+KEYFRAME_STEP_M = 0.25
+KEYFRAME_TURN_DEG = 20.0
+"""A placed scan is a new keyframe when captured this far, or turned this much, from every keyframe kept."""
+KEYFRAME_RANGE_M = 3.0
+"""A keyframe captured farther than this from the body leaves the map (a Forward's reach thrice)."""
+KEYFRAMES = 32
+"""At most this many keyframes, the oldest dropped first."""
 
 
 @dataclass
@@ -180,11 +193,13 @@ class Shield:
 
     def __init__(self, margin_m: float = BODY_CLEARANCE_M, max_age_s: float = 0.5, hold_s: float = ACTION_HOLD_S,
                  fence: Geofence | None = None, memory_s: float = 3.0, setpoint_s: float = 0.05, delay_s: float = 0.0,
-                 guide_deg: float = 0.0) -> None:
+                 guide_deg: float = 0.0, keyframe_s: float = 30.0) -> None:
         """``setpoint_s``: the setpoint period; ``delay_s``: the odometry's age on arrival and the vehicle's reaction;
-        ``guide_deg``: how far the shield may turn a command's direction past an obstacle (0: never; GUIDE_DEG is PX4's)."""
+        ``guide_deg``: how far the shield may turn a command's direction past an obstacle (0: never; GUIDE_DEG is PX4's);
+        ``keyframe_s``: how long keyframes stay in the map (0: none, the map is ``memory_s`` alone)."""
         self.margin_m, self.max_age_ns, self.hold_s, self.setpoint_s = margin_m, int(max_age_s * 1e9), hold_s, setpoint_s
         self.delay_s = delay_s
+        self.vertical_clear_m = margin_m + DRONE_RADIUS_M
         steps = int(guide_deg // GUIDE_STEP_DEG)
         self.guide_offsets_rad = sorted((math.radians(k * GUIDE_STEP_DEG) for k in range(-steps, steps + 1) if k), key=abs)
         self.gaps_s: deque[float] = deque(maxlen=GAP_WINDOW)
@@ -198,6 +213,9 @@ class Shield:
         self.poses: deque[Pose] = deque(maxlen=1024)
         self._placed: dict[int, tuple[Pose, np.ndarray]] = {}
         """Per scan (by capture stamp), the odometry nearest its capture and its points, once no later sample can be nearer."""
+        self.keyframe_ns = int(keyframe_s * 1e9)
+        self.keyframes: deque[tuple[ObstacleDistance, Pose, np.ndarray]] = deque(maxlen=KEYFRAMES)
+        """Placed scans kept past ``memory_s``, oldest first."""
         self._logged: set[str] = set()
 
     def on_scan(self, scan: ObstacleDistance) -> None:
@@ -220,11 +238,32 @@ class Shield:
                 placed = (at, scan_points_ned(scan, at))
                 if self.poses[-1].t_ns >= scan.frame_stamp_ns:  # odometry arrives in time order: none later is nearer
                     self._placed[scan.frame_stamp_ns] = placed
+                    self._add_keyframe(scan, *placed)
             kept.append((scan, *placed))
         if len(self._placed) > 2 * len(self.scans):
             oldest = self.scans[0].frame_stamp_ns
             self._placed = {k: v for k, v in self._placed.items() if k >= oldest}
-        return kept if kept and kept[-1][0] is self.scans[-1] else []
+        if not kept or kept[-1][0] is not self.scans[-1]:
+            return []
+        return self._old_keyframes(t_ns, kept[0][0].frame_stamp_ns) + kept
+
+    def _add_keyframe(self, scan: ObstacleDistance, at: Pose, points: np.ndarray) -> None:
+        """Keeps the scan as a keyframe when no keyframe was captured near its pose and heading."""
+        if not self.keyframe_ns:
+            return
+        for _, k, _ in self.keyframes:
+            turn_deg = abs(math.degrees(math.remainder(at.yaw_rad - k.yaw_rad, math.tau)))
+            if math.hypot(at.north_m - k.north_m, at.east_m - k.east_m) < KEYFRAME_STEP_M and turn_deg < KEYFRAME_TURN_DEG:
+                return
+        self.keyframes.append((scan, at, points))
+
+    def _old_keyframes(self, t_ns: int, window_start_ns: int) -> list[tuple[ObstacleDistance, Pose, np.ndarray]]:
+        """The keyframes captured before the memory window, no older than ``keyframe_s`` and within KEYFRAME_RANGE_M."""
+        now = self.poses[-1]
+        while self.keyframes and t_ns - self.keyframes[0][0].frame_stamp_ns > self.keyframe_ns:
+            self.keyframes.popleft()
+        return [k for k in self.keyframes if k[0].frame_stamp_ns < window_start_ns
+                and math.hypot(k[1].north_m - now.north_m, k[1].east_m - now.east_m) <= KEYFRAME_RANGE_M]
 
     def on_geofence(self, fence: Geofence) -> None:
         """The scene's fence, unless one was configured."""
@@ -236,6 +275,7 @@ class Shield:
         if last is not None and math.hypot(pose.north_m - last.north_m, pose.east_m - last.east_m) > TELEPORT_M:
             self.scans.clear()  # an episode reset moved the vehicle: the map belongs to another place
             self._placed.clear()
+            self.keyframes.clear()
             self.poses.clear()
             self.gaps_s.clear()
         self.poses.append(pose)
@@ -279,12 +319,12 @@ class Shield:
 
     def _vertical(self, up_m_s: float, now: Pose, obstacles: np.ndarray) -> tuple[float, str | None]:
         """Climb or descent such that, held for the hold and then dropped, the body stays in the altitude band; none
-        while the map holds an obstacle under the body's footprint: the scan's slice reaches 0.25 m above and below
-        the camera and keeps no height, so a seat or a shelf there may be what the body would meet (a reckless
-        descent onto a sofa in Beechwood did)."""
+        while the map holds an obstacle within a radius of the margin (``vertical_clear_m``): the scan's slice reaches 0.25 m
+        above and below the camera and keeps no height, so a seat or a shelf there may be what the body would meet (a
+        reckless descent onto a sofa in Beechwood did), and what the camera saw beside the body may go on over it."""
         if up_m_s == 0.0:
             return 0.0, None
-        if len(obstacles) and float(np.linalg.norm(obstacles, axis=1).min()) < self.margin_m:
+        if len(obstacles) and float(np.linalg.norm(obstacles, axis=1).min()) < self.vertical_clear_m:
             return 0.0, "stopped"
         alt = -now.down_m
         lo, hi = (self.fence.alt_min_m, self.fence.alt_max_m) if self.fence else (FLOOR_ALT_M, math.inf)

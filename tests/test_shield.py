@@ -298,7 +298,7 @@ def test_shield_remembers_what_it_saw_before_a_turn():
     s.on_scan(scan_at(300, stamp_ns=int(0.1e9)))
     ref, kind = s.limit((0.0, 0.8, 0.0, 0.0), int(0.1e9))
     assert kind == "stopped" and ref[1] == pytest.approx(-0.8)  # left is north now: braking against it
-    s2 = Shield(memory_s=0.5)
+    s2 = Shield(memory_s=0.5, keyframe_s=0.0)
     s2.on_pose(Pose(0, 0.0, 0.0, -1.0, 0.0, (0.8, 0.0, 0.0)))
     s2.on_scan(scan_at(300, stamp_ns=0))
     s2.on_pose(Pose(int(0.1e9), 0.0, 0.0, -1.0, math.pi / 2, (0.8, 0.0, 0.0)))
@@ -320,10 +320,40 @@ def test_a_corner_out_of_view_is_still_avoided():
         return ObstacleDistance(H, 1, 0, stamp_ns, d, 5.0, 0.0, 5, 1000)
 
     corner = np.array([0.19 * math.cos(math.radians(35)), 0.19 * math.sin(math.radians(35))])
-    for memory_s, kept in ((0.5, False), (3.0, True)):
-        track, _ = fly_closed_loop(Shield(memory_s=memory_s), lambda n, t: scan(n, t) if t % int(0.1e9) == 0 else None, seconds=1.5)
+    for memory_s, keyframe_s, kept in ((0.5, 0.0, False), (3.0, 0.0, True), (0.5, 30.0, True)):
+        track, _ = fly_closed_loop(Shield(memory_s=memory_s, keyframe_s=keyframe_s), lambda n, t: scan(n, t) if t % int(0.1e9) == 0 else None,
+                                   seconds=1.5)
         aside = np.hypot(track[:, 0] - corner[0], corner[1])
-        assert (aside.min() >= 0.12) == kept  # remembered 3 s the body never touches it; after PX4's 0.5 s it does
+        assert (aside.min() >= 0.12) == kept  # remembered 3 s (or as a keyframe) the body never touches it; after PX4's 0.5 s it does
+
+
+def test_keyframes_outlast_the_memory_window_while_the_body_is_near():
+    # a roll seen once from 0.75 m back, then 10 s of scans from 0.15 m before it that do not show it (out of the
+    # scan's span in the Table 5 case; here its sector reads free): the keyframe still holds it, so a Forward stops
+    def seen_from(north_m: float, stamp_ns: int, roll: bool) -> tuple[Pose, ObstacleDistance]:
+        d = np.full(72, 1001, np.uint16)
+        if roll:
+            d[35:37] = 75
+        return Pose(stamp_ns, north_m, 0.0, -1.0, 0.0, (0.0, 0.0, 0.0)), ObstacleDistance(H, 1, 0, stamp_ns, d, 1.136, -40.3, 5, 1000)
+
+    def fly(s: Shield, sightings: list[tuple[float, bool]]) -> int:
+        for k, (north_m, roll) in enumerate(sightings):
+            pose, scan = seen_from(north_m, int(k * 0.1e9), roll)
+            s.on_pose(pose)
+            s.on_scan(scan)
+            s.limit((0.0, 0.0, 0.0, 0.0), pose.t_ns)
+        return pose.t_ns
+
+    for keyframe_s, stops in ((30.0, True), (0.0, False)):
+        s = Shield(keyframe_s=keyframe_s)
+        t_ns = fly(s, [(-0.75, True)] + [(-0.15, False)] * 100)
+        _, kind = s.limit((0.8, 0.0, 0.0, 0.0), t_ns)
+        assert (kind in ("stopped", "clamped")) == stops, (keyframe_s, kind)
+    s = Shield()
+    t_ns = fly(s, [(0.5 * k, False) for k in range(8)])  # 3.5 m north in 0.5 m steps: a keyframe each
+    assert len(s.keyframes) == 8
+    assert [round(k[1].north_m, 1) for k in s._old_keyframes(t_ns, 1 << 62)] == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5]  # 3 m at most
+    assert s._old_keyframes(t_ns + int(31e9), 1 << 62) == []  # and 30 s
 
 
 def test_no_climb_or_descent_over_something_under_the_body():
@@ -331,6 +361,18 @@ def test_no_climb_or_descent_over_something_under_the_body():
     assert shield_with(scan_at(10)).limit((0.0, 0.0, -0.15, 0.0), 0) == ((0.0, 0.0, 0.0, 0.0), "stopped")
     assert shield_with(scan_at(10)).limit((0.0, 0.0, 0.15, 0.2), 0) == ((0.0, 0.0, 0.0, 0.2), "stopped")
     assert shield_with(scan_at(50)).limit((0.0, 0.0, -0.15, 0.0), 0) == ((0.0, 0.0, -0.15, 0.0), None)
+
+
+def test_no_climb_beside_a_door_jamb():
+    # the Table 5 contacts at 2ceac1b: AION-g climbing in a doorway with the jamb 0.19 m to its left met the lintel,
+    # which the camera (15 deg above the horizon at most) never saw; within the margin's radius (0.27 m) of anything
+    # seen, no climb: a jamb 0.19 m aside stops it, a wall 0.3 m off does not
+    d = np.full(72, 1001, np.uint16)
+    d[0:29] = 19  # the left of the view, as the scan read in Beechwood
+    jamb = ObstacleDistance(H, 1, 0, 0, d, 1.136, -40.3, 5, 1000)
+    assert shield_with(jamb).limit((0.0, 0.0, 0.15, 0.0), 0) == ((0.0, 0.0, 0.0, 0.0), "stopped")
+    d[0:29] = 30
+    assert shield_with(ObstacleDistance(H, 1, 0, 0, d, 1.136, -40.3, 5, 1000)).limit((0.0, 0.0, 0.15, 0.0), 0) == ((0.0, 0.0, 0.15, 0.0), None)
 
 
 def test_geofence_box_and_band():
