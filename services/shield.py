@@ -33,10 +33,9 @@ that here, off by default: on the validation houses it won as many episodes as i
 setpoints that would have touched nothing (docs/stack.md).
 
 The camera sees 90 degrees ahead at the body's height; above and below the body it sees nothing, so climb and
-descent are held inside the geofence's altitude band (the scene's floor and ceiling margins) instead, and refused
-while anything the map holds is within a radius of the margin (0.27 m from the body's axis): the camera looks at most
-15 deg above the horizon, so it never sees whether a thing beside the body goes on over it, as a door's lintel
-does over its jamb (three Table 5 contacts at 2ceac1b: the goal seat climbing in a doorway, jamb 0.12-0.19 m aside).
+descent are held inside the geofence's altitude band instead (the simulator's: the floor's margin, and the
+ceiling's or the lowest door lintel's, since the camera never sees a lintel over the body: three Table 5 contacts at
+2ceac1b were the goal seat climbing in a doorway).
 """
 
 from __future__ import annotations
@@ -199,7 +198,6 @@ class Shield:
         ``keyframe_s``: how long keyframes stay in the map (0: none, the map is ``memory_s`` alone)."""
         self.margin_m, self.max_age_ns, self.hold_s, self.setpoint_s = margin_m, int(max_age_s * 1e9), hold_s, setpoint_s
         self.delay_s = delay_s
-        self.vertical_clear_m = margin_m + DRONE_RADIUS_M
         steps = int(guide_deg // GUIDE_STEP_DEG)
         self.guide_offsets_rad = sorted((math.radians(k * GUIDE_STEP_DEG) for k in range(-steps, steps + 1) if k), key=abs)
         self.gaps_s: deque[float] = deque(maxlen=GAP_WINDOW)
@@ -319,12 +317,12 @@ class Shield:
 
     def _vertical(self, up_m_s: float, now: Pose, obstacles: np.ndarray) -> tuple[float, str | None]:
         """Climb or descent such that, held for the hold and then dropped, the body stays in the altitude band; none
-        while the map holds an obstacle within a radius of the margin (``vertical_clear_m``): the scan's slice reaches 0.25 m
-        above and below the camera and keeps no height, so a seat or a shelf there may be what the body would meet (a
-        reckless descent onto a sofa in Beechwood did), and what the camera saw beside the body may go on over it."""
+        while the map holds an obstacle under the body's footprint: the scan's slice reaches 0.25 m above and below
+        the camera and keeps no height, so a seat or a shelf there may be what the body would meet (a reckless
+        descent onto a sofa in Beechwood did)."""
         if up_m_s == 0.0:
             return 0.0, None
-        if len(obstacles) and float(np.linalg.norm(obstacles, axis=1).min()) < self.vertical_clear_m:
+        if len(obstacles) and float(np.linalg.norm(obstacles, axis=1).min()) < self.margin_m:
             return 0.0, "stopped"
         alt = -now.down_m
         lo, hi = (self.fence.alt_min_m, self.fence.alt_max_m) if self.fence else (FLOOR_ALT_M, math.inf)

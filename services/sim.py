@@ -33,10 +33,12 @@ from aion_msgs import (
 )
 from aion_msgs import keys as K
 from sim import catalog
+from sim.clearance import BODY_CLEARANCE_M
 from sim.drone import ACTION_HOLD_S, TAU_XY_S, DynamicMotion
 from sim.envs import check_scene_id, judge_done, load_scene
 from sim.metrics import CoverageMap
 from sim.navgrid import CEILING_MARGIN_M, MIN_ALT_M, NavGrid
+from sim.scene import SceneSpec
 from sim.world import CameraConfig, World
 
 from . import mavlink_signing
@@ -49,6 +51,13 @@ EPISODE_ALIGN_S = 10.0
 COVERAGE_DEFER_S = 0.03  # a frame's coverage is applied this long after it is published
 GEOFENCE_EVERY_S = 1.0
 """The scene's geofence is published at each episode's start and this often after, for a flight control that joins late."""
+
+
+def altitude_band_m(spec: SceneSpec) -> tuple[float, float]:
+    """The geofence's altitude band: MIN_ALT_M up to CEILING_MARGIN_M under the ceiling, and no higher than the shield's
+    margin under the lowest door lintel (1.95 m in a house): the camera never sees over the body, and three Table 5
+    contacts at 2ceac1b were AION-g climbing into a lintel in a doorway."""
+    return MIN_ALT_M, min(spec.ceiling_m - CEILING_MARGIN_M, spec.headroom_m - BODY_CLEARANCE_M)
 
 
 @dataclass
@@ -229,9 +238,9 @@ class SimService:
 
     def geofence(self, ep: Episode) -> Geofence:
         """The scene's floor-plan bounding box and the altitude band the navigation grid spans (MIN_ALT_M up to
-        CEILING_MARGIN_M under the ceiling), in the vehicle's LOCAL_NED (north = x, east = -y)."""
+        CEILING_MARGIN_M under the ceiling, or less: altitude_band_m), in the vehicle's LOCAL_NED (north = x, east = -y)."""
         x0, y0, x1, y1 = self.world.spec.bounds_xy
-        return Geofence(self.node.header("geofence"), ep.id, x0, x1, -y1, -y0, MIN_ALT_M, self.world.spec.ceiling_m - CEILING_MARGIN_M)
+        return Geofence(self.node.header("geofence"), ep.id, x0, x1, -y1, -y0, *altitude_band_m(self.world.spec))
 
     def _publish_geofence(self, ep: Episode) -> None:
         self.node.publish(K.geofence(self.cfg.ns), self.geofence(ep))

@@ -133,6 +133,12 @@ class SceneSpec:
     lighting: Lighting = field(default_factory=lambda: Lighting((0.3, 0.2, 1.0), (1.0, 1.0, 1.0), 0.6, 0.4))
 
     @property
+    def headroom_m(self) -> float:
+        """The lowest underside of structure over the floor: a door's lintel (2.1 m in sim.houses), else the ceiling."""
+        bottoms = [b.center_m[2] - b.half_m[2] for b in self.structure if b.kind != "floor"]
+        return min([z for z in bottoms if 0.05 < z < self.ceiling_m], default=self.ceiling_m)
+
+    @property
     def floor_rects(self) -> tuple[tuple[float, float, float, float], ...]:
         return tuple(r for room in self.rooms for r in room.rects)
 

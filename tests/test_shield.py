@@ -363,16 +363,18 @@ def test_no_climb_or_descent_over_something_under_the_body():
     assert shield_with(scan_at(50)).limit((0.0, 0.0, -0.15, 0.0), 0) == ((0.0, 0.0, -0.15, 0.0), None)
 
 
-def test_no_climb_beside_a_door_jamb():
-    # the Table 5 contacts at 2ceac1b: AION-g climbing in a doorway with the jamb 0.19 m to its left met the lintel,
-    # which the camera (15 deg above the horizon at most) never saw; within the margin's radius (0.27 m) of anything
-    # seen, no climb: a jamb 0.19 m aside stops it, a wall 0.3 m off does not
-    d = np.full(72, 1001, np.uint16)
-    d[0:29] = 19  # the left of the view, as the scan read in Beechwood
-    jamb = ObstacleDistance(H, 1, 0, 0, d, 1.136, -40.3, 5, 1000)
-    assert shield_with(jamb).limit((0.0, 0.0, 0.15, 0.0), 0) == ((0.0, 0.0, 0.0, 0.0), "stopped")
-    d[0:29] = 30
-    assert shield_with(ObstacleDistance(H, 1, 0, 0, d, 1.136, -40.3, 5, 1000)).limit((0.0, 0.0, 0.15, 0.0), 0) == ((0.0, 0.0, 0.15, 0.0), None)
+def test_the_fence_tops_out_under_a_door_lintel():
+    # the Table 5 contacts at 2ceac1b: AION-g climbing in a doorway met the lintel (2.1 m), which the camera, 15 deg
+    # above the horizon at most, never saw over the body; the sim's band ends the margin under it in a house
+    from services.sim import altitude_band_m
+    from sim.envs import load_scene
+
+    house, room = load_scene("Ihlen"), load_scene("kitchen_1")
+    assert house.headroom_m == pytest.approx(2.1) and room.headroom_m == room.ceiling_m
+    assert altitude_band_m(house) == pytest.approx((0.3, 1.95)) and altitude_band_m(room) == pytest.approx((0.3, room.ceiling_m - 0.3))
+    fence = Geofence(H, 1, -5.0, 5.0, -5.0, 5.0, *altitude_band_m(house))
+    ref, kind = shield_with(scan_at(1001), fence=fence, down=-1.9).limit((0.0, 0.0, 0.15, 0.0), 0)
+    assert kind == "fenced" and 0.0 <= ref[2] < 0.15 and 1.9 + ref[2] * 0.5 <= 1.95 + 1e-9  # held, then dropped, under 1.95
 
 
 def test_geofence_box_and_band():
