@@ -229,9 +229,12 @@ class Hosts:
         """Make the hosts; ``spawn(name, argv)`` starts each wire (default: a plain child process)."""
         if why := can_make_hosts():
             raise TopologyError(why)
-        taken = subprocess.run(["ip", "-o", "-4", "addr"], capture_output=True, text=True).stdout
-        if any(ipaddress.IPv4Address(a) in self.topology.subnet for a in re.findall(r"inet (\d+\.\d+\.\d+\.\d+)", taken)):
-            raise TopologyError(f"subnet={self.topology.subnet}: an interface here already has an address in it; choose another subnet")
+        t_end = time.monotonic() + DEVICES_GONE_S
+        while (holder := self._subnet_holder()) and holder.startswith(PREFIX) and time.monotonic() < t_end:
+            time.sleep(0.1)  # another set of hosts is still going down (the kernel lets devices go in the background)
+        if holder:
+            hint = f" (left by an earlier run: ip link del {holder})" if holder.startswith(PREFIX) else ""
+            raise TopologyError(f"subnet={self.topology.subnet}: interface {holder} here already has an address in it{hint}; choose another subnet")
         try:
             self.bridge = f"{PREFIX}b{self.tag}"[:15]
             _ip("link", "add", self.bridge, "type", "bridge")
@@ -284,6 +287,14 @@ class Hosts:
                 entry.update(json.loads(stats.read_text()))
             out[host.name] = entry
         return out
+
+    def _subnet_holder(self) -> str:
+        """The name of an interface of this namespace with an address in the subnet ('' none)."""
+        listing = subprocess.run(["ip", "-o", "-4", "addr"], capture_output=True, text=True).stdout
+        for name, address in re.findall(r"^\d+: (\S+)\s+inet (\d+\.\d+\.\d+\.\d+)", listing, flags=re.M):
+            if ipaddress.IPv4Address(address) in self.topology.subnet:
+                return name
+        return ""
 
     def down(self) -> None:
         """Stop the wires, remove the namespaces (their veths go with them) and the bridge, and wait until the kernel

@@ -74,6 +74,22 @@ def test_hosts_are_namespaces_with_no_route_beyond_the_bridge():
 
 
 @needs_netns
+def test_a_subnet_an_interface_here_holds_is_refused_naming_it(tmp_path):
+    # what another program holds fails at once, naming its interface; only this module's own leftovers are waited for
+    (tmp_path / "t.toml").write_text('subnet = "10.214.0.0/24"\n[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]\n')
+    subprocess.run(["ip", "link", "add", "xtaken0", "type", "bridge"], check=True)
+    try:
+        subprocess.run(["ip", "addr", "add", "10.214.0.9/24", "dev", "xtaken0"], check=True)
+        t0 = time.monotonic()
+        with pytest.raises(TopologyError, match="subnet=10.214.0.0/24: interface xtaken0 here already has an address"):
+            Hosts(load(tmp_path / "t.toml"), tag="tsub").up()
+        assert time.monotonic() - t0 < 2.0
+    finally:
+        subprocess.run(["ip", "link", "del", "xtaken0"], capture_output=True)
+    assert "tsub" not in " ".join(_netns())
+
+
+@needs_netns
 def test_stack_flies_across_three_hosts_and_cleans_up(tmp_path):
     out = subprocess.run([sys.executable, "-m", "services.run_stack", "--topology", str(THREE), "--episodes", "1", "--max-steps", "6",
                           "--out", str(tmp_path), "--impl", "scripted"], capture_output=True, text=True, timeout=300, cwd=ROOT)
