@@ -233,7 +233,7 @@ class Hosts:
         while (holder := self._subnet_holder()) and holder.startswith(PREFIX) and time.monotonic() < t_end:
             time.sleep(0.1)  # another set of hosts is still going down (the kernel lets devices go in the background)
         if holder:
-            hint = f" (left by an earlier run: ip link del {holder})" if holder.startswith(PREFIX) else ""
+            hint = " (hosts of another run, up or left behind)" if holder.startswith(PREFIX) else ""
             raise TopologyError(f"subnet={self.topology.subnet}: interface {holder} here already has an address in it{hint}; choose another subnet")
         try:
             self.bridge = f"{PREFIX}b{self.tag}"[:15]
