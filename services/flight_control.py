@@ -87,9 +87,10 @@ class FlightConfig(ServiceConfig):
     shield_memory_s: float = 3.0
     """How long each scan stays in the shield's map, placed by odometry where it was taken (PX4's sector timeout,
     RANGE_STREAM_TIMEOUT_US, is 0.5 s; 3 s, chosen on the validation houses, keeps a corner the +-37.5 deg camera passed)."""
-    shield_keyframe_s: float = 30.0
+    shield_keyframe_s: float = 0.0
     """How long the shield's keyframes stay in its map while within 3 m (services.shield): scans from places and
-    headings 0.25 m or 20 deg apart, for a drone that stays longer than ``shield_memory_s`` beside what it passed; 0: none."""
+    headings 0.25 m or 20 deg apart, for a drone that stays longer than ``shield_memory_s`` beside what it passed; 0:
+    none, as chosen on the validation houses (30 s: twice the vetoes, most needless, no episode won; docs/stack.md)."""
     shield_delay_s: float = 0.05
     """Added to each plan's horizon for the odometry's age on arrival and the vehicle's reaction (PX4's CP_DELAY plays
     this part there; the stack's own: telemetry at 30 Hz, setpoints taken at the next 25 ms sim tick)."""

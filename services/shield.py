@@ -13,8 +13,10 @@ placed by the vehicle's own odometry, and the map is every scan of that window: 
 validation houses, where 0.5 s (PX4's) and 1.5 s each left two side contacts with corners out of view and 3 s
 none (docs/stack.md); the scenes are static and the odometry exact, so an old scan is no less true. A drone that
 creeps in place for longer forgets what it passed: in Table 5 (2ceac1b) one grazed a toilet-paper roll 50 deg
-right of its nose, seen last 1.9 m back and out of the scan's span since. So the map also keeps keyframes: a scan
-captured 0.25 m or 20 deg from every other keyframe stays for ``keyframe_s`` (30 s) while within 3 m of the body.
+right of its nose, seen last 1.9 m back and out of the scan's span since. Keyframes keep such a scan: one captured
+0.25 m or 20 deg from every other keyframe stays for ``keyframe_s`` while within 3 m of the body. Off by default:
+on the validation houses 30 s of them doubled the vetoes, most needless (a far scan's nearest return per sector,
+spread over the sector, brings an oblique wall nearer than it is), and won no episode (docs/stack.md).
 
 Flight control asks at every setpoint (20 Hz), so the shield plans one setpoint period ahead (the longest recent
 interval between setpoints, when a loaded host stretches them), not a whole action hold: the commanded velocity is
@@ -192,10 +194,10 @@ class Shield:
 
     def __init__(self, margin_m: float = BODY_CLEARANCE_M, max_age_s: float = 0.5, hold_s: float = ACTION_HOLD_S,
                  fence: Geofence | None = None, memory_s: float = 3.0, setpoint_s: float = 0.05, delay_s: float = 0.0,
-                 guide_deg: float = 0.0, keyframe_s: float = 30.0) -> None:
+                 guide_deg: float = 0.0, keyframe_s: float = 0.0) -> None:
         """``setpoint_s``: the setpoint period; ``delay_s``: the odometry's age on arrival and the vehicle's reaction;
         ``guide_deg``: how far the shield may turn a command's direction past an obstacle (0: never; GUIDE_DEG is PX4's);
-        ``keyframe_s``: how long keyframes stay in the map (0: none, the map is ``memory_s`` alone)."""
+        ``keyframe_s``: how long keyframes stay in the map (0: none, the map is ``memory_s`` alone; 30 s was measured)."""
         self.margin_m, self.max_age_ns, self.hold_s, self.setpoint_s = margin_m, int(max_age_s * 1e9), hold_s, setpoint_s
         self.delay_s = delay_s
         steps = int(guide_deg // GUIDE_STEP_DEG)

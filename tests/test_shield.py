@@ -349,7 +349,7 @@ def test_keyframes_outlast_the_memory_window_while_the_body_is_near():
         t_ns = fly(s, [(-0.75, True)] + [(-0.15, False)] * 100)
         _, kind = s.limit((0.8, 0.0, 0.0, 0.0), t_ns)
         assert (kind in ("stopped", "clamped")) == stops, (keyframe_s, kind)
-    s = Shield()
+    s = Shield(keyframe_s=30.0)
     t_ns = fly(s, [(0.5 * k, False) for k in range(8)])  # 3.5 m north in 0.5 m steps: a keyframe each
     assert len(s.keyframes) == 8
     assert [round(k[1].north_m, 1) for k in s._old_keyframes(t_ns, 1 << 62)] == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5]  # 3 m at most
