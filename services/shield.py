@@ -15,8 +15,8 @@ none (docs/stack.md); the scenes are static and the odometry exact, so an old sc
 creeps in place for longer forgets what it passed: in Table 5 (2ceac1b) one grazed a toilet-paper roll 50 deg
 right of its nose, seen last 1.9 m back and out of the scan's span since. Keyframes keep such a scan: one captured
 0.25 m or 20 deg from every other keyframe stays for ``keyframe_s`` while within 3 m of the body. Off by default:
-on the validation houses 30 s of them doubled the vetoes, most needless (a far scan's nearest return per sector,
-spread over the sector, brings an oblique wall nearer than it is), and won no episode (docs/stack.md).
+on the validation houses 30 s of them doubled the vetoes, most needless, and won no episode (docs/stack.md; not
+traced: a far scan's nearest return per sector, spread over the sector, would bring an oblique wall nearer).
 
 Flight control asks at every setpoint (20 Hz), so the shield plans one setpoint period ahead (the longest recent
 interval between setpoints, when a loaded host stretches them), not a whole action hold: the commanded velocity is
