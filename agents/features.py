@@ -210,46 +210,31 @@ OBSTACLE_MIN_INCREMENT_DEG = 1.0
 """OBSTACLE_DISTANCE's finest sector (aion_msgs.ObstacleDistance.increment_deg)."""
 OBSTACLE_MIN_CM, OBSTACLE_MAX_CM = 5, 1000
 """The depth camera's near plane (sim.world.CameraConfig, 5 cm) and the range the scan reports out to (10 m)."""
-FLANK_HALF_DEG = 60.0
-"""How far round the nose perception's scan reaches: past the view at the body's height (+-40.9 deg), into the
-flanks the pitched camera sees below it (to 69.6 deg at the image's lower corners). A point 60 deg off the nose is in
-a Forward's path (within the shield's 0.15 m margin of the centre line) only within 0.17 m, so wider flanks would
-only coarsen the sectors."""
 
 
 class ObstacleScan:
     """Depth -> MAVLink OBSTACLE_DISTANCE sectors (body FRD, clockwise): the nearest horizontal range per sector of
     the points in f_dist's slice (within SLICE_HALF_M of the camera's height, the floor excluded). The 72 sectors
-    span +-FLANK_HALF_DEG round the nose (``increment_deg``, ``angle_offset_deg``; the message allows any increment
-    from 1 deg, as MAVLink's increment_f does): 1.67 deg each. Those inside the view at the body's height (+-40.9 deg
-    for the 30 deg pitched camera) are seen whole; beyond it the pitched camera sees only below its height, so a
-    flank sector reports a return when it has one and is OBSTACLE_UNKNOWN_CM otherwise, which flight control's shield
-    treats as unseen space, as it does any bearing outside the span. The flanks are there because a drone creeping
-    along a counter in Table 5 grazed a roll 46-52 deg right of its nose, in the image but outside a scan that ended
-    at the view (docs/stack.md). Finer sectors stop the shield short less often: 5 deg ones round the circle put
-    each return anywhere across 5 deg and stopped short of where the body could fly in 13.9 % of straight runs
-    against 8.2 % at 1.14 deg (scripts/obstacle_scan.py, results/obstacle-scan.md)."""
+    span the view at the body's height, centred on the nose (``increment_deg``, ``angle_offset_deg``; the message
+    allows any increment from 1 deg, as MAVLink's increment_f does): 1.14 deg each for the 30 deg pitched camera.
+    5 deg sectors round the circle knew 15 of 72 and put each return anywhere across 5 deg, so the shield stopped
+    short of where the body could fly in 13.9 % of straight runs against 8.2 % (scripts/obstacle_scan.py; chosen on
+    validation, docs/stack.md). Sectors beyond the view are OBSTACLE_UNKNOWN_CM, which flight control's shield
+    treats as unseen space, as it does any bearing outside the span."""
 
-    def __init__(self, geo: DepthGeometry, bins: int = 72, increment_deg: float | None = None,
-                 flank_half_deg: float = FLANK_HALF_DEG) -> None:
-        """``increment_deg``: the sector width (default: the span over ``bins``); 72 x 5 deg is the whole circle with
-        sector 0 on the nose, MAVLink's usual layout (scripts/obstacle_scan.py compares layouts). ``flank_half_deg``:
-        how far round the nose the default layout spans, at least the view at the body's height (0: just the view, the
-        layout until 2026-12-25)."""
+    def __init__(self, geo: DepthGeometry, bins: int = 72, increment_deg: float | None = None) -> None:
+        """``increment_deg``: the sector width (default: the view over ``bins``); 72 x 5 deg is the whole circle with
+        sector 0 on the nose, MAVLink's usual layout (scripts/obstacle_scan.py compares the two)."""
         self.geo, self.bins = geo, bins
         f = geo.factors
         ru, _ = geo.rays
         azimuth_deg = np.degrees(np.arctan2(ru, f["fwd"])).ravel()
         # at the body's height the view is narrower than hfov when the camera pitches: atan(tan(hfov/2) cos(pitch))
         half_fov_deg = math.degrees(math.atan(math.tan(geo.hfov_rad / 2) * math.cos(geo.pitch_rad)))
-        half_span_deg = max(half_fov_deg, flank_half_deg)
-        inc = self.increment_deg = increment_deg or max(OBSTACLE_MIN_INCREMENT_DEG, 2 * half_span_deg / bins)
+        inc = self.increment_deg = increment_deg or max(OBSTACLE_MIN_INCREMENT_DEG, 2 * half_fov_deg / bins)
         self.angle_offset_deg = 0.0 if bins * inc >= 360.0 - 1e-6 else -(bins - 1) / 2 * inc
         centres = np.mod(self.angle_offset_deg + np.arange(bins) * inc + 180.0, 360.0) - 180.0
         self.known = np.abs(centres) + inc / 2 <= half_fov_deg + 1e-6
-        """Sectors seen whole at the body's height."""
-        self.flank = ~self.known & (np.abs(centres) - inc / 2 < half_span_deg) & (half_span_deg > half_fov_deg + 1e-6)
-        """Sectors past the view at the body's height but in the span: they report a return, never free space."""
         bin_ = obstacle_sector(azimuth_deg, self.angle_offset_deg, inc)
         self.ahead = (f["fwd"] > 0).ravel() & (bin_ < bins)
         self.bin = np.minimum(bin_, bins - 1)
@@ -264,4 +249,4 @@ class ObstacleScan:
         near = np.full(self.bins, OBSTACLE_MAX_CM + 1.0)
         np.minimum.at(near, self.bin[keep], rho_cm)
         out = np.clip(np.floor(near), OBSTACLE_MIN_CM, OBSTACLE_MAX_CM + 1)
-        return np.where(self.known | (self.flank & (out <= OBSTACLE_MAX_CM)), out, 65535).astype(np.uint16)
+        return np.where(self.known, out, 65535).astype(np.uint16)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from agents.features import DepthGeometry, ObstacleScan, forward_blocked
-from aion_msgs import OBSTACLE_UNKNOWN_CM, Geofence, Header, ObstacleDistance, obstacle_sector
+from aion_msgs import OBSTACLE_UNKNOWN_CM, Geofence, Header, ObstacleDistance
 from services.shield import Pose, SeenSpace, Shield
 from sim.clearance import (
     FORWARD_REACH_M,
@@ -73,38 +73,19 @@ def test_sweep_distance_by_hand():
 
 def test_obstacle_scan_from_depth():
     geo = DepthGeometry(128, 128, 64.0, 64.0, 63.5, 63.5, 0.0)
-    obstacles = ObstacleScan(geo, flank_half_deg=0.0)
+    obstacles = ObstacleScan(geo)
     assert obstacles.increment_deg == pytest.approx(1.25) and obstacles.angle_offset_deg == pytest.approx(-44.375)  # 90 deg / 72
     scan = obstacles(np.full((128, 128), 2.0, np.float32), altitude_m=1.0)  # a wall 2 m ahead
     assert scan[35] == 200 and scan[36] == 200  # either side of the nose, inner edge on it
     assert scan[0] == math.floor(200 / math.cos(math.radians(43.75))) + 1 and (scan != OBSTACLE_UNKNOWN_CM).all()  # nearest pixel 0.35 deg in
     floor = obstacles(np.full((128, 128), 2.0, np.float32), altitude_m=0.2)
     assert floor[36] == 200  # the slice keeps the wall at the body's height, not only the floor
-    pitched = ObstacleScan(DepthGeometry(128, 128, 64.0, 64.0, 63.5, 63.5, math.radians(30)), flank_half_deg=0.0)
+    pitched = ObstacleScan(DepthGeometry(128, 128, 64.0, 64.0, 63.5, 63.5, math.radians(30)))
     assert pitched.known.all() and pitched.increment_deg * 72 == pytest.approx(81.79, abs=0.01)  # at the body's height 90 deg narrows
-    circle = ObstacleScan(geo, increment_deg=5.0, flank_half_deg=0.0)(np.full((128, 128), 2.0, np.float32), altitude_m=1.0)  # MAVLink's usual layout
+    circle = ObstacleScan(geo, increment_deg=5.0)(np.full((128, 128), 2.0, np.float32), altitude_m=1.0)  # MAVLink's usual layout
     assert circle[0] == 200 and circle[1] == 200 and circle[2] == 201  # 2 / cos(2.5 deg) = 2.0019 m
     assert circle[9] == OBSTACLE_UNKNOWN_CM and circle[36] == OBSTACLE_UNKNOWN_CM and circle[71] == 200  # 45 deg half-seen; behind unseen
     assert ObstacleScan(pitched.geo, increment_deg=5.0).known.sum() == 15
-
-
-def test_the_scan_s_flanks_report_what_the_pitched_camera_sees_below_the_body_s_height():
-    """A roll 50 deg right of the nose, 0.3 m off and 0.1 m under the camera, outside the view at the body's height:
-    the flank sector holding it reports it; the flank without a return is unseen, never free."""
-    geo = DepthGeometry(128, 128, 64.0, 64.0, 63.5, 63.5, math.radians(30))
-    scan = ObstacleScan(geo)  # perception's: +-60 deg
-    assert scan.increment_deg == pytest.approx(120 / 72) and scan.known.sum() == 48 and scan.flank.sum() == 24
-    f = geo.factors
-    azimuth_deg = np.degrees(np.arctan2(geo.rays[0], f["fwd"]))
-    depth = np.full((128, 128), 9.0, np.float32)  # far, or under the floor
-    roll = (np.abs(azimuth_deg - 50.0) < 1.5) & (f["up"] < 0) & (0.3 / f["rho"] * -f["up"] < 0.25)
-    depth[roll] = (0.3 / f["rho"])[roll]
-    cm = scan(depth, altitude_m=1.0)
-    at_roll = obstacle_sector(np.array([50.0]), scan.angle_offset_deg, scan.increment_deg)[0]
-    mirror = obstacle_sector(np.array([-50.0]), scan.angle_offset_deg, scan.increment_deg)[0]
-    assert scan.flank[at_roll] and 29 <= cm[at_roll] <= 31
-    assert cm[mirror] == OBSTACLE_UNKNOWN_CM and (cm[scan.known] != OBSTACLE_UNKNOWN_CM).all()
-    assert ObstacleScan(geo, flank_half_deg=0.0)(depth, altitude_m=1.0).min() > 31  # the view alone misses it
 
 
 def test_seen_space_ends_at_a_partial_scan_s_last_sector():
