@@ -87,10 +87,9 @@ class FlightConfig(ServiceConfig):
     shield_memory_s: float = 3.0
     """How long each scan stays in the shield's map, placed by odometry where it was taken (PX4's sector timeout,
     RANGE_STREAM_TIMEOUT_US, is 0.5 s; 3 s, chosen on the validation houses, keeps a corner the +-37.5 deg camera passed)."""
-    shield_keyframe_s: float = 0.0
-    """How long the shield's keyframes stay in its map while within 3 m (services.shield): scans from places and
-    headings 0.25 m or 20 deg apart, for a drone that stays longer than ``shield_memory_s`` beside what it passed; 0:
-    none, as chosen on the validation houses (30 s: twice the vetoes, most needless, no episode won; docs/stack.md)."""
+    shield_near_memory_s: float = 30.0
+    """How long the points a scan saw within 0.5 m of the body stay in the shield's map while the body is within 1 m of
+    them (services.shield), for a drone that creeps longer than ``shield_memory_s`` beside what it passed; 0: none."""
     shield_delay_s: float = 0.05
     """Added to each plan's horizon for the odometry's age on arrival and the vehicle's reaction (PX4's CP_DELAY plays
     this part there; the stack's own: telemetry at 30 Hz, setpoints taken at the next 25 ms sim tick)."""
@@ -116,8 +115,8 @@ class FlightConfig(ServiceConfig):
             raise ValueError(f"shield_margin_m={self.shield_margin_m} must be in [0, 2] m and shield_max_age_s={self.shield_max_age_s} in (0, 5] s")
         if not 0.0 <= self.shield_memory_s <= 20.0:
             raise ValueError(f"shield_memory_s={self.shield_memory_s} must be in [0, 20] s")
-        if not 0.0 <= self.shield_keyframe_s <= 300.0:
-            raise ValueError(f"shield_keyframe_s={self.shield_keyframe_s} must be in [0, 300] s")
+        if not 0.0 <= self.shield_near_memory_s <= 300.0:
+            raise ValueError(f"shield_near_memory_s={self.shield_near_memory_s} must be in [0, 300] s")
         if not 0.0 <= self.shield_delay_s <= 1.0:
             raise ValueError(f"shield_delay_s={self.shield_delay_s} must be in [0, 1] s")
         if not 0.0 <= self.shield_guide_deg <= 90.0:
@@ -260,7 +259,7 @@ class FlightControl:
         self._other_sp_ns = -(1 << 62)
         self.shield = Shield(cfg.shield_margin_m, cfg.shield_max_age_s, cfg.action_hold_s, parse_fence(cfg.fence),
                              cfg.shield_memory_s, 1.0 / cfg.setpoint_hz, cfg.shield_delay_s, cfg.shield_guide_deg,
-                             keyframe_s=cfg.shield_keyframe_s) if cfg.shield == "on" else None
+                             near_memory_s=cfg.shield_near_memory_s) if cfg.shield == "on" else None
         self.scans = node.subscribe(K.obstacles(cfg.ns), ObstacleDistance, latest=True)
         self.fences = node.subscribe(K.geofence(cfg.ns), Geofence, latest=True)
         self._bad_actions = 0
@@ -477,7 +476,7 @@ def main(cfg: FlightConfig) -> None:
         if cfg.tap_mavlink and isinstance(link, PymavlinkLink):
             link.tap()
         log.info("flight control up: %s on %s, hold %.2f s, %g Hz, shield %s", cfg.backend, cfg.mavlink_url, cfg.action_hold_s, cfg.setpoint_hz,
-                 f"on (margin {cfg.shield_margin_m:.2f} m, data <= {cfg.shield_max_age_s:.2f} s old, scans kept {cfg.shield_memory_s:g} s, keyframes {cfg.shield_keyframe_s:g} s)" if fc.shield else "off")
+                 f"on (margin {cfg.shield_margin_m:.2f} m, data <= {cfg.shield_max_age_s:.2f} s old, scans kept {cfg.shield_memory_s:g} s, near points {cfg.shield_near_memory_s:g} s)" if fc.shield else "off")
         try:
             for t in node.run(POLL_S):
                 fc.step(t)

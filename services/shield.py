@@ -12,11 +12,12 @@ drone crept on, forgotten 0.5 s later, met at 77 deg). Each scan stays for ``mem
 placed by the vehicle's own odometry, and the map is every scan of that window: 3 s by default, chosen on the
 validation houses, where 0.5 s (PX4's) and 1.5 s each left two side contacts with corners out of view and 3 s
 none (docs/stack.md); the scenes are static and the odometry exact, so an old scan is no less true. A drone that
-creeps in place for longer forgets what it passed: in Table 5 (2ceac1b) one grazed a toilet-paper roll 50 deg
-right of its nose, seen last 1.9 m back and out of the scan's span since. Keyframes keep such a scan: one captured
-0.25 m or 20 deg from every other keyframe stays for ``keyframe_s`` while within 3 m of the body. Off by default:
-on the validation houses 30 s of them doubled the vetoes, most needless, and won no episode (docs/stack.md; not
-traced: a far scan's nearest return per sector, spread over the sector, would bring an oblique wall nearer).
+creeps in place for longer forgets what it passed: in Table 5 (2ceac1b) one grazed a toilet-paper roll 52 deg
+right of its nose, 0.12 m off, seen last when it was at the view's edge and out of the camera's sight since (at
+that height the pitched camera sees past 46 deg only lower down). So the points a scan saw within
+NEAR_CAPTURE_M of the body are kept for ``near_memory_s`` while the body stays within NEAR_KEEP_M of them. Keyframes
+(whole scans kept 30 s, measured on the validation houses, 2026-12-25) doubled the vetoes, most needless: far returns
+held long; near points are what a creeping drone can meet.
 
 Flight control asks at every setpoint (20 Hz), so the shield plans one setpoint period ahead (the longest recent
 interval between setpoints, when a loaded host stretches them), not a whole action hold: the commanded velocity is
@@ -82,13 +83,12 @@ GUIDE_LOOKAHEAD_M = FORWARD_REACH_M
 """How far ahead guidance compares directions: what one Forward's hold and coast cover."""
 GUIDE_STEP_DEG = 5.0
 """The directions tried: PX4's collision-prevention bins (BIN_SIZE, 5 deg)."""
-KEYFRAME_STEP_M = 0.25
-KEYFRAME_TURN_DEG = 20.0
-"""A placed scan is a new keyframe when captured this far, or turned this much, from every keyframe kept."""
-KEYFRAME_RANGE_M = 3.0
-"""A keyframe captured farther than this from the body leaves the map (a Forward's reach thrice)."""
-KEYFRAMES = 32
-"""At most this many keyframes, the oldest dropped first."""
+NEAR_CAPTURE_M = 0.5
+"""A scan's points this near the body when captured are kept past ``memory_s``: what a creeping drone can meet."""
+NEAR_KEEP_M = 1.0
+"""A kept point leaves the map once the body is this far from it (under a Forward's reach, 1.06 m)."""
+NEAR_CELL_M = 0.01
+"""Kept points are merged to the newest one per cell of this size: at 20 Hz a hovering drone sees the same points."""
 
 
 @dataclass
@@ -194,10 +194,11 @@ class Shield:
 
     def __init__(self, margin_m: float = BODY_CLEARANCE_M, max_age_s: float = 0.5, hold_s: float = ACTION_HOLD_S,
                  fence: Geofence | None = None, memory_s: float = 3.0, setpoint_s: float = 0.05, delay_s: float = 0.0,
-                 guide_deg: float = 0.0, keyframe_s: float = 0.0) -> None:
+                 guide_deg: float = 0.0, near_memory_s: float = 30.0) -> None:
         """``setpoint_s``: the setpoint period; ``delay_s``: the odometry's age on arrival and the vehicle's reaction;
         ``guide_deg``: how far the shield may turn a command's direction past an obstacle (0: never; GUIDE_DEG is PX4's);
-        ``keyframe_s``: how long keyframes stay in the map (0: none, the map is ``memory_s`` alone; 30 s was measured)."""
+        ``near_memory_s``: how long points seen within NEAR_CAPTURE_M stay in the map (0: none, the map is ``memory_s``
+        alone)."""
         self.margin_m, self.max_age_ns, self.hold_s, self.setpoint_s = margin_m, int(max_age_s * 1e9), hold_s, setpoint_s
         self.delay_s = delay_s
         steps = int(guide_deg // GUIDE_STEP_DEG)
@@ -213,9 +214,10 @@ class Shield:
         self.poses: deque[Pose] = deque(maxlen=1024)
         self._placed: dict[int, tuple[Pose, np.ndarray]] = {}
         """Per scan (by capture stamp), the odometry nearest its capture and its points, once no later sample can be nearer."""
-        self.keyframe_ns = int(keyframe_s * 1e9)
-        self.keyframes: deque[tuple[ObstacleDistance, Pose, np.ndarray]] = deque(maxlen=KEYFRAMES)
-        """Placed scans kept past ``memory_s``, oldest first."""
+        self.near_ns = int(near_memory_s * 1e9)
+        self.near_ned = np.zeros((0, 2))
+        self.near_stamp_ns = np.zeros(0, np.int64)
+        """Points placed within NEAR_CAPTURE_M of their capture pose (north, east) and their capture stamps."""
         self._logged: set[str] = set()
 
     def on_scan(self, scan: ObstacleDistance) -> None:
@@ -238,32 +240,31 @@ class Shield:
                 placed = (at, scan_points_ned(scan, at))
                 if self.poses[-1].t_ns >= scan.frame_stamp_ns:  # odometry arrives in time order: none later is nearer
                     self._placed[scan.frame_stamp_ns] = placed
-                    self._add_keyframe(scan, *placed)
+                    self._remember_near(scan.frame_stamp_ns, *placed)
             kept.append((scan, *placed))
         if len(self._placed) > 2 * len(self.scans):
             oldest = self.scans[0].frame_stamp_ns
             self._placed = {k: v for k, v in self._placed.items() if k >= oldest}
         if not kept or kept[-1][0] is not self.scans[-1]:
             return []
-        return self._old_keyframes(t_ns, kept[0][0].frame_stamp_ns) + kept
+        return kept
 
-    def _add_keyframe(self, scan: ObstacleDistance, at: Pose, points: np.ndarray) -> None:
-        """Keeps the scan as a keyframe when no keyframe was captured near its pose and heading."""
-        if not self.keyframe_ns:
+    def _remember_near(self, stamp_ns: int, at: Pose, points: np.ndarray) -> None:
+        """Adds the scan's points within NEAR_CAPTURE_M of its capture pose to the kept points (newest per cell)."""
+        if not self.near_ns or not len(points):
             return
-        for _, k, _ in self.keyframes:
-            turn_deg = abs(math.degrees(math.remainder(at.yaw_rad - k.yaw_rad, math.tau)))
-            if math.hypot(at.north_m - k.north_m, at.east_m - k.east_m) < KEYFRAME_STEP_M and turn_deg < KEYFRAME_TURN_DEG:
-                return
-        self.keyframes.append((scan, at, points))
+        near = points[np.hypot(points[:, 0] - at.north_m, points[:, 1] - at.east_m) <= NEAR_CAPTURE_M]
+        pts = np.concatenate([near, self.near_ned])
+        stamps = np.concatenate([np.full(len(near), stamp_ns, np.int64), self.near_stamp_ns])
+        _, first = np.unique(np.floor(pts / NEAR_CELL_M).astype(np.int64), axis=0, return_index=True)
+        self.near_ned, self.near_stamp_ns = pts[first], stamps[first]
 
-    def _old_keyframes(self, t_ns: int, window_start_ns: int) -> list[tuple[ObstacleDistance, Pose, np.ndarray]]:
-        """The keyframes captured before the memory window, no older than ``keyframe_s`` and within KEYFRAME_RANGE_M."""
-        now = self.poses[-1]
-        while self.keyframes and t_ns - self.keyframes[0][0].frame_stamp_ns > self.keyframe_ns:
-            self.keyframes.popleft()
-        return [k for k in self.keyframes if k[0].frame_stamp_ns < window_start_ns
-                and math.hypot(k[1].north_m - now.north_m, k[1].east_m - now.east_m) <= KEYFRAME_RANGE_M]
+    def _near_points(self, t_ns: int, now: Pose) -> np.ndarray:
+        """The kept points no older than ``near_memory_s`` and within NEAR_KEEP_M of the body (the rest dropped)."""
+        keep = ((t_ns - self.near_stamp_ns <= self.near_ns)
+                & (np.hypot(self.near_ned[:, 0] - now.north_m, self.near_ned[:, 1] - now.east_m) <= NEAR_KEEP_M))
+        self.near_ned, self.near_stamp_ns = self.near_ned[keep], self.near_stamp_ns[keep]
+        return self.near_ned
 
     def on_geofence(self, fence: Geofence) -> None:
         """The scene's fence, unless one was configured."""
@@ -275,7 +276,7 @@ class Shield:
         if last is not None and math.hypot(pose.north_m - last.north_m, pose.east_m - last.east_m) > TELEPORT_M:
             self.scans.clear()  # an episode reset moved the vehicle: the map belongs to another place
             self._placed.clear()
-            self.keyframes.clear()
+            self.near_ned, self.near_stamp_ns = np.zeros((0, 2)), np.zeros(0, np.int64)
             self.poses.clear()
             self.gaps_s.clear()
         self.poses.append(pose)
@@ -305,7 +306,7 @@ class Shield:
         placed = self._map(t_ns)
         scans = [(scan, at) for scan, at, _ in placed]
         here = np.array([now.north_m, now.east_m])
-        points = np.concatenate([pts for _, _, pts in placed]) - here if placed else np.zeros((0, 2))
+        points = np.concatenate([self._near_points(t_ns, now), *(pts for _, _, pts in placed)]) - here
         up_ok, up_kind = self._vertical(up, now, points)
         (fwd_ok, left_ok), xy_kind = self._horizontal(fwd, left, now, t_ns, scans, points)
         kinds = [k for k in (up_kind, xy_kind) if k]

@@ -298,7 +298,7 @@ def test_shield_remembers_what_it_saw_before_a_turn():
     s.on_scan(scan_at(300, stamp_ns=int(0.1e9)))
     ref, kind = s.limit((0.0, 0.8, 0.0, 0.0), int(0.1e9))
     assert kind == "stopped" and ref[1] == pytest.approx(-0.8)  # left is north now: braking against it
-    s2 = Shield(memory_s=0.5, keyframe_s=0.0)
+    s2 = Shield(memory_s=0.5, near_memory_s=0.0)
     s2.on_pose(Pose(0, 0.0, 0.0, -1.0, 0.0, (0.8, 0.0, 0.0)))
     s2.on_scan(scan_at(300, stamp_ns=0))
     s2.on_pose(Pose(int(0.1e9), 0.0, 0.0, -1.0, math.pi / 2, (0.8, 0.0, 0.0)))
@@ -320,40 +320,42 @@ def test_a_corner_out_of_view_is_still_avoided():
         return ObstacleDistance(H, 1, 0, stamp_ns, d, 5.0, 0.0, 5, 1000)
 
     corner = np.array([0.19 * math.cos(math.radians(35)), 0.19 * math.sin(math.radians(35))])
-    for memory_s, keyframe_s, kept in ((0.5, 0.0, False), (3.0, 0.0, True), (0.5, 30.0, True)):
-        track, _ = fly_closed_loop(Shield(memory_s=memory_s, keyframe_s=keyframe_s), lambda n, t: scan(n, t) if t % int(0.1e9) == 0 else None,
+    for memory_s, near_memory_s, kept in ((0.5, 0.0, False), (3.0, 0.0, True), (0.5, 30.0, True)):
+        track, _ = fly_closed_loop(Shield(memory_s=memory_s, near_memory_s=near_memory_s), lambda n, t: scan(n, t) if t % int(0.1e9) == 0 else None,
                                    seconds=1.5)
         aside = np.hypot(track[:, 0] - corner[0], corner[1])
-        assert (aside.min() >= 0.12) == kept  # remembered 3 s (or as a keyframe) the body never touches it; after PX4's 0.5 s it does
+        assert (aside.min() >= 0.12) == kept  # remembered 3 s (or as a near point) the body never touches it; after PX4's 0.5 s it does
 
 
-def test_keyframes_outlast_the_memory_window_while_the_body_is_near():
-    # a roll seen once from 0.75 m back, then 10 s of scans from 0.15 m before it that do not show it (out of the
-    # scan's span in the Table 5 case; here its sector reads free): the keyframe still holds it, so a Forward stops
-    def seen_from(north_m: float, stamp_ns: int, roll: bool) -> tuple[Pose, ObstacleDistance]:
+def test_near_points_outlast_the_memory_window_while_the_body_is_near():
+    # a roll seen once 0.3 m ahead, then 10 s of scans from 0.15 m on that do not show it (out of the camera's sight
+    # in the Table 5 case; here its sector reads free): the kept point still holds it, so a Forward stops
+    def seen_from(north_m: float, stamp_ns: int, roll_cm: int | None) -> tuple[Pose, ObstacleDistance]:
         d = np.full(72, 1001, np.uint16)
-        if roll:
-            d[35:37] = 75
+        if roll_cm:
+            d[35:37] = roll_cm
         return Pose(stamp_ns, north_m, 0.0, -1.0, 0.0, (0.0, 0.0, 0.0)), ObstacleDistance(H, 1, 0, stamp_ns, d, 1.136, -40.3, 5, 1000)
 
-    def fly(s: Shield, sightings: list[tuple[float, bool]]) -> int:
-        for k, (north_m, roll) in enumerate(sightings):
-            pose, scan = seen_from(north_m, int(k * 0.1e9), roll)
+    def fly(s: Shield, sightings: list[tuple[float, int | None]]) -> int:
+        for k, (north_m, roll_cm) in enumerate(sightings):
+            pose, scan = seen_from(north_m, int(k * 0.1e9), roll_cm)
             s.on_pose(pose)
             s.on_scan(scan)
             s.limit((0.0, 0.0, 0.0, 0.0), pose.t_ns)
         return pose.t_ns
 
-    for keyframe_s, stops in ((30.0, True), (0.0, False)):
-        s = Shield(keyframe_s=keyframe_s)
-        t_ns = fly(s, [(-0.75, True)] + [(-0.15, False)] * 100)
+    for near_memory_s, roll_cm, stops in ((30.0, 30, True), (0.0, 30, False), (30.0, 75, False)):  # 0.75 m off: not near
+        s = Shield(near_memory_s=near_memory_s)
+        t_ns = fly(s, [(-0.15, roll_cm)] + [(0.0, None)] * 100)
         _, kind = s.limit((0.8, 0.0, 0.0, 0.0), t_ns)
-        assert (kind in ("stopped", "clamped")) == stops, (keyframe_s, kind)
-    s = Shield(keyframe_s=30.0)
-    t_ns = fly(s, [(0.5 * k, False) for k in range(8)])  # 3.5 m north in 0.5 m steps: a keyframe each
-    assert len(s.keyframes) == 8
-    assert [round(k[1].north_m, 1) for k in s._old_keyframes(t_ns, 1 << 62)] == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5]  # 3 m at most
-    assert s._old_keyframes(t_ns + int(31e9), 1 << 62) == []  # and 30 s
+        assert (kind in ("stopped", "clamped")) == stops, (near_memory_s, roll_cm, kind)
+    s = Shield(near_memory_s=30.0)
+    t_ns = fly(s, [(0.0, 30)] * 50)  # seen 50 times from one place: one point per cell
+    assert 0 < len(s._near_points(t_ns, s.poses[-1])) <= 6
+    assert len(s._near_points(t_ns + int(31e9), s.poses[-1])) == 0  # 30 s at most
+    s = Shield(near_memory_s=30.0)
+    fly(s, [(0.0, 30)] + [(0.1 * k, None) for k in range(1, 18)])  # flown on past the roll at 0.3 m: 1.7 m north
+    assert len(s._near_points(int(1.8e9), s.poses[-1])) == 0  # over 1 m behind: dropped
 
 
 def test_no_climb_or_descent_over_something_under_the_body():
