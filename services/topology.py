@@ -14,6 +14,11 @@ A topology file (TOML)::
     services = ["flight_control"]           # MAVLink crosses companion -> simhost as UDP
     # link = {delay_ms = 50, jitter_ms = 5, loss_pct = 10, bandwidth_mbit = 20}   # each way (services.wire)
 
+A top-level ``tcp_congestion = "reno"`` sets the hosts' TCP congestion control (unset: this machine's default, which
+namespaces inherit). It matters across a delayed link: BBR paces a burst at its bandwidth estimate, so with 50 ms
+each way a 114 KB camera frame arrives ~10 ms after the delay (+60 ms, where Reno gives +52). A namespace may take
+only what net.ipv4.tcp_allowed_congestion_control lists.
+
 The hosts' addresses (``subnet``, default 10.213.0.0/24: .1, .2, ... in file order, or a host's ``address``; the
 bridge .254, for the driver in the root namespace) live on that bridge alone, with no route beyond it, so nothing a run sends leaves
 the machine. ``services.stack`` brings the hosts up, starts a router per host (services.router, linked to the
@@ -49,6 +54,8 @@ ROUTER_PORT = 7447
 PREFIX = "aion"
 """Namespaces are <PREFIX><pid>-<host>; the bridge and veths <PREFIX>b<pid> and <PREFIX>v<pid>x<i>."""
 HOST_NAME = re.compile(r"^[a-z][a-z0-9]{0,11}$")
+TCP_CONGESTION = re.compile(r"^[a-z][a-z0-9_]{0,15}$")
+ALLOWED_CONGESTION = Path("/proc/sys/net/ipv4/tcp_allowed_congestion_control")
 LINK_KEYS = ("delay_ms", "jitter_ms", "loss_pct", "bandwidth_mbit")
 """A host's link conditions, each way, on every frame its link carries (services.wire)."""
 LINK_MAX = {"delay_ms": 5000.0, "jitter_ms": 1000.0, "loss_pct": 50.0, "bandwidth_mbit": 100_000.0}
@@ -90,6 +97,8 @@ class Topology:
     hosts: tuple[Host, ...]
     subnet: ipaddress.IPv4Network
     source: str = ""
+    tcp_congestion: str = ""
+    """The hosts' TCP congestion control ('' : this machine's default)."""
 
     @property
     def bridge_address(self) -> str:
@@ -107,7 +116,8 @@ class Topology:
         return [self.router_endpoint(other) for other in self.hosts[self.hosts.index(host) + 1:]]
 
     def describe(self) -> str:
-        return "; ".join(f"{h.name} {h.address} ({', '.join(h.services)})" for h in self.hosts)
+        hosts = "; ".join(f"{h.name} {h.address} ({', '.join(h.services)})" for h in self.hosts)
+        return hosts + (f"; TCP {self.tcp_congestion}" if self.tcp_congestion else "")
 
 
 def load(path: Path) -> Topology:
@@ -118,8 +128,11 @@ def load(path: Path) -> Topology:
         raise TopologyError(f"topology {str(path)!r}: {e.strerror or e}") from None
     except tomllib.TOMLDecodeError as e:
         raise TopologyError(f"topology {str(path)!r} is not TOML: {e}") from None
-    if unknown := sorted(set(data) - {"hosts", "subnet", "link"}):
-        raise TopologyError(f"topology {path.name}: unknown table {unknown[0]!r}; valid: ['hosts', 'subnet']")
+    if unknown := sorted(set(data) - {"hosts", "subnet", "link", "tcp_congestion"}):
+        raise TopologyError(f"topology {path.name}: unknown table {unknown[0]!r}; valid: ['hosts', 'subnet', 'tcp_congestion']")
+    tcp_congestion = data.get("tcp_congestion", "")
+    if not isinstance(tcp_congestion, str) or (tcp_congestion and not TCP_CONGESTION.match(tcp_congestion)):
+        raise TopologyError(f"tcp_congestion={tcp_congestion!r} must name a TCP congestion control, e.g. 'reno' or 'bbr'")
     try:
         subnet = ipaddress.IPv4Network(data.get("subnet", "10.213.0.0/24"))
     except ValueError as e:
@@ -154,7 +167,7 @@ def load(path: Path) -> Topology:
         raise TopologyError(f"hosts: two hosts share an address ({[h.address for h in hosts]}); give each its own")
     if missing := [s for s in SERVICES if s not in seen]:
         raise TopologyError(f"topology {path.name}: no host runs {missing[0]!r}; every one of {list(SERVICES)} must run somewhere")
-    return Topology(tuple(hosts), subnet, str(path))
+    return Topology(tuple(hosts), subnet, str(path), tcp_congestion)
 
 
 def _address(host: str, given: object, subnet: ipaddress.IPv4Network, i: int) -> str:
@@ -235,6 +248,9 @@ class Hosts:
         if holder:
             hint = " (hosts of another run, up or left behind)" if holder.startswith(PREFIX) else ""
             raise TopologyError(f"subnet={self.topology.subnet}: interface {holder} here already has an address in it{hint}; choose another subnet")
+        if (cc := self.topology.tcp_congestion) and cc not in (allowed := ALLOWED_CONGESTION.read_text().split()):
+            raise TopologyError(f"tcp_congestion={cc!r}: a network namespace here may use {allowed} "
+                                f"(net.ipv4.tcp_allowed_congestion_control)")
         try:
             self.bridge = f"{PREFIX}b{self.tag}"[:15]
             _ip("link", "add", self.bridge, "type", "bridge")
@@ -244,6 +260,8 @@ class Hosts:
                 ns, outer, inner = self.netns(host), self.link(host), f"{PREFIX}p{self.tag}x{i}"[:15]
                 _ip("netns", "add", ns)
                 self.made.append(ns)
+                if self.topology.tcp_congestion:
+                    self._set_congestion(ns)
                 if host.conditioned:
                     self._wire(i, host, outer, inner, spawn or _spawn)
                 else:
@@ -260,6 +278,13 @@ class Hosts:
             raise
         log.info("hosts up: %s", self.topology.describe())
         return self
+
+    def _set_congestion(self, ns: str) -> None:
+        cc = self.topology.tcp_congestion
+        r = subprocess.run(["ip", "netns", "exec", ns, "sh", "-c", f"echo {cc} > /proc/sys/net/ipv4/tcp_congestion_control"],
+                           capture_output=True, text=True)
+        if r.returncode:
+            raise TopologyError(f"tcp_congestion={cc!r}: namespace {ns} refused it: {r.stderr.strip()}")
 
     def _wire(self, i: int, host: Host, outer: str, inner: str, spawn: Spawn) -> None:
         """Start the wire that makes and joins the host's two TAP ends; wait until both exist."""

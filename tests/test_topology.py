@@ -44,6 +44,7 @@ def test_committed_topologies_load():
     ('[hosts.a\nservices = []', "not TOML"),
     ('[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]\naddress = "192.168.1.5"', "hosts.a.address='192.168.1.5'"),
     ('[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]\nadress = "10.213.0.5"', "hosts.a.adress: unknown"),
+    ('tcp_congestion = "BBR; rm"\n[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]', "tcp_congestion='BBR; rm'"),
 ])
 def test_bad_topologies_name_the_field(tmp_path, text, field):
     path = tmp_path / "t.toml"
@@ -87,6 +88,20 @@ def test_a_subnet_an_interface_here_holds_is_refused_naming_it(tmp_path):
     finally:
         subprocess.run(["ip", "link", "del", "xtaken0"], capture_output=True)
     assert "tsub" not in " ".join(_netns())
+
+
+@needs_netns
+def test_hosts_take_the_congestion_control_asked_or_refuse_it_by_name(tmp_path):
+    one = '[hosts.a]\nservices = ["sim", "perception", "policy", "flight_control"]\n'
+    (tmp_path / "bad.toml").write_text('tcp_congestion = "nosuchcc"\n' + one)
+    with pytest.raises(TopologyError, match=r"tcp_congestion='nosuchcc': a network namespace here may use \["):
+        Hosts(load(tmp_path / "bad.toml"), tag="tcc").up()
+    assert "tcc" not in " ".join(_netns())
+    (tmp_path / "reno.toml").write_text('subnet = "10.215.0.0/24"\ntcp_congestion = "reno"\n' + one)
+    with Hosts(load(tmp_path / "reno.toml"), tag="tcc") as hosts:
+        got = subprocess.run([*hosts.exec_prefix(hosts.topology.hosts[0]), "cat", "/proc/sys/net/ipv4/tcp_congestion_control"],
+                             capture_output=True, text=True, check=True).stdout.strip()
+    assert got == "reno"
 
 
 @needs_netns
@@ -317,12 +332,14 @@ def test_the_companion_cut_from_the_vehicle_sends_it_to_hold(tmp_path):
 @needs_netns
 def test_a_swept_link_delay_shows_in_the_hops_that_cross_it(tmp_path):
     """sweep --link-delay-ms 0,50: each point flies the topology with that one-way delay on the policy host's link
-    (services.wire), on the wall clock. The action crosses it once on its way to flight control, so action -> setpoint
-    gains 50 ms (within 10 %); the camera frame (114 KB, paced by TCP over the 100 ms round trip) gains at least that
-    on its way to perception, and the end to end crosses the link twice."""
+    (services.wire), on the wall clock, the hosts on TCP Reno. The action crosses it once on its way to flight
+    control, and the camera frame (114 KB) once on its way to perception: each hop gains 50 ms (within 10 %); the end
+    to end crosses the link twice."""
     bad = subprocess.run([sys.executable, "-m", "services.sweep", "--link-delay-ms", "0,50"], capture_output=True, text=True, cwd=ROOT)
     assert bad.returncode == 2 and "give --topology" in bad.stderr
-    out = subprocess.run([sys.executable, "-m", "services.sweep", "--topology", str(THREE), "--link-delay-ms", "0,50", "--episodes", "1",
+    reno = tmp_path / "three-hosts-reno.toml"  # a congestion control that does not pace: BBR adds ~10 ms to a 114 KB frame
+    reno.write_text('tcp_congestion = "reno"\n' + THREE.read_text())
+    out = subprocess.run([sys.executable, "-m", "services.sweep", "--topology", str(reno), "--link-delay-ms", "0,50", "--episodes", "1",
                           "--max-steps", "12", "--impl", "scripted", "--out", str(tmp_path)], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     data = json.loads((tmp_path / "sweep.json").read_text())
@@ -336,7 +353,7 @@ def test_a_swept_link_delay_shows_in_the_hops_that_cross_it(tmp_path):
         p50[name] = {hop: lat[hop]["p50"] for hop in ("frame_to_features", "frame_to_action", "frame_to_setpoint")}
     action_hop = {k: v["frame_to_setpoint"] - v["frame_to_action"] for k, v in p50.items()}
     assert 45.0 <= action_hop["delayed"] - action_hop["plain"] <= 55.0, p50
-    assert p50["delayed"]["frame_to_features"] - p50["plain"]["frame_to_features"] >= 45.0, p50
+    assert 45.0 <= p50["delayed"]["frame_to_features"] - p50["plain"]["frame_to_features"] <= 55.0, p50
     assert (tmp_path / "sweep_metrics.png").stat().st_size > 1000
 
 
