@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from aion_msgs import obstacle_sector
-from sim.clearance import corridor_clearance_m
+from sim.clearance import BODY_CLEARANCE_M, corridor_clearance_m
 
 N_SECTORS = 30
 DIST_MAX_M = 3.0
@@ -212,9 +212,15 @@ OBSTACLE_MIN_CM, OBSTACLE_MAX_CM = 5, 1000
 """The depth camera's near plane (sim.world.CameraConfig, 5 cm) and the range the scan reports out to (10 m)."""
 
 
+LEVEL_SLICE_HALF_M = BODY_CLEARANCE_M
+"""A point farther above or below the camera than the shield's margin (the body's 0.12 m radius and 3 cm) is one the
+body cannot meet flying level. f_dist's 0.25 m slice made the shield stop short of where the collision sphere must in
+8.2 % of straight runs, this one in 5.0 % (scripts/obstacle_scan.py --slice-half-m), as often 2 cm too long (4.4 %)."""
+
+
 class ObstacleScan:
     """Depth -> MAVLink OBSTACLE_DISTANCE sectors (body FRD, clockwise): the nearest horizontal range per sector of
-    the points in f_dist's slice (within SLICE_HALF_M of the camera's height, the floor excluded). The 72 sectors
+    the points in a slice (within ``slice_half_m`` of the camera's height, the floor excluded; f_dist's by default). The 72 sectors
     span the view at the body's height, centred on the nose (``increment_deg``, ``angle_offset_deg``; the message
     allows any increment from 1 deg, as MAVLink's increment_f does): 1.14 deg each for the 30 deg pitched camera.
     5 deg sectors round the circle knew 15 of 72 and put each return anywhere across 5 deg, so the shield stopped
@@ -222,10 +228,11 @@ class ObstacleScan:
     validation, docs/stack.md). Sectors beyond the view are OBSTACLE_UNKNOWN_CM, which flight control's shield
     treats as unseen space, as it does any bearing outside the span."""
 
-    def __init__(self, geo: DepthGeometry, bins: int = 72, increment_deg: float | None = None) -> None:
+    def __init__(self, geo: DepthGeometry, bins: int = 72, increment_deg: float | None = None, slice_half_m: float = SLICE_HALF_M) -> None:
         """``increment_deg``: the sector width (default: the view over ``bins``); 72 x 5 deg is the whole circle with
-        sector 0 on the nose, MAVLink's usual layout (scripts/obstacle_scan.py compares the two)."""
-        self.geo, self.bins = geo, bins
+        sector 0 on the nose, MAVLink's usual layout (scripts/obstacle_scan.py compares the two). ``slice_half_m``:
+        how far above and below the camera a point counts (LEVEL_SLICE_HALF_M: what level flight can meet)."""
+        self.geo, self.bins, self.slice_half_m = geo, bins, slice_half_m
         f = geo.factors
         ru, _ = geo.rays
         azimuth_deg = np.degrees(np.arctan2(ru, f["fwd"])).ravel()
@@ -244,7 +251,7 @@ class ObstacleScan:
         z = self.geo.valid_depth(depth_m)
         f = self.geo.factors
         up = z * f["up"]
-        keep = ((np.abs(up) <= SLICE_HALF_M) & (altitude_m + up > GROUND_EPS_M)).ravel() & self.ahead
+        keep = ((np.abs(up) <= self.slice_half_m) & (altitude_m + up > GROUND_EPS_M)).ravel() & self.ahead
         rho_cm = (z * f["rho"]).ravel()[keep] * 100.0
         near = np.full(self.bins, OBSTACLE_MAX_CM + 1.0)
         np.minimum.at(near, self.bin[keep], rho_cm)

@@ -20,8 +20,15 @@ def features(ns: str = DEFAULT_NS) -> str:
 
 
 def obstacles(ns: str = DEFAULT_NS) -> str:
-    """ObstacleDistance, published by perception from each frame's depth (flight control's shield reads it)."""
+    """ObstacleDistance, published by perception from each frame's depth: what level flight can meet (within 0.15 m
+    of the camera's height); flight control's shield reads it and forwards it to the vehicle."""
     return f"{ns}/perception/obstacles"
+
+
+def obstacles_band(ns: str = DEFAULT_NS) -> str:
+    """ObstacleDistance of the same frame over f_dist's wider slice (0.25 m), published just before ``obstacles``:
+    what a climb or descent can meet (the shield holds vertical motion by it)."""
+    return f"{ns}/perception/obstacles_band"
 
 
 def actions(ns: str = DEFAULT_NS) -> str:
@@ -84,4 +91,4 @@ def liveliness(role: str, instance: str, ns: str = DEFAULT_NS) -> str:
     return f"{ns}/alive/{role}/{instance}"
 
 
-ALL_TOPICS = (frames, features, obstacles, actions, setpoints, odometry, mavlink, telemetry, geofence, episode_results)
+ALL_TOPICS = (frames, features, obstacles, obstacles_band, actions, setpoints, odometry, mavlink, telemetry, geofence, episode_results)

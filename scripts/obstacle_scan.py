@@ -1,7 +1,7 @@
 """How far does flight control's shield, reading perception's OBSTACLE_DISTANCE scan, think the body can fly straight
 on, against how far it really can? By sector layout: 72 sectors across the view (perception's) or 5 deg round the circle.
 
-    python scripts/obstacle_scan.py [--houses 5] [--poses 60] [--increments 0,5] [--out results/obstacle-scan.md]
+    python scripts/obstacle_scan.py [--houses 5] [--poses 60] [--increments 0,5] [--slice-half-m 0.15] [--out results/obstacle-scan.md]
 
 From random start poses of training houses (house_1 ...; never a validation or held-out house) at random yaws, one
 depth frame each; for the nose and 20 deg either side, the straight run the shield allows (services.shield.free_run_m:
@@ -23,8 +23,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from agents.cli import int_in  # noqa: E402
-from agents.features import OBSTACLE_MAX_CM, DepthGeometry, ObstacleScan  # noqa: E402
+from agents.cli import float_in, int_in  # noqa: E402
+from agents.features import LEVEL_SLICE_HALF_M, OBSTACLE_MAX_CM, DepthGeometry, ObstacleScan  # noqa: E402
 from agents.files import write_text  # noqa: E402
 from agents.provenance import run  # noqa: E402
 from aion_msgs import Header, ObstacleDistance  # noqa: E402
@@ -59,12 +59,12 @@ def shield_run_m(scan: ObstacleScan, cm: np.ndarray, turn_rad: float) -> float:
     return free_run_m(scan_points_ned(msg, AT_BODY), heading_body, BODY_CLEARANCE_M, REACH_M)
 
 
-def measure(houses: int, poses: int, increments: list[float], seed: int) -> dict[float, list[tuple[float, float]]]:
+def measure(houses: int, poses: int, increments: list[float], seed: int, slice_half_m: float) -> dict[float, list[tuple[float, float]]]:
     """Per layout, (shield run, the body's run less the margin's slack), one per pose and heading."""
     rng = np.random.default_rng(seed)
     cam = CameraConfig()
     geo = DepthGeometry(cam.width_px, cam.height_px, cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px, cam.pitch_rad)
-    scans = {inc: ObstacleScan(geo, increment_deg=inc or None) for inc in increments}
+    scans = {inc: ObstacleScan(geo, increment_deg=inc or None, slice_half_m=slice_half_m) for inc in increments}
     errors: dict[float, list[tuple[float, float]]] = {inc: [] for inc in increments}
     slack_m = BODY_CLEARANCE_M - DRONE_RADIUS_M
     for h in range(1, houses + 1):
@@ -90,7 +90,7 @@ def measure(houses: int, poses: int, increments: list[float], seed: int) -> dict
 def report(errors: dict[float, list[tuple[float, float]]], scans: dict[float, str], args: argparse.Namespace) -> str:
     r = run()
     lines = [f"# Obstacle scan against the body's true clearance ({args.houses} training houses, {args.poses} poses each, "
-             f"headings {', '.join(f'{d:+g}' for d in HEADINGS_DEG)} deg)", "",
+             f"headings {', '.join(f'{d:+g}' for d in HEADINGS_DEG)} deg, slice +-{args.slice_half_m:g} m)", "",
              f"Written by `{r['run_command']}` at commit {r['run_commit']} ({r['run_date']}), seed {args.seed}.", "",
              f"| sectors | runs | short (> {SHORT_M * 100:.0f} cm before the body must stop) | long (> {LONG_M * 100:.0f} cm past it) | median shield - body where met, m |",
              "|---|---|---|---|---|"]
@@ -108,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--houses", type=int_in(1, 200), default=5, help="training houses house_1 .. house_N (default %(default)s)")
     ap.add_argument("--poses", type=int_in(1, 10_000), default=60, help="random start poses per house (default %(default)s)")
     ap.add_argument("--increments", default="0,5", help="sector widths in deg, 0 = the view over 72 (perception's); default %(default)s")
+    ap.add_argument("--slice-half-m", type=float_in(0.05, 1.0), default=LEVEL_SLICE_HALF_M,
+                    help="how far above and below the camera a point counts (default %(default)s, the shield's level scan; "
+                         "0.25: f_dist's, the scan until 2026-12-25)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the poses (default %(default)s)")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "obstacle-scan.md", help="table (default %(default)s)")
     args = ap.parse_args(argv)
@@ -123,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     for inc in increments:
         s = ObstacleScan(geo, increment_deg=inc or None)
         names[inc] = f"72 x {s.increment_deg:.2f} deg ({'the view' if s.angle_offset_deg else 'the circle'}, {int(s.known.sum())} known)"
-    text = report(measure(args.houses, args.poses, increments, args.seed), names, args)
+    text = report(measure(args.houses, args.poses, increments, args.seed, args.slice_half_m), names, args)
     write_text(args.out, text)
     print(text, end="")
     return 0

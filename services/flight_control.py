@@ -87,7 +87,7 @@ class FlightConfig(ServiceConfig):
     shield_memory_s: float = 3.0
     """How long each scan stays in the shield's map, placed by odometry where it was taken (PX4's sector timeout,
     RANGE_STREAM_TIMEOUT_US, is 0.5 s; 3 s, chosen on the validation houses, keeps a corner the +-37.5 deg camera passed)."""
-    shield_near_memory_s: float = 30.0
+    shield_near_memory_s: float = 0.0
     """How long the points a scan saw within 0.5 m of the body stay in the shield's map while the body is within 1 m of
     them (services.shield), for a drone that creeps longer than ``shield_memory_s`` beside what it passed; 0: none."""
     shield_delay_s: float = 0.05
@@ -261,6 +261,7 @@ class FlightControl:
                              cfg.shield_memory_s, 1.0 / cfg.setpoint_hz, cfg.shield_delay_s, cfg.shield_guide_deg,
                              near_memory_s=cfg.shield_near_memory_s) if cfg.shield == "on" else None
         self.scans = node.subscribe(K.obstacles(cfg.ns), ObstacleDistance, latest=True)
+        self.band_scans = node.subscribe(K.obstacles_band(cfg.ns), ObstacleDistance, latest=True)
         self.fences = node.subscribe(K.geofence(cfg.ns), Geofence, latest=True)
         self._bad_actions = 0
         self._intervened: tuple[object, set[str]] = (None, set())
@@ -310,8 +311,11 @@ class FlightControl:
         return (fwd, 0.0, up, yaw_rate), a
 
     def _take_inputs(self, leading: bool) -> None:
-        """Obstacle scans (forwarded to the vehicle as OBSTACLE_DISTANCE), the geofence, and malformed Actions: one
+        """Obstacle scans (the level one forwarded to the vehicle as OBSTACLE_DISTANCE), the geofence, and malformed Actions: one
         that could not be decoded drops the action being held, so the drone hovers."""
+        band = self.band_scans.latest_msg()
+        if band is not None and self.shield is not None:
+            self.shield.on_band_scan(band)
         scan = self.scans.latest_msg()
         if scan is not None:
             if self.shield is not None:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.features import (
+    LEVEL_SLICE_HALF_M,
     OBSTACLE_MAX_CM,
     OBSTACLE_MIN_CM,
     DepthGeometry,
@@ -141,6 +142,7 @@ class PerceptionService:
         self.frames = node.subscribe(K.frames(cfg.ns), RgbdFrame, latest=True)
         self.extractor: FeatureExtractor | None = None
         self.scan: ObstacleScan | None = None
+        self.band_scan: ObstacleScan | None = None
         self._geo_key: tuple | None = None
         self.episode_id = -1
         self._lut: np.ndarray | None = None
@@ -165,7 +167,8 @@ class PerceptionService:
             geo = DepthGeometry(i.width_px, i.height_px, i.fx_px, i.fy_px, i.cx_px, i.cy_px, frame.camera_pitch_rad)
             self.extractor = FeatureExtractor(geo, self.backend, self.encoder, self.cfg.rgb_size, objects=True)
             self._map = OdometryMap(geo, self.cfg.map_every_s) if self.cfg.memory else None
-            self.scan = ObstacleScan(geo)
+            self.scan = ObstacleScan(geo, slice_half_m=LEVEL_SLICE_HALF_M)
+            self.band_scan = ObstacleScan(geo)
             self._geo_key = key
             self.episode_id = self._map_episode = -1
         return self.extractor
@@ -178,6 +181,7 @@ class PerceptionService:
             return None
         if frame is not None:
             self.node.tick("frames_in")
+            self.node.publish(K.obstacles_band(self.cfg.ns), self.obstacles(frame, band=True))
             self.node.publish(K.obstacles(self.cfg.ns), self.obstacles(frame))  # at once: flight control's shield waits on it
             if self._waiting is not None:
                 self.node.counters["frames_unplaced"] += 1  # a newer frame came before odometry for this one
@@ -193,12 +197,14 @@ class PerceptionService:
         frame, self._waiting = self._waiting, None
         return self.handle(frame, odom)
 
-    def obstacles(self, frame: RgbdFrame) -> ObstacleDistance:
-        """The frame's depth as OBSTACLE_DISTANCE sectors (agents.features.ObstacleScan)."""
+    def obstacles(self, frame: RgbdFrame, band: bool = False) -> ObstacleDistance:
+        """The frame's depth as OBSTACLE_DISTANCE sectors (agents.features.ObstacleScan): the level slice, or with
+        ``band`` f_dist's wider one."""
         self._extractor_for(frame)
-        assert self.scan is not None
-        return ObstacleDistance(self.node.header("obstacles"), frame.episode_id, frame.header.seq, frame.header.stamp_ns,
-                                self.scan(frame.depth_m, frame.altitude_m), self.scan.increment_deg, self.scan.angle_offset_deg, OBSTACLE_MIN_CM, OBSTACLE_MAX_CM)
+        scan = self.band_scan if band else self.scan
+        assert scan is not None
+        return ObstacleDistance(self.node.header("obstacles_band" if band else "obstacles"), frame.episode_id, frame.header.seq, frame.header.stamp_ns,
+                                scan(frame.depth_m, frame.altitude_m), scan.increment_deg, scan.angle_offset_deg, OBSTACLE_MIN_CM, OBSTACLE_MAX_CM)
 
     def _odometry_for(self, stamp_ns: int) -> Odometry | None:
         """The first odometry received at or after the capture: never one from before an episode's start teleport."""

@@ -194,7 +194,7 @@ class Shield:
 
     def __init__(self, margin_m: float = BODY_CLEARANCE_M, max_age_s: float = 0.5, hold_s: float = ACTION_HOLD_S,
                  fence: Geofence | None = None, memory_s: float = 3.0, setpoint_s: float = 0.05, delay_s: float = 0.0,
-                 guide_deg: float = 0.0, near_memory_s: float = 30.0) -> None:
+                 guide_deg: float = 0.0, near_memory_s: float = 0.0) -> None:
         """``setpoint_s``: the setpoint period; ``delay_s``: the odometry's age on arrival and the vehicle's reaction;
         ``guide_deg``: how far the shield may turn a command's direction past an obstacle (0: never; GUIDE_DEG is PX4's);
         ``near_memory_s``: how long points seen within NEAR_CAPTURE_M stay in the map (0: none, the map is ``memory_s``
@@ -210,10 +210,13 @@ class Shield:
         self.configured_fence = fence
         self.fence: Geofence | None = fence
         self.scans: deque[ObstacleDistance] = deque(maxlen=256)
-        """Recent scans, oldest first; those within ``memory_s`` of the setpoint form the obstacle map."""
+        """Recent scans of the level slice, oldest first; those within ``memory_s`` of the setpoint form the obstacle map."""
+        self.band_scans: deque[ObstacleDistance] = deque(maxlen=256)
+        """The same of the wider band (perception's obstacles_band), which climb and descent are held by; none: the level map."""
         self.poses: deque[Pose] = deque(maxlen=1024)
         self._placed: dict[int, tuple[Pose, np.ndarray]] = {}
-        """Per scan (by capture stamp), the odometry nearest its capture and its points, once no later sample can be nearer."""
+        """Per level scan (by capture stamp), the odometry nearest its capture and its points, once no later sample can be nearer."""
+        self._band_placed: dict[int, tuple[Pose, np.ndarray]] = {}
         self.near_ns = int(near_memory_s * 1e9)
         self.near_ned = np.zeros((0, 2))
         self.near_stamp_ns = np.zeros(0, np.int64)
@@ -224,28 +227,36 @@ class Shield:
         if not self.scans or scan.frame_stamp_ns > self.scans[-1].frame_stamp_ns:
             self.scans.append(scan)
 
-    def _map(self, t_ns: int) -> list[tuple[ObstacleDistance, Pose, np.ndarray]]:
-        """The scans no older than ``memory_s`` at ``t_ns``, each with the odometry nearest its capture and its points
-        (scan_points_ned); none at all when the newest is older than ``max_age_s`` (stale: no horizontal motion)."""
-        if not self.scans or t_ns - self.scans[-1].frame_stamp_ns > self.max_age_ns:
+    def on_band_scan(self, scan: ObstacleDistance) -> None:
+        if not self.band_scans or scan.frame_stamp_ns > self.band_scans[-1].frame_stamp_ns:
+            self.band_scans.append(scan)
+
+    def _map(self, t_ns: int, band: bool = False) -> list[tuple[ObstacleDistance, Pose, np.ndarray]]:
+        """The level (or ``band``) scans no older than ``memory_s`` at ``t_ns``, each with the odometry nearest its
+        capture and its points (scan_points_ned); none at all when the newest is older than ``max_age_s`` (stale: no
+        horizontal motion)."""
+        scans, cache = (self.band_scans, self._band_placed) if band else (self.scans, self._placed)
+        if not scans or t_ns - scans[-1].frame_stamp_ns > self.max_age_ns:
             return []
         kept = []
-        for scan in self.scans:
+        for scan in scans:
             if t_ns - scan.frame_stamp_ns > self.memory_ns:
                 continue
-            if (placed := self._placed.get(scan.frame_stamp_ns)) is None:
+            if (placed := cache.get(scan.frame_stamp_ns)) is None:
                 at = self._pose_at(scan.frame_stamp_ns)
                 if at is None or abs(at.t_ns - scan.frame_stamp_ns) > self.max_age_ns:
                     continue
                 placed = (at, scan_points_ned(scan, at))
                 if self.poses[-1].t_ns >= scan.frame_stamp_ns:  # odometry arrives in time order: none later is nearer
-                    self._placed[scan.frame_stamp_ns] = placed
-                    self._remember_near(scan.frame_stamp_ns, *placed)
+                    cache[scan.frame_stamp_ns] = placed
+                    if not band:
+                        self._remember_near(scan.frame_stamp_ns, *placed)
             kept.append((scan, *placed))
-        if len(self._placed) > 2 * len(self.scans):
-            oldest = self.scans[0].frame_stamp_ns
-            self._placed = {k: v for k, v in self._placed.items() if k >= oldest}
-        if not kept or kept[-1][0] is not self.scans[-1]:
+        if len(cache) > 2 * len(scans):
+            oldest = scans[0].frame_stamp_ns
+            for k in [k for k in cache if k < oldest]:
+                del cache[k]
+        if not kept or kept[-1][0] is not scans[-1]:
             return []
         return kept
 
@@ -275,7 +286,9 @@ class Shield:
         last = self.poses[-1] if self.poses else None
         if last is not None and math.hypot(pose.north_m - last.north_m, pose.east_m - last.east_m) > TELEPORT_M:
             self.scans.clear()  # an episode reset moved the vehicle: the map belongs to another place
+            self.band_scans.clear()
             self._placed.clear()
+            self._band_placed.clear()
             self.near_ned, self.near_stamp_ns = np.zeros((0, 2)), np.zeros(0, np.int64)
             self.poses.clear()
             self.gaps_s.clear()
@@ -307,7 +320,8 @@ class Shield:
         scans = [(scan, at) for scan, at, _ in placed]
         here = np.array([now.north_m, now.east_m])
         points = np.concatenate([self._near_points(t_ns, now), *(pts for _, _, pts in placed)]) - here
-        up_ok, up_kind = self._vertical(up, now, points)
+        band = self._map(t_ns, band=True) if self.band_scans else placed
+        up_ok, up_kind = self._vertical(up, now, np.concatenate([np.zeros((0, 2)), *(pts for _, _, pts in band)]) - here)
         (fwd_ok, left_ok), xy_kind = self._horizontal(fwd, left, now, t_ns, scans, points)
         kinds = [k for k in (up_kind, xy_kind) if k]
         kind = max(kinds, key=KINDS.index) if kinds else None
@@ -320,9 +334,9 @@ class Shield:
 
     def _vertical(self, up_m_s: float, now: Pose, obstacles: np.ndarray) -> tuple[float, str | None]:
         """Climb or descent such that, held for the hold and then dropped, the body stays in the altitude band; none
-        while the map holds an obstacle under the body's footprint: the scan's slice reaches 0.25 m above and below
-        the camera and keeps no height, so a seat or a shelf there may be what the body would meet (a reckless
-        descent onto a sofa in Beechwood did)."""
+        while the band's map holds an obstacle under the body's footprint: its slice reaches 0.25 m above and below
+        the camera (a climb or descent covers up to 0.11 m in an action) and keeps no height, so a seat or a shelf
+        there may be what the body would meet (a reckless descent onto a sofa in Beechwood did)."""
         if up_m_s == 0.0:
             return 0.0, None
         if len(obstacles) and float(np.linalg.norm(obstacles, axis=1).min()) < self.margin_m:

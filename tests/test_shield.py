@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.features import DepthGeometry, ObstacleScan, forward_blocked
+from agents.features import LEVEL_SLICE_HALF_M, DepthGeometry, ObstacleScan, forward_blocked
 from aion_msgs import OBSTACLE_UNKNOWN_CM, Geofence, Header, ObstacleDistance
 from services.shield import Pose, SeenSpace, Shield
 from sim.clearance import (
@@ -356,6 +356,24 @@ def test_near_points_outlast_the_memory_window_while_the_body_is_near():
     s = Shield(near_memory_s=30.0)
     fly(s, [(0.0, 30)] + [(0.1 * k, None) for k in range(1, 18)])  # flown on past the roll at 0.3 m: 1.7 m north
     assert len(s._near_points(int(1.8e9), s.poses[-1])) == 0  # over 1 m behind: dropped
+
+
+def test_level_flight_reads_the_level_slice_and_climbs_the_band():
+    """A seat 0.2 m under the camera, 0.1 m ahead: outside the level slice (the body, flying level, passes over it),
+    inside the band: a Forward flies, a descent is held."""
+    geo = DepthGeometry(128, 128, 64.0, 64.0, 63.5, 63.5, math.radians(30))
+    f = geo.factors
+    depth = np.full((128, 128), 9.0, np.float32)  # far, or under the floor
+    seat = (f["up"] < 0) & (np.abs(np.arctan2(geo.rays[0], f["fwd"])) < 0.3)
+    depth[seat] = np.minimum(9.0, 0.2 / -f["up"][seat])  # a plane 0.2 m under the camera
+    level, band = ObstacleScan(geo, slice_half_m=LEVEL_SLICE_HALF_M), ObstacleScan(geo)
+    assert level(depth, 1.0).min() > 100 and band(depth, 1.0).min() < 15
+    s = Shield()
+    s.on_pose(Pose(0, 0.0, 0.0, -1.0, 0.0, (0.0, 0.0, 0.0)))
+    for scan, on in ((level, s.on_scan), (band, s.on_band_scan)):
+        on(ObstacleDistance(H, 1, 0, 0, scan(depth, 1.0), scan.increment_deg, scan.angle_offset_deg, 5, 1000))
+    assert s.limit((0.8, 0.0, 0.0, 0.0), 0) == ((0.8, 0.0, 0.0, 0.0), None)
+    assert s.limit((0.0, 0.0, -0.15, 0.0), 0) == ((0.0, 0.0, 0.0, 0.0), "stopped")
 
 
 def test_no_climb_or_descent_over_something_under_the_body():
