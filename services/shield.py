@@ -35,6 +35,9 @@ PX4 also turns a blocked setpoint up to CP_GUIDE_ANG toward free space (_adaptSe
 that here, off by default: on the validation houses it won as many episodes as it lost and most of its turns were of
 setpoints that would have touched nothing (docs/stack.md).
 
+Horizontal motion is planned against perception's level scans (points within 0.15 m of the camera's height: what
+level flight can meet), climb and descent against its band scans (0.25 m): one 0.25 m scan for both stopped the
+shield short of where the body could fly in 8.2 % of straight runs against 5.0 % (docs/stack.md).
 The camera sees 90 degrees ahead at the body's height; above and below the body it sees nothing, so climb and
 descent are held inside the geofence's altitude band instead (the simulator's: the floor's margin, and the
 ceiling's or the lowest door lintel's, since the camera never sees a lintel over the body: three Table 5 contacts at
