@@ -15,9 +15,9 @@ none (docs/stack.md); the scenes are static and the odometry exact, so an old sc
 creeps in place for longer forgets what it passed: in Table 5 (2ceac1b) one grazed a toilet-paper roll 52 deg
 right of its nose, 0.12 m off, seen last when it was at the view's edge and out of the camera's sight since (at
 that height the pitched camera sees past 46 deg only lower down). So the points a scan saw within
-NEAR_CAPTURE_M of the body are kept for ``near_memory_s`` while the body stays within NEAR_KEEP_M of them. Keyframes
-(whole scans kept 30 s, measured on the validation houses, 2026-12-25) doubled the vetoes, most needless: far returns
-held long; near points are what a creeping drone can meet.
+NEAR_CAPTURE_M of the body can be kept for ``near_memory_s`` while the body stays within NEAR_KEEP_M of them. Off by
+default: on the validation houses 30 s of them (with one 0.25 m scan) lost an episode and added vetoes, nearly all
+needless, as whole scans kept 30 s (keyframes, until 2026-12-25) had (docs/stack.md).
 
 Flight control asks at every setpoint (20 Hz), so the shield plans one setpoint period ahead (the longest recent
 interval between setpoints, when a loaded host stretches them), not a whole action hold: the commanded velocity is
